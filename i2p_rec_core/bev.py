@@ -1,0 +1,85 @@
+"""Points -> bird's-eye-view density image (the one image type both modalities meet in).
+
+The image is ``rows x cols`` float32 in [0, 1]. Row 0 is the far edge (y = y_max), column 0
+is x = x_min: the image reads like a map with the camera at the bottom centre, looking up.
+
+Normalisation (identical for camera and LiDAR clouds): counts per cell are log-compressed,
+``log(1 + n)``, then divided by the image's maximum. The log tames the orders-of-magnitude
+density gap between a dense stereo cloud near the camera and a sparse far LiDAR ring; the
+per-image maximum makes the image independent of the total number of points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .errors import ConfigError
+
+__all__ = ['BevConfig', 'bev_image']
+
+_NORMS = ('log', 'max', 'binary')
+
+
+@dataclass(frozen=True)
+class BevConfig:
+    """The BEV window and cells (defaults: the paper's 50 m x 50 m, 0.4 m -> 125 x 125)."""
+
+    x_min: float = -25.0
+    x_max: float = 25.0
+    y_min: float = 0.0
+    y_max: float = 50.0
+    z_min: float = -5.0
+    z_max: float = 5.0
+    cell: float = 0.4
+    norm: str = 'log'
+
+    def __post_init__(self) -> None:
+        if not (self.x_max > self.x_min and self.y_max > self.y_min and self.z_max > self.z_min):
+            msg = f'BEV window is empty: {self}'
+            raise ConfigError(msg)
+        if self.cell <= 0:
+            msg = f'BEV cell size must be positive, got {self.cell}'
+            raise ConfigError(msg)
+        if self.norm not in _NORMS:
+            msg = f'BEV norm must be one of {_NORMS}, got {self.norm!r}'
+            raise ConfigError(msg)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, cols)."""
+        return (round((self.y_max - self.y_min) / self.cell), round((self.x_max - self.x_min) / self.cell))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> BevConfig:
+        try:
+            return cls(**d)
+        except TypeError as err:
+            msg = f'bad BEV config {d}: {err}'
+            raise ConfigError(msg) from None
+
+
+def bev_image(points: np.ndarray, config: BevConfig | None = None) -> np.ndarray:
+    """float32 [rows, cols] normalised density of float [N, >=3] BEV-frame points (out-of-window ignored)."""
+    config = config or BevConfig()
+    rows, cols = config.shape
+    p = np.asarray(points)
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    keep = ((x >= config.x_min) & (x < config.x_max) & (y >= config.y_min) & (y < config.y_max)
+            & (z >= config.z_min) & (z < config.z_max))
+    col = ((x[keep] - config.x_min) / config.cell).astype(np.int64)
+    row = ((config.y_max - y[keep]) / config.cell).astype(np.int64)
+    np.clip(col, 0, cols - 1, out=col)
+    np.clip(row, 0, rows - 1, out=row)
+    counts = np.bincount(row * cols + col, minlength=rows * cols).reshape(rows, cols).astype(np.float32)
+    if config.norm == 'binary':
+        return (counts > 0).astype(np.float32)
+    img = np.log1p(counts) if config.norm == 'log' else counts
+    peak = img.max()
+    if peak > 0:
+        img /= peak
+    return img

@@ -1,0 +1,57 @@
+"""``i2p-rec``: one command line with a subcommand per job.
+
+Each subcommand lives in its own module with ``HELP`` (one line), ``DESCRIPTION``,
+``add_arguments(parser)`` and ``run(args) -> int``; heavy imports (torch, rosbags) happen
+inside ``run`` so ``--help`` stays fast. Errors the project raises on purpose
+(:class:`I2PRecError`) end the command with one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import I2PRecError
+
+__all__ = ['COMMANDS', 'build_parser', 'main']
+
+#: subcommand -> module implementing it
+COMMANDS: dict[str, str] = {
+    'depth-eval': 'i2p_rec_core.commands.depth_eval',
+    'bev': 'i2p_rec_core.commands.bev_view',
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog='i2p-rec',
+        description='I2P-Rec: recognise camera images on LiDAR point-cloud maps through BEV projections.',
+    )
+    sub = parser.add_subparsers(dest='command', metavar='COMMAND', required=True)
+    for name, module_name in COMMANDS.items():
+        module = importlib.import_module(module_name)
+        p = sub.add_parser(
+            name, help=module.HELP, description=module.DESCRIPTION,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except I2PRecError as err:
+        print(f'i2p-rec {args.command}: error: {err}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f'i2p-rec {args.command}: interrupted', file=sys.stderr)
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())

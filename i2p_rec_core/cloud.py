@@ -1,0 +1,114 @@
+"""Depth maps and LiDAR scans -> points in the BEV frame (x right, y forward, z up), and crops.
+
+Back-projection is the paper's eq. 2: ``X_bev = R^-1 (K^-1 [u d, v d, d]^T - t)``, written
+here with ``T_bev_cam`` (see :mod:`i2p_rec_core.calib`). LiDAR points go into the same frame
+through the Velodyne->camera extrinsics, so a stereo cloud and the scan of one frame overlap.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+import numpy as np
+
+from .bev import BevConfig
+from .calib import CameraModel
+from .errors import ConfigError
+
+__all__ = [
+    'CropMode',
+    'backproject',
+    'crop_frustum',
+    'crop_window',
+    'depth_to_points',
+    'lidar_points',
+    'points_to_camera',
+    'project',
+    'transform',
+]
+
+
+class CropMode(StrEnum):
+    """How the LiDAR scan is cut to what the camera can see."""
+
+    #: the paper's window crop only (LiDAR keeps its 360 deg view inside the window)
+    WINDOW = 'window'
+    #: window crop plus the camera's view frustum: both modalities see the same cone (default)
+    FRUSTUM = 'frustum'
+
+
+def transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 transform to float [N, 3] points."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def backproject(u: np.ndarray, v: np.ndarray, depth: np.ndarray, camera: CameraModel) -> np.ndarray:
+    """float64 [N, 3] BEV-frame points of pixels (u, v) at depths d: eq. 2, K^-1 [u d, v d, d]."""
+    z = np.asarray(depth, dtype=np.float64)
+    x_cam = np.stack([(u - camera.cx) * z / camera.fx, (v - camera.cy) * z / camera.fy, z], axis=1)
+    return transform(camera.T_bev_cam, x_cam)
+
+
+def project(points_bev: np.ndarray, camera: CameraModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The inverse of :func:`backproject`: float64 (u, v, depth) of BEV-frame points."""
+    p = points_to_camera(points_bev, camera)
+    return camera.fx * p[:, 0] / p[:, 2] + camera.cx, camera.fy * p[:, 1] / p[:, 2] + camera.cy, p[:, 2]
+
+
+def depth_to_points(depth: np.ndarray, camera: CameraModel, stride: int = 1) -> np.ndarray:
+    """float32 [N, 3] BEV-frame points of every valid (> 0) depth pixel (every ``stride``-th)."""
+    d = depth[::stride, ::stride]
+    v, u = np.nonzero(d > 0)
+    return backproject(u * stride, v * stride, d[v, u], camera).astype(np.float32)
+
+
+def points_to_camera(points_bev: np.ndarray, camera: CameraModel) -> np.ndarray:
+    """BEV-frame points back into the camera's optical frame (float64 [N, 3])."""
+    return transform(np.linalg.inv(camera.T_bev_cam), points_bev.astype(np.float64))
+
+
+def crop_window(points: np.ndarray, config: BevConfig) -> np.ndarray:
+    """Points inside the BEV window ``[x_min, x_max) x [y_min, y_max) x [z_min, z_max)``."""
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    keep = ((x >= config.x_min) & (x < config.x_max) & (y >= config.y_min) & (y < config.y_max)
+            & (z >= config.z_min) & (z < config.z_max))
+    return points[keep]
+
+
+def crop_frustum(points_bev: np.ndarray, camera: CameraModel, min_depth: float = 0.1) -> np.ndarray:
+    """Points that project inside the camera image (in front of it, within its width and height)."""
+    p = points_to_camera(points_bev, camera)
+    z = p[:, 2]
+    front = z > min_depth
+    u = np.full(len(p), -1.0)
+    v = np.full(len(p), -1.0)
+    u[front] = camera.fx * p[front, 0] / z[front] + camera.cx
+    v[front] = camera.fy * p[front, 1] / z[front] + camera.cy
+    keep = front & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+    return points_bev[keep]
+
+
+def lidar_points(
+    scan: np.ndarray,
+    T_bev_velo: np.ndarray,
+    config: BevConfig,
+    camera: CameraModel | None = None,
+    crop: CropMode | str = CropMode.FRUSTUM,
+) -> np.ndarray:
+    """float32 [N, 3] LiDAR points in the BEV frame, cropped like the camera cloud.
+
+    Args:
+        scan: float [N, >=3] Velodyne points (x, y, z, ...).
+        T_bev_velo: Velodyne -> BEV frame.
+        camera: needed for the frustum crop.
+        crop: ``window`` or ``frustum``.
+    """
+    crop = CropMode(crop)
+    pts = transform(T_bev_velo, np.asarray(scan, dtype=np.float64)[:, :3])
+    pts = crop_window(pts, config)
+    if crop is CropMode.FRUSTUM:
+        if camera is None:
+            msg = 'the frustum crop needs the camera model'
+            raise ConfigError(msg)
+        pts = crop_frustum(pts, camera)
+    return pts.astype(np.float32)

@@ -1,0 +1,44 @@
+"""Argument helpers and output writers shared by the subcommands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+__all__ = ['add_kitti_arguments', 'atomic_write_bytes', 'write_json']
+
+
+def add_kitti_arguments(parser: argparse.ArgumentParser, frames_default: str | None = None) -> None:
+    parser.add_argument('--kitti-root', required=True, type=Path,
+                        help='KITTI odometry root (holds sequences/ and poses/)')
+    parser.add_argument('--sequence', default='04', help='sequence number (default: %(default)s)')
+    parser.add_argument('--frames', default=frames_default,
+                        help='frame range a:b[:s] (Python slice; default: %(default)s = all)')
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write a file so that readers see the old one or the whole new one, never half."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', dir=path.parent)
+    try:
+        with os.fdopen(fd, 'wb') as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(obj: object, path: str | Path) -> None:
+    """JSON to ``path`` (atomically) or to stdout when ``path`` is ``-``."""
+    text = json.dumps(obj, indent=2) + '\n'
+    if str(path) == '-':
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    else:
+        atomic_write_bytes(path, text.encode())

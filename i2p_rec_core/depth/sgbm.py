@@ -1,0 +1,78 @@
+"""Stereo depth with OpenCV's semi-global block matching (StereoSGBM).
+
+Parameters were chosen by measurement on the shared KITTI sample (see README, "Stereo depth"):
+96 disparities and a 5x5 block match KITTI's 0.54 m baseline down to ~4 m, P1/P2 follow
+OpenCV's recommended 8/32 * channels * block^2, and the uniqueness / speckle filters mask the
+ambiguous pixels instead of guessing. Disparity is sub-pixel (OpenCV's fixed point, 1/16 px).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..calib import CameraModel
+from .base import check_pair
+
+__all__ = ['SgbmConfig', 'SgbmDepth']
+
+
+@dataclass(frozen=True)
+class SgbmConfig:
+    num_disparities: int = 96
+    block_size: int = 5
+    uniqueness_ratio: int = 10
+    speckle_window: int = 100
+    speckle_range: int = 2
+    disp12_max_diff: int = 1
+    pre_filter_cap: int = 63
+    mode: str = '3way'  # 'sgbm' (5 paths), 'hh' (8 paths, slower), '3way' (faster)
+    min_depth: float = 1.0
+    max_depth: float = 80.0
+
+
+_MODES = {'sgbm': cv2.STEREO_SGBM_MODE_SGBM, 'hh': cv2.STEREO_SGBM_MODE_HH,
+          '3way': cv2.STEREO_SGBM_MODE_SGBM_3WAY}
+
+
+class SgbmDepth:
+    """Depth = fx * B / d from StereoSGBM disparity on the grey left/right images."""
+
+    needs_right = True
+
+    def __init__(self, config: SgbmConfig | None = None) -> None:
+        self.config = c = config or SgbmConfig()
+        channels = 1
+        self.matcher = cv2.StereoSGBM_create(
+            minDisparity=0,
+            numDisparities=c.num_disparities,
+            blockSize=c.block_size,
+            P1=8 * channels * c.block_size**2,
+            P2=32 * channels * c.block_size**2,
+            disp12MaxDiff=c.disp12_max_diff,
+            preFilterCap=c.pre_filter_cap,
+            uniquenessRatio=c.uniqueness_ratio,
+            speckleWindowSize=c.speckle_window,
+            speckleRange=c.speckle_range,
+            mode=_MODES[c.mode],
+        )
+
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """float32 [H, W] disparity in pixels, <= 0 where invalid."""
+        gl = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY) if left.ndim == 3 else left
+        gr = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY) if right.ndim == 3 else right
+        return self.matcher.compute(gl, gr).astype(np.float32) / 16.0
+
+    def estimate(self, left: np.ndarray, right: np.ndarray | None, camera: CameraModel) -> np.ndarray:
+        check_pair(left, right, camera, stereo=True)
+        disp = self.disparity(left, right)
+        depth = np.zeros_like(disp)
+        valid = disp > 0
+        depth[valid] = camera.fx * camera.baseline / disp[valid]
+        c = self.config
+        depth[(depth < c.min_depth) | (depth > c.max_depth)] = 0.0
+        # The leftmost num_disparities columns have no full search range: masked.
+        depth[:, : c.num_disparities] = 0.0
+        return depth

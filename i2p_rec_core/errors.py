@@ -1,0 +1,45 @@
+"""The project's error classes: one clear line for the user, never a deep traceback.
+
+Raise them the rosbags way: build ``msg`` first, then ``raise XError(msg) from None`` when
+turning an I/O or parse failure into a domain error.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    'CalibrationError',
+    'ConfigError',
+    'DataError',
+    'DatabaseError',
+    'DepthError',
+    'I2PRecError',
+    'ModelError',
+]
+
+
+class I2PRecError(Exception):
+    """Base class of every error this project raises on purpose."""
+
+
+class CalibrationError(I2PRecError):
+    """A calibration file or CameraInfo is missing, malformed or inconsistent."""
+
+
+class DataError(I2PRecError):
+    """A dataset file (image, scan, poses, times) is missing or malformed."""
+
+
+class DepthError(I2PRecError):
+    """A depth estimator cannot run on its input."""
+
+
+class ModelError(I2PRecError):
+    """A model file or model configuration is missing, malformed or mismatched."""
+
+
+class DatabaseError(I2PRecError):
+    """A map directory is missing, malformed or does not match the query model."""
+
+
+class ConfigError(I2PRecError):
+    """A parameter or option has a bad value."""

@@ -1,0 +1,58 @@
+"""ament_python package i2p_rec_ros: the rclpy node, the pure-Python core and the message tools."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'i2p_rec_ros'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*', 'bench']),
+    package_data={'i2p_rec_core': ['data/*']},
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*')),
+        ('share/' + package_name + '/launch', glob('launch/*')),
+    ],
+    python_requires='>=3.11',
+    install_requires=[
+        'setuptools',
+        'torch==2.13.0',
+        'numpy>=1.26,<3',
+        'opencv-python-headless>=4.9',
+        'rosbags>=0.11,<0.12',
+        'rosbags-image>=0.10,<0.11',
+        'faiss-cpu>=1.8',
+        'tqdm>=4.66',
+        'matplotlib>=3.8',
+        'PyYAML>=6',
+        'ros-jazzy-rclpy[fastrtps]==7.1.6',
+        'ros-jazzy-common-interfaces==5.3.6',
+    ],
+    extras_require={
+        'test': [
+            'pytest>=8',
+            'ruff>=0.6',
+            'colcon-core>=0.17',
+            'colcon-ros>=0.5',
+            'colcon-python-setup-py>=0.2',
+            'onnx>=1.16',
+            'onnxruntime>=1.18',
+        ],
+        'onnx': ['onnxruntime>=1.18'],
+    },
+    zip_safe=True,
+    maintainer='i2p_rec developers',
+    maintainer_email='i2p-rec@example.com',
+    description='I2P-Rec: camera images recognised on LiDAR point-cloud maps through BEV projections.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'i2p-rec = i2p_rec_core.cli:main',
+            'place_node = i2p_rec_ros.place_node:main',
+        ],
+    },
+)

@@ -1,0 +1,40 @@
+"""Shared fixtures. DDS stays on loopback, on a domain of the suite's own."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('ROS_DOMAIN_ID', '77')
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def kitti_root() -> Path | None:
+    """The shared KITTI sample: $I2P_REC_KITTI_DIR or ../shared/data/kitti_odometry."""
+    env = os.environ.get('I2P_REC_KITTI_DIR')
+    candidates = [Path(env)] if env else []
+    candidates.append(REPO.parent / 'shared' / 'data' / 'kitti_odometry')
+    for c in candidates:
+        if (c / 'sequences' / '04' / 'calib.txt').is_file():
+            return c
+    return None
+
+
+@pytest.fixture(scope='session')
+def kitti_dir() -> Path:
+    root = kitti_root()
+    if root is None:
+        pytest.skip('KITTI sample not found: set I2P_REC_KITTI_DIR or place it at ../shared/data/kitti_odometry')
+    return root
+
+
+@pytest.fixture(scope='session')
+def kitti_seq(kitti_dir):
+    from i2p_rec_core.datasets.kitti import KittiOdometry
+
+    return KittiOdometry(kitti_dir, '04')

@@ -1,0 +1,165 @@
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from i2p_rec_core.bev import BevConfig, bev_image
+from i2p_rec_core.calib import CameraModel
+from i2p_rec_core.cloud import (
+    backproject,
+    crop_frustum,
+    depth_to_points,
+    lidar_points,
+    points_to_camera,
+    project,
+    transform,
+)
+from i2p_rec_core.depth import SgbmDepth, project_points
+from i2p_rec_core.depth_eval import depth_errors, summarise
+from i2p_rec_core.errors import ConfigError, DepthError
+from i2p_rec_core.pipeline import lidar_bev, stereo_bev
+
+CAM = CameraModel(np.array([[700.0, 0, 600], [0, 700, 180], [0, 0, 1]]), 1200, 360, 0.54)
+
+
+def test_backprojection_roundtrip():
+    rng = np.random.default_rng(0)
+    u = rng.uniform(0, CAM.width, 1000)
+    v = rng.uniform(0, CAM.height, 1000)
+    d = rng.uniform(2, 60, 1000)
+    uu, vv, dd = project(backproject(u, v, d, CAM), CAM)
+    assert np.allclose(uu, u, rtol=0, atol=1e-6) and np.allclose(vv, v, rtol=0, atol=1e-6)
+    assert np.allclose(dd, d, rtol=1e-6, atol=0)
+    # The depth-map path lands every valid pixel on its own (u, v, d) to float32 precision.
+    depth = np.zeros((CAM.height, CAM.width), np.float32)
+    depth[v.astype(int), u.astype(int)] = d
+    back = points_to_camera(depth_to_points(depth, CAM), CAM)
+    _, _, pd = project_points(back, CAM, min_depth=0.0)
+    assert np.count_nonzero(depth) == len(back)
+    assert np.allclose(np.sort(pd), np.sort(depth[depth > 0]), rtol=1e-6)
+    # BEV frame: forward is +y, up is +z, right is +x.
+    p = transform(CAM.T_bev_cam, np.array([[1.0, -2.0, 10.0]]))
+    assert np.allclose(p, [[1.0, 10.0, 2.0]])
+
+
+def test_bev_counts_and_orientation():
+    cfg = BevConfig()
+    assert cfg.shape == (125, 125)
+    pts = np.array([[-24.9, 49.9, 0.0], [-24.9, 49.9, 0.0], [0.1, 0.1, 0.0], [30.0, 10.0, 0.0], [0, 10, 6.0]])
+    img = bev_image(pts, cfg)
+    assert img.dtype == np.float32 and img.shape == (125, 125)
+    assert img[0, 0] == pytest.approx(1.0)  # two points, the peak, far left
+    assert img[124, 62] == pytest.approx(np.log(2) / np.log(3))  # one point, near centre
+    assert np.count_nonzero(img) == 2  # out-of-window points dropped
+    assert bev_image(np.zeros((0, 3)), cfg).max() == 0
+    with pytest.raises(ConfigError):
+        BevConfig(norm='sqrt')
+    with pytest.raises(ConfigError):
+        BevConfig(cell=0)
+
+
+def test_frustum_crop_keeps_only_visible():
+    pts = np.array([[0.0, 10.0, 0.0], [0.0, -10.0, 0.0], [40.0, 10.0, 0.0]], np.float32)
+    kept = crop_frustum(pts, CAM)
+    assert kept.tolist() == [[0.0, 10.0, 0.0]]
+
+
+def test_depth_errors_band_metrics():
+    est = np.array([[5.0, 0.0], [20.0, 33.0]], np.float32)
+    u = np.array([0, 1, 0, 1])
+    v = np.array([0, 0, 1, 1])
+    truth = np.array([5.0, 7.0, 19.0, 30.0])
+    e, g, n = depth_errors(est, u, v, truth)
+    s = summarise(e, g, n)
+    assert s['valid_fraction'] == 0.75
+    assert s['bands']['0-10'] == {'n': 1, 'median_absrel': 0.0, 'absrel': 0.0, 'rmse': 0.0, 'delta1': 1.0}
+    assert s['bands']['10-25']['median_absrel'] == pytest.approx(1 / 19)
+    assert s['bands']['25-50']['median_absrel'] == pytest.approx(0.1)
+
+
+def test_sgbm_rejects_bad_pairs(kitti_seq):
+    left, right = kitti_seq.read_pair(kitti_seq.frames[0])
+    cam = kitti_seq.calib.camera
+    with pytest.raises(DepthError, match='size mismatch'):
+        SgbmDepth().estimate(left, right[:-2], cam)
+    with pytest.raises(DepthError, match='calibration is'):
+        SgbmDepth().estimate(left[:-2], right[:-2], cam)
+
+
+@pytest.fixture(scope='module')
+def sample_bevs(kitti_seq):
+    """Stereo and LiDAR BEVs of every 5th frame of the sample."""
+    cfg = BevConfig()
+    est = SgbmDepth()
+    frames = kitti_seq.select('0:51:5')
+    stereo, lidar = [], []
+    for f in frames:
+        left, right = kitti_seq.read_pair(f)
+        stereo.append(stereo_bev(left, right, kitti_seq.calib.camera, est, cfg))
+        lidar.append(lidar_bev(f.read_scan(), kitti_seq.calib, cfg))
+    return frames, stereo, lidar
+
+
+def _corr(a, b):
+    a = a.ravel() - a.mean()
+    b = b.ravel() - b.mean()
+    return float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
+
+
+def test_stereo_bev_matches_own_lidar_bev(sample_bevs):
+    frames, stereo, lidar = sample_bevs
+    pos = np.array([f.pose[:3, 3] for f in frames])
+    checked = 0
+    for i in range(len(frames)):
+        own = _corr(stereo[i], lidar[i])
+        assert own > 0.3, f'frame {frames[i].index}: stereo/LiDAR BEV correlation only {own:.2f}'
+        for j in range(len(frames)):
+            if np.linalg.norm(pos[i] - pos[j]) >= 20:
+                assert own > _corr(stereo[i], lidar[j]), (frames[i].index, frames[j].index)
+                checked += 1
+    assert checked >= 50
+
+
+def test_sgbm_accuracy_on_sample(kitti_seq):
+    calib = kitti_seq.calib
+    est = SgbmDepth()
+    es, gs, total = [], [], 0
+    for f in kitti_seq.select('0:51:10'):
+        left, right = kitti_seq.read_pair(f)
+        depth = est.estimate(left, right, calib.camera)
+        pc = transform(calib.T_cam_velo, f.read_scan()[:, :3].astype(np.float64))
+        e, g, n = depth_errors(depth, *project_points(pc, calib.camera))
+        es.append(e)
+        gs.append(g)
+        total += n
+    s = summarise(np.concatenate(es), np.concatenate(gs), total)
+    assert s['bands']['10-25']['median_absrel'] <= 0.02
+    assert s['bands']['25-50']['median_absrel'] <= 0.07
+    assert s['valid_fraction'] > 0.7
+
+
+def test_lidar_points_frustum_inside_image(kitti_seq):
+    calib = kitti_seq.calib
+    scan = kitti_seq.frames[0].read_scan()
+    cfg = BevConfig()
+    window = lidar_points(scan, calib.T_bev_velo, cfg, crop='window')
+    frustum = lidar_points(scan, calib.T_bev_velo, cfg, calib.camera, crop='frustum')
+    assert 0 < len(frustum) < len(window)
+    with pytest.raises(ConfigError, match='frustum'):
+        lidar_points(scan, calib.T_bev_velo, cfg, None, crop='frustum')
+
+
+def test_cli_depth_eval_and_bev(tmp_path, kitti_dir):
+    from i2p_rec_core.cli import main
+
+    out = tmp_path / 'd.json'
+    assert main(['depth-eval', '--kitti-root', str(kitti_dir), '--frames', '0:51:25', '--json', str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res['frames'] == 3 and set(res['bands']) == {'0-10', '10-25', '25-50'}
+    assert res['bands']['10-25']['median_absrel'] < 0.03
+    png = tmp_path / 'bev.png'
+    assert main(['bev', '--kitti-root', str(kitti_dir), '--frame', '3', '--out', str(png)]) == 0
+    assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    assert main(['depth-eval', '--kitti-root', str(tmp_path), '--json', '-']) == 2
