@@ -1,0 +1,290 @@
+"""Place-recognition metrics as pure functions on arrays, and the report / plot of one evaluation.
+
+Conventions (the paper's, and the usual visual-place-recognition ones):
+
+* A query's **positives** are the map rows whose ground-truth position lies within a threshold
+  (default 10 m) of the query's position, among the rows the protocol allows (``candidates``).
+* **recall@N** is the share of queries whose top-N retrieved rows hold at least one positive.
+  Queries without any positive in the map cannot be answered right by any method; they are left
+  out of every recall and counted separately (``queries_without_positive``), as in NetVLAD and
+  PointNetVLAD evaluations.
+* **recall@1 %** uses N = round(1 % of the map size), at least 1.
+* **random-guess recall@1** is exact, not sampled: a uniform pick among a query's candidate rows
+  is right with probability ``#positives / #candidates``; its mean over the answerable queries.
+
+Arrays: ``predictions`` int64 [Q, K] map rows best first (-1 = none), positions float [Q|N, 3]
+in one map frame, ``candidates`` bool [Q, N] (None = every row).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError
+
+__all__ = [
+    'THRESHOLDS',
+    'TOP_N',
+    'Evaluation',
+    'distance_matrix',
+    'error_stats',
+    'evaluate_retrieval',
+    'exclude_by_time',
+    'one_percent_n',
+    'positives_mask',
+    'random_recall_at_1',
+    'rank_with_mask',
+    'recall_at_n',
+    'save_evaluation_plot',
+    'threshold_sweep',
+    'top1_errors',
+]
+
+#: recall@N curve
+TOP_N: tuple[int, ...] = tuple(range(1, 26))
+#: positive thresholds of the recall@1-vs-threshold curve (metres)
+THRESHOLDS: tuple[float, ...] = (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0)
+
+
+def distance_matrix(query_xyz: np.ndarray, map_xyz: np.ndarray) -> np.ndarray:
+    """float64 [Q, N] Euclidean distances between query and map positions (float [Q, 3], [N, 3])."""
+    q = np.asarray(query_xyz, dtype=np.float64)
+    m = np.asarray(map_xyz, dtype=np.float64)
+    if q.ndim != 2 or m.ndim != 2 or q.shape[1] != m.shape[1]:
+        msg = f'positions must be [Q, d] and [N, d] with one d, got {q.shape} and {m.shape}'
+        raise ConfigError(msg)
+    d2 = (q * q).sum(1)[:, None] + (m * m).sum(1)[None, :] - 2.0 * q @ m.T
+    return np.sqrt(np.maximum(d2, 0.0))
+
+
+def positives_mask(distances: np.ndarray, threshold: float, candidates: np.ndarray | None = None) -> np.ndarray:
+    """bool [Q, N]: map rows within ``threshold`` metres of each query (and allowed by ``candidates``)."""
+    pos = np.asarray(distances) <= threshold
+    if candidates is not None:
+        pos &= candidates
+    return pos
+
+
+def exclude_by_time(query_times: np.ndarray, map_times: np.ndarray, seconds: float) -> np.ndarray:
+    """bool [Q, N] candidates of the single-sequence revisit protocol: map rows more than ``seconds``
+    away in time from the query (so the query's own pass cannot answer it)."""
+    q = np.asarray(query_times, dtype=np.float64)[:, None]
+    m = np.asarray(map_times, dtype=np.float64)[None, :]
+    return np.abs(q - m) > seconds
+
+
+def recall_at_n(predictions: np.ndarray, positives: np.ndarray, ns: Sequence[int] = TOP_N) -> dict[int, float]:
+    """recall@N for each N in ``ns`` over the queries that have at least one positive.
+
+    Args:
+        predictions: int [Q, K] retrieved map rows, best first; -1 pads a short list.
+        positives: bool [Q, N] ground truth.
+        ns: the N values; an N larger than K counts the K retrieved.
+    Returns:
+        {N: recall in [0, 1]}; NaN for every N when no query has a positive.
+    """
+    pred = np.asarray(predictions, dtype=np.int64)
+    pos = np.asarray(positives, dtype=bool)
+    if pred.ndim != 2 or pos.ndim != 2 or pred.shape[0] != pos.shape[0]:
+        msg = f'predictions [Q, K] and positives [Q, N] must share Q, got {pred.shape} and {pos.shape}'
+        raise ConfigError(msg)
+    answerable = pos.any(axis=1)
+    rows = np.arange(len(pred))[:, None]
+    hit = np.where(pred >= 0, pos[rows, np.clip(pred, 0, None)], False)  # bool [Q, K]
+    first_hit = np.where(hit.any(axis=1), hit.argmax(axis=1), np.iinfo(np.int64).max)  # 0-based rank
+    n_ans = int(answerable.sum())
+    out: dict[int, float] = {}
+    for n in ns:
+        if n < 1:
+            msg = f'recall@N needs N >= 1, got {n}'
+            raise ConfigError(msg)
+        out[int(n)] = float(((first_hit < n) & answerable).sum() / n_ans) if n_ans else float('nan')
+    return out
+
+
+def one_percent_n(map_size: int) -> int:
+    """N of recall@1 %: round(1 % of the map), at least 1."""
+    return max(1, round(0.01 * map_size))
+
+
+def top1_errors(predictions: np.ndarray, query_xyz: np.ndarray, map_xyz: np.ndarray) -> np.ndarray:
+    """float64 [Q] position error of each query's top-1 row (NaN where nothing was retrieved)."""
+    top1 = np.asarray(predictions, dtype=np.int64)[:, 0]
+    q = np.asarray(query_xyz, dtype=np.float64)
+    m = np.asarray(map_xyz, dtype=np.float64)
+    err = np.full(len(top1), np.nan)
+    ok = top1 >= 0
+    err[ok] = np.linalg.norm(m[top1[ok]] - q[ok], axis=1)
+    return err
+
+
+def error_stats(errors: np.ndarray) -> dict[str, float]:
+    """Median and 90th percentile (metres) of finite errors; NaN when there are none."""
+    e = np.asarray(errors, dtype=np.float64)
+    e = e[np.isfinite(e)]
+    if len(e) == 0:
+        return {'median': float('nan'), 'p90': float('nan')}
+    return {'median': float(np.median(e)), 'p90': float(np.percentile(e, 90))}
+
+
+def threshold_sweep(
+    predictions: np.ndarray, distances: np.ndarray, thresholds: Sequence[float] = THRESHOLDS,
+    candidates: np.ndarray | None = None,
+) -> dict[float, float]:
+    """recall@1 as the positive threshold grows: {threshold_m: recall@1}."""
+    return {float(t): recall_at_n(predictions, positives_mask(distances, t, candidates), (1,))[1]
+            for t in thresholds}
+
+
+def random_recall_at_1(positives: np.ndarray, candidates: np.ndarray | None = None) -> float:
+    """Expected recall@1 of a uniformly random pick among each query's candidates (exact)."""
+    pos = np.asarray(positives, dtype=bool)
+    n_cand = pos.shape[1] * np.ones(len(pos)) if candidates is None else np.asarray(candidates).sum(1)
+    n_pos = pos.sum(1)
+    ans = n_pos > 0
+    if not ans.any():
+        return float('nan')
+    return float(np.mean(n_pos[ans] / n_cand[ans]))
+
+
+def rank_with_mask(
+    order: np.ndarray, candidates: np.ndarray | None, k: int,
+) -> np.ndarray:
+    """Keep the first ``k`` allowed rows of each query's ranking.
+
+    Args:
+        order: int [Q, M] map rows best first (M >= k + the most rows any query excludes, for exactness).
+        candidates: bool [Q, N] allowed rows, or None.
+    Returns:
+        int64 [Q, k], padded with -1 where fewer than k allowed rows were ranked.
+    """
+    order = np.asarray(order, dtype=np.int64)
+    out = np.full((len(order), k), -1, dtype=np.int64)
+    for i, row in enumerate(order):
+        row = row[row >= 0]
+        if candidates is not None:
+            row = row[candidates[i, row]]
+        row = row[:k]
+        out[i, : len(row)] = row
+    return out
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One evaluation's arrays (kept for the plot) and its JSON report."""
+
+    report: dict
+    predictions: np.ndarray  # int64 [Q, K]
+    query_xyz: np.ndarray  # float64 [Q, 3]
+    map_xyz: np.ndarray  # float64 [N, 3]
+    correct: np.ndarray  # bool [Q] top-1 within the threshold
+    answerable: np.ndarray  # bool [Q] some positive exists
+
+
+def evaluate_retrieval(
+    predictions: np.ndarray,
+    query_xyz: np.ndarray,
+    map_xyz: np.ndarray,
+    threshold: float = 10.0,
+    candidates: np.ndarray | None = None,
+    query_frames: np.ndarray | None = None,
+    map_frames: np.ndarray | None = None,
+    extra_thresholds: Sequence[float] = (),
+) -> Evaluation:
+    """Every metric of the issue from one ranking.
+
+    Args:
+        predictions: int [Q, K>=25 ideally] map rows best first, already restricted to ``candidates``.
+        query_xyz, map_xyz: float [Q, 3], [N, 3] ground-truth positions in one frame.
+        threshold: positive radius (m) of recall@1, recall@1 % and the recall@N curve.
+        candidates: bool [Q, N] rows the protocol allows (None = all).
+        query_frames, map_frames: source frame ids; when both are given and the map holds the query's
+            own frame (same-time protocol), ``exact@1`` = share of queries whose top-1 is that frame.
+        extra_thresholds: more recall@1 thresholds to report as ``recall@1_at_{t}m``.
+    Returns:
+        Evaluation with report keys ``recall@1``, ``recall@1%``, ``recall_at_n``, ``threshold_sweep``,
+        ``random_recall@1``, ``top1_error_m`` and counts.
+    """
+    pred = np.asarray(predictions, dtype=np.int64)
+    dist = distance_matrix(query_xyz, map_xyz)
+    pos = positives_mask(dist, threshold, candidates)
+    n_map = dist.shape[1]
+    curve = recall_at_n(pred, pos, TOP_N)
+    n1 = one_percent_n(n_map)
+    errors = top1_errors(pred, query_xyz, map_xyz)
+    top1 = pred[:, 0]
+    correct = np.where(top1 >= 0, pos[np.arange(len(pred)), np.clip(top1, 0, None)], False)
+    report: dict = {
+        'queries': len(pred),
+        'map_size': n_map,
+        'threshold_m': float(threshold),
+        'queries_without_positive': int((~pos.any(1)).sum()),
+        'recall@1': curve[1],
+        'recall@1%': recall_at_n(pred, pos, (n1,))[n1],
+        'recall@1%_n': n1,
+        'recall_at_n': {str(n): r for n, r in curve.items()},
+        'threshold_sweep': {f'{t:g}': r for t, r in threshold_sweep(pred, dist, THRESHOLDS, candidates).items()},
+        'random_recall@1': random_recall_at_1(pos, candidates),
+        'top1_error_m': error_stats(errors),
+    }
+    for t in extra_thresholds:
+        report[f'recall@1_at_{t:g}m'] = recall_at_n(pred, positives_mask(dist, t, candidates), (1,))[1]
+    if query_frames is not None and map_frames is not None:
+        mf = np.asarray(map_frames, dtype=np.int64)
+        qf = np.asarray(query_frames, dtype=np.int64)
+        own = np.isin(qf, mf)
+        if own.any():
+            hit = (top1 >= 0) & (mf[np.clip(top1, 0, None)] == qf)
+            report['exact@1'] = float(hit[own].mean())
+    return Evaluation(report=report, predictions=pred, query_xyz=np.asarray(query_xyz, dtype=np.float64),
+                      map_xyz=np.asarray(map_xyz, dtype=np.float64), correct=correct, answerable=pos.any(1))
+
+
+def save_evaluation_plot(ev: Evaluation, path: str | Path, title: str = '') -> None:
+    """PNG with the Top-N recall curve, recall@1 vs threshold, and the trajectory coloured by
+    correct (green) / wrong (red) top-1; grey = map, hollow = query without a positive."""
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    from .viz import save_figure
+
+    r = ev.report
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.8))
+    ns = [int(n) for n in r['recall_at_n']]
+    axes[0].plot(ns, [r['recall_at_n'][str(n)] for n in ns], 'o-', ms=3)
+    axes[0].set_xlabel('N (top-N candidates)')
+    axes[0].set_ylabel(f'recall@N ({r["threshold_m"]:g} m)')
+    axes[0].set_title('Top-N recall')
+    axes[0].set_ylim(0, 1.02)
+    axes[0].grid(alpha=0.3)
+    ts = [float(t) for t in r['threshold_sweep']]
+    axes[1].plot(ts, list(r['threshold_sweep'].values()), 'o-', ms=3, color='tab:orange')
+    axes[1].set_xlabel('positive threshold [m]')
+    axes[1].set_ylabel('recall@1')
+    axes[1].set_title('recall@1 vs threshold')
+    axes[1].set_ylim(0, 1.02)
+    axes[1].grid(alpha=0.3)
+    ax = axes[2]
+    ax.plot(ev.map_xyz[:, 0], ev.map_xyz[:, 1], '.', color='0.75', ms=2, label='map')
+    q = ev.query_xyz
+    good, bad, none = ev.correct & ev.answerable, ~ev.correct & ev.answerable, ~ev.answerable
+    ax.scatter(q[good, 0], q[good, 1], s=8, c='tab:green', label=f'correct top-1 ({good.sum()})')
+    ax.scatter(q[bad, 0], q[bad, 1], s=8, c='tab:red', label=f'wrong top-1 ({bad.sum()})')
+    if none.any():
+        ax.scatter(q[none, 0], q[none, 1], s=10, facecolors='none', edgecolors='k', lw=0.5,
+                   label=f'no positive in map ({none.sum()})')
+    ax.set_aspect('equal', adjustable='datalim')
+    ax.set_xlabel('map x [m]')
+    ax.set_ylabel('map y [m]')
+    ax.set_title('trajectory, queries by top-1')
+    ax.legend(fontsize=7, loc='best')
+    if title:
+        fig.suptitle(title)
+    save_figure(fig, path)
+    plt.close(fig)

@@ -1,0 +1,107 @@
+"""Evaluation metrics on tiny arrays whose answers are worked out by hand."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from i2p_rec_core.errors import ConfigError
+from i2p_rec_core.evaluate import (
+    distance_matrix,
+    error_stats,
+    evaluate_retrieval,
+    exclude_by_time,
+    one_percent_n,
+    positives_mask,
+    random_recall_at_1,
+    rank_with_mask,
+    recall_at_n,
+    save_evaluation_plot,
+    threshold_sweep,
+    top1_errors,
+)
+
+# Map: 5 places on a line, 10 m apart. Queries sit near places 0, 2 and 4, and one far away.
+MAP = np.array([[0.0, 0, 0], [10, 0, 0], [20, 0, 0], [30, 0, 0], [40, 0, 0]])
+QUERIES = np.array([[1.0, 0, 0], [21, 0, 0], [39, 0, 0], [500, 0, 0]])
+
+
+def test_recall_at_n_by_hand():
+    positives = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 0]], dtype=bool)
+    # q0 right at rank 1; q1's positive (row 1) at rank 3; q2's (row 2) never retrieved; q3 has none.
+    predictions = np.array([[0, 1, 2], [0, 2, 1], [0, 1, 0], [2, 1, 0]])
+    r = recall_at_n(predictions, positives, (1, 2, 3, 10))
+    # answerable = 3 queries
+    assert r == {1: pytest.approx(1 / 3), 2: pytest.approx(1 / 3), 3: pytest.approx(2 / 3), 10: pytest.approx(2 / 3)}
+
+
+def test_recall_ignores_padding_and_checks_shapes():
+    positives = np.array([[True, False]])
+    assert recall_at_n(np.array([[-1, 0]]), positives, (1, 2)) == {1: 0.0, 2: 1.0}
+    assert math.isnan(recall_at_n(np.array([[0]]), np.array([[False]]), (1,))[1])
+    with pytest.raises(ConfigError, match='share Q'):
+        recall_at_n(np.zeros((2, 1), int), np.zeros((3, 4), bool))
+    with pytest.raises(ConfigError, match='N >= 1'):
+        recall_at_n(np.zeros((1, 1), int), np.ones((1, 1), bool), (0,))
+
+
+def test_distances_positives_and_one_percent():
+    d = distance_matrix(QUERIES, MAP)
+    assert d.shape == (4, 5)
+    assert d[0].tolist() == pytest.approx([1, 9, 19, 29, 39])
+    pos = positives_mask(d, 10.0)
+    assert pos.tolist() == [[True, True, False, False, False], [False, False, True, True, False],
+                            [False, False, False, True, True], [False] * 5]
+    assert [one_percent_n(n) for n in (1, 49, 50, 151, 250, 4541)] == [1, 1, 1, 2, 2, 45]
+
+
+def test_random_recall_exact():
+    pos = positives_mask(distance_matrix(QUERIES, MAP), 10.0)
+    # 2/5, 2/5, 2/5 over the three answerable queries
+    assert random_recall_at_1(pos) == pytest.approx((2 + 2 + 2) / 15)
+    cand = np.ones((4, 5), bool)
+    cand[:, 0] = False
+    pos_c = pos & cand
+    # q0: 1 of 4; q1: 2 of 4; q2: 2 of 4
+    assert random_recall_at_1(pos_c, cand) == pytest.approx((1 + 2 + 2) / 12)
+
+
+def test_errors_and_sweep():
+    pred = np.array([[0, 1], [4, 2], [3, 4], [0, 1]])
+    err = top1_errors(pred, QUERIES, MAP)
+    assert err.tolist() == pytest.approx([1, 19, 9, 500])
+    stats = error_stats(err)
+    assert stats['median'] == pytest.approx(14.0)
+    assert stats['p90'] == pytest.approx(np.percentile([1, 19, 9, 500], 90))
+    assert math.isnan(error_stats(np.array([np.nan]))['median'])
+    sweep = threshold_sweep(pred, distance_matrix(QUERIES, MAP), (5, 10, 20))
+    # 5 m: answerable q0, q1, q2; q0 right (1 m), q1 wrong (19 m), q2 wrong (9 m) -> 1/3
+    # 10 m: q2 right -> 2/3; 20 m: q1 right too -> 3/3 (q3 still has none)
+    assert sweep == {5.0: pytest.approx(1 / 3), 10.0: pytest.approx(2 / 3), 20.0: pytest.approx(1.0)}
+
+
+def test_time_exclusion_and_masked_ranking():
+    cand = exclude_by_time(np.array([0.0, 5.0]), np.array([0.0, 1.0, 3.0, 10.0]), 2.0)
+    assert cand.tolist() == [[False, False, True, True], [True, True, False, True]]
+    order = np.array([[0, 1, 2, 3], [2, 3, 1, 0]])
+    assert rank_with_mask(order, cand, 3).tolist() == [[2, 3, -1], [3, 1, 0]]
+    assert rank_with_mask(order, None, 2).tolist() == [[0, 1], [2, 3]]
+
+
+def test_evaluate_retrieval_report_and_plot(tmp_path):
+    pred = np.array([[0, 1, 2], [2, 1, 0], [4, 3, 2], [0, 1, 2]])
+    ev = evaluate_retrieval(pred, QUERIES, MAP, threshold=10.0, query_frames=np.array([0, 2, 4, 9]),
+                            map_frames=np.arange(5), extra_thresholds=(3,))
+    r = ev.report
+    assert r['recall@1'] == 1.0 and r['recall@1%'] == 1.0 and r['recall@1%_n'] == 1
+    assert r['queries_without_positive'] == 1
+    assert r['recall@1_at_3m'] == pytest.approx(1.0)
+    assert r['exact@1'] == pytest.approx(1.0)  # query frame 9 is not in the map: left out
+    assert set(r) >= {'recall@1', 'recall@1%', 'recall_at_n', 'threshold_sweep', 'random_recall@1', 'top1_error_m'}
+    assert len(r['recall_at_n']) == 25 and len(r['threshold_sweep']) == 10
+    assert ev.correct.tolist() == [True, True, True, False]
+    out = tmp_path / 'eval.png'
+    save_evaluation_plot(ev, out, title='tiny')
+    assert out.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
