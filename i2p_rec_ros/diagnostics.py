@@ -1,0 +1,178 @@
+"""The node's health in numbers: rates, latencies, drops and the last error, as a DiagnosticArray.
+
+``diagnostic_updater`` is not on PyPI, so this is a small version of what it gives: a
+thread-safe :class:`NodeStats` the callbacks and the worker feed, and :func:`diagnostic_array`
+that turns one snapshot into a ``diagnostic_msgs/DiagnosticArray`` (the only rclpy-facing part).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ['STAGES', 'DiagnosticsSnapshot', 'NodeStats', 'RateMeter', 'diagnostic_array']
+
+#: Localizer stages reported per frame (LocalizeResult.timing_ms keys).
+STAGES = ('depth', 'cloud', 'bev', 'descriptor', 'search', 'total')
+
+# diagnostic_msgs/DiagnosticStatus levels (bytes in the message).
+OK, WARN, ERROR, STALE = 0, 1, 2, 3
+
+
+class RateMeter:
+    """Events per second over the last ``window_s`` seconds (monotonic clock)."""
+
+    def __init__(self, window_s: float = 5.0) -> None:
+        self.window_s = float(window_s)
+        self._times: deque[float] = deque()
+
+    def tick(self, t: float | None = None) -> None:
+        self._times.append(time.monotonic() if t is None else t)
+        self._trim(self._times[-1])
+
+    def rate(self, now: float | None = None) -> float:
+        now = time.monotonic() if now is None else now
+        self._trim(now)
+        if len(self._times) < 2:
+            return 0.0
+        span = self._times[-1] - self._times[0]
+        # An input that stopped reads as 0 Hz once its events leave the window.
+        return (len(self._times) - 1) / span if span > 0 else 0.0
+
+    def _trim(self, now: float) -> None:
+        while self._times and self._times[0] < now - self.window_s:
+            self._times.popleft()
+
+
+@dataclass(frozen=True)
+class DiagnosticsSnapshot:
+    """One reading of :class:`NodeStats`.
+
+    Attributes:
+        level: 0 OK, 1 WARN, 2 ERROR.
+        message: one line summary.
+        values: (key, value) pairs, in display order.
+    """
+
+    level: int
+    message: str
+    values: list[tuple[str, str]]
+
+    def value(self, key: str) -> str:
+        return dict(self.values)[key]
+
+
+class NodeStats:
+    """Counters and windows of the node, fed from the executor thread and the worker thread.
+
+    Args:
+        window: number of recent frames the latency/stage statistics cover.
+        rate_window_s: window of the rate meters.
+        error_hold_s: how long a frame error keeps the status at WARN.
+    """
+
+    def __init__(self, window: int = 100, rate_window_s: float = 5.0, error_hold_s: float = 10.0) -> None:
+        self._lock = threading.Lock()
+        self._input = RateMeter(rate_window_s)
+        self._output = RateMeter(rate_window_s)
+        self._latency: deque[float] = deque(maxlen=window)
+        self._overhead: deque[float] = deque(maxlen=window)
+        self._stages: dict[str, deque[float]] = {s: deque(maxlen=window) for s in STAGES}
+        self.error_hold_s = float(error_hold_s)
+        self.received = 0
+        self.answered = 0
+        self.skipped = 0
+        self.errors = 0
+        self.last_error = ''
+        self._last_error_t: float | None = None
+
+    def frame_in(self) -> None:
+        """A complete frame (a synchronized pair, or a mono image) reached the worker."""
+        with self._lock:
+            self.received += 1
+            self._input.tick()
+
+    def frame_out(self, latency_ms: float, overhead_ms: float, timing_ms: dict[str, float]) -> None:
+        """A frame was answered: receive -> publish latency, node overhead, Localizer stage times."""
+        with self._lock:
+            self.answered += 1
+            self._output.tick()
+            self._latency.append(float(latency_ms))
+            self._overhead.append(float(overhead_ms))
+            for s in STAGES:
+                if s in timing_ms:
+                    self._stages[s].append(float(timing_ms[s]))
+
+    def frame_skipped(self, reason: str) -> None:
+        """A frame was refused (bad input); ``reason`` becomes the last error."""
+        with self._lock:
+            self.skipped += 1
+            self._set_error(reason)
+
+    def frame_failed(self, reason: str) -> None:
+        """Processing a frame raised; ``reason`` becomes the last error."""
+        with self._lock:
+            self.errors += 1
+            self._set_error(reason)
+
+    def _set_error(self, reason: str) -> None:
+        self.last_error = reason
+        self._last_error_t = time.monotonic()
+
+    def snapshot(self, dropped: int, unmatched: int, pending: int = 0) -> DiagnosticsSnapshot:
+        """The current reading; ``dropped`` (worker), ``unmatched`` (stereo sync) come from their owners."""
+        with self._lock:
+            now = time.monotonic()
+            lat = np.asarray(self._latency, dtype=np.float64)
+            ovh = np.asarray(self._overhead, dtype=np.float64)
+            values = [
+                ('input rate (Hz)', f'{self._input.rate(now):.2f}'),
+                ('output rate (Hz)', f'{self._output.rate(now):.2f}'),
+                ('frames received', str(self.received)),
+                ('frames answered', str(self.answered)),
+                ('frames dropped', str(dropped)),
+                ('frames unmatched', str(unmatched)),
+                ('frames skipped', str(self.skipped)),
+                ('frame errors', str(self.errors)),
+                ('frames waiting', str(pending)),
+                ('latency p50 (ms)', _pct(lat, 50)),
+                ('latency p95 (ms)', _pct(lat, 95)),
+                ('latency last (ms)', f'{lat[-1]:.1f}' if lat.size else 'n/a'),
+                ('node overhead p50 (ms)', _pct(ovh, 50)),
+                ('node overhead p95 (ms)', _pct(ovh, 95)),
+            ]
+            for s in STAGES:
+                st = np.asarray(self._stages[s], dtype=np.float64)
+                values.append((f'{s} mean (ms)', f'{st.mean():.1f}' if st.size else 'n/a'))
+            values.append(('last error', self.last_error or 'none'))
+            recent_error = self._last_error_t is not None and now - self._last_error_t < self.error_hold_s
+            if self.received and not self.answered and (self.errors or self.skipped):
+                level, message = ERROR, f'no frame answered yet: {self.last_error}'
+            elif recent_error:
+                level, message = WARN, self.last_error
+            elif self.received == 0:
+                level, message = OK, 'waiting for images'
+            else:
+                level, message = OK, f'{self.answered} frames answered'
+            return DiagnosticsSnapshot(level, message, values)
+
+
+def _pct(a: np.ndarray, q: float) -> str:
+    return f'{np.percentile(a, q):.1f}' if a.size else 'n/a'
+
+
+def diagnostic_array(snapshot: DiagnosticsSnapshot, stamp, name: str, hardware_id: str):
+    """A ``diagnostic_msgs/DiagnosticArray`` (rclpy) holding one status built from ``snapshot``."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    status = DiagnosticStatus(
+        level=bytes([snapshot.level]), name=name, message=snapshot.message[:500], hardware_id=hardware_id,
+        values=[KeyValue(key=k, value=v) for k, v in snapshot.values],
+    )
+    array = DiagnosticArray(status=[status])
+    array.header.stamp = stamp
+    return array

@@ -1,0 +1,187 @@
+"""The node's pure-Python parts: stereo synchronizer, latest-frame worker, diagnostics counters."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from i2p_rec_core.errors import ConfigError
+from i2p_rec_ros.diagnostics import NodeStats, RateMeter
+from i2p_rec_ros.sync import StereoSynchronizer
+from i2p_rec_ros.worker import LatestFrameWorker
+
+MS = 1_000_000  # ns
+
+
+def test_exact_stamps_pair_in_either_order():
+    sync = StereoSynchronizer(slop_s=0.0)
+    assert sync.add_left(100 * MS, 'L0') is None
+    pair = sync.add_right(100 * MS, 'R0')
+    assert (pair.stamp_ns, pair.left, pair.right, pair.skew_ns) == (100 * MS, 'L0', 'R0', 0)
+    assert sync.add_right(200 * MS, 'R1') is None
+    pair = sync.add_left(200 * MS, 'L1')
+    assert (pair.left, pair.right) == ('L1', 'R1')
+    assert (sync.matched, sync.dropped, sync.pending()) == (2, 0, (0, 0))
+
+
+def test_slop_accepts_near_and_refuses_far():
+    sync = StereoSynchronizer(slop_s=0.005)
+    sync.add_left(1000 * MS, 'L')
+    pair = sync.add_right(1004 * MS, 'R')
+    assert pair is not None and pair.stamp_ns == 1000 * MS and pair.skew_ns == 4 * MS
+    sync.add_left(2000 * MS, 'L2')
+    assert sync.add_right(2006 * MS, 'R2') is None
+    assert sync.pending() == (1, 1)
+
+
+def test_nearest_partner_wins_and_older_ones_are_dropped():
+    sync = StereoSynchronizer(slop_s=0.02, queue_size=5)
+    for t in (100, 133, 166):
+        assert sync.add_left(t * MS, f'L{t}') is None
+    pair = sync.add_right(160 * MS, 'R160')
+    assert pair.left == 'L166' and pair.skew_ns == -6 * MS
+    # L100 and L133 can never pair any more: counted, with the reason.
+    assert sync.dropped == 2 and sync.pending() == (0, 0)
+    assert sync.last_drop.reason == 'superseded' and sync.last_drop.side == 'left'
+
+
+def test_late_message_is_dropped_at_once():
+    sync = StereoSynchronizer(slop_s=0.0)
+    sync.add_left(500 * MS, 'L')
+    sync.add_right(500 * MS, 'R')
+    assert sync.add_right(400 * MS, 'old') is None
+    assert sync.pending() == (0, 0) and sync.dropped == 1 and sync.last_drop.reason == 'late'
+
+
+def test_never_matching_stamps_overflow_and_explain():
+    sync = StereoSynchronizer(slop_s=0.001, queue_size=3)
+    for i in range(10):
+        assert sync.add_left(i * 100 * MS, i) is None
+        assert sync.add_right(i * 100 * MS + 50 * MS, i) is None
+    assert sync.matched == 0
+    assert sync.pending() == (3, 3)
+    assert sync.dropped == 14
+    text = sync.last_drop.describe(sync.slop_ns)
+    assert 'overflow' in text and '50.0 ms away' in text and 'sync_slop is 1.0 ms' in text
+
+
+def test_drop_without_any_partner_says_so():
+    sync = StereoSynchronizer(slop_s=0.0, queue_size=1)
+    sync.add_left(1 * MS, 'a')
+    sync.add_left(2 * MS, 'b')
+    assert 'no right image seen yet' in sync.last_drop.describe(sync.slop_ns)
+
+
+def test_clear_forgets_queues_and_allows_time_jump_back():
+    sync = StereoSynchronizer(slop_s=0.0)
+    sync.add_left(9 * MS, 'L')
+    sync.add_right(9 * MS, 'R')
+    sync.add_left(10 * MS, 'x')
+    sync.clear()
+    assert sync.pending() == (0, 0)
+    sync.add_left(1 * MS, 'L')  # a bag restarted: earlier stamps pair again
+    assert sync.add_right(1 * MS, 'R') is not None
+
+
+@pytest.mark.parametrize(('slop', 'queue'), [(-0.1, 5), (0.01, 0), (float('nan'), 5)])
+def test_bad_settings_are_config_errors(slop, queue):
+    with pytest.raises(ConfigError, match='sync'):
+        StereoSynchronizer(slop_s=slop, queue_size=queue)
+
+
+def test_worker_takes_latest_and_counts_drops():
+    seen: list[int] = []
+    gate = threading.Event()
+
+    def handle(i: int) -> None:
+        gate.wait(5)
+        seen.append(i)
+
+    worker = LatestFrameWorker(handle).start()
+    try:
+        assert worker.submit(0)
+        deadline = time.monotonic() + 5
+        while not worker.busy and time.monotonic() < deadline:
+            time.sleep(0.001)
+        # Frame 0 is being handled: 1..9 come in while it runs, only 9 may survive.
+        for i in range(1, 10):
+            worker.submit(i)
+        assert worker.pending == 1
+        gate.set()
+        assert worker.wait_idle(5)
+    finally:
+        assert worker.stop()
+    assert seen == [0, 9]
+    assert (worker.submitted, worker.processed, worker.dropped) == (10, 2, 8)
+
+
+def test_worker_survives_errors_and_reports_them():
+    errors: list[BaseException] = []
+
+    def handle(i: int) -> None:
+        if i == 1:
+            msg = 'bad frame'
+            raise ValueError(msg)
+
+    worker = LatestFrameWorker(handle, on_error=errors.append).start()
+    try:
+        for i in range(3):
+            worker.submit(i)
+            assert worker.wait_idle(5)
+    finally:
+        worker.stop()
+    assert worker.processed == 3 and worker.errors == 1
+    assert [str(e) for e in errors] == ['bad frame']
+
+
+def test_worker_rate_limit_keeps_newest():
+    starts: list[tuple[float, int]] = []
+    worker = LatestFrameWorker(lambda i: starts.append((time.monotonic(), i)), min_interval_s=0.2).start()
+    try:
+        worker.submit(0)
+        assert worker.wait_idle(2)
+        for i in range(1, 6):  # all within the 0.2 s pause: only the last is handled
+            worker.submit(i)
+            time.sleep(0.01)
+        assert worker.wait_idle(2)
+    finally:
+        worker.stop()
+    assert [i for _, i in starts] == [0, 5]
+    assert starts[1][0] - starts[0][0] >= 0.19
+    assert worker.dropped == 4
+
+
+def test_worker_stop_is_prompt_and_refuses_more():
+    worker = LatestFrameWorker(lambda i: None).start()
+    assert worker.stop(1.0)
+    assert not worker.submit(1)
+
+
+def test_rate_meter():
+    m = RateMeter(window_s=1.0)
+    for i in range(11):
+        m.tick(100.0 + i * 0.1)
+    assert m.rate(now=101.0) == pytest.approx(10.0)
+    assert m.rate(now=103.0) == 0.0
+
+
+def test_node_stats_snapshot_levels_and_values():
+    stats = NodeStats(error_hold_s=60)
+    snap = stats.snapshot(dropped=0, unmatched=0)
+    assert snap.level == 0 and snap.message == 'waiting for images'
+    stats.frame_in()
+    stats.frame_skipped('left image encoding mono16 not supported')
+    snap = stats.snapshot(dropped=0, unmatched=0)
+    assert snap.level == 2 and 'mono16' in snap.message
+    stats.frame_in()
+    stats.frame_out(120.0, 2.0, {'depth': 90.0, 'total': 110.0})
+    stats.frame_out(80.0, 4.0, {'depth': 70.0, 'total': 75.0})
+    snap = stats.snapshot(dropped=3, unmatched=1, pending=1)
+    assert snap.level == 1  # the error is recent
+    assert snap.value('frames dropped') == '3' and snap.value('frames unmatched') == '1'
+    assert snap.value('frames answered') == '2' and snap.value('frames skipped') == '1'
+    assert snap.value('latency p50 (ms)') == '100.0' and snap.value('latency last (ms)') == '80.0'
+    assert snap.value('depth mean (ms)') == '80.0' and snap.value('search mean (ms)') == 'n/a'
+    assert snap.value('last error') == 'left image encoding mono16 not supported'
