@@ -1,0 +1,134 @@
+"""geometry_msgs poses <-> float64 4x4 matrices or (position, quaternion qx qy qz qw).
+
+Readers take Pose, PoseStamped, PoseWithCovariance, PoseWithCovarianceStamped, Transform
+and TransformStamped alike (duck typing: they unwrap ``.pose`` / ``.transform``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from i2p_rec_core.geometry import (
+    matrix_to_quaternion,
+    pose_from_position_quaternion,
+    pose_to_position_quaternion,
+)
+
+from .errors import MessageError
+from .header import Stamp, make_header
+from .types import MessageTypes
+
+__all__ = [
+    'matrices_to_pose_array',
+    'matrix_to_pose',
+    'matrix_to_pose_stamped',
+    'matrix_to_transform_stamped',
+    'pose_array_to_matrices',
+    'pose_to_matrix',
+    'pose_to_position_quaternion_msg',
+    'position_quaternion_to_pose',
+    'transform_to_matrix',
+]
+
+
+def _check_matrix(T: np.ndarray) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        msg = f'a pose must be a finite 4x4 matrix, got shape {T.shape}'
+        raise MessageError(msg)
+    return T
+
+
+def _unwrap_pose(msg: Any) -> Any:
+    obj = msg
+    for _ in range(3):
+        if hasattr(obj, 'position') and hasattr(obj, 'orientation'):
+            return obj
+        if not hasattr(obj, 'pose'):
+            break
+        obj = obj.pose
+    msg_ = f'{type(msg).__name__} holds no geometry_msgs/Pose'
+    raise MessageError(msg_)
+
+
+def pose_to_position_quaternion_msg(msg: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(float64 [3] position, float64 [4] quaternion qx qy qz qw) of any pose-bearing message."""
+    pose = _unwrap_pose(msg)
+    p, q = pose.position, pose.orientation
+    return (np.array([p.x, p.y, p.z], dtype=np.float64),
+            np.array([q.x, q.y, q.z, q.w], dtype=np.float64))
+
+
+def pose_to_matrix(msg: Any) -> np.ndarray:
+    """float64 [4, 4] of any pose-bearing message (quaternion normalised; zero quaternion -> error)."""
+    p, q = pose_to_position_quaternion_msg(msg)
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))) or np.linalg.norm(q) < 1e-9:
+        msg_ = f'pose has a non-finite position or an invalid quaternion {q.tolist()}'
+        raise MessageError(msg_)
+    return pose_from_position_quaternion(p, q)
+
+
+def position_quaternion_to_pose(position: np.ndarray, quaternion: np.ndarray, types: MessageTypes) -> Any:
+    """geometry_msgs/Pose of ``types`` from float [3] position and [4] quaternion (qx, qy, qz, qw)."""
+    p = np.asarray(position, dtype=np.float64).reshape(3)
+    q = np.asarray(quaternion, dtype=np.float64).reshape(4)
+    return types.cls('Pose')(
+        position=types.cls('Point')(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+        orientation=types.cls('Quaternion')(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
+    )
+
+
+def matrix_to_pose(T: np.ndarray, types: MessageTypes) -> Any:
+    """geometry_msgs/Pose of ``types`` from float [4, 4]."""
+    p, q = pose_to_position_quaternion(_check_matrix(T))
+    return position_quaternion_to_pose(p, q, types)
+
+
+def matrix_to_pose_stamped(T: np.ndarray, stamp: Stamp, frame_id: str, types: MessageTypes) -> Any:
+    """geometry_msgs/PoseStamped of ``types``: the pose ``T`` expressed in ``frame_id``."""
+    return types.cls('PoseStamped')(header=make_header(stamp, frame_id, types), pose=matrix_to_pose(T, types))
+
+
+def matrices_to_pose_array(
+    poses: np.ndarray | Sequence[np.ndarray], stamp: Stamp, frame_id: str, types: MessageTypes,
+) -> Any:
+    """geometry_msgs/PoseArray of ``types`` from float [N, 4, 4] (order kept)."""
+    return types.cls('PoseArray')(header=make_header(stamp, frame_id, types),
+                                  poses=[matrix_to_pose(T, types) for T in poses])
+
+
+def pose_array_to_matrices(msg: Any) -> np.ndarray:
+    """float64 [N, 4, 4] of a PoseArray's poses, in order."""
+    if not msg.poses:
+        return np.zeros((0, 4, 4))
+    return np.stack([pose_to_matrix(p) for p in msg.poses])
+
+
+def transform_to_matrix(msg: Any) -> np.ndarray:
+    """float64 [4, 4] of a Transform or TransformStamped (child -> parent)."""
+    tf = getattr(msg, 'transform', msg)
+    t, r = tf.translation, tf.rotation
+    q = np.array([r.x, r.y, r.z, r.w], dtype=np.float64)
+    if np.linalg.norm(q) < 1e-9:
+        msg_ = f'transform has an invalid quaternion {q.tolist()}'
+        raise MessageError(msg_)
+    return pose_from_position_quaternion(np.array([t.x, t.y, t.z], dtype=np.float64), q)
+
+
+def matrix_to_transform_stamped(
+    T: np.ndarray, stamp: Stamp, parent: str, child: str, types: MessageTypes,
+) -> Any:
+    """geometry_msgs/TransformStamped of ``types``: ``T`` maps ``child`` coordinates into ``parent``."""
+    T = _check_matrix(T)
+    q = matrix_to_quaternion(T[:3, :3])
+    return types.cls('TransformStamped')(
+        header=make_header(stamp, parent, types),
+        child_frame_id=child,
+        transform=types.cls('Transform')(
+            translation=types.cls('Vector3')(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
+            rotation=types.cls('Quaternion')(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
+        ),
+    )
