@@ -23,7 +23,7 @@ from typing import Any
 from .errors import BagError
 from .types import RosbagsTypes, msgtype_of
 
-__all__ = ['STORAGES', 'BagWriter', 'ReadStats', 'latched_qos', 'open_reader', 'read_messages']
+__all__ = ['STORAGES', 'BagWriter', 'ReadStats', 'custom_data', 'latched_qos', 'open_reader', 'read_messages']
 
 #: --storage choices
 STORAGES = ('mcap', 'sqlite3')
@@ -77,6 +77,10 @@ class BagWriter:
         self._writer = Writer(self._tmpdir / self.path.name, version=9, storage_plugin=plugin)
         self._writer.open()
         return self
+
+    def set_custom_data(self, key: str, value: str) -> None:
+        """A ``custom_data`` entry of the bag's metadata.yaml (string -> string)."""
+        self._writer.set_custom_data(key, str(value))
 
     def add_topic(self, topic: str, msgtype: str, qos: list | None = None) -> None:
         """Declare a topic (optional: :meth:`write` declares on first use)."""
@@ -148,6 +152,12 @@ def open_reader(path: str | Path) -> Any:
         msg = f'{path}: cannot open bag ({err})'
         raise BagError(msg) from None
     return reader
+
+
+def custom_data(reader: Any) -> dict[str, str]:
+    """The ``custom_data`` of an open reader's metadata.yaml ({} for a bare storage file or none)."""
+    meta = getattr(getattr(reader, 'storage', None), 'metadata', None)
+    return dict(getattr(meta, 'custom', None) or {})
 
 
 def read_messages(

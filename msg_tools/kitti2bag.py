@@ -1,0 +1,185 @@
+"""KITTI odometry sequences and raw drives -> rosbag2 (MCAP or sqlite3), readable by Jazzy's ``ros2 bag``.
+
+Per frame (topics and frames in :mod:`msg_tools.topics`):
+
+* ``/kitti/camera_left/image_rect``, ``/kitti/camera_right/image_rect``: sensor_msgs/Image rgb8,
+  the rectified colour PNGs' pixels unchanged (KITTI cam2 / cam3, optical frames).
+* ``/kitti/camera_left/camera_info``, ``/kitti/camera_right/camera_info``: rectified CameraInfo,
+  ``P = [K | (Tx, 0, 0)]`` with left ``Tx = 0`` and right ``Tx = -fx * baseline`` (ROS convention);
+  where the cameras sit relative to cam0 and the Velodyne goes to ``/tf_static``.
+* ``/kitti/velodyne/points``: PointCloud2 x, y, z, intensity (float32), frame ``velodyne``.
+* ``/kitti/ground_truth/pose``: PoseStamped of ``base_link`` in ``map`` (when poses exist).
+
+Once, at the first stamp: ``/tf_static`` (tf2_msgs/TFMessage, latched QoS) with
+``base_link -> camera_left_optical_frame``, ``-> camera_right_optical_frame`` and ``-> velodyne``.
+
+Stamps: odometry ``times.txt`` seconds + :data:`~msg_tools.topics.ODOMETRY_EPOCH_NS`; raw
+drives their own per-sensor timestamps. Message receive times equal header stamps. The bag's
+``custom_data`` records the source and the frame numbers (``i2p_rec.frames``, JSON, in image order).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from i2p_rec_core.calib import StereoCalib
+from i2p_rec_core.datasets.kitti import OPTICAL_TO_FLU, KittiOdometry, read_image, read_velodyne
+from i2p_rec_core.errors import DataError
+
+from . import topics as T
+from .bag import BagWriter, latched_qos
+from .camera_info import camera_to_camera_info
+from .image import numpy_to_image
+from .pointcloud import numpy_to_pointcloud2
+from .poses import matrix_to_pose_stamped, matrix_to_transform_stamped
+from .types import RosbagsTypes
+
+__all__ = [
+    'BagFrame',
+    'ConversionResult',
+    'convert_odometry',
+    'convert_raw',
+    'main',
+    'sensor_transforms',
+    'write_kitti_bag',
+]
+
+
+@dataclass(frozen=True)
+class BagFrame:
+    """What one frame contributes to the bag (files, stamps [ns], base_link -> map pose or None)."""
+
+    index: int
+    left: Path
+    right: Path
+    velodyne: Path
+    camera_stamp: int
+    velodyne_stamp: int
+    pose: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class ConversionResult:
+    """The written bag and how the conversion went."""
+
+    path: Path
+    frames: int
+    messages: int
+    bytes: int
+    seconds: float
+
+    @property
+    def messages_per_second(self) -> float:
+        return self.messages / self.seconds if self.seconds > 0 else float('inf')
+
+
+def sensor_transforms(calib: StereoCalib) -> dict[str, np.ndarray]:
+    """child frame -> float64 [4, 4] child -> base_link, for ``/tf_static``.
+
+    ``base_link`` is rectified cam0 turned forward-left-up (the frame of KITTI's poses, see
+    :mod:`i2p_rec_core.datasets.kitti`). Both cameras are placed where their rectified
+    projections P2 / P3 put them (``P = K [I | t]``: centre at ``-t`` in cam0); the right
+    camera's few-millimetre y/z offsets from the ideal rectified pair are kept, so the tree
+    reproduces the calibration file exactly.
+    """
+    T_cam0_right = np.eye(4)
+    T_cam0_right[:3, 3] = -np.linalg.solve(calib.P3[:, :3], calib.P3[:, 3])
+    T_base_left = OPTICAL_TO_FLU @ calib.T_cam0_cam
+    return {
+        T.LEFT_FRAME: T_base_left,
+        T.RIGHT_FRAME: OPTICAL_TO_FLU @ T_cam0_right,
+        T.VELODYNE_FRAME: T_base_left @ calib.T_cam_velo,
+    }
+
+
+def _size(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.rglob('*') if f.is_file())
+
+
+def write_kitti_bag(
+    frames: Sequence[BagFrame], calib: StereoCalib, out: str | Path, storage: str = 'mcap',
+    source: str = 'kitti', progress: bool = True,
+) -> ConversionResult:
+    """Write the frames as a rosbag2 at ``out`` (refused if it exists; atomic)."""
+    from tqdm import tqdm
+
+    if not frames:
+        msg = 'no frames to convert'
+        raise DataError(msg)
+    out = Path(out)
+    types = RosbagsTypes()
+    t0 = time.perf_counter()
+    with BagWriter(out, storage, types) as bag:
+        bag.set_custom_data('i2p_rec.source', source)
+        bag.set_custom_data('i2p_rec.frames', json.dumps([f.index for f in frames]))
+        first = frames[0].camera_stamp
+        tf = types.cls('TFMessage')(transforms=[
+            matrix_to_transform_stamped(M, first, T.BASE_FRAME, child, types)
+            for child, M in sensor_transforms(calib).items()
+        ])
+        bag.add_topic(T.TF_STATIC_TOPIC, 'tf2_msgs/msg/TFMessage', qos=latched_qos())
+        bag.write(T.TF_STATIC_TOPIC, tf, first)
+        camera = calib.camera
+        for f in tqdm(frames, desc=f'kitti2bag {out.name}', unit='frame', disable=not progress, file=sys.stderr):
+            left, right = read_image(f.left), read_image(f.right)
+            for img, path in ((left, f.left), (right, f.right)):
+                if img.ndim != 3 or (img.shape[1], img.shape[0]) != camera.size:
+                    msg = (f'{path}: image is {img.shape[1]}x{img.shape[0]} '
+                           f'({"colour" if img.ndim == 3 else "grey"}), expected colour {camera.width}x{camera.height}')
+                    raise DataError(msg)
+            s = f.camera_stamp
+            bag.write(T.LEFT_IMAGE_TOPIC, numpy_to_image(left, 'rgb8', s, T.LEFT_FRAME, types), s)
+            bag.write(T.LEFT_INFO_TOPIC, camera_to_camera_info(camera, s, T.LEFT_FRAME, types), s)
+            bag.write(T.RIGHT_IMAGE_TOPIC, numpy_to_image(right, 'rgb8', s, T.RIGHT_FRAME, types), s)
+            bag.write(T.RIGHT_INFO_TOPIC, camera_to_camera_info(camera, s, T.RIGHT_FRAME, types, right=True), s)
+            v = f.velodyne_stamp
+            bag.write(T.VELODYNE_TOPIC, numpy_to_pointcloud2(read_velodyne(f.velodyne), v, T.VELODYNE_FRAME, types), v)
+            if f.pose is not None:
+                bag.write(T.GROUND_TRUTH_TOPIC, matrix_to_pose_stamped(f.pose, s, T.MAP_FRAME, types), s)
+        messages = bag.message_count
+    seconds = time.perf_counter() - t0
+    return ConversionResult(out, len(frames), messages, _size(out), seconds)
+
+
+def convert_odometry(
+    kitti_root: str | Path, sequence: str, out: str | Path, frames: str | None = None, storage: str = 'mcap',
+    progress: bool = True,
+) -> ConversionResult:
+    """A KITTI odometry sequence (frame range ``a:b[:s]``) -> rosbag2."""
+    seq = KittiOdometry(kitti_root, sequence)
+    selected = [
+        BagFrame(f.index, f.left, f.right, f.velodyne, stamp, stamp, f.pose)
+        for f in seq.select(frames)
+        for stamp in [T.ODOMETRY_EPOCH_NS + round(f.time * 1e9)]
+    ]
+    return write_kitti_bag(selected, seq.calib, out, storage, f'kitti_odometry:{seq.sequence}', progress)
+
+
+def convert_raw(
+    drive: str | Path, out: str | Path, frames: str | None = None, storage: str = 'mcap', progress: bool = True,
+) -> ConversionResult:
+    """A KITTI raw synced drive (frame range ``a:b[:s]``) -> rosbag2."""
+    from .kitti_raw import read_kitti_raw_drive
+
+    raw, calib = read_kitti_raw_drive(drive, frames)
+    selected = [BagFrame(f.index, f.left, f.right, f.velodyne, f.camera_stamp, f.velodyne_stamp, f.pose)
+                for f in raw]
+    return write_kitti_bag(selected, calib, out, storage, f'kitti_raw:{Path(drive).name}', progress)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m msg_tools.kitti2bag ...`` = ``i2p-rec kitti2bag ...``."""
+    from i2p_rec_core.cli import main as cli_main
+
+    return cli_main(['kitti2bag', *(sys.argv[1:] if argv is None else argv)])
+
+
+if __name__ == '__main__':
+    sys.exit(main())
