@@ -1,0 +1,221 @@
+"""The one object the CLI, the offline replay and the ROS node call: image(s) in, ranked map poses out.
+
+Built once from a map + describer + depth estimator; each call walks the data path
+``depth -> cloud -> BEV -> descriptor -> search`` and reports the time of every stage.
+The stages are the functions of :mod:`i2p_rec_core.pipeline` called one by one, so the BEV a
+query gets is exactly ``pipeline.depth_bev``'s.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .bev import BevConfig, bev_image
+from .calib import CameraModel
+from .cloud import crop_window, depth_to_points
+from .database import MapDatabase
+from .depth.base import DepthEstimator, check_depth
+from .errors import ConfigError, DepthError
+from .model.base import Describer
+from .search import SearchIndex
+
+__all__ = ['DEPTH_BACKENDS', 'Candidate', 'LocalizeResult', 'Localizer', 'make_depth']
+
+#: depth backends ``from_paths`` builds by name
+DEPTH_BACKENDS: tuple[str, ...] = ('sgbm',)
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One retrieved map scan.
+
+    Attributes:
+        rank: 1-based, best first.
+        index: row in the map.
+        frame: source frame id of that map scan.
+        distance: L2 distance between the (normalised) descriptors.
+        pose: float64 [4, 4] base_link -> map.
+        position: float64 [3]; orientation: float64 [4] (qx, qy, qz, qw).
+    """
+
+    rank: int
+    index: int
+    frame: int
+    distance: float
+    pose: np.ndarray
+    position: np.ndarray
+    orientation: np.ndarray
+
+    def to_dict(self) -> dict:
+        """JSON-ready: rank, index, frame, distance, position, orientation."""
+        return {'rank': self.rank, 'index': self.index, 'frame': self.frame, 'distance': self.distance,
+                'position': self.position.tolist(), 'orientation': self.orientation.tolist()}
+
+
+@dataclass(frozen=True)
+class LocalizeResult:
+    """Ranked candidates (best first), per-stage times in ms and the query BEV (float32 [rows, cols])."""
+
+    candidates: list[Candidate]
+    timing_ms: dict[str, float]
+    bev: np.ndarray
+
+    def to_dict(self) -> dict:
+        """The JSON of ``i2p-rec localize``: ``{"candidates": [...], "timing_ms": {...}}``."""
+        return {'candidates': [c.to_dict() for c in self.candidates],
+                'timing_ms': {k: round(v, 3) for k, v in self.timing_ms.items()}}
+
+
+def make_depth(name: str | DepthEstimator | None) -> DepthEstimator | None:
+    """A depth estimator from a backend name (``sgbm``), an estimator (returned as is) or None."""
+    if name is None or not isinstance(name, str):
+        return name
+    if name == 'sgbm':
+        from .depth import SgbmDepth
+
+        return SgbmDepth()
+    msg = f'unknown depth backend {name!r}: expected one of {DEPTH_BACKENDS}'
+    raise ConfigError(msg)
+
+
+class Localizer:
+    """Map + describer + depth -> ``localize_*`` calls returning :class:`LocalizeResult`.
+
+    Args:
+        database: the loaded map; it must have been built by ``describer`` (checked).
+        describer: BEV -> descriptor (training-free or a DescriptorNet).
+        depth: stereo depth estimator (default SGBM) for ``localize_stereo``.
+        mono_depth: monocular depth estimator for ``localize_mono`` (none until Step 7).
+        top_k: candidates returned by default.
+        bev_config: the query BEV; default (and it must equal) the describer's.
+        index: None for exact numpy search, or a FAISS :class:`SearchIndex` kind/object over the map.
+    """
+
+    def __init__(
+        self,
+        database: MapDatabase,
+        describer: Describer,
+        depth: DepthEstimator | None = None,
+        mono_depth: DepthEstimator | None = None,
+        top_k: int = 10,
+        bev_config: BevConfig | None = None,
+        index: SearchIndex | str | None = None,
+    ) -> None:
+        database.check_describer(describer)
+        self.bev_config = bev_config or describer.bev_config
+        if self.bev_config != describer.bev_config:
+            msg = f'query BEV config {self.bev_config} differs from the describer\'s {describer.bev_config}'
+            raise ConfigError(msg)
+        if int(top_k) < 1:
+            msg = f'top_k must be >= 1, got {top_k}'
+            raise ConfigError(msg)
+        self.database = database
+        self.describer = describer
+        self.depth = depth if depth is not None else make_depth('sgbm')
+        self.mono_depth = mono_depth
+        self.top_k = int(top_k)
+        self.index = database.build_index(index) if isinstance(index, str) else index
+
+    def __repr__(self) -> str:
+        return (f'Localizer(map={self.database!r}, describer={self.describer!r}, '
+                f'depth={type(self.depth).__name__}, top_k={self.top_k})')
+
+    @classmethod
+    def from_paths(
+        cls,
+        map_dir: str | Path,
+        model_path: str | Path | None = None,
+        depth: str | DepthEstimator | None = 'sgbm',
+        mono_depth: DepthEstimator | None = None,
+        top_k: int = 10,
+        index: str | None = None,
+    ) -> Localizer:
+        """Load a map and its describer.
+
+        Args:
+            model_path: a checkpoint, ``training-free``, or None = the describer the map names
+                (training-free maps rebuild it from the schema; NetVLAD maps need the shipped default
+                model or an explicit path whose weights hash matches the map's).
+            depth: ``sgbm`` or an estimator; None means SGBM too.
+        """
+        from .model.checkpoint import describer_for_map
+
+        database = MapDatabase.load(map_dir)
+        describer = describer_for_map(database.describer_identity, model_path)
+        return cls(database, describer, make_depth(depth), mono_depth, top_k, index=index)
+
+    # The stages -------------------------------------------------------------------------------------------
+
+    def localize_stereo(
+        self, left: np.ndarray, right: np.ndarray, camera: CameraModel, top_k: int | None = None,
+    ) -> LocalizeResult:
+        """Rectified uint8 left/right images ([H, W] or [H, W, 3]) of ``camera`` -> ranked map poses."""
+        t0 = time.perf_counter()
+        depth = self.depth.estimate(left, right, camera)
+        return self._from_depth(depth, camera, top_k, t0, time.perf_counter())
+
+    def localize_mono(self, image: np.ndarray, camera: CameraModel, top_k: int | None = None) -> LocalizeResult:
+        """One uint8 image -> ranked map poses, through the mono depth backend."""
+        if self.mono_depth is None:
+            msg = ('no mono depth backend configured: localize_mono needs a monocular depth estimator '
+                   '(pass mono_depth=...); use localize_stereo with a stereo pair meanwhile')
+            raise DepthError(msg)
+        t0 = time.perf_counter()
+        depth = self.mono_depth.estimate(image, None, camera)
+        return self._from_depth(depth, camera, top_k, t0, time.perf_counter())
+
+    def localize_depth(self, depth: np.ndarray, camera: CameraModel, top_k: int | None = None) -> LocalizeResult:
+        """Any float [H, W] metric depth map of ``camera`` (0 = none), e.g. the LiDAR oracle -> ranked map poses."""
+        t0 = time.perf_counter()
+        depth = check_depth(depth, (camera.height, camera.width), 'localize_depth')
+        return self._from_depth(depth, camera, top_k, t0, t0)
+
+    def localize_cloud(self, points_bev: np.ndarray, top_k: int | None = None) -> LocalizeResult:
+        """float [N, >=3] points already in the BEV frame (x right, y forward, z up) -> ranked map poses."""
+        t0 = time.perf_counter()
+        pts = np.asarray(points_bev)
+        if pts.ndim != 2 or pts.shape[1] < 3:
+            msg = f'points must be [N, >=3] in the BEV frame, got shape {pts.shape}'
+            raise ConfigError(msg)
+        if not np.all(np.isfinite(pts[:, :3])):
+            msg = 'points hold NaN or inf'
+            raise ConfigError(msg)
+        pts = crop_window(pts[:, :3], self.bev_config)
+        return self._from_points(pts, top_k, {'depth': 0.0}, t0, time.perf_counter())
+
+    def localize_bev(self, bev: np.ndarray, top_k: int | None = None) -> LocalizeResult:
+        """A ready float32 [rows, cols] BEV image -> ranked map poses (describe + search only)."""
+        t0 = time.perf_counter()
+        bev = np.asarray(bev, dtype=np.float32)
+        return self._describe_and_search(bev, top_k, {'depth': 0.0, 'cloud': 0.0, 'bev': 0.0}, t0)
+
+    def _from_depth(self, depth: np.ndarray, camera: CameraModel, top_k, t0: float, t1: float) -> LocalizeResult:
+        pts = crop_window(depth_to_points(depth, camera), self.bev_config)
+        return self._from_points(pts, top_k, {'depth': (t1 - t0) * 1000}, t0, t1)
+
+    def _from_points(self, pts: np.ndarray, top_k, timing: dict, t0: float, t1: float) -> LocalizeResult:
+        t2 = time.perf_counter()
+        bev = bev_image(pts, self.bev_config)
+        t3 = time.perf_counter()
+        timing = {**timing, 'cloud': (t2 - t1) * 1000, 'bev': (t3 - t2) * 1000}
+        return self._describe_and_search(bev, top_k, timing, t0)
+
+    def _describe_and_search(self, bev: np.ndarray, top_k, timing: dict, t0: float) -> LocalizeResult:
+        t3 = time.perf_counter()
+        query = self.database.project_queries(self.describer.describe(bev[None]))
+        t4 = time.perf_counter()
+        k = self.top_k if top_k is None else int(top_k)
+        idx, dist = self.database.search(query, k, self.index)
+        t5 = time.perf_counter()
+        db = self.database
+        candidates = [
+            Candidate(rank=r + 1, index=int(i), frame=int(db.frame_ids[i]), distance=float(d),
+                      pose=db.poses[i].copy(), position=db.positions[i].copy(), orientation=db.orientations[i].copy())
+            for r, (i, d) in enumerate(zip(idx[0][idx[0] >= 0], dist[0][idx[0] >= 0]))
+        ]
+        timing = {**timing, 'descriptor': (t4 - t3) * 1000, 'search': (t5 - t4) * 1000, 'total': (t5 - t0) * 1000}
+        return LocalizeResult(candidates, timing, bev)

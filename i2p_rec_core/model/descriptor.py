@@ -1,0 +1,155 @@
+"""The descriptor network: BEV image -> ResNet-34 local features -> NetVLAD -> L2-normalised vector.
+
+Default (the paper's authors' BEVPlace++ choice): ResNet-34 cut after layer2, 128-channel
+features at stride 8 (16x16 for a 125x125 BEV), 64 NetVLAD clusters: 64 x 128 = 8192 dimensions.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..bev import BevConfig
+from ..errors import ModelError
+from .base import check_bevs
+from .netvlad import NetVLAD
+from .resnet import STAGES, resnet34
+
+__all__ = ['BACKBONES', 'DescriptorNet', 'ModelConfig', 'weights_hash']
+
+BACKBONES: tuple[str, ...] = ('resnet34',)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of a :class:`DescriptorNet`.
+
+    Attributes:
+        backbone: ``resnet34``.
+        in_channels: 1 (the BEV as is) or 3 (the BEV repeated, so RGB ImageNet weights fit conv1).
+        truncate: last ResNet stage kept: ``layer2`` (default), ``layer3`` or ``layer4``.
+        num_clusters: NetVLAD clusters.
+    """
+
+    backbone: str = 'resnet34'
+    in_channels: int = 1
+    truncate: str = 'layer2'
+    num_clusters: int = 64
+
+    def __post_init__(self) -> None:
+        if self.backbone not in BACKBONES:
+            msg = f'backbone must be one of {BACKBONES}, got {self.backbone!r}'
+            raise ModelError(msg)
+        if self.in_channels not in (1, 3):
+            msg = f'in_channels must be 1 or 3, got {self.in_channels!r}'
+            raise ModelError(msg)
+        if self.truncate not in STAGES:
+            msg = f'truncate must be one of {list(STAGES)}, got {self.truncate!r}'
+            raise ModelError(msg)
+        if not isinstance(self.num_clusters, int) or self.num_clusters < 1:
+            msg = f'num_clusters must be a positive integer, got {self.num_clusters!r}'
+            raise ModelError(msg)
+
+    @property
+    def dim(self) -> int:
+        return self.num_clusters * STAGES[self.truncate]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelConfig:
+        try:
+            return cls(**d)
+        except TypeError as err:
+            msg = f'bad model config {d}: {err}'
+            raise ModelError(msg) from None
+
+
+def weights_hash(model: nn.Module) -> str:
+    """sha256 hex over the state dict (names, dtypes, shapes, values): equal weights, equal hash."""
+    h = hashlib.sha256()
+    for name, t in sorted(model.state_dict().items()):
+        t = t.detach().cpu().contiguous()
+        h.update(f'{name}|{t.dtype}|{tuple(t.shape)}|'.encode())
+        h.update(t.numpy().tobytes() if t.dtype != torch.bfloat16 else t.float().numpy().tobytes())
+    return h.hexdigest()
+
+
+class DescriptorNet(nn.Module):
+    """forward: float32 [B, 1, H, W] BEV -> float32 [B, dim] L2-normalised (``dim = num_clusters * C``).
+
+    Also a :class:`~i2p_rec_core.model.base.Describer`: ``describe(numpy [B, H, W]) -> numpy [B, dim]``.
+    """
+
+    kind = 'netvlad'
+
+    def __init__(self, config: ModelConfig | None = None, bev_config: BevConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or ModelConfig()
+        self.bev_config = bev_config or BevConfig()
+        self.backbone = resnet34(self.config.in_channels, self.config.truncate)
+        self.netvlad = NetVLAD(self.config.num_clusters, self.backbone.out_channels)
+
+    @property
+    def dim(self) -> int:
+        return self.netvlad.out_dim
+
+    def local_features(self, x: torch.Tensor) -> torch.Tensor:
+        """[B, 1, H, W] -> [B, C, H/s, W/s] backbone features."""
+        if x.ndim != 4 or x.shape[1] != 1:
+            msg = f'DescriptorNet expects [B, 1, H, W] BEV tensors, got {tuple(x.shape)}'
+            raise ModelError(msg)
+        if self.config.in_channels == 3:
+            x = x.expand(-1, 3, -1, -1)
+        return self.backbone(x)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.netvlad(self.local_features(x))
+
+    @torch.no_grad()
+    def init_netvlad(
+        self, bevs: np.ndarray | torch.Tensor, per_image: int = 100, batch_size: int = 32, seed: int = 0,
+    ) -> None:
+        """k-means (FAISS) the NetVLAD centres over local features of sample BEVs (float32 [B, H, W]).
+
+        ``per_image`` feature vectors are drawn (seeded) from each image's map.
+        """
+        b = torch.as_tensor(check_bevs(np.asarray(bevs), self.bev_config))
+        was_training = self.training
+        self.eval()
+        rng = np.random.default_rng(seed)
+        samples = []
+        try:
+            for s in range(0, len(b), batch_size):
+                f = self.local_features(b[s:s + batch_size, None]).flatten(2).transpose(1, 2).numpy()
+                for img in f:
+                    take = rng.choice(len(img), min(per_image, len(img)), replace=False)
+                    samples.append(img[np.sort(take)])
+        finally:
+            self.train(was_training)
+        self.netvlad.init_centroids(np.concatenate(samples), seed=seed)
+
+    @torch.inference_mode()
+    def describe(self, bevs: np.ndarray, batch_size: int = 64) -> np.ndarray:
+        """float32 [B, dim] of float32 [B, rows, cols] BEVs (eval mode; the train/eval state is restored)."""
+        b = torch.from_numpy(np.ascontiguousarray(check_bevs(bevs, self.bev_config)))
+        was_training = self.training
+        self.eval()
+        try:
+            out = [self(b[s:s + batch_size, None]) for s in range(0, len(b), batch_size)]
+        finally:
+            self.train(was_training)
+        return torch.cat(out).numpy().astype(np.float32, copy=False)
+
+    def identity(self) -> dict:
+        return {
+            'kind': self.kind,
+            'config': self.config.to_dict(),
+            'model_hash': weights_hash(self),
+            'bev': self.bev_config.to_dict(),
+        }

@@ -1,0 +1,217 @@
+"""Rotation helpers, the Localizer, and the whole retrieval path on the real KITTI sample."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from i2p_rec_core.bev import BevConfig
+from i2p_rec_core.cli import main as cli_main
+from i2p_rec_core.cloud import lidar_points, transform
+from i2p_rec_core.database import MapDatabase, build_map, kitti_map_scans
+from i2p_rec_core.depth import OracleDepth, SgbmDepth
+from i2p_rec_core.errors import ConfigError, DatabaseError, DepthError, ModelError
+from i2p_rec_core.geometry import (
+    matrix_to_quaternion,
+    pose_from_position_quaternion,
+    pose_to_position_quaternion,
+    quaternion_to_matrix,
+    rotation_angle,
+)
+from i2p_rec_core.localizer import Candidate, Localizer, LocalizeResult
+from i2p_rec_core.model import TrainingFreeConfig, TrainingFreeDescriptor
+from i2p_rec_core.pipeline import depth_bev, stereo_bev
+
+# Geometry ------------------------------------------------------------------------------------------------
+
+
+def test_quaternion_known_values():
+    # 90 degrees about z: x -> y.
+    q = np.array([0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)])
+    R = quaternion_to_matrix(q)
+    assert np.allclose(R, [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-15)
+    assert np.allclose(matrix_to_quaternion(R), q)
+    assert np.allclose(matrix_to_quaternion(np.eye(3)), [0, 0, 0, 1])
+    # 180 degrees about x (trace -1: the pivot branch, not the trace one).
+    assert np.allclose(matrix_to_quaternion(np.diag([1.0, -1.0, -1.0])), [1, 0, 0, 0])
+    assert np.allclose(matrix_to_quaternion(np.diag([-1.0, 1.0, -1.0])), [0, 1, 0, 0])
+    assert np.allclose(matrix_to_quaternion(np.diag([-1.0, -1.0, 1.0])), [0, 0, 1, 0])
+
+
+def test_quaternion_roundtrip_random():
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(2000, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 3] < 0] *= -1
+    R = quaternion_to_matrix(q)
+    assert np.allclose(R @ np.swapaxes(R, 1, 2), np.eye(3), atol=1e-12) and np.allclose(np.linalg.det(R), 1.0)
+    assert np.allclose(matrix_to_quaternion(R), q, atol=1e-12)
+    assert np.allclose(rotation_angle(R, R), 0.0, atol=1e-6)
+    T = pose_from_position_quaternion(rng.normal(size=(2000, 3)), q)
+    p, q2 = pose_to_position_quaternion(T)
+    assert np.allclose(T[:, :3, 3], p) and np.allclose(q2, q, atol=1e-12)
+    assert matrix_to_quaternion(R.reshape(40, 50, 3, 3)).shape == (40, 50, 4)
+    with pytest.raises(ConfigError):
+        quaternion_to_matrix(np.zeros(4))
+
+
+def test_kitti_poses_as_quaternions(kitti_seq):
+    p, q = pose_to_position_quaternion(kitti_seq.poses)
+    back = pose_from_position_quaternion(p, q)
+    # KITTI's rotations are orthonormal to ~1e-6; the quaternion gives the nearest rotation.
+    assert np.allclose(back, kitti_seq.poses, atol=1e-5)
+    # REP-103 map frame: the car drives along +x, z up, and its yaw stays near 0 on this straight road.
+    assert p[-1, 0] > 60 and abs(p[-1, 2]) < 5
+    assert np.all(rotation_angle(back[:, :3, :3], np.eye(3)) < np.deg2rad(10))
+
+
+# Localizer on real KITTI ---------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope='module')
+def kitti_map(kitti_seq, tmp_path_factory):
+    out = tmp_path_factory.mktemp('kitti_map') / 'map04'
+    return build_map(kitti_map_scans(kitti_seq), TrainingFreeDescriptor(), out,
+                     source={'dataset': 'kitti_odometry', 'sequence': '04'})
+
+
+@pytest.fixture(scope='module')
+def localizer(kitti_map):
+    return Localizer.from_paths(kitti_map, top_k=5)
+
+
+@pytest.fixture(scope='module')
+def stereo_results(kitti_seq, localizer) -> list[LocalizeResult]:
+    """Every frame's stereo pair localized once (the SGBM-heavy part, shared by the tests below)."""
+    cam = kitti_seq.calib.camera
+    return [localizer.localize_stereo(*kitti_seq.read_pair(f), cam) for f in kitti_seq.frames]
+
+
+def test_kitti_recall_training_free(kitti_seq, stereo_results):
+    top1 = np.array([r.candidates[0].frame for r in stereo_results])
+    frames = np.arange(len(kitti_seq))
+    gt = kitti_seq.poses[:, :3, 3]
+    err = np.linalg.norm(gt[top1] - gt, axis=1)
+    exact = float(np.mean(top1 == frames))
+    recall_3m = float(np.mean(err <= 3.0))
+    print(f'\ntraining-free, 51 stereo queries vs 51 LiDAR scans: recall@1 (3 m) {recall_3m:.3f}, exact {exact:.3f}')
+    assert recall_3m >= 0.95
+    assert exact >= 0.8
+
+
+def test_result_records(kitti_seq, stereo_results, localizer):
+    r = stereo_results[7]
+    assert len(r.candidates) == 5 and [c.rank for c in r.candidates] == [1, 2, 3, 4, 5]
+    assert all(isinstance(c, Candidate) for c in r.candidates)
+    dists = [c.distance for c in r.candidates]
+    assert dists == sorted(dists)
+    c = r.candidates[0]
+    db = localizer.database
+    assert c.frame == int(db.frame_ids[c.index]) and np.allclose(c.pose, kitti_seq.poses[c.frame], atol=1e-5)
+    assert np.allclose(c.position, c.pose[:3, 3]) and np.allclose(quaternion_to_matrix(c.orientation), c.pose[:3, :3])
+    assert set(r.timing_ms) == {'depth', 'cloud', 'bev', 'descriptor', 'search', 'total'}
+    assert r.timing_ms['total'] >= r.timing_ms['depth'] > 0
+    assert r.bev.shape == (125, 125) and r.bev.dtype == np.float32
+    json.dumps(r.to_dict())
+    # The query BEV is exactly the pipeline's.
+    left, right = kitti_seq.read_pair(kitti_seq.frames[7])
+    assert np.array_equal(r.bev, stereo_bev(left, right, kitti_seq.calib.camera, SgbmDepth(), localizer.bev_config))
+
+
+def test_localize_depth_and_cloud(kitti_seq, localizer):
+    calib = kitti_seq.calib
+    frame = kitti_seq.frames[20]
+    scan = frame.read_scan()
+    # The LiDAR oracle depth of a frame retrieves that frame.
+    oracle = OracleDepth(transform(calib.T_cam_velo, scan[:, :3].astype(np.float64)))
+    left = frame.read_left()
+    depth = oracle.estimate(left, None, calib.camera)
+    r = localizer.localize_depth(depth, calib.camera, top_k=3)
+    assert r.candidates[0].frame == 20 and len(r.candidates) == 3
+    assert np.array_equal(r.bev, depth_bev(depth, calib.camera, localizer.bev_config))
+    # A LiDAR cloud in the BEV frame (frustum-cropped, like the map) finds its own scan at distance ~0.
+    pts = lidar_points(scan, calib.T_bev_velo, localizer.bev_config, calib.camera)
+    r = localizer.localize_cloud(pts)
+    assert r.candidates[0].frame == 20 and r.candidates[0].distance < 1e-3
+    assert r.timing_ms['depth'] == 0.0
+    with pytest.raises(ConfigError, match=r'points must be \[N, >=3\]'):
+        localizer.localize_cloud(np.zeros((10, 2)))
+    with pytest.raises(DepthError, match='depth has shape'):
+        localizer.localize_depth(np.zeros((10, 10), np.float32), calib.camera)
+
+
+def test_mono_without_backend(kitti_seq, localizer):
+    with pytest.raises(DepthError, match='no mono depth backend configured'):
+        localizer.localize_mono(kitti_seq.frames[0].read_left(), kitti_seq.calib.camera)
+
+
+def test_mono_backend_used(kitti_seq, kitti_map):
+    # Any DepthEstimator serves as the mono backend; the LiDAR oracle stands in for Step 7's network.
+    calib = kitti_seq.calib
+    frame = kitti_seq.frames[30]
+    oracle = OracleDepth(transform(calib.T_cam_velo, frame.read_scan()[:, :3].astype(np.float64)))
+    loc = Localizer.from_paths(kitti_map, mono_depth=oracle)
+    r = loc.localize_mono(frame.read_left(), calib.camera)
+    assert r.candidates[0].frame == 30 and len(r.candidates) == 10
+
+
+def test_from_paths_refuses_other_describer(kitti_map):
+    db = MapDatabase.load(kitti_map)
+    with pytest.raises(DatabaseError, match='built with another describer'):
+        Localizer(db, TrainingFreeDescriptor(TrainingFreeConfig(size=16)))
+    with pytest.raises(ConfigError, match='unknown depth backend'):
+        Localizer.from_paths(kitti_map, depth='psmnet')
+    with pytest.raises(ModelError, match='no such model file'):
+        Localizer.from_paths(kitti_map, model_path=kitti_map / 'nope.pt')
+    with pytest.raises(ConfigError, match='differs from the describer'):
+        Localizer(db, TrainingFreeDescriptor(), bev_config=BevConfig(cell=0.5))
+
+
+def test_faiss_index_in_localizer(kitti_map, localizer, kitti_seq):
+    calib = kitti_seq.calib
+    pts = lidar_points(kitti_seq.frames[11].read_scan(), calib.T_bev_velo, localizer.bev_config, calib.camera)
+    exact = localizer.localize_cloud(pts)
+    flat = Localizer.from_paths(kitti_map, top_k=5, index='flat').localize_cloud(pts)
+    assert [c.index for c in flat.candidates] == [c.index for c in exact.candidates]
+    # float32 |q|^2 + |x|^2 - 2 q.x cancels near 0: sqrt turns a 1e-7 residue into ~5e-4 (either backend).
+    assert np.allclose([c.distance for c in flat.candidates], [c.distance for c in exact.candidates], atol=1e-3)
+
+
+# CLI -----------------------------------------------------------------------------------------------------
+
+
+def test_cli_build_map_and_localize(kitti_dir, tmp_path, capsys):
+    out = tmp_path / 'map'
+    rc = cli_main(['build-map', '--kitti-root', str(kitti_dir), '--sequence', '04', '--frames', '0:51:2',
+                   '--descriptor', 'training-free', '--out', str(out)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert 'scans/s' in printed and '26 scans' in printed
+    db = MapDatabase.load(out)
+    assert len(db) == 26 and db.frame_ids.tolist() == list(range(0, 51, 2))
+    assert db.schema['source']['sequence'] == '04' and db.schema['source']['frames'] == '0:51:2'
+    # Building again onto an existing map needs --overwrite.
+    assert cli_main(['build-map', '--kitti-root', str(kitti_dir), '--frames', '0:4', '--out', str(out)]) == 2
+    assert 'already exists' in capsys.readouterr().err
+
+    js = tmp_path / 'loc.json'
+    assert cli_main(['localize', '--map', str(out), '--kitti-root', str(kitti_dir), '--sequence', '04',
+                     '--frame', '12', '--top-k', '3', '--json', str(js)]) == 0
+    result = json.loads(js.read_text())
+    assert 'best: map index' in capsys.readouterr().out
+    assert [c['rank'] for c in result['candidates']] == [1, 2, 3]
+    assert result['candidates'][0]['frame'] == 12
+    assert set(result['candidates'][0]) == {'rank', 'index', 'frame', 'distance', 'position', 'orientation'}
+    assert set(result['timing_ms']) == {'depth', 'cloud', 'bev', 'descriptor', 'search', 'total'}
+
+    seq_dir = kitti_dir / 'sequences' / '04'
+    assert cli_main(['localize', '--map', str(out), '--left', str(seq_dir / 'image_2' / '000012.png'),
+                     '--right', str(seq_dir / 'image_3' / '000012.png'), '--calib', str(seq_dir / 'calib.txt'),
+                     '--top-k', '2', '--json', '-']) == 0
+    explicit = json.loads(capsys.readouterr().out)
+    assert [c['index'] for c in explicit['candidates']] == [c['index'] for c in result['candidates'][:2]]
+    assert cli_main(['localize', '--map', str(tmp_path / 'missing'), '--kitti-root', str(kitti_dir),
+                     '--frame', '0', '--json', '-']) == 2
+    assert 'no such map directory' in capsys.readouterr().err
