@@ -1,0 +1,111 @@
+"""One place that turns a depth back-end name into an estimator: the Localizer, the CLI and the node use it.
+
+Names (``spec``)::
+
+    sgbm                 OpenCV semi-global matching on the stereo pair (needs the right image)
+    mono                 the shipped monocular network (i2p_rec_core/data/default_depth.pt)
+    mono:PATH            a monocular network trained with ``i2p-rec train-depth``
+    torchscript:PATH     a user's TorchScript model + its sidecar (docs/depth_backends.md)
+    onnx:PATH            a user's ONNX model + its sidecar (needs onnxruntime)
+
+Whether a back-end is mono or stereo is its ``needs_right``; ``require='mono'`` / ``'stereo'`` refuses a
+back-end that does not fit the caller's mode with one clear line.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import ConfigError
+from .base import DepthEstimator
+
+__all__ = ['DEPTH_SPEC_HELP', 'build_depth', 'describe_depth', 'parse_depth_spec']
+
+DEPTH_SPEC_HELP = ('depth back-end: sgbm (stereo), mono (shipped network), mono:PATH (own checkpoint), '
+                   'torchscript:PATH or onnx:PATH (model + sidecar, see docs/depth_backends.md)')
+
+_KINDS = ('sgbm', 'mono', 'torchscript', 'onnx')
+
+
+def parse_depth_spec(spec: str) -> tuple[str, Path | None]:
+    """(kind, path) of a back-end name; ConfigError for anything else."""
+    if not isinstance(spec, str) or not spec.strip():
+        msg = f'depth back-end must be a non-empty name, got {spec!r}; {DEPTH_SPEC_HELP}'
+        raise ConfigError(msg)
+    kind, sep, path = spec.strip().partition(':')
+    kind = kind.lower()
+    if kind == 'oracle':
+        msg = ('oracle depth is the frame\'s own LiDAR scan: build OracleDepth(points_cam) per frame '
+               '(i2p-rec depth-eval/evaluate do so with --depth oracle)')
+        raise ConfigError(msg)
+    if kind not in _KINDS:
+        msg = f'unknown depth back-end {spec!r}; {DEPTH_SPEC_HELP}'
+        raise ConfigError(msg)
+    if kind == 'sgbm':
+        if sep:
+            msg = f'depth back-end sgbm takes no path, got {spec!r}'
+            raise ConfigError(msg)
+        return kind, None
+    if kind in ('torchscript', 'onnx') and not path:
+        msg = f'depth back-end {kind} needs a model file: {kind}:PATH'
+        raise ConfigError(msg)
+    return kind, (Path(path).expanduser() if path else None)
+
+
+def build_depth(
+    spec: str | DepthEstimator = 'sgbm',
+    *,
+    require: str | None = None,
+    sidecar: str | Path | dict | None = None,
+    camera_height: float | None = None,
+    threads: int | None = None,
+    device: str = 'cpu',
+) -> DepthEstimator:
+    """The estimator named by ``spec`` (an estimator object passes through, checked against ``require``).
+
+    Args:
+        spec: see the module docstring.
+        require: ``'mono'`` or ``'stereo'``: the mode the caller runs in (None: either).
+        sidecar: sidecar path or mapping for torchscript/onnx (default: found next to the model).
+        camera_height: metres above the road, for relative models' ground alignment (overrides the sidecar).
+        threads: CPU threads for onnxruntime / the mono network (None: library default).
+        device: torch device for torchscript and mono.
+    """
+    if require not in (None, 'mono', 'stereo'):
+        msg = f'require must be mono, stereo or None, got {require!r}'
+        raise ConfigError(msg)
+    if isinstance(spec, str):
+        kind, path = parse_depth_spec(spec)
+        if kind == 'sgbm':
+            from .sgbm import SgbmDepth
+
+            estimator: DepthEstimator = SgbmDepth()
+        elif kind == 'mono':
+            from .learned import LearnedMonoDepth
+
+            estimator = LearnedMonoDepth.from_file(path, device=device, threads=threads)
+        elif kind == 'torchscript':
+            from .torchscript import TorchScriptDepth
+
+            estimator = TorchScriptDepth(path, sidecar, device=device, camera_height=camera_height)
+        else:
+            from .onnx import OnnxDepth
+
+            estimator = OnnxDepth(path, sidecar, threads=threads or 0, camera_height=camera_height)
+        name = spec
+    elif isinstance(spec, DepthEstimator):
+        estimator, name = spec, type(spec).__name__
+    else:
+        msg = f'depth back-end must be a name or a DepthEstimator, got {type(spec).__name__}; {DEPTH_SPEC_HELP}'
+        raise ConfigError(msg)
+    if require == 'mono' and estimator.needs_right:
+        msg = f'depth back-end {name} is stereo (it needs the right image) but the mode is mono'
+        raise ConfigError(msg)
+    # require='stereo' accepts a mono back-end on purpose: it runs on the left image and ignores the right.
+    return estimator
+
+
+def describe_depth(estimator: DepthEstimator) -> str:
+    """A short human-readable name of an estimator (for logs and JSON outputs)."""
+    path = getattr(estimator, 'path', None)
+    return f'{type(estimator).__name__}({path})' if path else type(estimator).__name__
