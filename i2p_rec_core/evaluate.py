@@ -39,6 +39,7 @@ __all__ = [
     'random_recall_at_1',
     'rank_with_mask',
     'recall_at_n',
+    'retrieve',
     'save_evaluation_plot',
     'threshold_sweep',
     'top1_errors',
@@ -171,6 +172,20 @@ def rank_with_mask(
         row = row[:k]
         out[i, : len(row)] = row
     return out
+
+
+def retrieve(query_desc: np.ndarray, map_desc: np.ndarray, k: int = 25,
+             candidates: np.ndarray | None = None) -> np.ndarray:
+    """int64 [Q, k] best allowed map rows of each query descriptor (exact search; -1 pads).
+
+    Asks the search for ``k`` + the most rows any query excludes, so the masked ranking is exact.
+    """
+    from .search import search
+
+    n = len(map_desc)
+    extra = 0 if candidates is None else int((~np.asarray(candidates, dtype=bool)).sum(1).max(initial=0))
+    idx, _ = search(query_desc, map_desc, min(n, k + extra))
+    return rank_with_mask(idx, candidates, k)
 
 
 @dataclass(frozen=True)
