@@ -23,6 +23,9 @@ COMMANDS: dict[str, str] = {
     'build-map': 'i2p_rec_core.commands.build_map',
     'localize': 'i2p_rec_core.commands.localize',
     'kitti2bag': 'i2p_rec_core.commands.kitti2bag',
+    'train': 'i2p_rec_core.commands.train',
+    'evaluate': 'i2p_rec_core.commands.evaluate',
+    'paper-table': 'i2p_rec_core.commands.paper_table',
 }
 
 
