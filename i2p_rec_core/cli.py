@@ -20,6 +20,7 @@ __all__ = ['COMMANDS', 'build_parser', 'main']
 COMMANDS: dict[str, str] = {
     'depth-eval': 'i2p_rec_core.commands.depth_eval',
     'bev': 'i2p_rec_core.commands.bev_view',
+    'synth': 'i2p_rec_core.commands.synth',
     'build-map': 'i2p_rec_core.commands.build_map',
     'localize': 'i2p_rec_core.commands.localize',
     'kitti2bag': 'i2p_rec_core.commands.kitti2bag',

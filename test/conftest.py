@@ -38,3 +38,15 @@ def kitti_seq(kitti_dir):
     from i2p_rec_core.datasets.kitti import KittiOdometry
 
     return KittiOdometry(kitti_dir, '04')
+
+
+@pytest.fixture(scope='session')
+def tiny_town(tmp_path_factory) -> Path:
+    """KITTI root of a tiny generated sequence '00' (30 frames, 416x128, town seed 0, drive seed 0).
+
+    No revisit in so short a drive; deterministic; made once per test session.
+    """
+    from i2p_rec_core.datasets.synth import generate_sequence
+
+    return generate_sequence(tmp_path_factory.mktemp('tiny_town'), '00', town_seed=0, drive_seed=0, frames=30,
+                             image_size=(416, 128), blocks=(3, 3), progress=False)

@@ -1,0 +1,187 @@
+"""Town + drive -> a KITTI odometry sequence on disk (the step behind ``i2p-rec synth``)."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ...errors import ConfigError, DataError
+from .drive import T_CAM0_VELO, Drive, plan_drive
+from .lidar import LidarModel, scan
+from .render import PinholeGrid, render_camera
+from .scene import Scene
+from .town import Town, make_town, parked_cars
+from .writer import CAMERA_X, kitti_intrinsics, write_frame, write_sequence_meta
+
+__all__ = ['FORMAT_VERSION', 'FrameData', 'World', 'generate_sequence', 'make_world', 'render_frame']
+
+#: bumped whenever the generator's output for given seeds changes
+FORMAT_VERSION = 1
+DEFAULT_BLOCKS = (5, 5)
+
+
+@dataclass(frozen=True)
+class World:
+    """Everything a drive's frames are rendered from."""
+
+    town: Town
+    drive: Drive
+    scene: Scene  # the town's static scene plus this drive's parked cars
+    K: np.ndarray
+    image_size: tuple[int, int]
+    lidar: LidarModel
+    seeds: tuple[int, int]
+
+
+@dataclass(frozen=True)
+class FrameData:
+    """One rendered frame: uint8 [H, W, 3] left/right RGB, float32 [H, W] left depth, float32 [N, 4] scan."""
+
+    left: np.ndarray
+    right: np.ndarray
+    depth: np.ndarray
+    scan: np.ndarray
+
+
+def make_world(town_seed: int, drive_seed: int, frames: int, image_size: tuple[int, int] = (1242, 375),
+               blocks: tuple[int, int] = DEFAULT_BLOCKS, town: Town | None = None) -> World:
+    """Town, drive and parked cars for the seeds (pass ``town`` to reuse one already made)."""
+    width, height = (int(v) for v in image_size)
+    if width < 32 or height < 16 or width > 4096 or height > 4096:
+        msg = f'image size {width}x{height} is out of range (32x16 .. 4096x4096)'
+        raise ConfigError(msg)
+    if frames < 1:
+        msg = f'frames must be >= 1, got {frames}'
+        raise ConfigError(msg)
+    town = town if town is not None and town.seed == town_seed else make_town(town_seed, blocks)
+    drive = plan_drive(town, drive_seed, frames)
+    cars_rng = np.random.default_rng(np.random.SeedSequence([int(town_seed), int(drive_seed), 0xCA25]))
+    scene = town.scene.merged(parked_cars(town, cars_rng))
+    return World(town, drive, scene, kitti_intrinsics(width, height), (width, height), LidarModel(),
+                 (int(town_seed), int(drive_seed)))
+
+
+def _camera_pose(world: World, index: int, cam: int) -> np.ndarray:
+    T = np.eye(4)
+    T[0, 3] = CAMERA_X[cam]
+    return world.drive.T_world_cam0[index] @ T
+
+
+def render_frame(world: World, index: int, lidar: bool = True) -> FrameData:
+    """Render frame ``index`` of the world's drive (deterministic per world and index)."""
+    width, height = world.image_size
+    town = world.town
+    left, depth = render_camera(world.scene, town.textures, town.ground_material,
+                                PinholeGrid(world.K, width, height, _camera_pose(world, index, 2)))
+    right, _ = render_camera(world.scene, town.textures, town.ground_material,
+                             PinholeGrid(world.K, width, height, _camera_pose(world, index, 3)))
+    if lidar:
+        rng = np.random.default_rng(np.random.SeedSequence([*world.seeds, int(index), 0x11DA]))
+        pts = scan(world.scene, town.ground_material, world.drive.T_world_cam0[index] @ T_CAM0_VELO, rng,
+                   world.lidar)
+    else:
+        pts = np.zeros((0, 4), dtype=np.float32)
+    return FrameData(left, right, depth, pts)
+
+
+# Worker processes inherit the world through fork (no pickling of the town).
+_WORKER_WORLD: World | None = None
+
+
+def _render_and_write(args: tuple[Path, int]) -> int:
+    seq_dir, index = args
+    assert _WORKER_WORLD is not None
+    f = render_frame(_WORKER_WORLD, index)
+    write_frame(seq_dir, index, f.left, f.right, f.depth, f.scan)
+    return len(f.scan)
+
+
+def generate_sequence(
+    out_root: str | Path,
+    sequence: str = '00',
+    town_seed: int = 0,
+    drive_seed: int = 0,
+    frames: int = 200,
+    image_size: tuple[int, int] = (1242, 375),
+    blocks: tuple[int, int] = DEFAULT_BLOCKS,
+    workers: int = 1,
+    overwrite: bool = False,
+    progress: bool = True,
+    town: Town | None = None,
+) -> Path:
+    """Generate a synthetic KITTI odometry sequence and return the KITTI root (``out_root``).
+
+    Opened with ``KittiOdometry(out_root, sequence)``. A sequence already there with the same
+    parameters (its ``synth.json``) is left as it is; one with other parameters is an error unless
+    ``overwrite``.
+
+    Args:
+        out_root: KITTI root to write into (``sequences/XX`` and ``poses/XX.txt``).
+        sequence: two-digit sequence name.
+        town_seed, drive_seed: the town and the drive through it.
+        frames: number of frames (~1 m apart).
+        image_size: (width, height) of the camera images.
+        blocks: town size in blocks (x, y).
+        workers: processes rendering frames in parallel (fork; 1 = in this process).
+        town: a town made before with :func:`make_town` for ``town_seed`` (saves regenerating it).
+    """
+    root = Path(out_root)
+    if not (str(sequence).isdigit() and len(str(sequence)) == 2):
+        msg = f'sequence must be two digits like 00, got {sequence!r}'
+        raise ConfigError(msg)
+    seq_dir = root / 'sequences' / sequence
+    manifest = {
+        'generator': 'i2p_rec synth', 'format_version': FORMAT_VERSION, 'town_seed': int(town_seed),
+        'drive_seed': int(drive_seed), 'frames': int(frames), 'image_size': [int(v) for v in image_size],
+        'blocks': [int(v) for v in blocks],
+    }
+    mark = seq_dir / 'synth.json'
+    if mark.exists() and not overwrite:
+        try:
+            old = json.loads(mark.read_text())
+        except (OSError, ValueError):
+            old = None
+        if old == manifest:
+            if progress:
+                print(f'{seq_dir}: already generated with these parameters, skipped')
+            return root
+        msg = f'{seq_dir}: holds a sequence made with other parameters ({mark.name}); pass overwrite to replace it'
+        raise DataError(msg)
+    if mark.exists():
+        mark.unlink()
+    t0 = time.perf_counter()
+    world = make_world(town_seed, drive_seed, frames, image_size, blocks, town)
+    for sub in ('image_2', 'image_3', 'depth_2', 'velodyne'):
+        (seq_dir / sub).mkdir(parents=True, exist_ok=True)
+    t_setup = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    bar = tqdm(total=frames, desc=f'synth {sequence}', unit='frame', disable=not progress or None)
+    global _WORKER_WORLD
+    _WORKER_WORLD = world
+    try:
+        jobs = [(seq_dir, i) for i in range(frames)]
+        if workers > 1:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context('fork')) as pool:
+                for _ in pool.map(_render_and_write, jobs, chunksize=4):
+                    bar.update(1)
+        else:
+            for job in jobs:
+                _render_and_write(job)
+                bar.update(1)
+    finally:
+        _WORKER_WORLD = None
+        bar.close()
+    elapsed = time.perf_counter() - t1
+    write_sequence_meta(root, sequence, world.K, world.drive.times, world.drive.kitti_poses(), manifest)
+    if progress:
+        print(f'{seq_dir}: {frames} frames in {elapsed:.1f} s ({frames / max(elapsed, 1e-9):.2f} frames/s, '
+              f'town and drive {t_setup:.1f} s, {workers} worker(s), pid {os.getpid()})')
+    return root
