@@ -1,0 +1,77 @@
+"""Map building speed on the KITTI sample: scans/s for BEV + descriptor, batched.
+
+Builds a map from all 51 scans with the default network (ResNet-34/layer2 + NetVLAD-64, 8192-d;
+random weights with k-means-initialised centres: the speed is the same as a trained model's)
+and with the training-free describer, and prints the per-scan cost of the two stages.
+Target on 2 cores: >= 30 scans/s with the default network.
+Run: .venv/bin/python bench/bench_map.py [--repeats 3] [--batch-size 32] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from i2p_rec_core.bev import BevConfig
+from i2p_rec_core.database import build_map, kitti_map_scans
+from i2p_rec_core.datasets.kitti import KittiOdometry
+from i2p_rec_core.model import DescriptorNet, TrainingFreeDescriptor
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--repeats', type=int, default=3)
+    parser.add_argument('--batch-size', type=int, default=32)
+    parser.add_argument('--workers', type=int, default=2)
+    args = parser.parse_args()
+    root = Path(os.environ.get('I2P_REC_KITTI_DIR', Path(__file__).resolve().parents[2] / 'shared/data/kitti_odometry'))
+    if not (root / 'sequences/04').is_dir():
+        print(f'bench_map: KITTI sample not found at {root}; set I2P_REC_KITTI_DIR')
+        return 0
+    seq = KittiOdometry(root, '04')
+    n = len(seq)
+    cfg = BevConfig()
+    print(f'map building, {n} scans of KITTI 04, batch {args.batch_size}, torch threads {torch.get_num_threads()}, '
+          f'median of {args.repeats}')
+
+    # Stage costs on their own.
+    t0 = time.perf_counter()
+    bevs = np.stack([s.bev for s in kitti_map_scans(seq, config=cfg)])
+    t_bev1 = (time.perf_counter() - t0) / n
+    t0 = time.perf_counter()
+    list(kitti_map_scans(seq, config=cfg, workers=args.workers))
+    t_bevw = (time.perf_counter() - t0) / n
+    torch.manual_seed(0)
+    net = DescriptorNet()
+    net.init_netvlad(bevs[:16])
+    net.describe(bevs[: args.batch_size])  # warm-up
+    t0 = time.perf_counter()
+    net.describe(bevs, batch_size=args.batch_size)
+    t_net = (time.perf_counter() - t0) / n
+    print(f'  scan -> BEV       {t_bev1 * 1000:6.1f} ms/scan (1 thread), {t_bevw * 1000:6.1f} ms/scan '
+          f'({args.workers} threads)')
+    print(f'  BEV -> descriptor {t_net * 1000:6.1f} ms/scan (network, dim {net.dim})')
+
+    for name, describer in (('default network', net), ('training-free', TrainingFreeDescriptor())):
+        rates = []
+        for _ in range(args.repeats):
+            with tempfile.TemporaryDirectory() as tmp:
+                t0 = time.perf_counter()
+                build_map(kitti_map_scans(seq, config=cfg, workers=args.workers), describer, Path(tmp) / 'map',
+                          batch_size=args.batch_size)
+                rates.append(n / (time.perf_counter() - t0))
+        rate = float(np.median(rates))
+        target = '  (target >= 30: ' + ('OK)' if rate >= 30 else 'MISSED)') if describer is net else ''
+        print(f'  build-map, {name:16s} {rate:6.1f} scans/s{target}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
