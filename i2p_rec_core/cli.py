@@ -24,9 +24,11 @@ COMMANDS: dict[str, str] = {
     'build-map': 'i2p_rec_core.commands.build_map',
     'localize': 'i2p_rec_core.commands.localize',
     'kitti2bag': 'i2p_rec_core.commands.kitti2bag',
+    'replay': 'i2p_rec_core.commands.replay',
     'train': 'i2p_rec_core.commands.train',
     'evaluate': 'i2p_rec_core.commands.evaluate',
     'paper-table': 'i2p_rec_core.commands.paper_table',
+    'train-depth': 'i2p_rec_core.commands.train_depth',
 }
 
 

@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import tempfile
@@ -136,8 +137,95 @@ class ReadStats:
     per_topic: dict[str, int] = field(default_factory=dict)
 
 
+_MCAP_MAGIC = b'\x89MCAP0\r\n'
+
+
+def _partial_mcap(path: Path) -> Any:
+    """A rosbags MCAP storage reader over the complete records of a cut-off file (no summary/footer).
+
+    rosbags reads an MCAP from its footer and summary; a recording that was killed has neither.
+    The data section is a plain sequence of ``opcode u8, length u64, content`` records, so the
+    complete ones before the cut are found by walking their lengths, and rosbags' own scanning
+    reader (used for summary-less files) reads just that prefix.
+    """
+    import struct
+
+    from rosbags.rosbag2.errors import ReaderError
+    from rosbags.rosbag2.storage_mcap import McapReader
+
+    class PartialMcapReader(McapReader):
+        cut_at = 0
+        size = 0
+
+        def _open(self) -> None:
+            bio = self.bio
+            assert bio is not None
+            self.size = bio.seek(0, 2)
+            bio.seek(0)
+            if bio.read(8) != _MCAP_MAGIC or bio.read(1) != b'\x01':
+                msg = 'not an MCAP file (bad magic or header)'
+                raise ReaderError(msg)
+            (n,) = struct.unpack('<Q', bio.read(8))
+            pos = self.data_start = 17 + n
+            while pos + 9 <= self.size:
+                bio.seek(pos)
+                op = bio.read(1)[0]
+                (n,) = struct.unpack('<Q', bio.read(8))
+                if op == 0x0F or pos + 9 + n > self.size:  # DataEnd, or the record the cut went through
+                    break
+                pos += 9 + n
+            self.data_end = self.cut_at = pos
+            self.meta_scan()
+            stats = self.statistics
+            assert stats is not None
+            self.connections = [c._replace(msgcount=stats.channel_message_counts.get(c.id, 0))
+                                for c in self.connections]
+            self.metadata = self.metadata._replace(
+                duration=stats.end_time - stats.start_time + 1 if stats.message_count else 0,
+                start_time=stats.start_time, end_time=stats.end_time + 1, message_count=stats.message_count)
+
+    storage = PartialMcapReader(path)
+    storage.open()
+    return storage
+
+
+class _PartialBag:
+    """Reader-like view (``connections``, ``messages``, ``close``) of a truncated single-file MCAP bag."""
+
+    def __init__(self, bag: Path) -> None:
+        files = [bag] if bag.is_file() else sorted(bag.glob('*.mcap'))
+        if len(files) != 1:
+            msg = f'{bag}: cannot recover a truncated bag of {len(files)} MCAP files'
+            raise BagError(msg)
+        self.storage = _partial_mcap(files[0])
+        self.connections = self.storage.connections
+        custom: dict[str, str] = {}
+        meta = bag / 'metadata.yaml'
+        if meta.is_file():
+            import yaml
+
+            with contextlib.suppress(Exception):
+                info = yaml.safe_load(meta.read_text())['rosbag2_bagfile_information']
+                custom = dict(info.get('custom_data') or {})
+        self.storage.metadata = self.storage.metadata._replace(custom=custom)
+        self.truncated = (f'{files[0]}: file is cut off (no MCAP footer); read the '
+                          f'{self.storage.metadata.message_count} complete messages in its first '
+                          f'{self.storage.cut_at} of {self.storage.size} bytes')
+
+    def messages(self, connections: Collection[Any] = ()) -> Iterator[tuple[Any, int, bytes]]:
+        return self.storage.messages(connections or self.connections)
+
+    def close(self) -> None:
+        self.storage.close()
+
+
 def open_reader(path: str | Path) -> Any:
-    """An open rosbags ``Reader`` of a bag directory (or a single .mcap / .db3 file)."""
+    """An open rosbags ``Reader`` of a bag directory (or a single .mcap / .db3 file).
+
+    A single-file MCAP bag that was cut off (recorder killed, copy interrupted) opens as the
+    messages before the cut; the reader then has a ``truncated`` attribute saying so, which
+    :func:`read_messages` passes on to its :class:`ReadStats`.
+    """
     from rosbags.rosbag2 import Reader
     from rosbags.rosbag2.errors import ReaderError
 
@@ -149,6 +237,12 @@ def open_reader(path: str | Path) -> Any:
         reader = Reader(path)
         reader.open()
     except (ReaderError, OSError, ValueError, KeyError) as err:
+        if 'end magic' in str(err) or 'footer' in str(err).lower():
+            try:
+                return _PartialBag(path)
+            except (ReaderError, OSError, ValueError, KeyError, IndexError) as err2:
+                msg = f'{path}: bag is truncated and cannot be recovered ({err2})'
+                raise BagError(msg) from None
         msg = f'{path}: cannot open bag ({err})'
         raise BagError(msg) from None
     return reader
@@ -169,6 +263,7 @@ def read_messages(
     iteration; the reason is written to ``stats.truncated`` so callers can report it.
     """
     stats = stats if stats is not None else ReadStats()
+    stats.truncated = getattr(reader, 'truncated', '')
     conns = [c for c in reader.connections if topics is None or c.topic in topics]
     if not conns:
         return
@@ -179,7 +274,7 @@ def read_messages(
         except StopIteration:
             return
         except Exception as err:  # any storage failure means the rest is unreadable
-            stats.truncated = f'{type(err).__name__}: {err}'
+            stats.truncated = '; '.join(filter(None, [stats.truncated, f'{type(err).__name__}: {err}']))
             return
         stats.messages += 1
         stats.per_topic[conn.topic] = stats.per_topic.get(conn.topic, 0) + 1

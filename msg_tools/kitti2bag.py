@@ -135,10 +135,11 @@ def write_kitti_bag(
                            f'({"colour" if img.ndim == 3 else "grey"}), expected colour {camera.width}x{camera.height}')
                     raise DataError(msg)
             s = f.camera_stamp
-            bag.write(T.LEFT_IMAGE_TOPIC, numpy_to_image(left, 'rgb8', s, T.LEFT_FRAME, types), s)
+            # CameraInfo first: a node fed from this bag has the calibration when the first pair completes.
             bag.write(T.LEFT_INFO_TOPIC, camera_to_camera_info(camera, s, T.LEFT_FRAME, types), s)
-            bag.write(T.RIGHT_IMAGE_TOPIC, numpy_to_image(right, 'rgb8', s, T.RIGHT_FRAME, types), s)
             bag.write(T.RIGHT_INFO_TOPIC, camera_to_camera_info(camera, s, T.RIGHT_FRAME, types, right=True), s)
+            bag.write(T.LEFT_IMAGE_TOPIC, numpy_to_image(left, 'rgb8', s, T.LEFT_FRAME, types), s)
+            bag.write(T.RIGHT_IMAGE_TOPIC, numpy_to_image(right, 'rgb8', s, T.RIGHT_FRAME, types), s)
             v = f.velodyne_stamp
             bag.write(T.VELODYNE_TOPIC, numpy_to_pointcloud2(read_velodyne(f.velodyne), v, T.VELODYNE_FRAME, types), v)
             if f.pose is not None:

@@ -1,0 +1,486 @@
+"""Offline replay: a bag's camera topics through the Localizer -> a results bag with the node's topics.
+
+For every stereo pair (paired by header stamp with the node's own
+:class:`~i2p_rec_ros.sync.StereoSynchronizer`, so offline and live pair the same way) or mono
+image, the results bag gets exactly what ``place_node`` publishes:
+
+* ``/candidates`` geometry_msgs/PoseArray, top-K map poses best first, frame ``map``,
+  stamp = the left image's stamp;
+* ``/candidate_scores`` std_msgs/Float32MultiArray, the descriptor distances aligned with
+  ``/candidates`` (see :mod:`msg_tools.candidates`);
+* ``/best_pose`` geometry_msgs/PoseWithCovarianceStamped (unless ``publish_best_pose=False``);
+* ``/bev`` sensor_msgs/Image mono8 of the query BEV (only with ``publish_bev=True``).
+
+The node's ``/diagnostics`` describe a live input stream (rates, latency) and are not replayed.
+Receive times in the results bag are the image stamps. When the input bag carries ground-truth
+poses, recall metrics (:func:`i2p_rec_core.evaluate.evaluate_retrieval`) are computed against
+the map's poses.
+
+Robustness: a missing input topic is an error before anything is written; a truncated bag is
+read up to the cut (:func:`msg_tools.bag.read_messages`) and reported; unpairable stereo images,
+frames before any CameraInfo, undecodable messages and inputs the Localizer rejects are skipped
+and counted by reason. No step waits on anything, so nothing can hang. The results bag is
+written atomically; if every frame was skipped it is still a valid (empty) bag.
+
+``build_map_from_bag`` makes the map from a bag's own PointCloud2 + ground-truth pose topics,
+with the LiDAR -> camera transform from ``/tf_static`` and the left CameraInfo.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections import Counter, deque
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from i2p_rec_core.errors import DataError, I2PRecError
+
+from . import topics as T
+from .bag import BagWriter, ReadStats, custom_data, open_reader, read_messages
+from .camera_info import camera_info_to_camera
+from .candidates import candidates_to_pose_array, candidates_to_pose_with_covariance, candidates_to_scores
+from .errors import BagError
+from .header import stamp_to_ns
+from .image import camera_image_to_numpy, numpy_to_image
+from .pointcloud import pointcloud2_to_numpy
+from .poses import pose_to_matrix, transform_to_matrix
+from .types import RosbagsTypes
+
+__all__ = [
+    'FrameResult',
+    'ReplayResult',
+    'ReplayTopics',
+    'bag_frame_ids',
+    'build_map_from_bag',
+    'replay_bag',
+    'static_transform',
+]
+
+#: a ranking this deep is kept for the metrics (recall@N curve up to 25), whatever top_k is published
+EVAL_DEPTH = 25
+
+
+@dataclass(frozen=True)
+class ReplayTopics:
+    """Input topic names (defaults: what ``kitti2bag`` writes). Mono replay uses the left ones."""
+
+    left_image: str = T.LEFT_IMAGE_TOPIC
+    left_info: str = T.LEFT_INFO_TOPIC
+    right_image: str = T.RIGHT_IMAGE_TOPIC
+    right_info: str = T.RIGHT_INFO_TOPIC
+    ground_truth: str = T.GROUND_TRUTH_TOPIC
+    cloud: str = T.VELODYNE_TOPIC
+    tf_static: str = T.TF_STATIC_TOPIC
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """One localized frame.
+
+    Attributes:
+        stamp_ns: the left image's header stamp.
+        frame: source frame number (the bag's ``i2p_rec.frames`` custom data), else the
+            ordinal of the left image in the bag.
+        candidates: the published top-K (``i2p_rec_core.localizer.Candidate``), best first.
+        ranking: int64 [K'] map rows of the deeper ranking kept for the metrics (K' >= top-K).
+        timing_ms: the Localizer's per-stage times.
+        bev: float32 [rows, cols] query BEV, when ``keep_bevs``.
+    """
+
+    stamp_ns: int
+    frame: int
+    candidates: list
+    ranking: np.ndarray
+    timing_ms: dict[str, float]
+    bev: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    """What a replay did: frames, skips, metrics, timing, the results bag."""
+
+    out: Path
+    frames: list[FrameResult]
+    skipped: dict[str, int]
+    truncated: str
+    metrics: dict | None
+    gt_positions: np.ndarray | None  # float64 [Q, 3] per frame (NaN where no GT), when the bag has GT
+    timing_ms: dict[str, float]
+    messages_written: int
+    seconds: float
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary plus one record per frame."""
+        return {
+            'out': str(self.out),
+            'frames_localized': len(self.frames),
+            'skipped': self.skipped,
+            'truncated': self.truncated,
+            'metrics': self.metrics,
+            'timing_ms_mean': {k: round(v, 3) for k, v in self.timing_ms.items()},
+            'messages_written': self.messages_written,
+            'seconds': round(self.seconds, 3),
+            **self.extra,
+            'frames': [
+                {'stamp_ns': f.stamp_ns, 'frame': f.frame, 'candidates': [c.to_dict() for c in f.candidates],
+                 'timing_ms': {k: round(v, 3) for k, v in f.timing_ms.items()}}
+                for f in self.frames
+            ],
+        }
+
+
+def bag_frame_ids(reader: Any) -> list[int] | None:
+    """The ``i2p_rec.frames`` custom data of a kitti2bag bag (frame numbers in image order), or None."""
+    raw = custom_data(reader).get('i2p_rec.frames')
+    if raw is None:
+        return None
+    try:
+        ids = [int(x) for x in json.loads(raw)]
+    except (ValueError, TypeError):
+        return None
+    return ids
+
+
+def _check_topics(reader: Any, needed: dict[str, str], bag: Path) -> None:
+    have = {c.topic: c.msgtype for c in reader.connections}
+    missing = [f'{t} ({what})' for t, what in needed.items() if t not in have]
+    if missing:
+        listing = ', '.join(sorted(have)) or 'none'
+        msg = f'{bag}: missing topic(s) {", ".join(missing)}; the bag has: {listing}'
+        raise BagError(msg)
+
+
+def static_transform(tf_msgs: list[Any], target: str, source: str) -> np.ndarray:
+    """float64 [4, 4] mapping ``source`` coordinates into ``target`` from /tf_static messages.
+
+    Both frames must hang below one common root of the static tree.
+    """
+    parent: dict[str, tuple[str, np.ndarray]] = {}
+    for m in tf_msgs:
+        for t in m.transforms:
+            parent[str(t.child_frame_id).lstrip('/')] = (str(t.header.frame_id).lstrip('/'), transform_to_matrix(t))
+
+    def to_root(frame: str) -> tuple[str, np.ndarray]:
+        M = np.eye(4)
+        seen = set()
+        while frame in parent:
+            if frame in seen:
+                msg = f'/tf_static has a loop through {frame!r}'
+                raise DataError(msg)
+            seen.add(frame)
+            p, T_p_f = parent[frame]
+            M = T_p_f @ M
+            frame = p
+        return frame, M
+
+    target, source = target.lstrip('/'), source.lstrip('/')
+    rt, T_rt_target = to_root(target)
+    rs, T_rs_source = to_root(source)
+    if rt != rs:
+        known = sorted(set(parent) | {p for p, _ in parent.values()})
+        msg = (f'/tf_static does not connect {source!r} to {target!r} (roots {rs!r} and {rt!r}); '
+               f'frames known: {", ".join(known) or "none"}')
+        raise DataError(msg)
+    return np.linalg.inv(T_rt_target) @ T_rs_source
+
+
+def _nearest(stamps: np.ndarray, values: list, stamp: int, slop_ns: int) -> Any:
+    if len(stamps) == 0:
+        return None
+    i = int(np.searchsorted(stamps, stamp))
+    best = min((j for j in (i - 1, i) if 0 <= j < len(stamps)), key=lambda j: abs(int(stamps[j]) - stamp))
+    return values[best] if abs(int(stamps[best]) - stamp) <= slop_ns else None
+
+
+def _read_small(bag: Path, topics: ReplayTopics, wanted: tuple[str, ...]) -> tuple[dict[str, list], ReadStats]:
+    """Messages of the small topics (tf, infos, poses), deserialised, with their stamps."""
+    types = RosbagsTypes()
+    reader = open_reader(bag)
+    stats = ReadStats()
+    out: dict[str, list] = {t: [] for t in wanted}
+    try:
+        for topic, msgtype, _, raw in read_messages(reader, wanted, stats):
+            try:
+                out[topic].append(types.deserialize(raw, msgtype))
+            except Exception:  # a damaged small message is skipped; the caller sees the gap
+                continue
+    finally:
+        reader.close()
+    return out, stats
+
+
+def _gt_table(msgs: list[Any]) -> tuple[np.ndarray, list[np.ndarray]]:
+    pairs = sorted(((stamp_to_ns(m), pose_to_matrix(m)) for m in msgs), key=lambda p: p[0])
+    return np.array([p[0] for p in pairs], dtype=np.int64), [p[1] for p in pairs]
+
+
+def build_map_from_bag(
+    bag: str | Path, out_map: str | Path, describer: Any, *, topics: ReplayTopics = ReplayTopics(),
+    crop: str = 'frustum', pose_slop_s: float = 0.05, overwrite: bool = False, progress: bool = True,
+) -> tuple[Path, dict]:
+    """A map directory from a bag's LiDAR scans and ground-truth poses; returns (path, report).
+
+    Each PointCloud2 on ``topics.cloud`` becomes a map scan: its BEV in the left camera's BEV
+    frame (``/tf_static`` gives velodyne -> camera, the left CameraInfo gives the frustum),
+    posed by the ground-truth PoseStamped nearest in stamp (within ``pose_slop_s``; scans
+    without one are skipped and counted).
+    """
+    from tqdm import tqdm
+
+    from i2p_rec_core.bev import bev_image
+    from i2p_rec_core.cloud import lidar_points
+    from i2p_rec_core.database import MapScan, build_map
+
+    bag = Path(bag)
+    reader = open_reader(bag)
+    try:
+        _check_topics(reader, {topics.cloud: 'LiDAR PointCloud2', topics.ground_truth: 'ground-truth poses',
+                               topics.tf_static: 'static transforms', topics.left_info: 'left CameraInfo'}, bag)
+        n_clouds = sum(c.msgcount for c in reader.connections if c.topic == topics.cloud)
+        frame_ids = bag_frame_ids(reader)
+    finally:
+        reader.close()
+    small, _ = _read_small(bag, topics, (topics.tf_static, topics.left_info, topics.ground_truth))
+    if not small[topics.left_info]:
+        msg = f'{bag}: no readable CameraInfo on {topics.left_info}'
+        raise BagError(msg)
+    info = small[topics.left_info][0]
+    camera = camera_info_to_camera(info)
+    gt_stamps, gt_poses = _gt_table(small[topics.ground_truth])
+    config = describer.bev_config
+    slop = round(pose_slop_s * 1e9)
+    skipped: Counter[str] = Counter()
+    stats = ReadStats()
+    T_cam_velo: dict[str, np.ndarray] = {}
+
+    def scans() -> Iterator[MapScan]:
+        types = RosbagsTypes()
+        reader = open_reader(bag)
+        try:
+            for ordinal, (_, msgtype, _, raw) in enumerate(read_messages(reader, (topics.cloud,), stats)):
+                try:
+                    cloud = types.deserialize(raw, msgtype)
+                    points = pointcloud2_to_numpy(cloud, intensity=False)
+                except Exception as err:  # counted, the map goes on without this scan
+                    skipped[f'undecodable cloud: {type(err).__name__}: {err}'] += 1
+                    continue
+                stamp = stamp_to_ns(cloud)
+                pose = _nearest(gt_stamps, gt_poses, stamp, slop)
+                if pose is None:
+                    skipped[f'no ground-truth pose within {pose_slop_s} s of the scan'] += 1
+                    continue
+                frame = str(cloud.header.frame_id)
+                if frame not in T_cam_velo:
+                    T_cam_velo[frame] = static_transform(small[topics.tf_static], str(info.header.frame_id), frame)
+                T_bev_velo = camera.T_bev_cam @ T_cam_velo[frame]
+                bev = bev_image(lidar_points(points, T_bev_velo, config, camera, crop), config)
+                fid = frame_ids[ordinal] if frame_ids is not None and ordinal < len(frame_ids) else ordinal
+                yield MapScan(bev, pose, stamp / 1e9, fid)
+        finally:
+            reader.close()
+
+    source = {'dataset': 'rosbag2', 'bag': str(bag), 'cloud_topic': topics.cloud,
+              'pose_topic': topics.ground_truth, 'camera_frame': str(info.header.frame_id)}
+    t0 = time.perf_counter()
+    it = tqdm(scans(), total=n_clouds, desc='map from bag', unit='scan', disable=not progress, file=sys.stderr)
+    out = build_map(it, describer, out_map, crop=crop, source=source, overwrite=overwrite)
+    report = {'map': str(out), 'scans_in_bag': n_clouds, 'skipped': dict(skipped), 'truncated': stats.truncated,
+              'seconds': round(time.perf_counter() - t0, 3)}
+    return out, report
+
+
+@dataclass
+class _Pending:
+    stamp_ns: int
+    frame: int
+    left: Any
+    right: Any | None
+    ready_at: int  # receive time [ns] after which the pair is processed (CameraInfo of its stamp has arrived)
+
+
+def replay_bag(
+    bag: str | Path, localizer: Any, out: str | Path, *, mode: str = 'stereo', top_k: int | None = None,
+    topics: ReplayTopics = ReplayTopics(), sync_slop_s: float = 0.01, sync_queue_size: int = 5,
+    gt_slop_s: float = 0.05, threshold_m: float = 10.0, storage: str = 'mcap', frame_id: str = T.MAP_FRAME,
+    publish_best_pose: bool = True, publish_bev: bool = False, keep_bevs: bool = False, progress: bool = True,
+) -> ReplayResult:
+    """Localize every frame of ``bag`` and write the node's topics to the results bag ``out``.
+
+    Args:
+        localizer: an :class:`i2p_rec_core.localizer.Localizer` (stereo needs its depth, mono its mono_depth).
+        mode: ``stereo`` (left + right images and CameraInfos) or ``mono`` (left ones only).
+        top_k: candidates published per frame (default: the Localizer's).
+        sync_slop_s, sync_queue_size: the stereo pairing, as the node's parameters.
+        gt_slop_s: a ground-truth pose counts for a frame within this many seconds of its stamp.
+        threshold_m: positive radius of the recall metrics.
+    """
+    from tqdm import tqdm
+
+    from i2p_rec_ros.sync import StereoSynchronizer
+
+    if mode not in ('stereo', 'mono'):
+        msg = f'replay mode must be stereo or mono, got {mode!r}'
+        raise I2PRecError(msg)
+    if mode == 'mono' and getattr(localizer, 'mono_depth', None) is None:
+        msg = 'mono replay needs a Localizer with a mono depth backend (none configured)'
+        raise I2PRecError(msg)
+    bag, out = Path(bag), Path(out)
+    k = int(top_k or localizer.top_k)
+    map_size = len(localizer.database)
+    eval_k = min(max(k, EVAL_DEPTH), map_size)
+    stereo = mode == 'stereo'
+    needed = {topics.left_image: 'left image', topics.left_info: 'left CameraInfo'}
+    if stereo:
+        needed |= {topics.right_image: 'right image', topics.right_info: 'right CameraInfo'}
+    reader = open_reader(bag)
+    try:
+        _check_topics(reader, needed, bag)
+        have = {c.topic for c in reader.connections}
+        n_left = sum(c.msgcount for c in reader.connections if c.topic == topics.left_image)
+        frame_ids = bag_frame_ids(reader)
+    except BaseException:
+        reader.close()
+        raise
+    has_gt = topics.ground_truth in have
+    wanted = [*needed, *([topics.ground_truth] if has_gt else [])]
+    types = RosbagsTypes()
+    sync = StereoSynchronizer(sync_slop_s, sync_queue_size)
+    defer_ns = max(round(sync_slop_s * 1e9), 1)
+    infos: dict[str, Any] = {}
+    gt_msgs: list[Any] = []
+    skipped: Counter[str] = Counter()
+    stats = ReadStats()
+    frames: list[FrameResult] = []
+    pending: deque[_Pending] = deque()
+    left_ordinal = 0
+    t_start = time.perf_counter()
+
+    def process(p: _Pending, writer: BagWriter) -> None:
+        need = ['left'] + (['right'] if stereo else [])
+        missing = [s for s in need if s not in infos]
+        if missing:
+            skipped[f'no CameraInfo yet on {", ".join(getattr(topics, s + "_info") for s in missing)}'] += 1
+            return
+        try:
+            camera = camera_info_to_camera(infos['left'], infos.get('right') if stereo else None)
+            left = camera_image_to_numpy(p.left)
+            if stereo:
+                right = camera_image_to_numpy(p.right)
+                result = localizer.localize_stereo(left, right, camera, top_k=eval_k)
+            else:
+                result = localizer.localize_mono(left, camera, top_k=eval_k)
+        except I2PRecError as err:
+            skipped[f'{type(err).__name__}: {err}'] += 1
+            return
+        cands = result.candidates[:k]
+        stamp = p.left.header.stamp
+        writer.write(T.CANDIDATES_TOPIC, candidates_to_pose_array(cands, stamp, frame_id, types), p.stamp_ns)
+        writer.write(T.SCORES_TOPIC, candidates_to_scores(cands, types), p.stamp_ns)
+        if publish_best_pose and cands:
+            writer.write(T.BEST_POSE_TOPIC, candidates_to_pose_with_covariance(cands, stamp, frame_id, types),
+                         p.stamp_ns)
+        if publish_bev:
+            bev8 = (result.bev.clip(0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+            writer.write('/bev', numpy_to_image(bev8, 'mono8', stamp, p.left.header.frame_id, types), p.stamp_ns)
+        ranking = np.array([c.index for c in result.candidates], dtype=np.int64)
+        frames.append(FrameResult(p.stamp_ns, p.frame, cands, ranking, result.timing_ms,
+                                  result.bev if keep_bevs else None))
+
+    with BagWriter(out, storage, types) as writer:
+        for name, msgtype in ((T.CANDIDATES_TOPIC, 'geometry_msgs/msg/PoseArray'),
+                              (T.SCORES_TOPIC, 'std_msgs/msg/Float32MultiArray')):
+            writer.add_topic(name, msgtype)
+        if publish_best_pose:
+            writer.add_topic(T.BEST_POSE_TOPIC, 'geometry_msgs/msg/PoseWithCovarianceStamped')
+        if publish_bev:
+            writer.add_topic('/bev', 'sensor_msgs/msg/Image')
+        bar = tqdm(total=n_left, desc=f'replay {bag.name}', unit='frame', disable=not progress, file=sys.stderr)
+        try:
+            for topic, msgtype, recv, raw in read_messages(reader, wanted, stats):
+                while pending and pending[0].ready_at < recv:
+                    process(pending.popleft(), writer)
+                try:
+                    msg = types.deserialize(raw, msgtype)
+                except Exception as err:  # a damaged message is a counted skip
+                    skipped[f'undecodable {topic}: {type(err).__name__}'] += 1
+                    if topic == topics.left_image:
+                        left_ordinal += 1
+                    continue
+                if topic == topics.left_info:
+                    infos['left'] = msg
+                elif topic == topics.right_info:
+                    infos['right'] = msg
+                elif topic == topics.ground_truth:
+                    gt_msgs.append(msg)
+                elif topic == topics.left_image:
+                    fid = frame_ids[left_ordinal] if frame_ids and left_ordinal < len(frame_ids) else left_ordinal
+                    left_ordinal += 1
+                    bar.update()
+                    if stereo:
+                        pair = sync.add_left(stamp_to_ns(msg), (fid, msg))
+                    else:
+                        pending.append(_Pending(stamp_to_ns(msg), fid, msg, None, recv + defer_ns))
+                        continue
+                    if pair is not None:
+                        pending.append(_Pending(pair.stamp_ns, pair.left[0], pair.left[1], pair.right,
+                                                recv + defer_ns))
+                elif topic == topics.right_image and stereo:
+                    pair = sync.add_right(stamp_to_ns(msg), msg)
+                    if pair is not None:
+                        pending.append(_Pending(pair.stamp_ns, pair.left[0], pair.left[1], pair.right,
+                                                recv + defer_ns))
+            while pending:
+                process(pending.popleft(), writer)
+        finally:
+            bar.close()
+            reader.close()
+        if stereo:
+            unpaired = sync.dropped + sum(sync.pending())
+            if unpaired:
+                why = sync.last_drop.describe(sync.slop_ns) if sync.last_drop is not None else 'no partner'
+                skipped[f'unpaired stereo images (e.g. {why})'] += unpaired
+        messages_written = writer.message_count
+    seconds = time.perf_counter() - t_start
+
+    metrics, gt_xyz = None, None
+    if has_gt and frames:
+        metrics, gt_xyz = _metrics(frames, gt_msgs, localizer.database, round(gt_slop_s * 1e9), threshold_m)
+    timing: dict[str, float] = {}
+    if frames:
+        for key in frames[0].timing_ms:
+            timing[key] = float(np.mean([f.timing_ms.get(key, 0.0) for f in frames]))
+    return ReplayResult(out, frames, dict(skipped), stats.truncated, metrics, gt_xyz, timing, messages_written,
+                        seconds, {'mode': mode, 'top_k': k, 'map_size': map_size, 'bag': str(bag)})
+
+
+def _metrics(frames: list[FrameResult], gt_msgs: list[Any], database: Any, slop_ns: int,
+             threshold_m: float) -> tuple[dict | None, np.ndarray]:
+    from i2p_rec_core.evaluate import evaluate_retrieval
+
+    stamps, poses = _gt_table(gt_msgs)
+    xyz = np.full((len(frames), 3), np.nan)
+    for i, f in enumerate(frames):
+        pose = _nearest(stamps, poses, f.stamp_ns, slop_ns)
+        if pose is not None:
+            xyz[i] = pose[:3, 3]
+    ok = np.all(np.isfinite(xyz), axis=1)
+    if not ok.any():
+        return None, xyz
+    depth = max(len(f.ranking) for f in frames)
+    pred = np.full((len(frames), depth), -1, dtype=np.int64)
+    for i, f in enumerate(frames):
+        pred[i, :len(f.ranking)] = f.ranking
+    qf = np.array([f.frame for f in frames], dtype=np.int64)
+    ev = evaluate_retrieval(pred[ok], xyz[ok], database.positions, threshold=threshold_m,
+                            query_frames=qf[ok], map_frames=database.frame_ids)
+    report = dict(ev.report)
+    report['frames_with_ground_truth'] = int(ok.sum())
+    report['correct_top1'] = [bool(c) for c in ev.correct]
+    return report, xyz

@@ -1,0 +1,183 @@
+"""replay: the shared sample's bag through the Localizer equals `i2p-rec localize`; map from the bag; bad bags."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from i2p_rec_core.cli import main as cli_main
+from i2p_rec_core.database import MapDatabase
+from i2p_rec_core.datasets.kitti import KittiOdometry
+from i2p_rec_core.localizer import Localizer
+from msg_tools import RosbagsTypes, pose_array_to_matrices, pose_to_matrix, scores_to_numpy, stamp_to_ns
+from msg_tools import topics as T
+from msg_tools.bag import BagWriter, open_reader, read_messages
+from msg_tools.replay import static_transform
+
+RB = RosbagsTypes()
+FRAMES = '0:51:5'  # 11 query frames keep SGBM time small
+
+
+def read_bag(path) -> dict[str, list]:
+    reader = open_reader(path)
+    try:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        out: dict[str, list] = {t: [] for t in types}
+        for topic, msgtype, stamp, raw in read_messages(reader):
+            out[topic].append((stamp, RB.deserialize(raw, msgtype)))
+    finally:
+        reader.close()
+    return out, types
+
+
+@pytest.fixture(scope='module')
+def sample(kitti_dir, tmp_path_factory):
+    root = tmp_path_factory.mktemp('replay')
+    bag, kitti_map = root / 'kitti04', root / 'map_kitti'
+    assert cli_main(['kitti2bag', '--kitti-root', str(kitti_dir), '--frames', FRAMES, '--out', str(bag),
+                     '--no-progress']) == 0
+    assert cli_main(['build-map', '--kitti-root', str(kitti_dir), '--frames', FRAMES, '--descriptor',
+                     'training-free', '--out', str(kitti_map)]) == 0
+    return root, bag, kitti_map
+
+
+def test_replay_equals_localize(kitti_dir, sample):
+    root, bag, kitti_map = sample
+    out, js = root / 'results', root / 'results.json'
+    assert cli_main(['replay', '--bag', str(bag), '--map', str(kitti_map), '--out', str(out), '--json', str(js),
+                     '--top-k', '5', '--no-progress']) == 0
+    report = json.loads(js.read_text())
+    seq = KittiOdometry(kitti_dir, '04')
+    frames = seq.select(FRAMES)
+    assert report['frames_localized'] == len(frames) and report['skipped'] == {}
+    assert [f['frame'] for f in report['frames']] == [f.index for f in frames]
+
+    # Same candidates as the Localizer on the PNG pair with the KITTI calibration, every frame ...
+    loc = Localizer.from_paths(kitti_map, top_k=5)
+    for rec, f in zip(report['frames'], frames):
+        want = loc.localize_stereo(*seq.read_pair(f), seq.calib.camera).candidates
+        got = rec['candidates']
+        assert [c['index'] for c in got] == [c.index for c in want]
+        assert [c['frame'] for c in got] == [c.frame for c in want]
+        assert np.allclose([c['distance'] for c in got], [c.distance for c in want], rtol=0, atol=1e-5)
+    # ... and as `i2p-rec localize` itself on a few of them.
+    for i in (0, 5, 10):
+        lj = root / f'localize_{i}.json'
+        assert cli_main(['localize', '--map', str(kitti_map), '--kitti-root', str(kitti_dir), '--frame',
+                         str(frames[i].index), '--top-k', '5', '--json', str(lj)]) == 0
+        ref = json.loads(lj.read_text())['candidates']
+        got = report['frames'][i]['candidates']
+        assert [c['index'] for c in got] == [c['index'] for c in ref]
+        assert np.allclose([c['position'] for c in got], [c['position'] for c in ref], atol=1e-12)
+
+    # The results bag: exactly the node's topics and types, one message each per frame, image stamps.
+    msgs, types = read_bag(out)
+    assert types == {T.CANDIDATES_TOPIC: 'geometry_msgs/msg/PoseArray',
+                     T.SCORES_TOPIC: 'std_msgs/msg/Float32MultiArray',
+                     T.BEST_POSE_TOPIC: 'geometry_msgs/msg/PoseWithCovarianceStamped'}
+    stamps = [T.ODOMETRY_EPOCH_NS + round(f.time * 1e9) for f in frames]
+    db = MapDatabase.load(kitti_map)
+    for i, rec in enumerate(report['frames']):
+        (r1, arr), (_, scores), (r3, best) = (msgs[t][i] for t in (T.CANDIDATES_TOPIC, T.SCORES_TOPIC,
+                                                                   T.BEST_POSE_TOPIC))
+        assert r1 == r3 == stamps[i] and stamp_to_ns(arr) == stamp_to_ns(best) == stamps[i]
+        assert arr.header.frame_id == best.header.frame_id == T.MAP_FRAME
+        idx = [c['index'] for c in rec['candidates']]
+        assert np.allclose(pose_array_to_matrices(arr), db.poses[idx], atol=1e-9)
+        assert np.allclose(scores_to_numpy(scores), [c['distance'] for c in rec['candidates']], atol=1e-6)
+        assert np.allclose(pose_to_matrix(best), db.poses[idx[0]], atol=1e-9)
+    # Ground truth was in the bag: metrics against the map.
+    m = report['metrics']
+    assert m['queries'] == len(frames) and 0.0 <= m['recall@1'] <= 1.0 and 'recall@1%' in m
+    assert m['recall@1'] >= m['random_recall@1']
+
+
+def test_map_from_bag_equals_map_from_kitti(sample):
+    root, bag, kitti_map = sample
+    bag_map = root / 'map_bag'
+    out = root / 'results_bagmap'
+    assert cli_main(['replay', '--bag', str(bag), '--map', str(bag_map), '--build-map-from-bag', '--model',
+                     'training-free', '--out', str(out), '--top-k', '3', '--no-progress']) == 0
+    a, b = MapDatabase.load(kitti_map), MapDatabase.load(bag_map)
+    assert np.array_equal(a.frame_ids, b.frame_ids) and len(a) == 11
+    assert np.allclose(a.poses, b.poses, atol=1e-6)
+    # The Velodyne -> camera transform went through /tf_static quaternions: the BEVs match to the cell.
+    assert np.allclose(a.descriptors, b.descriptors, atol=1e-3)
+    assert b.schema['source']['dataset'] == 'rosbag2'
+    # Building again onto the existing map is refused before any work.
+    assert cli_main(['replay', '--bag', str(bag), '--map', str(bag_map), '--build-map-from-bag', '--out',
+                     str(root / 'x'), '--no-progress']) == 2
+    assert not (root / 'x').exists()
+
+
+def rewrite_bag(src, dst, keep=lambda topic: True, shift=None):
+    """Copy a bag's messages, dropping topics and shifting right-image header stamps (ns)."""
+    reader = open_reader(src)
+    try:
+        with BagWriter(dst) as bag:
+            for topic, msgtype, recv, raw in read_messages(reader):
+                if not keep(topic):
+                    continue
+                msg = RB.deserialize(raw, msgtype)
+                if shift and topic == T.RIGHT_IMAGE_TOPIC:
+                    ns = stamp_to_ns(msg) + shift
+                    msg.header.stamp = RB.Time(sec=ns // 10**9, nanosec=ns % 10**9)
+                bag.write(topic, msg, recv)
+    finally:
+        reader.close()
+
+
+def test_bad_bags(sample, capsys):
+    root, bag, kitti_map = sample
+    # Missing topic: one clear error before anything is written.
+    nocam = root / 'no_right'
+    rewrite_bag(bag, nocam, keep=lambda t: t != T.RIGHT_INFO_TOPIC)
+    assert cli_main(['replay', '--bag', str(nocam), '--map', str(kitti_map), '--out', str(root / 'o1'),
+                     '--no-progress']) == 2
+    assert 'missing topic(s) /kitti/camera_right/camera_info (right CameraInfo)' in capsys.readouterr().err
+    assert not (root / 'o1').exists()
+
+    # Unsynchronisable stereo (right stamps 0.3 s late): every pair skipped and counted, a valid empty bag.
+    skewed = root / 'skewed'
+    rewrite_bag(bag, skewed, shift=300_000_000)
+    js = root / 'skewed.json'
+    assert cli_main(['replay', '--bag', str(skewed), '--map', str(kitti_map), '--out', str(root / 'o2'),
+                     '--json', str(js), '--no-progress']) == 0
+    rep = json.loads(js.read_text())
+    assert rep['frames_localized'] == 0 and rep['metrics'] is None
+    [(reason, n)] = rep['skipped'].items()
+    assert reason.startswith('unpaired stereo images') and 'sync_slop is 10.0 ms' in reason and n == 22
+    msgs, _ = read_bag(root / 'o2')
+    assert all(not v for v in msgs.values())
+
+    # Truncated bag: read up to the cut, reported; the results bag is valid and holds those frames.
+    cut = root / 'cut'
+    shutil.copytree(bag, cut)
+    [mcap] = cut.glob('*.mcap')
+    data = mcap.read_bytes()
+    mcap.write_bytes(data[:len(data) // 2])
+    js = root / 'cut.json'
+    assert cli_main(['replay', '--bag', str(cut), '--map', str(kitti_map), '--out', str(root / 'o3'),
+                     '--json', str(js), '--no-progress']) == 0
+    rep = json.loads(js.read_text())
+    assert 'cut off' in rep['truncated'] and 3 <= rep['frames_localized'] < 11
+    msgs, _ = read_bag(root / 'o3')
+    assert len(msgs[T.CANDIDATES_TOPIC]) == rep['frames_localized']
+
+
+def test_static_transform_chain():
+    types = RB
+    from msg_tools import matrix_to_transform_stamped
+
+    a = np.eye(4)
+    a[:3, 3] = [1, 2, 3]
+    b = np.eye(4)
+    b[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    tf = types.TFMessage(transforms=[matrix_to_transform_stamped(a, 0, 'base_link', 'cam', types),
+                                     matrix_to_transform_stamped(b, 0, 'base_link', 'velo', types)])
+    assert np.allclose(static_transform([tf], 'cam', 'velo'), np.linalg.inv(a) @ b)
+    with pytest.raises(Exception, match='does not connect'):
+        static_transform([tf], 'cam', 'lidar')
