@@ -23,10 +23,7 @@ from .errors import ConfigError, DepthError
 from .model.base import Describer
 from .search import SearchIndex
 
-__all__ = ['DEPTH_BACKENDS', 'Candidate', 'LocalizeResult', 'Localizer', 'make_depth']
-
-#: depth backends ``from_paths`` builds by name
-DEPTH_BACKENDS: tuple[str, ...] = ('sgbm',)
+__all__ = ['Candidate', 'LocalizeResult', 'Localizer', 'make_depth']
 
 
 @dataclass(frozen=True)
@@ -70,16 +67,13 @@ class LocalizeResult:
                 'timing_ms': {k: round(v, 3) for k, v in self.timing_ms.items()}}
 
 
-def make_depth(name: str | DepthEstimator | None) -> DepthEstimator | None:
-    """A depth estimator from a backend name (``sgbm``), an estimator (returned as is) or None."""
-    if name is None or not isinstance(name, str):
-        return name
-    if name == 'sgbm':
-        from .depth import SgbmDepth
+def make_depth(spec: str | DepthEstimator | None, require: str | None = 'stereo') -> DepthEstimator | None:
+    """An estimator from a back-end name (see :mod:`i2p_rec_core.depth.factory`), an estimator, or None."""
+    if spec is None:
+        return None
+    from .depth.factory import build_depth
 
-        return SgbmDepth()
-    msg = f'unknown depth backend {name!r}: expected one of {DEPTH_BACKENDS}'
-    raise ConfigError(msg)
+    return build_depth(spec, require=require)
 
 
 class Localizer:
@@ -130,7 +124,7 @@ class Localizer:
         map_dir: str | Path,
         model_path: str | Path | None = None,
         depth: str | DepthEstimator | None = 'sgbm',
-        mono_depth: DepthEstimator | None = None,
+        mono_depth: str | DepthEstimator | None = None,
         top_k: int = 10,
         index: str | None = None,
     ) -> Localizer:
@@ -140,13 +134,15 @@ class Localizer:
             model_path: a checkpoint, ``training-free``, or None = the describer the map names
                 (training-free maps rebuild it from the schema; NetVLAD maps need the shipped default
                 model or an explicit path whose weights hash matches the map's).
-            depth: ``sgbm`` or an estimator; None means SGBM too.
+            depth: a back-end name (``sgbm``, ...; see :mod:`i2p_rec_core.depth.factory`) or an estimator;
+                None means SGBM too.
+            mono_depth: a mono back-end name (``mono``, ``mono:PATH``, ...) or estimator for ``localize_mono``.
         """
         from .model.checkpoint import describer_for_map
 
         database = MapDatabase.load(map_dir)
         describer = describer_for_map(database.describer_identity, model_path)
-        return cls(database, describer, make_depth(depth), mono_depth, top_k, index=index)
+        return cls(database, describer, make_depth(depth), make_depth(mono_depth, 'mono'), top_k, index=index)
 
     # The stages -------------------------------------------------------------------------------------------
 

@@ -161,7 +161,7 @@ def test_from_paths_refuses_other_describer(kitti_map):
     db = MapDatabase.load(kitti_map)
     with pytest.raises(DatabaseError, match='built with another describer'):
         Localizer(db, TrainingFreeDescriptor(TrainingFreeConfig(size=16)))
-    with pytest.raises(ConfigError, match='unknown depth backend'):
+    with pytest.raises(ConfigError, match='unknown depth back-end'):
         Localizer.from_paths(kitti_map, depth='psmnet')
     with pytest.raises(ModelError, match='no such model file'):
         Localizer.from_paths(kitti_map, model_path=kitti_map / 'nope.pt')

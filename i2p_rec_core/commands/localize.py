@@ -31,7 +31,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--right', type=Path, help='right rectified image')
     p.add_argument('--calib', type=Path, help='KITTI odometry calib.txt of the pair')
     p.add_argument('--top-k', type=int, default=10, help='candidates to return (default: %(default)s)')
-    p.add_argument('--depth', default='sgbm', choices=['sgbm'], help='stereo depth (default: %(default)s)')
+    p.add_argument('--depth', default='sgbm',
+                   help='depth back-end: sgbm, or mono / mono:PATH / torchscript:PATH / onnx:PATH '
+                        '(see docs/depth_backends.md; default: %(default)s)')
     p.add_argument('--json', default='-', help='output path, or - for stdout (default: %(default)s)')
 
 

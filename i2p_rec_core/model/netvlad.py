@@ -82,9 +82,9 @@ class NetVLAD(nn.Module):
             raise ModelError(msg)
         f = f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
         f = np.ascontiguousarray(f)
-        km = faiss.Kmeans(self.dim, self.num_clusters, niter=niter, seed=seed, verbose=False)
-        # FAISS warns below 39 points a cluster; small samples are still usable for an init.
-        km.min_points_per_centroid = 1
+        # FAISS warns below 39 points a cluster; a small sample still makes a usable init.
+        km = faiss.Kmeans(self.dim, self.num_clusters, niter=niter, seed=seed, verbose=False,
+                          min_points_per_centroid=1)
         km.train(f)
         centres = km.centroids.astype(np.float32)
         index = faiss.IndexFlatL2(self.dim)
