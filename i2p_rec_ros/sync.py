@@ -134,21 +134,32 @@ class StereoSynchronizer:
             return i - 1
         return i - 1 if stamp_ns - stamps[i - 1] <= stamps[i] - stamp_ns else i
 
-    def _drop(self, side: Side, stamp_ns: int, reason: str) -> None:
-        j = self._nearest(_other(side), stamp_ns)
-        # With the other queue empty, its last seen stamp is the nearest we know of.
-        nearest = self._stamps[_other(side)][j] if j is not None else self._last_seen[_other(side)]
+    def _drop(self, side: Side, stamp_ns: int, reason: str, pool: list[int] | None = None) -> None:
+        """Count a discarded message; ``pool``: the other side's stamps to measure the gap to
+        (default: its queue, or its last seen stamp when the queue is empty)."""
+        if pool is None:
+            j = self._nearest(_other(side), stamp_ns)
+            nearest = self._stamps[_other(side)][j] if j is not None else self._last_seen[_other(side)]
+        else:
+            nearest = min(pool, key=lambda t: abs(t - stamp_ns)) if pool else None
         self.dropped += 1
         self.last_drop = Drop(side, stamp_ns, reason, nearest)
 
-    def _discard_older(self, side: Side, stamp_ns: int) -> None:
-        """Drop every message of ``side`` older than ``stamp_ns``."""
-        stamps, items = self._stamps[side], self._items[side]
-        n = bisect.bisect_left(stamps, stamp_ns)
-        for s in stamps[:n]:
-            self._drop(side, s, 'superseded')
-        del stamps[:n]
-        del items[:n]
+    def _discard_stale(self, left_ns: int, right_ns: int) -> None:
+        """After the pair (left_ns, right_ns): drop everything not newer than it, on both sides.
+
+        Gaps are measured against the other side's messages as they were just before the pair
+        (the pair included), so a drop reports how close its best chance came.
+        """
+        last = max(left_ns, right_ns)
+        pools = {'left': [*self._stamps['left'], left_ns], 'right': [*self._stamps['right'], right_ns]}
+        for side in ('left', 'right'):
+            stamps, items = self._stamps[side], self._items[side]
+            n = bisect.bisect_right(stamps, last)
+            for t in stamps[:n]:
+                self._drop(side, t, 'superseded', pools[_other(side)])
+            del stamps[:n]
+            del items[:n]
 
     def _add(self, side: Side, stamp_ns: int, msg: Any) -> StereoPair | None:
         self._last_seen[side] = stamp_ns
@@ -163,8 +174,7 @@ class StereoSynchronizer:
             left_ns, right_ns = (stamp_ns, other_ns) if side == 'left' else (other_ns, stamp_ns)
             left, right = (msg, other_msg) if side == 'left' else (other_msg, msg)
             self._last_pair_ns = max(left_ns, right_ns)
-            self._discard_older(side, self._last_pair_ns + 1)
-            self._discard_older(other, self._last_pair_ns + 1)
+            self._discard_stale(left_ns, right_ns)
             self.matched += 1
             return StereoPair(left_ns, left, right, right_ns - left_ns)
         stamps, items = self._stamps[side], self._items[side]

@@ -185,3 +185,14 @@ def test_node_stats_snapshot_levels_and_values():
     assert snap.value('latency p50 (ms)') == '100.0' and snap.value('latency last (ms)') == '80.0'
     assert snap.value('depth mean (ms)') == '80.0' and snap.value('search mean (ms)') == 'n/a'
     assert snap.value('last error') == 'left image encoding mono16 not supported'
+
+
+def test_superseded_drop_reports_its_nearest_chance():
+    sync = StereoSynchronizer(slop_s=0.01)
+    sync.add_left(400 * MS, 'L4')
+    sync.add_right(450 * MS, 'R45')
+    sync.add_left(500 * MS, 'L5')
+    assert sync.add_right(500 * MS, 'R5').left == 'L5'
+    assert sync.dropped == 2
+    # Both stale images were 50 ms from their closest partner, whichever was discarded last.
+    assert '50.0 ms away' in sync.last_drop.describe(sync.slop_ns)

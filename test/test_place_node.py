@@ -1,0 +1,390 @@
+"""place_node over real DDS on loopback: bag replay vs offline replay, bad input, a 30 Hz flood, start-up errors.
+
+The node runs in a subprocess of the venv's python (``python -m i2p_rec_ros.place_node`` with the
+package's YAML); the test side is a plain rclpy node publishing the raw CDR of a kitti2bag bag of the
+shared KITTI sample. Each test has its own ROS_DOMAIN_ID (83..88) and stays on loopback.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from node_harness import (
+    PARAMS_YAML,
+    REPO,
+    NodeProcess,
+    RosClient,
+    bag_frames,
+    clean_shm,
+    dds_env,
+    diagnostic_values,
+    node_command,
+    publish_frame,
+    run_cli,
+    shm_files,
+    stamp_ns,
+    stereo_publishers,
+)
+
+#: frames of the sample replayed into the node (10 Hz: 1.5 s of input)
+REPLAY_FRAMES = 15
+TOP_K = 10
+
+
+# -- fixtures -----------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope='module')
+def kitti_map(tmp_path_factory, kitti_dir) -> Path:
+    """A training-free map of all 51 LiDAR scans of the sample, from `i2p-rec build-map`."""
+    out = tmp_path_factory.mktemp('node_map') / 'map'
+    run_cli(['build-map', '--kitti-root', kitti_dir, '--sequence', '04', '--descriptor', 'training-free',
+             '--out', out])
+    return out
+
+
+@pytest.fixture(scope='module')
+def kitti_bag(tmp_path_factory, kitti_dir) -> Path:
+    """The sample's first REPLAY_FRAMES frames as a rosbag2, from `i2p-rec kitti2bag`."""
+    out = tmp_path_factory.mktemp('node_bag') / 'bag'
+    run_cli(['kitti2bag', '--kitti-root', kitti_dir, '--sequence', '04', '--frames', f'0:{REPLAY_FRAMES}',
+             '--out', out])
+    return out
+
+
+class Session:
+    """A node subprocess plus a test client on one domain; cleaned up (processes, shm) on exit."""
+
+    def __init__(self, domain: int, params: dict, log_dir: Path, params_file: Path | None = PARAMS_YAML) -> None:
+        self.before = shm_files()
+        self.node = NodeProcess(node_command(params, params_file=params_file), dds_env(domain), log_dir)
+        self.client = RosClient(domain)
+        self.code: int | None = None
+
+    def close(self) -> int:
+        try:
+            self.code = self.node.stop()
+        finally:
+            self.client.close()
+            clean_shm(self.before)
+        return self.code
+
+
+@pytest.fixture
+def session_factory(tmp_path):
+    sessions: list[Session] = []
+
+    def make(domain: int, params_file: Path | None = PARAMS_YAML, **params) -> Session:
+        s = Session(domain, params, tmp_path / f'node{len(sessions)}', params_file)
+        sessions.append(s)
+        return s
+
+    yield make
+    for s in sessions:
+        if s.code is None:
+            s.close()
+
+
+def _outputs(client: RosClient):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
+    from std_msgs.msg import Float32MultiArray
+
+    return (client.subscribe(PoseArray, '/candidates'), client.subscribe(Float32MultiArray, '/candidate_scores'),
+            client.subscribe(PoseWithCovarianceStamped, '/best_pose'),
+            client.subscribe(DiagnosticArray, '/diagnostics'))
+
+
+def _position(pose) -> np.ndarray:
+    return np.array([pose.position.x, pose.position.y, pose.position.z])
+
+
+def _settled(client: RosClient, diags, received: int, timeout: float) -> dict:
+    """Wait until the node's diagnostics say ``received`` frames came in and each of them was answered,
+    dropped, skipped or failed (nothing waits or runs any more); give the last values."""
+
+    def done() -> bool:
+        v = diagnostic_values(diags)
+        if not v or int(v['frames received']) < received:
+            return False
+        settled = sum(int(v[k]) for k in ('frames answered', 'frames dropped', 'frames skipped', 'frame errors'))
+        return settled == int(v['frames received']) and v['frames waiting'] == '0'
+
+    client.wait_for(done, timeout)
+    return diagnostic_values(diags)
+
+
+# -- parameters and start-up (no frames) ---------------------------------------------------------------
+
+
+def test_yaml_defaults_are_the_declared_parameters():
+    from i2p_rec_ros.place_node import PARAMETERS
+
+    data = yaml.safe_load(PARAMS_YAML.read_text())
+    params = data['/**']['ros__parameters']
+    assert set(params) == set(PARAMETERS)
+    for name, (default, _, description, _) in PARAMETERS.items():
+        assert params[name] == default and type(params[name]) is type(default), name
+        assert description
+
+
+def test_node_params_refuse_bad_values():
+    from i2p_rec_core.errors import ConfigError
+    from i2p_rec_ros.place_node import PARAMETERS, NodeParams
+
+    good = {name: default for name, (default, *_) in PARAMETERS.items()} | {'map_dir': '/m'}
+    NodeParams(**good)
+    for bad, match in [({'map_dir': ''}, 'map_dir is not set'), ({'mode': 'lidar'}, "mode must be 'stereo'"),
+                       ({'qos': 'fast'}, 'qos must be'), ({'frame_id': ''}, 'frame_id')]:
+        with pytest.raises(ConfigError, match=match):
+            NodeParams(**(good | bad))
+
+
+def _start_failure(session: Session, timeout: float = 60) -> tuple[int | None, str]:
+    code = session.node.wait_exit(timeout)
+    return code, session.node.log()
+
+
+def test_bad_map_fails_at_start_with_one_clear_line(session_factory, tmp_path):
+    missing = tmp_path / 'no_such_map'
+    s = session_factory(86, map_dir=missing)
+    code, log = _start_failure(s)
+    s.close()
+    assert code == 2, log
+    lines = [line for line in log.splitlines() if line.strip()]
+    assert len(lines) == 1 and 'cannot start' in lines[0] and str(missing) in lines[0], log
+
+
+@pytest.mark.parametrize(('value', 'params_file', 'match'), [
+    (0, PARAMS_YAML, 'top_k'),  # out of its declared range 1..1000
+    ('many', None, "top_k.*'many'.*expecting type 'INTEGER'"),  # wrong type (see docs: only without a YAML)
+])
+def test_bad_parameter_fails_at_start_with_one_clear_line(session_factory, kitti_map, value, params_file, match):
+    s = session_factory(86, params_file=params_file, map_dir=kitti_map, top_k=value)
+    code, log = _start_failure(s)
+    s.close()
+    lines = [line for line in log.splitlines() if line.strip()]
+    assert code == 2 and len(lines) == 1 and re.search(match, lines[0]), log
+
+
+def test_mono_mode_without_mono_depth_is_a_clear_start_error(session_factory, kitti_map):
+    if (REPO / 'i2p_rec_core' / 'data' / 'default_depth.pt').exists():
+        pytest.skip('the shipped mono depth model exists: mono mode runs (see the mono replay test)')
+    s = session_factory(87, map_dir=kitti_map, mode='mono')
+    code, log = _start_failure(s)
+    s.close()
+    lines = [line for line in log.splitlines() if line.strip()]
+    assert code == 2 and len(lines) == 1, log
+    assert 'cannot start: mode mono' in lines[0] and 'mono depth' in lines[0], log
+
+
+# -- replay: live node vs offline `i2p-rec replay` -----------------------------------------------------
+
+
+@pytest.fixture(scope='module')
+def offline(kitti_bag, kitti_map, tmp_path_factory) -> dict[int, dict]:
+    """`i2p-rec replay` on the same bag and map: image stamp (ns) -> its JSON record."""
+    out = tmp_path_factory.mktemp('offline')
+    run_cli(['replay', '--bag', kitti_bag, '--map', kitti_map, '--top-k', TOP_K, '--out', out / 'results',
+             '--json', out / 'replay.json'])
+    data = json.loads((out / 'replay.json').read_text())
+    return {int(f['stamp_ns']): f for f in data['frames']}
+
+
+def _replay(session: Session, frames, rate_hz: float):
+    """Publish the frames' raw CDR at ``rate_hz``; gives (candidates, scores, best, diagnostics) collected."""
+    cands, scores, best, diags = _outputs(session.client)
+    pubs = stereo_publishers(session.client)
+    assert session.node.wait_log(r'\bready\b', 60), f'node did not come up:\n{session.node.log()}'
+    assert session.client.wait_matched(list(pubs.values())), 'the node never subscribed to the camera topics'
+    # Calibration first, as a camera driver that has been running a while would have sent it.
+    for key in ('left_info', 'right_info'):
+        pubs[key].publish(frames[0].raw[key])
+    time.sleep(0.3)
+    period = 1.0 / rate_hz
+    t0 = time.monotonic()
+    for i, frame in enumerate(frames):
+        time.sleep(max(0.0, t0 + i * period - time.monotonic()))
+        publish_frame(pubs, frame)
+    return cands, scores, best, diags
+
+
+def test_replayed_bag_gives_offline_replay_top1(session_factory, kitti_bag, kitti_map, offline):
+    frames = bag_frames(kitti_bag)
+    assert len(frames) == REPLAY_FRAMES
+    s = session_factory(83, map_dir=kitti_map, top_k=TOP_K, diagnostics_period=0.25)
+    cands, scores, best, diags = _replay(s, frames, 10.0)
+    sent = {f.stamp_ns for f in frames}
+    values = _settled(s.client, diags, len(frames), 60)
+    answered = int(values.get('frames answered', -1))
+    s.client.wait_for(lambda: len(cands) >= answered and len(scores) >= answered, 10)
+    time.sleep(0.5)  # nothing more may come
+    values = diagnostic_values(diags)
+    code = s.close()
+    assert code == 0, s.node.log()
+
+    # Every frame reached the node; each was answered or dropped in favour of a newer one (counted).
+    assert values['frames received'] == str(len(frames)), values
+    dropped, skipped = int(values['frames dropped']), int(values['frames skipped'])
+    assert values['frames unmatched'] == '0' and skipped == 0, values
+    assert answered == len(frames) - dropped == len(cands) == len(scores), (values, len(cands))
+    assert answered >= 2, values  # at least the first frame and one taken over from the stream
+    stamps = [stamp_ns(c.msg) for c in cands]
+    assert stamps == sorted(stamps) and set(stamps) <= sent
+    assert stamp_ns(cands[0].msg) == frames[0].stamp_ns  # the first frame always finds the worker idle
+    for c, sc in zip(cands, scores):
+        assert c.msg.header.frame_id == 'map' and len(c.msg.poses) == TOP_K
+        d = np.asarray(sc.msg.data)
+        assert d.shape == (TOP_K,) and np.all(np.diff(d) >= 0)
+    best_by_stamp = {stamp_ns(b.msg): b.msg for b in best}
+    assert set(best_by_stamp) == set(stamps)
+    for c in cands:
+        ref = offline[stamp_ns(c.msg)]
+        top1 = ref['candidates'][0]
+        np.testing.assert_allclose(_position(c.msg.poses[0]), top1['position'], atol=1e-6)
+        np.testing.assert_allclose(_position(best_by_stamp[stamp_ns(c.msg)].pose.pose), top1['position'], atol=1e-6)
+    print(f'\nreplay at 10 Hz: {answered}/{len(frames)} answered, {dropped} dropped (newer frame took over); '
+          f'latency p50 {values["latency p50 (ms)"]} ms, p95 {values["latency p95 (ms)"]} ms, '
+          f'total per frame {values["total mean (ms)"]} ms')
+
+
+# -- bad input ------------------------------------------------------------------------------------------
+
+
+def test_bad_input_is_skipped_with_warnings_and_the_next_good_frame_answered(session_factory, kitti_map, kitti_seq):
+    from msg_tools import RclpyTypes, camera_to_camera_info, numpy_to_image
+    from msg_tools import topics as T
+
+    types = RclpyTypes()
+    camera = kitti_seq.calib.camera
+    left, right = kitti_seq.read_pair(kitti_seq.frames[0])
+    s = session_factory(84, map_dir=kitti_map, warn_period=0.0, diagnostics_period=0.25)
+    cands, _, _, diags = _outputs(s.client)
+    pubs = stereo_publishers(s.client)
+    node = s.node
+    assert node.wait_log(r'\bready\b', 60), node.log()
+    assert s.client.wait_matched(list(pubs.values()))
+    base = 1_700_000_000 * 10**9
+
+    def images(stamp, lft, rgt, encoding='rgb8'):
+        pubs['left'].publish(numpy_to_image(lft, encoding, stamp, T.LEFT_FRAME, types))
+        pubs['right'].publish(numpy_to_image(rgt, encoding, stamp, T.RIGHT_FRAME, types))
+
+    def infos(stamp):
+        pubs['left_info'].publish(camera_to_camera_info(camera, stamp, T.LEFT_FRAME, types))
+        pubs['right_info'].publish(camera_to_camera_info(camera, stamp, T.RIGHT_FRAME, types, right=True))
+
+    def expect(pattern):
+        assert node.wait_log(pattern, 30), f'no warning matching {pattern!r}:\n{node.log()}'
+
+    # 1. images before any CameraInfo
+    images(base, left, right)
+    expect(r'WARN.*skipped: no CameraInfo received yet on /kitti/camera_left/camera_info')
+    infos(base)
+    time.sleep(0.5)
+    # 2. a depth image where a camera image belongs
+    mono16 = (left[..., 0].astype(np.uint16) * 256).astype(np.uint16)
+    images(base + 1 * 10**8, mono16, mono16, 'mono16')
+    expect(r"WARN.*skipped: expected a camera image .*got encoding 'mono16'")
+    # 3. left/right size mismatch
+    images(base + 2 * 10**8, left, np.ascontiguousarray(right[:300, :600]))
+    expect(r'WARN.*skipped: .*size mismatch')
+    # 4. images of another size than their CameraInfo
+    images(base + 3 * 10**8, np.ascontiguousarray(left[:300, :600]), np.ascontiguousarray(right[:300, :600]))
+    expect(r'WARN.*skipped: image is 600x300 but the camera calibration is 1226x370')
+    # 5. stereo stamps 50 ms apart never pair (reported once a later pair supersedes them)
+    pubs['left'].publish(numpy_to_image(left, 'rgb8', base + 4 * 10**8, T.LEFT_FRAME, types))
+    pubs['right'].publish(numpy_to_image(right, 'rgb8', base + 4 * 10**8 + 5 * 10**7, T.RIGHT_FRAME, types))
+    time.sleep(0.3)
+    # 6. a good frame: answered
+    good = base + 5 * 10**8
+    images(good, left, right)
+    expect(r'WARN.*stereo images not paired: .* 50\.0 ms away, sync_slop is 10\.0 ms')
+    assert s.client.wait_for(lambda: any(stamp_ns(c.msg) == good for c in cands), 30), node.log()
+    values = _settled(s.client, diags, 5, 30)
+    alive = node.proc.poll() is None
+    code = s.close()
+    assert alive and code == 0, node.log()
+    assert [stamp_ns(c.msg) for c in cands] == [good]
+    assert values['frames skipped'] == '4' and values['frames unmatched'] == '2', values
+    assert values['frames answered'] == '1' and values['frame errors'] == '0', values
+    assert 'Traceback' not in node.log()
+
+
+# -- flood: 30 Hz for a few seconds -------------------------------------------------------------------
+
+
+def test_flood_at_30hz_keeps_latency_flat_and_reports_drops(session_factory, kitti_map, kitti_bag):
+    from builtin_interfaces.msg import Time
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import CameraInfo, Image
+
+    frames = bag_frames(kitti_bag, 6)
+    msgs = [{k: deserialize_message(raw, CameraInfo if k.endswith('info') else Image) for k, raw in f.raw.items()}
+            for f in frames]
+    s = session_factory(85, map_dir=kitti_map, diagnostics_period=0.25)
+    cands, _, _, diags = _outputs(s.client)
+    pubs = stereo_publishers(s.client)
+    assert s.node.wait_log(r'\bready\b', 60), s.node.log()
+    assert s.client.wait_matched(list(pubs.values()))
+
+    def publish(i: int) -> int:
+        now = time.time_ns()
+        stamp = Time(sec=now // 10**9, nanosec=now % 10**9)
+        m = msgs[i % len(msgs)]
+        for key in ('left_info', 'right_info', 'left', 'right'):
+            m[key].header.stamp = stamp
+            pubs[key].publish(m[key])
+        return now
+
+    for key in ('left_info', 'right_info'):  # calibration first, as from a driver running a while
+        pubs[key].publish(msgs[0][key])
+    time.sleep(0.3)
+    publish(0)  # warm-up frame, answered before the flood starts
+    assert s.client.wait_for(lambda: len(cands) == 1, 30), s.node.log()
+    rss_before = s.node.rss_mb()
+    n0 = len(cands)
+    rate, seconds = 30.0, 4.0
+    sent: list[int] = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        time.sleep(max(0.0, t0 + len(sent) / rate - time.monotonic()))
+        sent.append(publish(len(sent) + 1))
+    t_end = time.monotonic()
+    values = _settled(s.client, diags, len(sent) + 1, 30)
+    s.client.wait_for(lambda: len(cands) >= int(values.get('frames answered', 0)), 10)
+    time.sleep(0.5)
+    values = diagnostic_values(diags)
+    rss_after = s.node.rss_mb()
+    code = s.close()
+    assert code == 0, s.node.log()
+
+    flood = cands[n0:]
+    lat = np.array([c.t - stamp_ns(c.msg) / 1e9 for c in flood])
+    answered, dropped = int(values['frames answered']) - 1, int(values['frames dropped'])
+    achieved = len(sent) / (t_end - t0)
+    per_frame_ms = float(values['total mean (ms)']) + float(values['node overhead p50 (ms)'])
+    # The input really was a flood, and every frame is accounted for: answered, or dropped (counted).
+    assert achieved > 25.0, f'publisher managed only {achieved:.1f} Hz'
+    assert values['frames received'] == str(len(sent) + 1), values
+    assert answered == len(flood) and answered + dropped == len(sent), (values, len(flood))
+    assert dropped > 0 and values['frames unmatched'] == '0' and values['frames skipped'] == '0', values
+    # Answers keep pace with the node's own processing rate (never idle while frames wait).
+    out_rate = answered / (t_end - t0)
+    assert out_rate >= 0.7 * 1000.0 / per_frame_ms, (out_rate, per_frame_ms)
+    # No backlog: latency does not grow across the flood and stays within a couple of frame times.
+    third = max(1, len(lat) // 3)
+    first, last = np.median(lat[:third]), np.median(lat[-third:])
+    assert last <= 1.5 * first + 0.1, (first, last)
+    assert lat.max() <= 3.0 * per_frame_ms / 1000.0 + 0.2, (lat.max(), per_frame_ms)
+    assert rss_after - rss_before < 100.0, (rss_before, rss_after)
+    print(f'\nflood {achieved:.1f} Hz x {t_end - t0:.1f} s: {answered} answered ({out_rate:.1f} Hz), '
+          f'{dropped} dropped; stamp->candidates latency median {np.median(lat) * 1e3:.0f} ms '
+          f'(first third {first * 1e3:.0f}, last third {last * 1e3:.0f}, max {lat.max() * 1e3:.0f}); '
+          f'per frame {per_frame_ms:.0f} ms; RSS {rss_before:.0f} -> {rss_after:.0f} MB')
