@@ -1,0 +1,92 @@
+"""i2p-rec train-depth: supervised training of the monocular metric-depth network."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = 'train the monocular depth network on dense (synthetic) or LiDAR depth'
+DESCRIPTION = """\
+Trains the project's monocular metric-depth network (ResNet-18-layout encoder, U-Net decoder,
+canonical-focal inverse-depth outputs at 4 scales + a validity head; see
+i2p_rec_core/depth/learned.py) on one or more KITTI-format sequences.
+
+Data specs: ROOT:SEQUENCE[:a:b[:s]], e.g. --train towns:00 --train towns:01:0:300 --val towns:02.
+Supervision (--supervision): dense = the sequence's depth_2/ ground truth (synthetic towns from
+`i2p-rec synth`), lidar = the Velodyne scan projected into the left camera (KITTI), auto (default)
+= dense where depth_2/ exists, else LiDAR. Loss: scale-invariant log loss (lambda 0.85) at all
+scales + validity BCE; augmentation: random zoom crops (focal-length change), flips, photometric
+jitter. Frames are read once into --cache-dir (npz).
+
+Outputs in --out:
+  model.pt        last epoch's network (use it as --depth mono:OUT/model.pt)
+  best.pt         lowest validation AbsRel (every epoch's model when there is no --val)
+  train_state.pt  model + optimizer + RNG state for --resume (continues exactly)
+  metrics.jsonl   one JSON line per epoch (loss, samples/s, validation AbsRel/RMSE/delta1), also printed
+Every file is written atomically at the end of each epoch: Ctrl-C leaves the last good epoch.
+On 2 cores budget about 8 samples/s per thread at the default 256x128 crops.
+"""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from ..train_depth import SUPERVISION, DepthTrainConfig
+
+    d = DepthTrainConfig()
+    p.add_argument('--train', action='append', required=True, metavar='ROOT:SEQ[:a:b[:s]]',
+                   help='training sequence and frame range (repeatable)')
+    p.add_argument('--val', action='append', default=[], metavar='ROOT:SEQ[:a:b[:s]]',
+                   help='validation sequence (repeatable; AbsRel/RMSE/delta1 reported every epoch)')
+    p.add_argument('--out', required=True, type=Path, help='checkpoint directory')
+    p.add_argument('--supervision', default=d.supervision, choices=SUPERVISION,
+                   help='depth targets (default: %(default)s)')
+    p.add_argument('--epochs', type=int, default=d.epochs, help='epochs (default: %(default)s)')
+    p.add_argument('--batch-size', type=int, default=d.batch_size, help='crops per step (default: %(default)s)')
+    p.add_argument('--lr', type=float, default=d.lr, help='initial Adam learning rate (default: %(default)s)')
+    p.add_argument('--lr-final', type=float, default=d.lr_final,
+                   help='learning rate of the last epoch, cosine decay (default: %(default)s)')
+    p.add_argument('--crop-width', type=int, default=d.crop_width,
+                   help='training crop width at the working resolution, multiple of 32 (default: %(default)s)')
+    p.add_argument('--zoom-max', type=float, default=d.zoom_max,
+                   help='largest random zoom (focal-length augmentation; default: %(default)s)')
+    p.add_argument('--jitter', type=float, default=d.jitter,
+                   help='photometric augmentation strength, 0 = off (default: %(default)s)')
+    p.add_argument('--no-flip', action='store_true', help='no horizontal flips')
+    p.add_argument('--samples-per-epoch', type=int, default=d.samples_per_epoch,
+                   help='frames drawn per epoch, 0 = all (default: %(default)s)')
+    p.add_argument('--val-frames', type=int, default=d.val_frames,
+                   help='validation frames per epoch (evenly spaced), 0 = all (default: %(default)s)')
+    p.add_argument('--width', type=int, default=None, help='network width (channels after the stem; default 32)')
+    p.add_argument('--height', type=int, default=None, help='working rows, multiple of 32 (default 128)')
+    p.add_argument('--seed', type=int, default=d.seed, help='seed of init, sampling and augmentation '
+                   '(default: %(default)s)')
+    p.add_argument('--threads', type=int, default=0, help='torch CPU threads, 0 = torch default')
+    p.add_argument('--cache-dir', type=Path, default=None, help='frame cache (default: OUT/cache)')
+    p.add_argument('--resume', action='store_true', help='continue from OUT/train_state.pt')
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from ..depth.learned import MonoDepthConfig
+    from ..train import DataSpec
+    from ..train_depth import DepthTrainConfig, load_depth_frames, train_depth
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    model = {}
+    if args.width is not None:
+        model['width'] = args.width
+    if args.height is not None:
+        model['height'] = args.height
+    config = DepthTrainConfig(
+        epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_final=args.lr_final, seed=args.seed,
+        supervision=args.supervision, crop_width=args.crop_width, zoom_max=args.zoom_max, flip=not args.no_flip,
+        jitter=args.jitter, samples_per_epoch=args.samples_per_epoch, val_frames=args.val_frames, model=model,
+    )
+    mc = MonoDepthConfig(**model)
+    cache = args.cache_dir or args.out / 'cache'
+    load = [load_depth_frames(DataSpec.parse(s), config.supervision, mc, config.zoom_max, cache) for s in args.train]
+    val = [load_depth_frames(DataSpec.parse(s), 'auto', mc, config.zoom_max, cache) for s in args.val]
+    path = train_depth(load, val, args.out, config, resume=args.resume)
+    print(f'wrote {path}')
+    return 0
