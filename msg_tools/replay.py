@@ -224,13 +224,15 @@ def _gt_table(msgs: list[Any]) -> tuple[np.ndarray, list[np.ndarray]]:
 def build_map_from_bag(
     bag: str | Path, out_map: str | Path, describer: Any, *, topics: ReplayTopics = ReplayTopics(),
     crop: str = 'frustum', pose_slop_s: float = 0.05, overwrite: bool = False, progress: bool = True,
+    bev_sink: dict[int, np.ndarray] | None = None,
 ) -> tuple[Path, dict]:
     """A map directory from a bag's LiDAR scans and ground-truth poses; returns (path, report).
 
     Each PointCloud2 on ``topics.cloud`` becomes a map scan: its BEV in the left camera's BEV
     frame (``/tf_static`` gives velodyne -> camera, the left CameraInfo gives the frustum),
     posed by the ground-truth PoseStamped nearest in stamp (within ``pose_slop_s``; scans
-    without one are skipped and counted).
+    without one are skipped and counted). ``bev_sink``, when given, receives frame id -> the
+    scan's float32 BEV (for figures).
     """
     from tqdm import tqdm
 
@@ -282,6 +284,8 @@ def build_map_from_bag(
                 T_bev_velo = camera.T_bev_cam @ T_cam_velo[frame]
                 bev = bev_image(lidar_points(points, T_bev_velo, config, camera, crop), config)
                 fid = frame_ids[ordinal] if frame_ids is not None and ordinal < len(frame_ids) else ordinal
+                if bev_sink is not None:
+                    bev_sink[fid] = bev
                 yield MapScan(bev, pose, stamp / 1e9, fid)
         finally:
             reader.close()
