@@ -269,9 +269,10 @@ def stereo_publishers(client: RosClient, qos: Any = 10) -> dict[str, Any]:
             for key, topic in STEREO_TOPICS.items()}
 
 
-def publish_frame(pubs: dict[str, Any], frame: BagFrame) -> None:
-    """The frame's CameraInfos first (so a frame never waits on its calibration), then the images."""
-    for key in ('left_info', 'right_info', 'left', 'right'):
+def publish_frame(pubs: dict[str, Any], frame: BagFrame,
+                  keys: tuple[str, ...] = ('left_info', 'right_info', 'left', 'right')) -> None:
+    """The frame's CameraInfos first, then the images (``keys``: which of the four, in order)."""
+    for key in keys:
         pubs[key].publish(frame.raw[key])
 
 

@@ -139,6 +139,10 @@ def test_installed_node_comes_up_and_publishes(workspace, kitti_inputs, tmp_path
         pubs = stereo_publishers(client)
         assert node.wait_log(r'\bready\b', 60), f'node did not come up:\n{node.log()}'
         assert client.wait_matched(list(pubs.values())), 'the node never subscribed to the camera topics'
+        # Calibration first: across topics DDS keeps no order, so a frame's own CameraInfo may come late.
+        for key in ('left_info', 'right_info'):
+            pubs[key].publish(frames[0].raw[key])
+        time.sleep(0.3)
         t0 = time.monotonic()
         publish_frame(pubs, frames[0])
         assert client.wait_for(lambda: cands, 30), f'no candidates:\n{node.log()}'

@@ -35,6 +35,9 @@ from node_harness import (
 #: frames of the sample replayed into the node (10 Hz: 1.5 s of input)
 REPLAY_FRAMES = 15
 TOP_K = 10
+MONO_MODEL = REPO / 'i2p_rec_core' / 'data' / 'default_depth.pt'
+#: what each mode publishes of a bag frame, in order
+MODE_KEYS = {'stereo': ('left_info', 'right_info', 'left', 'right'), 'mono': ('left_info', 'left')}
 
 
 # -- fixtures -----------------------------------------------------------------------------------------
@@ -174,7 +177,7 @@ def test_bad_parameter_fails_at_start_with_one_clear_line(session_factory, kitti
 
 
 def test_mono_mode_without_mono_depth_is_a_clear_start_error(session_factory, kitti_map):
-    if (REPO / 'i2p_rec_core' / 'data' / 'default_depth.pt').exists():
+    if MONO_MODEL.exists():
         pytest.skip('the shipped mono depth model exists: mono mode runs (see the mono replay test)')
     s = session_factory(87, map_dir=kitti_map, mode='mono')
     code, log = _start_failure(s)
@@ -188,38 +191,51 @@ def test_mono_mode_without_mono_depth_is_a_clear_start_error(session_factory, ki
 
 
 @pytest.fixture(scope='module')
-def offline(kitti_bag, kitti_map, tmp_path_factory) -> dict[int, dict]:
-    """`i2p-rec replay` on the same bag and map: image stamp (ns) -> its JSON record."""
-    out = tmp_path_factory.mktemp('offline')
-    run_cli(['replay', '--bag', kitti_bag, '--map', kitti_map, '--top-k', TOP_K, '--out', out / 'results',
-             '--json', out / 'replay.json'])
-    data = json.loads((out / 'replay.json').read_text())
-    return {int(f['stamp_ns']): f for f in data['frames']}
+def offline(kitti_bag, kitti_map, tmp_path_factory):
+    """`i2p-rec replay --mode MODE` on the same bag and map: mode -> {image stamp (ns) -> JSON record}."""
+    cache: dict[str, dict[int, dict]] = {}
+
+    def get(mode: str) -> dict[int, dict]:
+        if mode not in cache:
+            out = tmp_path_factory.mktemp(f'offline_{mode}')
+            run_cli(['replay', '--bag', kitti_bag, '--map', kitti_map, '--mode', mode, '--top-k', TOP_K,
+                     '--out', out / 'results', '--json', out / 'replay.json', '--no-progress'])
+            data = json.loads((out / 'replay.json').read_text())
+            cache[mode] = {int(f['stamp_ns']): f for f in data['frames']}
+        return cache[mode]
+
+    return get
 
 
-def _replay(session: Session, frames, rate_hz: float):
+def _replay(session: Session, frames, rate_hz: float, keys: tuple[str, ...]):
     """Publish the frames' raw CDR at ``rate_hz``; gives (candidates, scores, best, diagnostics) collected."""
     cands, scores, best, diags = _outputs(session.client)
-    pubs = stereo_publishers(session.client)
-    assert session.node.wait_log(r'\bready\b', 60), f'node did not come up:\n{session.node.log()}'
+    pubs = {k: p for k, p in stereo_publishers(session.client).items() if k in keys}
+    assert session.node.wait_log(r'\bready\b', 120), f'node did not come up:\n{session.node.log()}'
     assert session.client.wait_matched(list(pubs.values())), 'the node never subscribed to the camera topics'
     # Calibration first, as a camera driver that has been running a while would have sent it.
-    for key in ('left_info', 'right_info'):
-        pubs[key].publish(frames[0].raw[key])
+    for key in keys:
+        if key.endswith('info'):
+            pubs[key].publish(frames[0].raw[key])
     time.sleep(0.3)
     period = 1.0 / rate_hz
     t0 = time.monotonic()
     for i, frame in enumerate(frames):
         time.sleep(max(0.0, t0 + i * period - time.monotonic()))
-        publish_frame(pubs, frame)
+        publish_frame(pubs, frame, keys)
     return cands, scores, best, diags
 
 
-def test_replayed_bag_gives_offline_replay_top1(session_factory, kitti_bag, kitti_map, offline):
+@pytest.mark.parametrize(('mode', 'domain'), [
+    ('stereo', 83),
+    pytest.param('mono', 88, marks=pytest.mark.skipif(
+        not MONO_MODEL.exists(), reason=f'no shipped mono depth model yet ({MONO_MODEL.name}, Step 7)')),
+])
+def test_replayed_bag_gives_offline_replay_top1(session_factory, kitti_bag, kitti_map, offline, mode, domain):
     frames = bag_frames(kitti_bag)
     assert len(frames) == REPLAY_FRAMES
-    s = session_factory(83, map_dir=kitti_map, top_k=TOP_K, diagnostics_period=0.25)
-    cands, scores, best, diags = _replay(s, frames, 10.0)
+    s = session_factory(domain, map_dir=kitti_map, mode=mode, top_k=TOP_K, diagnostics_period=0.25)
+    cands, scores, best, diags = _replay(s, frames, 10.0, MODE_KEYS[mode])
     sent = {f.stamp_ns for f in frames}
     values = _settled(s.client, diags, len(frames), 60)
     answered = int(values.get('frames answered', -1))
@@ -244,13 +260,13 @@ def test_replayed_bag_gives_offline_replay_top1(session_factory, kitti_bag, kitt
         assert d.shape == (TOP_K,) and np.all(np.diff(d) >= 0)
     best_by_stamp = {stamp_ns(b.msg): b.msg for b in best}
     assert set(best_by_stamp) == set(stamps)
+    reference = offline(mode)
     for c in cands:
-        ref = offline[stamp_ns(c.msg)]
-        top1 = ref['candidates'][0]
+        top1 = reference[stamp_ns(c.msg)]['candidates'][0]
         np.testing.assert_allclose(_position(c.msg.poses[0]), top1['position'], atol=1e-6)
         np.testing.assert_allclose(_position(best_by_stamp[stamp_ns(c.msg)].pose.pose), top1['position'], atol=1e-6)
-    print(f'\nreplay at 10 Hz: {answered}/{len(frames)} answered, {dropped} dropped (newer frame took over); '
-          f'latency p50 {values["latency p50 (ms)"]} ms, p95 {values["latency p95 (ms)"]} ms, '
+    print(f'\n{mode} replay at 10 Hz: {answered}/{len(frames)} answered, {dropped} dropped (newer frame took '
+          f'over); latency p50 {values["latency p50 (ms)"]} ms, p95 {values["latency p95 (ms)"]} ms, '
           f'total per frame {values["total mean (ms)"]} ms')
 
 
