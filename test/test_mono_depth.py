@@ -201,6 +201,22 @@ def test_train_depth_and_depth_eval_commands(tiny_town, tmp_path, capsys):
                  '--depth', f'onnx:{tmp_path / "none.onnx"}']) == 2
     assert 'no sidecar found' in capsys.readouterr().err
 
+    # The mono path through the Localizer: localize --mode mono and evaluate --depth mono:PATH.
+    assert main(['build-map', '--kitti-root', str(tiny_town), '--sequence', '00', '--descriptor', 'training-free',
+                 '--out', str(tmp_path / 'map')]) == 0
+    capsys.readouterr()
+    assert main(['localize', '--map', str(tmp_path / 'map'), '--kitti-root', str(tiny_town), '--sequence', '00',
+                 '--frame', '3', '--mode', 'mono', '--depth', f'mono:{out / "model.pt"}', '--top-k', '3']) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert len(result['candidates']) == 3 and result['timing_ms']['depth'] > 0
+    assert main(['localize', '--map', str(tmp_path / 'map'), '--kitti-root', str(tiny_town), '--sequence', '00',
+                 '--frame', '3', '--mode', 'mono', '--depth', 'sgbm']) == 2
+    assert 'is stereo' in capsys.readouterr().err
+    assert main(['evaluate', '--map', str(tmp_path / 'map'), '--kitti-root', str(tiny_town), '--sequence', '00',
+                 '--frames', '0:30:6', '--depth', f'mono:{out / "model.pt"}', '--json', str(tmp_path / 'ev.json')]) == 0
+    report = json.loads((tmp_path / 'ev.json').read_text())
+    assert report['depth'].startswith('mono:') and 0.0 <= report['recall@1'] <= 1.0
+
 
 @pytest.mark.skipif(not DEFAULT_DEPTH_MODEL.is_file(), reason='the shipped mono depth model is not built yet')
 def test_shipped_default_loads_and_runs_on_real_kitti(kitti_seq):

@@ -35,8 +35,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_kitti_arguments(p)
     p.add_argument('--model', default=None,
                    help="describer: checkpoint path or 'training-free' (default: the map's own)")
-    p.add_argument('--depth', default='sgbm', choices=['sgbm', 'oracle'],
-                   help='query depth: stereo SGBM or the LiDAR oracle (default: %(default)s)')
+    p.add_argument('--depth', default='sgbm',
+                   help='query depth: sgbm (stereo), oracle (the LiDAR projected into the image), mono (the '
+                        'shipped monocular network: queries use the left image only), mono:PATH, '
+                        'torchscript:PATH or onnx:PATH (docs/depth_backends.md); default: %(default)s')
     p.add_argument('--protocol', default='same-time', choices=['same-time', 'revisit'],
                    help='evaluation protocol (default: %(default)s)')
     p.add_argument('--threshold', type=float, default=10.0, help='positive radius in metres (default: %(default)s)')
@@ -64,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ..cloud import transform
     from ..datasets.kitti import KittiOdometry
-    from ..depth import OracleDepth
+    from ..depth import OracleDepth, build_depth
     from ..errors import DataError
     from ..evaluate import evaluate_retrieval, exclude_by_time, rank_with_mask, save_evaluation_plot
     from ..localizer import Localizer
@@ -75,7 +77,10 @@ def run(args: argparse.Namespace) -> int:
         msg = f'{args.kitti_root}/poses/{seq.sequence}.txt: evaluation needs ground-truth poses'
         raise DataError(msg)
     frames = seq.select(args.frames)
-    loc = Localizer.from_paths(args.map, args.model, depth='sgbm')
+    estimator = None if args.depth == 'oracle' else build_depth(args.depth)
+    mono = estimator is not None and not estimator.needs_right
+    loc = Localizer.from_paths(args.map, args.model, depth=None if mono else estimator,
+                               mono_depth=estimator if mono else None)
     db = loc.database
     calib = seq.calib
     camera = calib.camera
@@ -90,8 +95,10 @@ def run(args: argparse.Namespace) -> int:
     timings: list[dict] = []
     t0 = time.perf_counter()
     for i, frame in enumerate(tqdm(frames, desc='evaluate', unit='query', disable=None)):
-        left, right = seq.read_pair(frame)
-        if args.depth == 'oracle':
+        left, right = (frame.read_left(), None) if mono else seq.read_pair(frame)
+        if mono:
+            res = loc.localize_mono(left, camera, k_search)
+        elif args.depth == 'oracle':
             points_cam = transform(calib.T_cam_velo, frame.read_scan()[:, :3].astype(np.float64))
             res = loc.localize_depth(OracleDepth(points_cam).estimate(left, None, camera), camera, k_search)
         else:
