@@ -80,7 +80,8 @@ class NodeStats:
         self._input = RateMeter(rate_window_s)
         self._output = RateMeter(rate_window_s)
         self._latency: deque[float] = deque(maxlen=window)
-        self._overhead: deque[float] = deque(maxlen=window)
+        self._convert: deque[float] = deque(maxlen=window)
+        self._publish: deque[float] = deque(maxlen=window)
         self._stages: dict[str, deque[float]] = {s: deque(maxlen=window) for s in STAGES}
         self.error_hold_s = float(error_hold_s)
         self.received = 0
@@ -96,13 +97,15 @@ class NodeStats:
             self.received += 1
             self._input.tick()
 
-    def frame_out(self, latency_ms: float, overhead_ms: float, timing_ms: dict[str, float]) -> None:
-        """A frame was answered: receive -> publish latency, node overhead, Localizer stage times."""
+    def frame_out(self, latency_ms: float, convert_ms: float, publish_ms: float, timing_ms: dict[str, float]) -> None:
+        """A frame was answered: receive -> publish latency, the node's own work (messages -> numpy;
+        building + publishing the outputs) and the Localizer's stage times, all in ms."""
         with self._lock:
             self.answered += 1
             self._output.tick()
             self._latency.append(float(latency_ms))
-            self._overhead.append(float(overhead_ms))
+            self._convert.append(float(convert_ms))
+            self._publish.append(float(publish_ms))
             for s in STAGES:
                 if s in timing_ms:
                     self._stages[s].append(float(timing_ms[s]))
@@ -128,7 +131,9 @@ class NodeStats:
         with self._lock:
             now = time.monotonic()
             lat = np.asarray(self._latency, dtype=np.float64)
-            ovh = np.asarray(self._overhead, dtype=np.float64)
+            conv = np.asarray(self._convert, dtype=np.float64)
+            pub = np.asarray(self._publish, dtype=np.float64)
+            ovh = conv + pub
             values = [
                 ('input rate (Hz)', f'{self._input.rate(now):.2f}'),
                 ('output rate (Hz)', f'{self._output.rate(now):.2f}'),
@@ -144,6 +149,8 @@ class NodeStats:
                 ('latency last (ms)', f'{lat[-1]:.1f}' if lat.size else 'n/a'),
                 ('node overhead p50 (ms)', _pct(ovh, 50)),
                 ('node overhead p95 (ms)', _pct(ovh, 95)),
+                ('conversion p50 (ms)', _pct(conv, 50)),
+                ('publish p50 (ms)', _pct(pub, 50)),
             ]
             for s in STAGES:
                 st = np.asarray(self._stages[s], dtype=np.float64)

@@ -254,6 +254,8 @@ class PlaceNode(Node):
             self._skip(frame.stamp_ns, str(err))
             return
         t2 = time.perf_counter()
+        if not self.context.ok():  # shutting down: the publishers are going
+            return
         stamp = frame.header.stamp
         cands = result.candidates
         self.pub_candidates.publish(candidates_to_pose_array(cands, stamp, self.params.frame_id, self.types))
@@ -264,10 +266,12 @@ class PlaceNode(Node):
             bev = (result.bev.clip(0.0, 1.0) * 255.0 + 0.5).astype('uint8')
             self.pub_bev.publish(numpy_to_image(bev, 'mono8', stamp, frame.header.frame_id, self.types))
         t3 = time.perf_counter()
-        self.stats.frame_out((t3 - frame.received) * 1e3, ((t1 - t0) + (t3 - t2)) * 1e3, result.timing_ms)
+        self.stats.frame_out((t3 - frame.received) * 1e3, (t1 - t0) * 1e3, (t3 - t2) * 1e3, result.timing_ms)
 
     def _on_worker_error(self, err: BaseException) -> None:
         # Not an I2PRecError: a bug or an unexpected input; keep serving and say what it was.
+        if not self.context.ok():
+            return  # a publish raced the shutdown (Ctrl-C mid-frame): nothing to report
         text = f'{type(err).__name__}: {err}'
         self.stats.frame_failed(text)
         self._warn(f'error:{type(err).__name__}', f'frame failed: {text}', error=True)

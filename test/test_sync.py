@@ -176,14 +176,15 @@ def test_node_stats_snapshot_levels_and_values():
     snap = stats.snapshot(dropped=0, unmatched=0)
     assert snap.level == 2 and 'mono16' in snap.message
     stats.frame_in()
-    stats.frame_out(120.0, 2.0, {'depth': 90.0, 'total': 110.0})
-    stats.frame_out(80.0, 4.0, {'depth': 70.0, 'total': 75.0})
+    stats.frame_out(120.0, 0.5, 1.5, {'depth': 90.0, 'total': 110.0})
+    stats.frame_out(80.0, 1.0, 3.0, {'depth': 70.0, 'total': 75.0})
     snap = stats.snapshot(dropped=3, unmatched=1, pending=1)
     assert snap.level == 1  # the error is recent
     assert snap.value('frames dropped') == '3' and snap.value('frames unmatched') == '1'
     assert snap.value('frames answered') == '2' and snap.value('frames skipped') == '1'
     assert snap.value('latency p50 (ms)') == '100.0' and snap.value('latency last (ms)') == '80.0'
     assert snap.value('depth mean (ms)') == '80.0' and snap.value('search mean (ms)') == 'n/a'
+    assert snap.value('node overhead p50 (ms)') == '3.0' and snap.value('conversion p50 (ms)') == '0.8'
     assert snap.value('last error') == 'left image encoding mono16 not supported'
 
 
