@@ -38,6 +38,8 @@ def main() -> int:
     seq = KittiOdometry(root, '04')
     n = len(seq)
     cfg = BevConfig()
+    # Other work on the machine slows every figure: the load says how much to trust them.
+    print(f'load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs')
     print(f'map building, {n} scans of KITTI 04, batch {args.batch_size}, torch threads {torch.get_num_threads()}, '
           f'median of {args.repeats}')
 

@@ -58,6 +58,8 @@ def main() -> int:
                         times[k].append(t[k])
             rows[name] = {k: float(np.median(v)) for k, v in times.items()}
     n = len(pairs) * args.repeats
+    # Other work on the machine slows every figure: the load says how much to trust them.
+    print(f'load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs')
     print(f'one stereo query (1226x370), map of 51 scans, median of {n} queries, torch threads '
           f'{torch.get_num_threads()}, OPENBLAS_NUM_THREADS={os.environ.get("OPENBLAS_NUM_THREADS", "unset")} (ms):')
     print(f'  {"stage":12s}' + ''.join(f'{name:>15s}' for name in rows))

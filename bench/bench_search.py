@@ -12,6 +12,7 @@ Run: .venv/bin/python bench/bench_search.py [--n 1000000] [--queries 200] [--hns
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -47,6 +48,8 @@ def main() -> int:
     args = parser.parse_args()
     t0 = time.perf_counter()
     db, q = synthetic(args.n, args.dim, args.queries)
+    # Other work on the machine slows every figure: the load says how much to trust them.
+    print(f'load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs')
     print(f'search, synthetic {args.n} x {args.dim} float32 ({db.nbytes / 2**20:.0f} MiB), {args.queries} queries, '
           f'top-10 (data {time.perf_counter() - t0:.1f} s)')
     t0 = time.perf_counter()

@@ -192,6 +192,13 @@ def test_cli_build_map_and_localize(kitti_dir, tmp_path, capsys):
     db = MapDatabase.load(out)
     assert len(db) == 26 and db.frame_ids.tolist() == list(range(0, 51, 2))
     assert db.schema['source']['sequence'] == '04' and db.schema['source']['frames'] == '0:51:2'
+    # PCA-whitened float16 map: queries are projected through the stored PCA.
+    small = tmp_path / 'pca'
+    assert cli_main(['build-map', '--kitti-root', str(kitti_dir), '--frames', '0:51:3', '--descriptor',
+                     'training-free', '--pca-dim', '8', '--float16', '--out', str(small)]) == 0
+    capsys.readouterr()
+    pca_db = MapDatabase.load(small)
+    assert pca_db.dim == 8 and pca_db.schema['dtype'] == 'float16' and pca_db.pca.dim_in == 1024
     # Building again onto an existing map needs --overwrite.
     assert cli_main(['build-map', '--kitti-root', str(kitti_dir), '--frames', '0:4', '--out', str(out)]) == 2
     assert 'already exists' in capsys.readouterr().err
