@@ -111,6 +111,7 @@ def _sourced(workspace: Path, cmd: list[str]) -> list[str]:
 def test_installed_node_comes_up_and_publishes(workspace, kitti_inputs, tmp_path):
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseArray
+    from sensor_msgs.msg import Image
 
     map_dir, bag = kitti_inputs
     prefix = workspace / 'install' / PACKAGE
@@ -129,13 +130,14 @@ def test_installed_node_comes_up_and_publishes(workspace, kitti_inputs, tmp_path
     frames = bag_frames(bag)
     assert len(frames) == 2
     before = shm_files()
-    node = NodeProcess(_sourced(workspace, node_command({'map_dir': map_dir, 'diagnostics_period': 0.5},
-                                                        executable=[str(exe)], params_file=yaml)),
+    params = {'map_dir': map_dir, 'diagnostics_period': 0.5, 'publish_bev': True}
+    node = NodeProcess(_sourced(workspace, node_command(params, executable=[str(exe)], params_file=yaml)),
                        env, tmp_path, cwd=tmp_path)
     client = RosClient(DOMAIN)
     try:
         cands = client.subscribe(PoseArray, '/candidates')
         diags = client.subscribe(DiagnosticArray, '/diagnostics')
+        bevs = client.subscribe(Image, '/bev')
         pubs = stereo_publishers(client)
         assert node.wait_log(r'\bready\b', 60), f'node did not come up:\n{node.log()}'
         assert client.wait_matched(list(pubs.values())), 'the node never subscribed to the camera topics'
@@ -150,6 +152,10 @@ def test_installed_node_comes_up_and_publishes(workspace, kitti_inputs, tmp_path
         assert stamp_ns(cands[0].msg) == frames[0].stamp_ns
         assert cands[0].msg.header.frame_id == 'map' and len(cands[0].msg.poses) == 10
         assert client.wait_for(lambda: diagnostic_values(diags).get('frames answered') == '1', 10)
+        assert client.wait_for(lambda: bevs, 5)
+        bev = bevs[0].msg
+        assert (bev.width, bev.height, bev.encoding) == (125, 125, 'mono8') and stamp_ns(bev) == frames[0].stamp_ns
+        assert bev.header.frame_id == 'camera_left_optical_frame' and max(bev.data) == 255
     finally:
         code = node.stop()
         client.close()
