@@ -51,7 +51,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--town-seed', type=int, default=0, help='seed of the town (default: %(default)s)')
     p.add_argument('--drive-seed', type=int, default=0, help='seed of the drive and its parked cars '
                    '(default: %(default)s)')
-    p.add_argument('--frames', type=int, default=200, help='number of frames, ~1 m apart (default: %(default)s)')
+    p.add_argument('--frames', type=int, default=1000,
+                   help='number of frames, ~1 m apart; 1000 is ~1 km with several revisits (default: %(default)s)')
     p.add_argument('--image-size', type=_size, default=(1242, 375),
                    help='camera image WIDTHxHEIGHT; K is KITTI-like, scaled (default: 1242x375)')
     p.add_argument('--blocks', type=_blocks, default=(5, 5),

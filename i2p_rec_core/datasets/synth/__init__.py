@@ -7,13 +7,24 @@ pieces (town, drive, renderer, LiDAR) are importable for tests and other tools.
 from __future__ import annotations
 
 from .drive import CAMERA_HEIGHT, T_CAM0_VELO, Drive, plan_drive
-from .generate import FORMAT_VERSION, FrameData, World, generate_sequence, make_world, render_frame
+from .generate import (
+    DEFAULT_BLOCKS,
+    DEFAULT_FRAMES,
+    FORMAT_VERSION,
+    FrameData,
+    World,
+    generate_sequence,
+    make_world,
+    render_frame,
+)
 from .lidar import LidarModel
-from .town import Town, make_town
+from .town import Town, make_town, parked_cars
 from .writer import kitti_calib_text, kitti_intrinsics
 
 __all__ = [
     'CAMERA_HEIGHT',
+    'DEFAULT_BLOCKS',
+    'DEFAULT_FRAMES',
     'FORMAT_VERSION',
     'T_CAM0_VELO',
     'Drive',
@@ -26,6 +37,7 @@ __all__ = [
     'kitti_intrinsics',
     'make_town',
     'make_world',
+    'parked_cars',
     'plan_drive',
     'render_frame',
 ]

@@ -21,11 +21,16 @@ from .scene import Scene
 from .town import Town, make_town, parked_cars
 from .writer import CAMERA_X, kitti_intrinsics, write_frame, write_sequence_meta
 
-__all__ = ['FORMAT_VERSION', 'FrameData', 'World', 'generate_sequence', 'make_world', 'render_frame']
+__all__ = [
+    'DEFAULT_BLOCKS', 'DEFAULT_FRAMES', 'FORMAT_VERSION', 'FrameData', 'World', 'generate_sequence', 'make_world',
+    'render_frame',
+]
 
 #: bumped whenever the generator's output for given seeds changes
 FORMAT_VERSION = 1
 DEFAULT_BLOCKS = (5, 5)
+#: a default-length drive: ~1 km, long enough for several revisits
+DEFAULT_FRAMES = 1000
 
 
 @dataclass(frozen=True)
@@ -109,7 +114,7 @@ def generate_sequence(
     sequence: str = '00',
     town_seed: int = 0,
     drive_seed: int = 0,
-    frames: int = 200,
+    frames: int = DEFAULT_FRAMES,
     image_size: tuple[int, int] = (1242, 375),
     blocks: tuple[int, int] = DEFAULT_BLOCKS,
     workers: int = 1,

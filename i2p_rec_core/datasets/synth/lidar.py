@@ -42,6 +42,24 @@ class LidarModel:
         return round(360.0 / self.azimuth_step_deg)
 
 
+_BEAMS: dict[tuple, np.ndarray] = {}
+
+
+def _beam_dirs(elevations: np.ndarray, columns: int) -> np.ndarray:
+    """float32 [3, R*C] unit beam directions in the sensor frame, cached per layout."""
+    key = (elevations.tobytes(), columns)
+    dirs = _BEAMS.get(key)
+    if dirs is None:
+        az = np.arange(columns) * (2 * np.pi / columns)
+        el = elevations[:, None]
+        dirs = np.stack([(np.cos(el) * np.cos(az)).ravel(), (np.cos(el) * np.sin(az)).ravel(),
+                         np.broadcast_to(np.sin(el), (len(el), columns)).ravel()]).astype(np.float32)
+        if len(_BEAMS) > 4:
+            _BEAMS.clear()
+        _BEAMS[key] = dirs
+    return dirs
+
+
 class SphericalGrid:
     """Rays of a spinning LiDAR: rows = beams (top first), columns = azimuth 0..2pi (counter-clockwise
     from the sensor's x axis).
@@ -61,12 +79,8 @@ class SphericalGrid:
         self.R = np.asarray(T_world_sensor[:3, :3], dtype=np.float64)
         self.origin = np.asarray(T_world_sensor[:3, 3], dtype=np.float64)
         self.step = 2 * np.pi / self.columns
-        az = np.arange(self.columns) * self.step
-        el = self.elevations[:, None]
-        local = np.stack([(np.cos(el) * np.cos(az)).ravel(), (np.cos(el) * np.sin(az)).ravel(),
-                          np.broadcast_to(np.sin(el), (len(el), self.columns)).ravel()])
-        self.local_dirs = local
-        self.dirs = (self.R @ local).astype(np.float32)
+        self.local_dirs = _beam_dirs(self.elevations, self.columns)
+        self.dirs = self.R.astype(np.float32) @ self.local_dirs
 
     def rects(self, corners: np.ndarray, tmax: float):
         """Beam x azimuth rectangles of bounding boxes (columns may run past the wrap; see scene.RayGrid)."""
@@ -118,8 +132,9 @@ def scan(
     t, gid = cast(scene, grid, model.max_range)
     hit = np.nonzero(np.isfinite(t) & (t >= model.min_range))[0]
     th = t[hit]
-    normal, _, _, mat, _, _ = surface_frames(scene, ground_material, grid.origin, grid.dirs[:, hit], th, gid[hit])
-    cos_in = np.abs((normal * grid.dirs[:, hit]).sum(axis=0))
+    dirs = grid.dirs[:, hit]
+    normal, _, _, mat, _, _ = surface_frames(scene, ground_material, grid.origin, dirs, th, gid[hit], texture=False)
+    cos_in = np.abs((normal * dirs).sum(axis=0))
     refl = REFLECTIVITY[mat] * (0.35 + 0.65 * cos_in)
     # Weak returns at long range drop out more often; the rest at random.
     p_drop = model.dropout + 0.3 * np.clip((th / model.max_range) ** 2 - refl, 0.0, 1.0)
@@ -127,5 +142,7 @@ def scan(
     noise = rng.normal(0.0, model.range_noise, len(hit))
     refl = np.clip(refl + rng.normal(0.0, 0.03, len(hit)), 0.0, 1.0)
     hit, rng_m, refl = hit[keep], (th + noise)[keep], refl[keep]
-    pts = grid.local_dirs[:, hit] * rng_m
-    return np.column_stack([pts.T, refl]).astype(np.float32)
+    out = np.empty((len(hit), 4), dtype=np.float32)
+    out[:, :3] = (grid.local_dirs[:, hit] * rng_m.astype(np.float32)).T
+    out[:, 3] = refl
+    return out

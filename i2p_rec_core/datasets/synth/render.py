@@ -114,28 +114,54 @@ class Textures:
         out = np.zeros(n, dtype=np.float32)
         if n == 0:
             return out
-        lvl = np.clip(np.log2(np.maximum(footprint, 1e-6)) + 0.5, 0.0, len(self.levels) - 1.001)
+        top = len(self.levels) - 1
+        lvl = np.clip(np.log2(np.maximum(footprint, 1e-6)) + 0.5, 0.0, top - 0.001).astype(np.float32)
         lo = lvl.astype(np.int32)
-        w = (lvl - lo).astype(np.float32)
-        width = 1024
-        for k, tile in enumerate(self.levels):
-            sel = np.nonzero((lo == k) | (lo + 1 == k))[0]
+        w = lvl - lo
+        # Pixels grouped by their lower level: each group reads two levels and blends them.
+        order = np.argsort(lo, kind='stable')
+        bounds = np.searchsorted(lo[order], np.arange(top + 1))
+        for k in range(top):
+            sel = order[bounds[k]:bounds[k + 1]]
             if len(sel) == 0:
                 continue
-            m = len(sel)
-            pad = (-m) % width
-            size = tile.shape[0]
-            inv = 1.0 / (1 << k)
-            mx = np.mod(s[sel] * inv, size).astype(np.float32)
-            my = np.mod(t[sel] * inv, size).astype(np.float32)
-            if pad:
-                mx = np.concatenate([mx, np.zeros(pad, np.float32)])
-                my = np.concatenate([my, np.zeros(pad, np.float32)])
-            val = cv2.remap(tile, mx.reshape(-1, width), my.reshape(-1, width), cv2.INTER_LINEAR,
-                            borderMode=cv2.BORDER_WRAP).reshape(-1)[:m]
-            weight = np.where(lo[sel] == k, 1.0 - w[sel], w[sel])
-            out[sel] += weight * val
+            wk = w[sel]
+            out[sel] = (1.0 - wk) * self._read(k, s[sel], t[sel]) + wk * self._read(k + 1, s[sel], t[sel])
         return out
+
+    def _read(self, k: int, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Bilinear, periodic read of level k at base-texel coordinates."""
+        tile = self.levels[k]
+        size = tile.shape[0]
+        inv = np.float32(1.0 / (1 << k))
+        m = len(s)
+        width = 1024
+        rows = -(-m // width)
+        mx = np.zeros(rows * width, np.float32)
+        my = np.zeros(rows * width, np.float32)
+        # cv2.remap takes coordinates as 16-bit integers plus fraction: wrap them into the tile first.
+        mx[:m] = np.mod(s * inv, size)
+        my[:m] = np.mod(t * inv, size)
+        val = cv2.remap(tile, mx.reshape(rows, width), my.reshape(rows, width), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_WRAP)
+        return val.reshape(-1)[:m]
+
+
+_CAMERA_RAYS: dict[tuple, np.ndarray] = {}
+
+
+def _camera_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """float32 [3, H*W] optical-frame rays (z = 1) of the pixel centres, cached per camera."""
+    key = (K.tobytes(), width, height)
+    rays = _CAMERA_RAYS.get(key)
+    if rays is None:
+        u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+        rays = np.stack([((u - K[0, 2]) / K[0, 0]).ravel(), ((v - K[1, 2]) / K[1, 1]).ravel(),
+                         np.ones(u.size)]).astype(np.float32)
+        if len(_CAMERA_RAYS) > 8:
+            _CAMERA_RAYS.clear()
+        _CAMERA_RAYS[key] = rays
+    return rays
 
 
 class PinholeGrid:
@@ -154,10 +180,7 @@ class PinholeGrid:
         self.shape = (int(height), int(width))
         self.R = np.asarray(T_world_cam[:3, :3], dtype=np.float64)
         self.origin = np.asarray(T_world_cam[:3, 3], dtype=np.float64)
-        u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
-        cam = np.stack([((u - cx) / fx).ravel(), ((v - cy) / fy).ravel(), np.ones(u.size)])
-        self.dirs = (self.R @ cam).astype(np.float32)
+        self.dirs = (self.R.astype(np.float32) @ _camera_rays(self.K, int(width), int(height)))
 
     def rects(self, corners: np.ndarray, tmax: float):
         """Pixel rectangles of bounding boxes, clipped to the near plane (see :class:`.scene.RayGrid`)."""
@@ -198,98 +221,113 @@ class PinholeGrid:
 
 
 def surface_frames(scene: Scene, ground_material, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray,
-                   gid: np.ndarray):
+                   gid: np.ndarray, texture: bool = True):
     """Per-hit surface data for shading.
 
     Args:
         ground_material: callable (x, y) -> int material index of the ground.
         dirs: float32 [3, N] ray directions of the hits, t: float32 [N] their distances, gid: int32 [N].
+        texture: also compute texture coordinates, tints and windows (a LiDAR needs only normals
+            and materials).
 
     Returns:
         (normal float32 [3, N], s, t texture coordinates float32 [N] in metres, material int [N],
-         tint float32 [N, 3], window mask bool [N]).
+         tint float32 [N, 3], window mask bool [N]); the last four are None without ``texture``.
     """
     n = len(t)
     o = np.asarray(origin, dtype=np.float64)
-    # Points relative to the sensor (float32 is plenty there), world = origin + rel.
+    # Hit points relative to the sensor in float32 (sub-millimetre within 250 m); object-local
+    # coordinates add the (float64) sensor-to-object offset, so they stay exact far from the origin.
     rel = dirs * t
-    px = o[0] + rel[0].astype(np.float64)
-    py = o[1] + rel[1].astype(np.float64)
-    pz = o[2] + rel[2].astype(np.float64)
     normal = np.zeros((3, n), dtype=np.float32)
-    ts = np.zeros(n, dtype=np.float64)
-    tt = np.zeros(n, dtype=np.float64)
     mat = np.zeros(n, dtype=np.int64)
-    tint = np.ones((n, 3), dtype=np.float32)
-    window = np.zeros(n, dtype=bool)
+    if texture:
+        ts = np.zeros(n, dtype=np.float32)
+        tt = np.zeros(n, dtype=np.float32)
+        tint = np.ones((n, 3), dtype=np.float32)
+        window = np.zeros(n, dtype=bool)
+    else:
+        ts = tt = tint = window = None
 
     g = np.nonzero(gid == GROUND_GID)[0]
     if len(g):
-        gx, gy = scene.ground.gradient(px[g], py[g])
+        px = rel[0, g] + o[0]
+        py = rel[1, g] + o[1]
+        gx, gy = scene.ground.gradient(px, py)
         nz = 1.0 / np.sqrt(gx * gx + gy * gy + 1.0)
-        normal[:, g] = np.stack([-gx * nz, -gy * nz, nz])
-        ts[g], tt[g] = px[g], py[g]
-        mat[g] = ground_material(px[g], py[g])
+        normal[0, g] = -gx * nz
+        normal[1, g] = -gy * nz
+        normal[2, g] = nz
+        if texture:
+            ts[g], tt[g] = px, py
+        mat[g] = ground_material(px, py)
 
     nb, nc, _ = scene.counts
     obj = np.nonzero((gid != GROUND_GID) & (gid != NO_HIT))[0]
     if len(obj):
         ids = gid[obj]
         mat[obj] = scene.material[ids]
-        tint[obj] = scene.tint[ids]
-        off = scene.texoff[ids].astype(np.float64)
-        ts[obj], tt[obj] = off[:, 0], off[:, 1]
+        if texture:
+            tint[obj] = scene.tint[ids]
         kind = scene.kind_of(ids)
-
-        b = obj[kind == 0]
-        if len(b):
-            p = scene.boxes[gid[b]]
-            c, s = np.cos(p[:, 6]), np.sin(p[:, 6])
-            rx, ry = px[b] - p[:, 0], py[b] - p[:, 1]
-            lx, ly, lz = c * rx + s * ry, -s * rx + c * ry, pz[b] - 0.5 * (p[:, 2] + p[:, 3])
-            ax = np.abs(lx) / p[:, 4]
-            ay = np.abs(ly) / p[:, 5]
-            az = np.abs(lz) / (0.5 * (p[:, 3] - p[:, 2]))
-            fx = (ax >= ay) & (ax >= az)
-            fy = ~fx & (ay >= az)
-            fz = ~fx & ~fy
-            sx, sy = np.sign(lx), np.sign(ly)
-            normal[0, b] = np.where(fx, sx * c, np.where(fy, -sy * s, 0.0))
-            normal[1, b] = np.where(fx, sx * s, np.where(fy, sy * c, 0.0))
-            normal[2, b] = np.where(fz, np.sign(lz), 0.0)
-            ts[b] += np.where(fx, ly, lx)
-            tt[b] += np.where(fz, ly, pz[b])
-            # Roofs of buildings look like roofs; windows on their walls above the ground floor.
-            is_building = WINDOWS[mat[b]]
-            mat[b] = np.where(fz & is_building, MATERIALS['roof'][0], mat[b])
-            h_above = pz[b] - p[:, 2]
-            fs = np.where(fx, ly + p[:, 5], lx + p[:, 4])
-            wx = np.mod(fs, 3.1) / 3.1
-            wz = np.mod(h_above, 3.2) / 3.2
-            window[b] = is_building & ~fz & (h_above > 2.0) & (pz[b] < p[:, 3] - 0.6) & (wx > 0.25) & (wx < 0.75) \
-                & (wz > 0.3) & (wz < 0.78)
-
-        cy = obj[kind == 1]
-        if len(cy):
-            p = scene.cylinders[gid[cy] - nb]
-            rx, ry = px[cy] - p[:, 0], py[cy] - p[:, 1]
-            cap = pz[cy] > p[:, 3] - 1e-3
-            r = p[:, 4]
-            normal[0, cy] = np.where(cap, 0.0, rx / r)
-            normal[1, cy] = np.where(cap, 0.0, ry / r)
-            normal[2, cy] = np.where(cap, 1.0, 0.0)
-            ts[cy] += np.where(cap, rx, np.arctan2(ry, rx) * r)
-            tt[cy] += np.where(cap, ry, pz[cy])
-
-        e = obj[kind == 2]
-        if len(e):
-            p = scene.ellipsoids[gid[e] - nb - nc]
-            rx, ry, rz = px[e] - p[:, 0], py[e] - p[:, 1], pz[e] - p[:, 2]
-            nv = np.stack([rx / p[:, 3] ** 2, ry / p[:, 3] ** 2, rz / p[:, 4] ** 2])
-            normal[:, e] = nv / np.linalg.norm(nv, axis=0)
-            ts[e] += np.arctan2(ry, rx) * p[:, 3]
-            tt[e] += pz[e]
-    return normal, ts.astype(np.float32), tt.astype(np.float32), mat, tint, window
+        for k, table, first in ((0, scene.boxes, 0), (1, scene.cylinders, nb), (2, scene.ellipsoids, nb + nc)):
+            sel = obj[kind == k]
+            if len(sel) == 0:
+                continue
+            p = table[gid[sel] - first]
+            # hit point relative to the object's axis (x, y) and in world z
+            rx = rel[0, sel] + (o[0] - p[:, 0]).astype(np.float32)
+            ry = rel[1, sel] + (o[1] - p[:, 1]).astype(np.float32)
+            pz = rel[2, sel] + np.float32(o[2])
+            if k == 0:
+                c, sn = np.cos(p[:, 6]).astype(np.float32), np.sin(p[:, 6]).astype(np.float32)
+                lx, ly = c * rx + sn * ry, c * ry - sn * rx
+                z0, z1 = p[:, 2].astype(np.float32), p[:, 3].astype(np.float32)
+                hx, hy = p[:, 4].astype(np.float32), p[:, 5].astype(np.float32)
+                lz = pz - 0.5 * (z0 + z1)
+                ax, ay, az = np.abs(lx) / hx, np.abs(ly) / hy, np.abs(lz) / (0.5 * (z1 - z0))
+                fx = (ax >= ay) & (ax >= az)
+                fy = ~fx & (ay >= az)
+                fz = ~fx & ~fy
+                sx, sy = np.sign(lx), np.sign(ly)
+                normal[0, sel] = np.where(fx, sx * c, np.where(fy, -sy * sn, 0.0))
+                normal[1, sel] = np.where(fx, sx * sn, np.where(fy, sy * c, 0.0))
+                normal[2, sel] = np.where(fz, np.sign(lz), 0.0)
+                if not texture:
+                    continue
+                off = scene.texoff[gid[sel]]
+                ts[sel] = off[:, 0] + np.where(fx, ly, lx)
+                tt[sel] = off[:, 1] + np.where(fz, ly, pz)
+                # Roofs of buildings look like roofs; windows on their walls above the ground floor.
+                building = WINDOWS[mat[sel]]
+                if building.any():
+                    mat[sel] = np.where(fz & building, MATERIALS['roof'][0], mat[sel])
+                    h_above = pz - z0
+                    wx = np.mod(np.where(fx, ly + hy, lx + hx), 3.1) * (1 / 3.1)
+                    wz = np.mod(h_above, 3.2) * (1 / 3.2)
+                    window[sel] = (building & ~fz & (h_above > 2.0) & (pz < z1 - 0.6) & (wx > 0.25) & (wx < 0.75)
+                                   & (wz > 0.3) & (wz < 0.78))
+            elif k == 1:
+                r = p[:, 4].astype(np.float32)
+                cap = pz > (p[:, 3] - 1e-3).astype(np.float32)
+                normal[0, sel] = np.where(cap, 0.0, rx / r)
+                normal[1, sel] = np.where(cap, 0.0, ry / r)
+                normal[2, sel] = cap
+                if not texture:
+                    continue
+                off = scene.texoff[gid[sel]]
+                ts[sel] = off[:, 0] + np.where(cap, rx, np.arctan2(ry, rx) * r)
+                tt[sel] = off[:, 1] + np.where(cap, ry, pz)
+            else:
+                r2 = (1.0 / p[:, 3] ** 2).astype(np.float32)
+                nv = np.stack([rx * r2, ry * r2, (pz - p[:, 2].astype(np.float32)) / (p[:, 4] ** 2).astype(np.float32)])
+                normal[:, sel] = nv / np.sqrt((nv * nv).sum(axis=0))
+                if not texture:
+                    continue
+                off = scene.texoff[gid[sel]]
+                ts[sel] = off[:, 0] + np.arctan2(ry, rx) * p[:, 3].astype(np.float32)
+                tt[sel] = off[:, 1] + pz
+    return normal, ts, tt, mat, tint, window
 
 
 def render_camera(
@@ -309,20 +347,19 @@ def render_camera(
     length = np.sqrt((dirs * dirs).sum(axis=0))
     rng_m = th * length
     cos_in = np.abs((normal * dirs).sum(axis=0)) / length
-    texel = (_TEXEL * SCALE[mat]).astype(np.float32)
+    inv_texel = (1.0 / (_TEXEL * SCALE))[mat]
     # Footprint of a pixel on the surface in texels: range / f, stretched by the slant (geometric
     # mean of the two axes, between blurring across and aliasing along a grazing surface).
-    footprint = rng_m / grid.K[0, 0] / np.sqrt(np.maximum(cos_in, 0.05)) / texel
-    noise = textures.sample(s / texel, tt / texel, footprint)
-    albedo = ALBEDO[mat] * tint
-    albedo = np.where(window[:, None], np.array([0.16, 0.19, 0.24], np.float32), albedo)
-    contrast = np.where(window, 0.35, CONTRAST[mat])
+    footprint = rng_m * (inv_texel / np.float32(grid.K[0, 0])) / np.sqrt(np.maximum(cos_in, 0.05))
+    noise = textures.sample(s * inv_texel, tt * inv_texel, footprint)
     lambert = np.maximum(SUN.astype(np.float32) @ normal, 0.0)
-    shade = AMBIENT + (1.0 - AMBIENT) * lambert
-    colour = albedo * ((1.0 + contrast * noise) * shade)[:, None]
-    fog = np.exp(-rng_m / HAZE)[:, None]
+    fog = np.exp(rng_m * np.float32(-1.0 / HAZE))
+    contrast = np.where(window, np.float32(0.35), CONTRAST[mat])
+    gain = (1.0 + contrast * noise) * (AMBIENT + (1.0 - AMBIENT) * lambert) * fog
+    albedo = ALBEDO[mat] * tint
+    albedo[window] = (0.16, 0.19, 0.24)
     haze = np.array([0.72, 0.78, 0.86], np.float32)
-    colour = colour * fog + haze * (1.0 - fog)
+    colour = albedo * gain[:, None] + haze * (1.0 - fog)[:, None]
     # Sky: a vertical gradient by ray elevation.
     elev = grid.dirs[2] / np.sqrt((grid.dirs * grid.dirs).sum(axis=0))
     sky_t = np.clip(elev * 3.0, 0.0, 1.0)[:, None]

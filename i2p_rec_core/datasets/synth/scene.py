@@ -18,6 +18,7 @@ proportional to the area each object covers, not to rays x objects.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol
 
 import numpy as np
@@ -152,6 +153,14 @@ class Scene:
             cat([self.ellipsoids, other.ellipsoids]), **parts,
         )
 
+    @cached_property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(corners float64 [N, 8, 3], centres [N, 3], radii [N]) of the bounding boxes, computed once."""
+        corners = self.corners()
+        centre = corners.mean(axis=1)
+        radius = np.linalg.norm(corners - centre[:, None], axis=2).max(axis=1)
+        return corners, centre, radius
+
     def corners(self) -> np.ndarray:
         """float64 [N, 8, 3] bounding-box corners per gid (exact for boxes, the AABB otherwise).
 
@@ -199,16 +208,19 @@ class RayGrid(Protocol):
 
 
 def _pairs(r0, r1, c0, c1, cols: int, wrap: bool) -> np.ndarray:
-    """int64 [P] ray indices of all cells of the rectangles, rectangle after rectangle, row-major."""
-    w = c1 - c0
-    n = (r1 - r0) * w
-    k = np.arange(int(n.sum()), dtype=np.int64) - np.repeat(np.cumsum(n) - n, n)
+    """int32 [P] ray indices of all cells of the rectangles, rectangle after rectangle, row-major."""
+    # int32 throughout: a grid has far fewer than 2**31 cells, and 32-bit division is much faster.
+    w = (c1 - c0).astype(np.int32)
+    n = (r1 - r0).astype(np.int32) * w
+    k = np.arange(int(n.sum()), dtype=np.int32) - np.repeat((np.cumsum(n) - n).astype(np.int32), n)
     q, rem = np.divmod(k, np.repeat(w, n))
-    row = np.repeat(r0, n) + q
-    col = np.repeat(c0, n) + rem
+    row = np.repeat(r0.astype(np.int32), n) + q
+    col = np.repeat(c0.astype(np.int32), n) + rem
     if wrap:
         col %= cols
-    return row * cols + col
+    row *= cols
+    row += col
+    return row
 
 
 def _prep_boxes(p: np.ndarray, o: np.ndarray) -> list[np.ndarray]:
@@ -296,11 +308,9 @@ def cast(scene: Scene, grid: RayGrid, tmax: float) -> tuple[np.ndarray, np.ndarr
     o = np.asarray(grid.origin, dtype=np.float64)
     dx, dy, dz = grid.dirs
     zkey = np.full(rows * cols, _EMPTY_KEY, dtype=np.int64)
-    corners = scene.corners()
+    corners, centre, radius = scene.bounds
     if len(corners):
-        # Distance culling on the bounding circle in plan view.
-        centre = corners.mean(axis=1)
-        radius = np.linalg.norm(corners - centre[:, None], axis=2).max(axis=1)
+        # Distance culling on the bounding sphere.
         near = np.linalg.norm(centre - o, axis=1) - radius < tmax
         idx = np.nonzero(near)[0]
         r0, r1, c0, c1 = grid.rects(corners[idx], tmax)
