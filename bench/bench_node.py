@@ -133,6 +133,8 @@ def main() -> int:
     print(f'  node overhead (conversion + publish)  p50 {values["node overhead p50 (ms)"]} ms   '
           f'p95 {values["node overhead p95 (ms)"]} ms   (goal <= 5 ms; conversion p50 '
           f'{values["conversion p50 (ms)"]} ms, outputs built + published p50 {values["publish p50 (ms)"]} ms)')
+    print(f'  node overhead, worker-thread CPU time  p50 {values["node overhead cpu p50 (ms)"]} ms '
+          '(what it costs, whatever the load)')
     print('  Localizer stages, mean ms over the last answered frames:')
     for s in STAGES:
         print(f'    {s:<11} {values[f"{s} mean (ms)"]:>7}')

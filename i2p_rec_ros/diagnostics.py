@@ -82,6 +82,7 @@ class NodeStats:
         self._latency: deque[float] = deque(maxlen=window)
         self._convert: deque[float] = deque(maxlen=window)
         self._publish: deque[float] = deque(maxlen=window)
+        self._overhead_cpu: deque[float] = deque(maxlen=window)
         self._stages: dict[str, deque[float]] = {s: deque(maxlen=window) for s in STAGES}
         self.error_hold_s = float(error_hold_s)
         self.received = 0
@@ -97,15 +98,19 @@ class NodeStats:
             self.received += 1
             self._input.tick()
 
-    def frame_out(self, latency_ms: float, convert_ms: float, publish_ms: float, timing_ms: dict[str, float]) -> None:
+    def frame_out(self, latency_ms: float, convert_ms: float, publish_ms: float, timing_ms: dict[str, float],
+                  overhead_cpu_ms: float | None = None) -> None:
         """A frame was answered: receive -> publish latency, the node's own work (messages -> numpy;
-        building + publishing the outputs) and the Localizer's stage times, all in ms."""
+        building + publishing the outputs; wall clock, and the worker thread's CPU time for both) and
+        the Localizer's stage times, all in ms."""
         with self._lock:
             self.answered += 1
             self._output.tick()
             self._latency.append(float(latency_ms))
             self._convert.append(float(convert_ms))
             self._publish.append(float(publish_ms))
+            if overhead_cpu_ms is not None:
+                self._overhead_cpu.append(float(overhead_cpu_ms))
             for s in STAGES:
                 if s in timing_ms:
                     self._stages[s].append(float(timing_ms[s]))
@@ -149,6 +154,7 @@ class NodeStats:
                 ('latency last (ms)', f'{lat[-1]:.1f}' if lat.size else 'n/a'),
                 ('node overhead p50 (ms)', _pct(ovh, 50)),
                 ('node overhead p95 (ms)', _pct(ovh, 95)),
+                ('node overhead cpu p50 (ms)', _pct(np.asarray(self._overhead_cpu, dtype=np.float64), 50)),
                 ('conversion p50 (ms)', _pct(conv, 50)),
                 ('publish p50 (ms)', _pct(pub, 50)),
             ]

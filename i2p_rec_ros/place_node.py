@@ -238,14 +238,15 @@ class PlaceNode(Node):
     # -- worker thread: msg -> numpy -> Localizer -> msg ------------------------------------------
 
     def _process(self, frame: _Frame) -> None:
-        t0 = time.perf_counter()
+        # Wall clock for latency; the thread's CPU time too, as the node's own cost on a loaded machine.
+        t0, c0 = time.perf_counter(), time.thread_time()
         stereo = frame.right is not None
         try:
             camera = camera_info_to_camera(frame.left_info, frame.right_info)
             left = camera_image_to_numpy(frame.left)
             if stereo:
                 right = camera_image_to_numpy(frame.right)
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.thread_time()
             if stereo:
                 result = self.localizer.localize_stereo(left, right, camera, top_k=self.params.top_k)
             else:
@@ -253,7 +254,7 @@ class PlaceNode(Node):
         except I2PRecError as err:
             self._skip(frame.stamp_ns, str(err))
             return
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.thread_time()
         if not self.context.ok():  # shutting down: the publishers are going
             return
         stamp = frame.header.stamp
@@ -265,8 +266,9 @@ class PlaceNode(Node):
         if self.pub_bev is not None:
             bev = (result.bev.clip(0.0, 1.0) * 255.0 + 0.5).astype('uint8')
             self.pub_bev.publish(numpy_to_image(bev, 'mono8', stamp, frame.header.frame_id, self.types))
-        t3 = time.perf_counter()
-        self.stats.frame_out((t3 - frame.received) * 1e3, (t1 - t0) * 1e3, (t3 - t2) * 1e3, result.timing_ms)
+        t3, c3 = time.perf_counter(), time.thread_time()
+        self.stats.frame_out((t3 - frame.received) * 1e3, (t1 - t0) * 1e3, (t3 - t2) * 1e3, result.timing_ms,
+                             ((c1 - c0) + (c3 - c2)) * 1e3)
 
     def _on_worker_error(self, err: BaseException) -> None:
         # Not an I2PRecError: a bug or an unexpected input; keep serving and say what it was.
