@@ -163,3 +163,15 @@ def test_installed_node_comes_up_and_publishes(workspace, kitti_inputs, tmp_path
     assert code == 0, f'unclean shutdown ({code}):\n{node.log()}'
     assert 'Traceback' not in node.log()
     print(f'installed place_node answered its first frame in {latency * 1e3:.0f} ms')
+
+
+def test_pip_console_script_starts_the_node(tmp_path):
+    """Users without colcon: the venv's `place_node` console script is the same node (a bad map -> one line)."""
+    script = Path(sys.executable).with_name('place_node')
+    if not script.exists():
+        pytest.skip(f'no console script at {script} (pip install -e . creates it)')
+    proc = subprocess.run([str(script), '--ros-args', '-p', f'map_dir:={tmp_path / "none"}'], env=dds_env(DOMAIN),
+                          cwd=tmp_path, capture_output=True, text=True, timeout=60, check=False)
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert 'cannot start' in lines[0] and str(tmp_path / 'none') in lines[0]
