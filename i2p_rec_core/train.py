@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bev import BevConfig
+from .bev import BevConfig, bev_image
 from .commands.common import atomic_write_bytes
 from .errors import ConfigError, DataError, ModelError
 
@@ -176,8 +176,12 @@ def sample_points(points: np.ndarray, n: int, rng: np.random.Generator, voxel: f
     p = np.asarray(points, dtype=np.float32)[:, :3]
     if len(p) == 0:
         return np.zeros((n, 3), dtype=np.float32)
-    keys = np.floor(p / voxel).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
+    v = np.floor(p / voxel).astype(np.int64)
+    v -= v.min(axis=0)
+    span = v.max(axis=0) + 1
+    # One int64 key per voxel (a bijection of the 3 indices): 1-D unique is ~10x faster than axis=0.
+    keys = (v[:, 0] * span[1] + v[:, 1]) * span[2] + v[:, 2]
+    _, first = np.unique(keys, return_index=True)
     p = p[np.sort(first)]
     idx = rng.choice(len(p), size=n, replace=len(p) < n)
     return p[idx]
@@ -204,7 +208,6 @@ def load_frame_set(
     from .cloud import crop_window, depth_to_points, lidar_points, transform
     from .datasets.kitti import KittiOdometry
     from .depth import OracleDepth, SgbmDepth
-    from .pipeline import depth_bev, lidar_bev
 
     bev_config = bev_config or BevConfig()
     seq = KittiOdometry(spec.root, spec.sequence)
@@ -242,14 +245,15 @@ def load_frame_set(
         scan = frame.read_scan()
         left, right = seq.read_pair(frame)
         estimator = sgbm or OracleDepth(transform(calib.T_cam_velo, scan[:, :3].astype(np.float64)))
-        d = estimator.estimate(left, right, camera)
-        anchor_bev[i] = depth_bev(d, camera, bev_config)
-        lidar[i] = lidar_bev(scan, calib, bev_config, crop)
+        # The clouds of pipeline.depth_bev / pipeline.lidar_bev, computed once for the BEV and the point set.
+        cam_pts = crop_window(depth_to_points(estimator.estimate(left, right, camera), camera), bev_config)
+        lid_pts = lidar_points(scan, calib.T_bev_velo, bev_config, camera, crop)
+        anchor_bev[i] = bev_image(cam_pts, bev_config)
+        lidar[i] = bev_image(lid_pts, bev_config)
         # Point sets: a per-frame seed so the cache is the same whichever frames are selected.
         rng = np.random.default_rng(frame.index)
-        anchor_pts[i] = sample_points(crop_window(depth_to_points(d, camera), bev_config), num_points, rng)
-        lidar_pts[i] = sample_points(lidar_points(scan, calib.T_bev_velo, bev_config, camera, crop),
-                                     num_points, rng)
+        anchor_pts[i] = sample_points(cam_pts, num_points, rng)
+        lidar_pts[i] = sample_points(lid_pts, num_points, rng)
     fs = FrameSet(name=str(spec), frames=np.array(ids, np.int64), times=seq.times[ids].astype(np.float64),
                   poses=seq.poses[ids].astype(np.float64), anchor_bev=anchor_bev, lidar_bev=lidar,
                   anchor_points=anchor_pts.astype(np.float32), lidar_points=lidar_pts.astype(np.float32))
