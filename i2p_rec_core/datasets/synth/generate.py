@@ -22,8 +22,8 @@ from .town import Town, make_town, parked_cars
 from .writer import CAMERA_X, kitti_intrinsics, write_frame, write_sequence_meta
 
 __all__ = [
-    'DEFAULT_BLOCKS', 'DEFAULT_FRAMES', 'FORMAT_VERSION', 'FrameData', 'World', 'generate_sequence', 'make_world',
-    'render_frame',
+    'DEFAULT_BLOCKS', 'DEFAULT_FRAMES', 'FORMAT_VERSION', 'FrameData', 'World', 'camera_pose', 'generate_sequence',
+    'make_world', 'render_frame',
 ]
 
 #: bumped whenever the generator's output for given seeds changes
@@ -74,7 +74,8 @@ def make_world(town_seed: int, drive_seed: int, frames: int, image_size: tuple[i
                  (int(town_seed), int(drive_seed)))
 
 
-def _camera_pose(world: World, index: int, cam: int) -> np.ndarray:
+def camera_pose(world: World, index: int, cam: int) -> np.ndarray:
+    """float64 [4, 4] optical frame -> world of KITTI camera ``cam`` (0..3) at frame ``index``."""
     T = np.eye(4)
     T[0, 3] = CAMERA_X[cam]
     return world.drive.T_world_cam0[index] @ T
@@ -85,9 +86,9 @@ def render_frame(world: World, index: int, lidar: bool = True) -> FrameData:
     width, height = world.image_size
     town = world.town
     left, depth = render_camera(world.scene, town.textures, town.ground_material,
-                                PinholeGrid(world.K, width, height, _camera_pose(world, index, 2)))
+                                PinholeGrid(world.K, width, height, camera_pose(world, index, 2)))
     right, _ = render_camera(world.scene, town.textures, town.ground_material,
-                             PinholeGrid(world.K, width, height, _camera_pose(world, index, 3)))
+                             PinholeGrid(world.K, width, height, camera_pose(world, index, 3)))
     if lidar:
         rng = np.random.default_rng(np.random.SeedSequence([*world.seeds, int(index), 0x11DA]))
         pts = scan(world.scene, town.ground_material, world.drive.T_world_cam0[index] @ T_CAM0_VELO, rng,

@@ -76,6 +76,9 @@ WINDOWS = np.array([m.windows for _, m in _TABLE])
 SUN = np.array([0.45, 0.30, 0.84]) / np.linalg.norm([0.45, 0.30, 0.84])
 AMBIENT = 0.45
 HAZE = 700.0
+_HAZE_RGB = np.array([0.72, 0.78, 0.86], np.float32)  # horizon and fog colour
+_SKY_RGB = np.array([0.42, 0.58, 0.85], np.float32)  # zenith
+_GLASS = np.array([0.16, 0.19, 0.24], np.float32)  # window panes
 _TEXEL = 0.01  # metres per texel of the finest level at scale 1
 
 
@@ -119,10 +122,8 @@ class Textures:
         lo = lvl.astype(np.int32)
         w = lvl - lo
         # Pixels grouped by their lower level: each group reads two levels and blends them.
-        order = np.argsort(lo, kind='stable')
-        bounds = np.searchsorted(lo[order], np.arange(top + 1))
         for k in range(top):
-            sel = order[bounds[k]:bounds[k + 1]]
+            sel = np.flatnonzero(lo == k)
             if len(sel) == 0:
                 continue
             wk = w[sel]
@@ -344,27 +345,28 @@ def render_camera(
     dirs = grid.dirs[:, hit]
     th = t[hit]
     normal, s, tt, mat, tint, window = surface_frames(scene, ground_material, grid.origin, dirs, th, gid[hit])
-    length = np.sqrt((dirs * dirs).sum(axis=0))
+    length = np.sqrt(dirs[0] * dirs[0] + dirs[1] * dirs[1] + dirs[2] * dirs[2])
     rng_m = th * length
-    cos_in = np.abs((normal * dirs).sum(axis=0)) / length
+    cos_in = np.abs(normal[0] * dirs[0] + normal[1] * dirs[1] + normal[2] * dirs[2]) / length
     inv_texel = (1.0 / (_TEXEL * SCALE))[mat]
     # Footprint of a pixel on the surface in texels: range / f, stretched by the slant (geometric
     # mean of the two axes, between blurring across and aliasing along a grazing surface).
     footprint = rng_m * (inv_texel / np.float32(grid.K[0, 0])) / np.sqrt(np.maximum(cos_in, 0.05))
     noise = textures.sample(s * inv_texel, tt * inv_texel, footprint)
-    lambert = np.maximum(SUN.astype(np.float32) @ normal, 0.0)
+    sun = SUN.astype(np.float32)
+    lambert = np.maximum(sun[0] * normal[0] + sun[1] * normal[1] + sun[2] * normal[2], 0.0)
     fog = np.exp(rng_m * np.float32(-1.0 / HAZE))
     contrast = np.where(window, np.float32(0.35), CONTRAST[mat])
     gain = (1.0 + contrast * noise) * (AMBIENT + (1.0 - AMBIENT) * lambert) * fog
-    albedo = ALBEDO[mat] * tint
-    albedo[window] = (0.16, 0.19, 0.24)
-    haze = np.array([0.72, 0.78, 0.86], np.float32)
-    colour = albedo * gain[:, None] + haze * (1.0 - fog)[:, None]
-    # Sky: a vertical gradient by ray elevation.
-    elev = grid.dirs[2] / np.sqrt((grid.dirs * grid.dirs).sum(axis=0))
-    sky_t = np.clip(elev * 3.0, 0.0, 1.0)[:, None]
-    img = haze * (1.0 - sky_t) + np.array([0.42, 0.58, 0.85], np.float32) * sky_t
-    img[hit] = colour
-    rgb = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8).reshape(h, w, 3)
+    # Channel planes (contiguous 1-D work), merged to HxWx3 at the end.
+    elev = grid.dirs[2] / np.sqrt(grid.dirs[0] ** 2 + grid.dirs[1] ** 2 + grid.dirs[2] ** 2)
+    sky_t = np.clip(elev * 3.0, 0.0, 1.0)
+    planes = []
+    for c in range(3):
+        albedo = np.where(window, _GLASS[c], ALBEDO[mat, c] * tint[:, c])
+        plane = _HAZE_RGB[c] + (_SKY_RGB[c] - _HAZE_RGB[c]) * sky_t
+        plane[hit] = albedo * gain + _HAZE_RGB[c] * (1.0 - fog)
+        planes.append(np.clip(plane * 255.0 + 0.5, 0, 255).astype(np.uint8).reshape(h, w))
+    rgb = cv2.merge(planes)
     depth = np.where(np.isfinite(t), t, 0.0).astype(np.float32).reshape(h, w)
     return rgb, depth

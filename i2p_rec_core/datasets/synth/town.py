@@ -65,15 +65,16 @@ class Roads:
         a, b = self.edges[e]
         return float(np.linalg.norm(self.nodes[b] - self.nodes[a]))
 
-    def clearance(self, points: np.ndarray) -> np.ndarray:
-        """float64 [...] distance of points [..., 2] from the nearest kerb (negative: on a road)."""
+    def clearance(self, points: np.ndarray, lot: bool = False) -> np.ndarray:
+        """float64 [...] distance of points [..., 2] from the nearest kerb (negative: on a road), or with
+        ``lot`` from the nearest sidewalk's outer edge (negative: on a road or a sidewalk)."""
         p = points[..., None, :]
         a = self.nodes[self.edges[:, 0]]
         b = self.nodes[self.edges[:, 1]]
         ab = b - a
         s = np.clip(((p - a) * ab).sum(-1) / (ab * ab).sum(-1), 0.0, 1.0)
         d = np.linalg.norm(p - (a + s[..., None] * ab), axis=-1)
-        return (d - self.width / 2).min(axis=-1)
+        return (d - self.width / 2 - (self.sidewalk if lot else 0.0)).min(axis=-1)
 
 
 @dataclass(frozen=True)
@@ -288,10 +289,15 @@ def _fill(roads: Roads, b: _Builder, rng: np.random.Generator):
     yards: list[np.ndarray] = []
     # Objects are first collected with a footprint (centre, half sizes, yaw) and the clearance
     # they need from any kerb, then kept only if clear of every street.
-    pending: list[tuple] = []  # (footprint (cx, cy, hx, hy, yaw), clearance, callable)
+    pending: list[tuple] = []  # (footprint (cx, cy, hx, hy, yaw), clearance, lot, callable)
 
     def add(cx, cy, hx, hy, yaw, clearance, make):
-        pending.append(((cx, cy, hx, hy, yaw), clearance, make))
+        """Street furniture: ``clearance`` from any kerb (it may stand on a sidewalk)."""
+        pending.append(((cx, cy, hx, hy, yaw), clearance, False, make))
+
+    def add_lot(cx, cy, hx, hy, yaw, clearance, make):
+        """Lot objects: ``clearance`` from any sidewalk (they stay off every street and sidewalk)."""
+        pending.append(((cx, cy, hx, hy, yaw), clearance, True, make))
 
     node_width = np.zeros(len(roads.nodes))
     for e, (a, c) in enumerate(roads.edges):
@@ -314,7 +320,7 @@ def _fill(roads: Roads, b: _Builder, rng: np.random.Generator):
                 lot = rng.uniform(8, 28) if district != 'urban' else rng.uniform(10, 30)
                 lot = min(lot, stop - s)
                 mid = s + lot / 2
-                _lot(b, rng, district, pa + u * mid, u, nrm, yaw, lot, kerb, add, yards)
+                _lot(b, rng, district, pa + u * mid, u, nrm, yaw, lot, kerb, add_lot, yards)
                 s += lot + (rng.uniform(0, 6) if district in ('residential', 'industrial') else rng.uniform(0, 1.5))
             # Street lights at the kerb, trees along some sidewalks.
             s = node_width[na] + rng.uniform(2, 10)
@@ -354,11 +360,11 @@ def _fill(roads: Roads, b: _Builder, rng: np.random.Generator):
                     s += rng.uniform(5.6, 7.0)
 
     # Keep what is clear of every street (junction corners, streets passing behind lots).
-    for (cx, cy, hx, hy, yaw), clearance, make in pending:
+    for (cx, cy, hx, hy, yaw), clearance, lot, make in pending:
         c, s = np.cos(yaw), np.sin(yaw)
         gu, gv = np.meshgrid(np.linspace(-1, 1, 4), np.linspace(-1, 1, 4))
         pts = np.stack([cx + gu * hx * c - gv * hy * s, cy + gu * hx * s + gv * hy * c], axis=-1).reshape(-1, 2)
-        if roads.clearance(pts).min() >= clearance:
+        if roads.clearance(pts, lot).min() >= clearance:
             make()
     slots_arr = np.array(slots, dtype=np.float64).reshape(-1, 4)
     # Kerb slots must not block a junction or a crossing street.
@@ -418,12 +424,12 @@ def _lot(b: _Builder, rng, district: str, front: np.ndarray, u, nrm, yaw, lot, k
         if fence < 0.35:
             f = at(0.4, 0.0)
             hh = rng.uniform(0.8, 1.8)
-            add(f[0], f[1], lot / 2 - 0.3, 0.35, yaw, 0.1, lambda: b.box(f[0], f[1], yaw, lot / 2 - 0.3, 0.35, hh,
+            add(f[0], f[1], lot / 2 - 0.3, 0.35, yaw, 0.0, lambda: b.box(f[0], f[1], yaw, lot / 2 - 0.3, 0.35, hh,
                                                                           'hedge'))
         elif fence < 0.6:
             f = at(0.2, 0.0)
             hh = rng.uniform(0.9, 2.0)
-            add(f[0], f[1], lot / 2 - 0.3, 0.1, yaw, 0.1, lambda: b.box(f[0], f[1], yaw, lot / 2 - 0.3, 0.1, hh,
+            add(f[0], f[1], lot / 2 - 0.3, 0.1, yaw, 0.0, lambda: b.box(f[0], f[1], yaw, lot / 2 - 0.3, 0.1, hh,
                                                                          'concrete'))
         for _ in range(rng.integers(0, 3)):
             t = at(rng.uniform(1, setback + d + 6), 0) + u * rng.uniform(-0.45, 0.45) * lot
@@ -449,7 +455,7 @@ def _lot(b: _Builder, rng, district: str, front: np.ndarray, u, nrm, yaw, lot, k
         if rng.random() < 0.6:
             f = at(0.3, 0.0)
             hh = rng.uniform(1.8, 3.0)
-            add(f[0], f[1], lot / 2 - 0.5, 0.15, yaw, 0.1, lambda: b.box(f[0], f[1], yaw, lot / 2 - 0.5, 0.15, hh,
+            add(f[0], f[1], lot / 2 - 0.5, 0.15, yaw, 0.0, lambda: b.box(f[0], f[1], yaw, lot / 2 - 0.5, 0.15, hh,
                                                                           'concrete'))
         # A paved yard in front of the hall with room for a few cars.
         y0, y1 = kerb + 1.2, kerb + setback - 0.8
