@@ -195,7 +195,7 @@ def _digest(root) -> dict[str, str]:
 def test_same_seeds_give_byte_identical_output(tmp_path):
     kw = dict(town_seed=3, drive_seed=5, frames=3, image_size=(208, 64), blocks=(2, 2), progress=False)
     a = generate_sequence(tmp_path / 'a', '07', **kw)
-    b = generate_sequence(tmp_path / 'b', '07', **kw)
+    b = generate_sequence(tmp_path / 'b', '07', workers=2, **kw)  # frames rendered in parallel: the same bytes
     da, db = _digest(a), _digest(b)
     assert len(da) == 3 * 4 + 4  # 3 frames x 4 files + calib, times, synth.json, poses
     assert da == db

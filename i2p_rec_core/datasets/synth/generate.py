@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -27,7 +28,7 @@ __all__ = [
 ]
 
 #: bumped whenever the generator's output for given seeds changes
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 DEFAULT_BLOCKS = (5, 5)
 #: a default-length drive: ~1 km, long enough for several revisits
 DEFAULT_FRAMES = 1000
@@ -81,14 +82,23 @@ def camera_pose(world: World, index: int, cam: int) -> np.ndarray:
     return world.drive.T_world_cam0[index] @ T
 
 
+def _sensor(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """What a real camera adds to the ideal image: slight optical blur and sensor noise (sigma 1.5 DN)."""
+    blurred = cv2.GaussianBlur(rgb, (3, 3), 0.5)
+    noise = rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(1.5)
+    return np.clip(blurred + noise + 0.5, 0, 255).astype(np.uint8)
+
+
 def render_frame(world: World, index: int, lidar: bool = True) -> FrameData:
     """Render frame ``index`` of the world's drive (deterministic per world and index)."""
     width, height = world.image_size
     town = world.town
+    cam_rng = np.random.default_rng(np.random.SeedSequence([*world.seeds, int(index), 0xCA3E]))
     left, depth = render_camera(world.scene, town.textures, town.ground_material,
                                 PinholeGrid(world.K, width, height, camera_pose(world, index, 2)))
     right, _ = render_camera(world.scene, town.textures, town.ground_material,
                              PinholeGrid(world.K, width, height, camera_pose(world, index, 3)))
+    left, right = _sensor(left, cam_rng), _sensor(right, cam_rng)
     if lidar:
         rng = np.random.default_rng(np.random.SeedSequence([*world.seeds, int(index), 0x11DA]))
         pts = scan(world.scene, town.ground_material, world.drive.T_world_cam0[index] @ T_CAM0_VELO, rng,

@@ -116,7 +116,10 @@ class SphericalGrid:
         hi = np.searchsorted(asc, e1 + 1e-9, side='right')
         r0 = (n - hi).astype(np.int64)
         r1 = (n - lo).astype(np.int64)
-        return r0, r1, c0m, c1
+        # t is range here: no hit is nearer than the corners' bounding box.
+        dz = np.maximum(np.maximum(zmin, -zmax), 0.0)
+        tmin = np.sqrt(rmin * rmin + dz * dz)
+        return r0, r1, c0m, c1, tmin
 
 
 def scan(

@@ -218,7 +218,9 @@ class PinholeGrid:
         c1 = np.clip(np.ceil(umax) + 1, 0, w).astype(np.int64)
         r0 = np.clip(np.floor(vmin), 0, h).astype(np.int64)
         r1 = np.clip(np.ceil(vmax) + 1, 0, h).astype(np.int64)
-        return r0, r1, c0, c1
+        # t is depth here: no hit on the box is nearer than its clipped hull's nearest z.
+        tmin = np.where(ok, np.maximum(p[..., 2], near), np.inf).min(axis=1)
+        return r0, r1, c0, c1, tmin
 
 
 def surface_frames(scene: Scene, ground_material, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray,

@@ -37,9 +37,13 @@ GROUND_GID = 2**31 - 2
 #: gid written where a ray hits nothing
 NO_HIT = -1
 _EMPTY_KEY = np.iinfo(np.int64).max
-# Pairs intersected per batch: large enough to amortise numpy's call overhead, small enough to
-# keep the temporaries (a few dozen float32 arrays) within some tens of MB.
-_CHUNK = 1 << 20
+# Pairs intersected per batch: large enough to amortise numpy's call overhead, small enough for
+# the temporaries (a few dozen float32 arrays of 256 KB) to stay in the CPU's caches (measured
+# ~10 % faster than batches of 1M).
+_CHUNK = 1 << 16
+# Occlusion culling: tile size in ray-grid cells, and the nearest-distance bounds between passes.
+_TILE = 8
+_PASSES = (12.0, 30.0, 70.0)
 
 
 @dataclass(frozen=True)
@@ -202,8 +206,9 @@ class RayGrid(Protocol):
     dirs: np.ndarray
     wrap_cols: bool
 
-    def rects(self, corners: np.ndarray, tmax: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """int64 (r0, r1, c0, c1) [M]: the cell rectangle each bounding box can cover (empty if r0 >= r1)."""
+    def rects(self, corners: np.ndarray, tmax: float) -> tuple[np.ndarray, ...]:
+        """int64 (r0, r1, c0, c1) [M]: the cell rectangle each bounding box can cover (empty if r0 >= r1),
+        and float64 tmin [M]: a lower bound of the distance t of any hit on the box."""
         ...
 
 
@@ -297,8 +302,65 @@ def _hit_ellipsoids(q: list[np.ndarray], dx, dy, dz) -> np.ndarray:
 _KINDS = ((_prep_boxes, _hit_boxes), (_prep_cylinders, _hit_cylinders), (_prep_ellipsoids, _hit_ellipsoids))
 
 
+def _depth(zkey: np.ndarray, t_ground: np.ndarray) -> np.ndarray:
+    """float32 [R*C] current nearest distance per ray (objects so far and ground; inf: nothing)."""
+    t = (zkey >> 32).astype(np.int32).view(np.float32)
+    t = np.where(zkey == _EMPTY_KEY, np.float32(np.inf), t)
+    return np.minimum(t, t_ground)
+
+
+class _TileMax:
+    """The farthest hit in any rectangle of 8x8-cell tiles: a 2-D sparse table of maxima.
+
+    ``covered(r0, r1, c0, c1)`` (cell ranges, columns possibly past the wrap) is that maximum; an
+    object whose nearest possible hit is farther than it is hidden on every ray it could reach.
+    Padding tiles and rays with no hit yet count as infinitely far, which never hides anything.
+    """
+
+    def __init__(self, depth: np.ndarray, rows: int, cols: int, wrap: bool) -> None:
+        tr, tc = -(-rows // _TILE), -(-cols // _TILE)
+        pad = np.full((tr * _TILE, tc * _TILE), np.inf, dtype=np.float32)
+        pad[:rows, :cols] = depth.reshape(rows, cols)
+        base = pad.reshape(tr, _TILE, tc, _TILE).max(axis=(1, 3))
+        kr, kc = tr.bit_length(), tc.bit_length()
+        table = np.full((kr, kc, tr, tc), np.inf, dtype=np.float32)
+        table[0, 0] = base
+        for j in range(1, kc):
+            h, n = 1 << (j - 1), tc - (1 << j) + 1
+            table[0, j, :, :n] = np.maximum(table[0, j - 1, :, :n], table[0, j - 1, :, h:h + n])
+        for i in range(1, kr):
+            h, n = 1 << (i - 1), tr - (1 << i) + 1
+            table[i, :, :n] = np.maximum(table[i - 1, :, :n], table[i - 1, :, h:h + n])
+        self.table, self.shape, self.cols, self.wrap = table, (tr, tc), cols, wrap
+
+    def _query(self, a0, a1, b0, b1) -> np.ndarray:
+        """Max over tiles [a0, a1) x [b0, b1) (non-empty)."""
+        i = np.floor(np.log2(a1 - a0)).astype(np.int64)
+        j = np.floor(np.log2(b1 - b0)).astype(np.int64)
+        a2, b2 = a1 - (1 << i), b1 - (1 << j)
+        t = self.table
+        return np.maximum(np.maximum(t[i, j, a0, b0], t[i, j, a2, b0]), np.maximum(t[i, j, a0, b2], t[i, j, a2, b2]))
+
+    def covered(self, r0, r1, c0, c1) -> np.ndarray:
+        tc = self.shape[1]
+        a0, a1 = r0 // _TILE, -(-r1 // _TILE)
+        past = c1 > self.cols  # wrapped rectangles: [c0, cols) and [0, c1 - cols)
+        e1 = np.where(past, self.cols, c1)
+        out = self._query(a0, a1, c0 // _TILE, np.minimum(-(-e1 // _TILE), tc))
+        if past.any():
+            w = np.nonzero(past)[0]
+            second = self._query(a0[w], a1[w], np.zeros(len(w), np.int64),
+                                 np.minimum(-(-(c1[w] - self.cols) // _TILE), tc))
+            out[w] = np.maximum(out[w], second)
+        return out
+
+
 def cast(scene: Scene, grid: RayGrid, tmax: float) -> tuple[np.ndarray, np.ndarray]:
     """Nearest hit of every ray of a sensor.
+
+    Primitives go nearest first in a few passes; before each later pass, those hidden behind what
+    is already hit (:class:`_TileMax`) are dropped: in a street, the buildings along it hide most
+    of the town behind them, about a third of all ray-primitive pairs.
 
     Returns:
         t: float32 [rows * cols] hit distance in the grid's direction units (inf: none within tmax).
@@ -307,38 +369,25 @@ def cast(scene: Scene, grid: RayGrid, tmax: float) -> tuple[np.ndarray, np.ndarr
     rows, cols = grid.shape
     o = np.asarray(grid.origin, dtype=np.float64)
     dx, dy, dz = grid.dirs
+    t_ground = scene.ground.intersect(o, dx, dy, dz, tmax)
     zkey = np.full(rows * cols, _EMPTY_KEY, dtype=np.int64)
     corners, centre, radius = scene.bounds
     if len(corners):
         # Distance culling on the bounding sphere.
-        near = np.linalg.norm(centre - o, axis=1) - radius < tmax
-        idx = np.nonzero(near)[0]
-        r0, r1, c0, c1 = grid.rects(corners[idx], tmax)
-        keep = (r1 > r0) & (c1 > c0)
-        idx, r0, r1, c0, c1 = idx[keep], r0[keep], r1[keep], c0[keep], c1[keep]
-        kinds = scene.kind_of(idx)
-        nb, nc, _ = scene.counts
-        tables = (scene.boxes, scene.cylinders, scene.ellipsoids)
-        firsts = (0, nb, nb + nc)
-        for kind in range(3):
-            sel = np.nonzero(kinds == kind)[0]
+        idx = np.nonzero(np.linalg.norm(centre - o, axis=1) - radius < tmax)[0]
+        r0, r1, c0, c1, tmin = grid.rects(corners[idx], tmax)
+        keep = np.nonzero((r1 > r0) & (c1 > c0) & (tmin <= tmax))[0]
+        order = keep[np.argsort(tmin[keep], kind='stable')]
+        idx, r0, r1, c0, c1, tmin = idx[order], r0[order], r1[order], c0[order], c1[order], tmin[order]
+        bounds = [0, *np.searchsorted(tmin, _PASSES), len(idx)]
+        for p in range(len(bounds) - 1):
+            sel = np.arange(bounds[p], bounds[p + 1])
             if len(sel) == 0:
                 continue
-            n = (r1[sel] - r0[sel]) * (c1[sel] - c0[sel])
-            # Batches of whole rectangles of about _CHUNK pairs.
-            batch = (np.cumsum(n) - n) // _CHUNK
-            prep, hitter = _KINDS[kind]
-            terms = prep(tables[kind][idx[sel] - firsts[kind]], o)
-            for part in np.split(np.arange(len(sel)), np.nonzero(np.diff(batch))[0] + 1):
-                q = sel[part]
-                counts = n[part]
-                ray = _pairs(r0[q], r1[q], c0[q], c1[q], cols, grid.wrap_cols)
-                t = hitter([np.repeat(a[part], counts) for a in terms], dx[ray], dy[ray], dz[ray])
-                ok = np.nonzero(t <= tmax)[0]
-                gids = np.repeat(idx[q].astype(np.int64), counts)[ok]
-                key = (t[ok].view(np.int32).astype(np.int64) << 32) | gids
-                np.minimum.at(zkey, ray[ok], key)
-    t_ground = scene.ground.intersect(o, dx, dy, dz, tmax)
+            if p > 0:
+                tiles = _TileMax(_depth(zkey, t_ground), rows, cols, grid.wrap_cols)
+                sel = sel[tiles.covered(r0[sel], r1[sel], c0[sel], c1[sel]) >= tmin[sel]]
+            _intersect(scene, sel, idx, r0, r1, c0, c1, o, grid, zkey, tmax)
     t_obj = np.full(rows * cols, np.inf, dtype=np.float32)
     gid = np.full(rows * cols, NO_HIT, dtype=np.int32)
     hit = zkey != _EMPTY_KEY
@@ -347,3 +396,31 @@ def cast(scene: Scene, grid: RayGrid, tmax: float) -> tuple[np.ndarray, np.ndarr
     ground = t_ground < t_obj
     gid[ground] = GROUND_GID
     return np.minimum(t_obj, t_ground), gid
+
+
+def _intersect(scene: Scene, sel, idx, r0, r1, c0, c1, o, grid: RayGrid, zkey: np.ndarray, tmax: float) -> None:
+    """Intersect the rays of the rectangles ``sel`` with their primitives ``idx[sel]``; keep nearest in zkey."""
+    cols = grid.shape[1]
+    dx, dy, dz = grid.dirs
+    kinds = scene.kind_of(idx[sel])
+    nb, nc, _ = scene.counts
+    tables = (scene.boxes, scene.cylinders, scene.ellipsoids)
+    firsts = (0, nb, nb + nc)
+    for kind in range(3):
+        ks = sel[kinds == kind]
+        if len(ks) == 0:
+            continue
+        n = (r1[ks] - r0[ks]) * (c1[ks] - c0[ks])
+        # Batches of whole rectangles of about _CHUNK pairs.
+        batch = (np.cumsum(n) - n) // _CHUNK
+        prep, hitter = _KINDS[kind]
+        terms = prep(tables[kind][idx[ks] - firsts[kind]], o)
+        for part in np.split(np.arange(len(ks)), np.nonzero(np.diff(batch))[0] + 1):
+            q = ks[part]
+            counts = n[part]
+            ray = _pairs(r0[q], r1[q], c0[q], c1[q], cols, grid.wrap_cols)
+            t = hitter([np.repeat(a[part], counts) for a in terms], dx[ray], dy[ray], dz[ray])
+            ok = np.nonzero(t <= tmax)[0]
+            gids = np.repeat(idx[q].astype(np.int64), counts)[ok]
+            key = (t[ok].view(np.int32).astype(np.int64) << 32) | gids
+            np.minimum.at(zkey, ray[ok], key)
