@@ -4,7 +4,11 @@ Map: all 51 LiDAR scans of the sample. Queries: stereo pairs of frames 0:51:5, e
 --repeats times. Describers: training-free and the default network (ResNet-34/layer2 +
 NetVLAD-64, random weights with k-means centres: same speed as trained ones).
 Target on 2 cores: total <= 150 ms (SGBM about 120 ms of it).
-Run: .venv/bin/python bench/bench_query.py [--repeats 3]
+
+--cpu-time: one thread everywhere (OpenBLAS, OpenCV, torch) and the Localizer timed with
+``time.thread_time``: the CPU work of each stage, which other jobs on a shared machine do not
+inflate the way they inflate wall time (an upper bound of the uncontended 2-core wall time).
+Run: .venv/bin/python bench/bench_query.py [--repeats 3] [--cpu-time]
 """
 
 from __future__ import annotations
@@ -13,8 +17,15 @@ import argparse
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
+if '--cpu-time' in sys.argv:
+    # Before numpy loads: its OpenBLAS reads the thread count once.
+    os.environ['OPENBLAS_NUM_THREADS'] = '1'
+    os.environ['OMP_NUM_THREADS'] = '1'
+
+import cv2
 import numpy as np
 import torch
 
@@ -29,7 +40,12 @@ STAGES = ('depth', 'cloud', 'bev', 'descriptor', 'search', 'total')
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--repeats', type=int, default=3)
+    parser.add_argument('--cpu-time', action='store_true', help='single-thread CPU time per stage (see above)')
     args = parser.parse_args()
+    if args.cpu_time:
+        torch.set_num_threads(1)
+        cv2.setNumThreads(1)
+        Localizer.clock = staticmethod(time.thread_time)
     root = Path(os.environ.get('I2P_REC_KITTI_DIR', Path(__file__).resolve().parents[2] / 'shared/data/kitti_odometry'))
     if not (root / 'sequences/04').is_dir():
         print(f'bench_query: KITTI sample not found at {root}; set I2P_REC_KITTI_DIR')
@@ -60,7 +76,8 @@ def main() -> int:
     n = len(pairs) * args.repeats
     # Other work on the machine slows every figure: the load says how much to trust them.
     print(f'load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs')
-    print(f'one stereo query (1226x370), map of 51 scans, median of {n} queries, torch threads '
+    clock = 'CPU time of the one thread' if args.cpu_time else 'wall time'
+    print(f'one stereo query (1226x370), map of 51 scans, median of {n} queries, {clock}, torch threads '
           f'{torch.get_num_threads()}, OPENBLAS_NUM_THREADS={os.environ.get("OPENBLAS_NUM_THREADS", "unset")} (ms):')
     print(f'  {"stage":12s}' + ''.join(f'{name:>15s}' for name in rows))
     for k in STAGES:

@@ -89,6 +89,9 @@ class Localizer:
         index: None for exact numpy search, or a FAISS :class:`SearchIndex` kind/object over the map.
     """
 
+    #: the timer behind ``timing_ms`` (wall clock; a benchmark may set ``time.thread_time`` for CPU time)
+    clock = staticmethod(time.perf_counter)
+
     def __init__(
         self,
         database: MapDatabase,
@@ -150,9 +153,9 @@ class Localizer:
         self, left: np.ndarray, right: np.ndarray, camera: CameraModel, top_k: int | None = None,
     ) -> LocalizeResult:
         """Rectified uint8 left/right images ([H, W] or [H, W, 3]) of ``camera`` -> ranked map poses."""
-        t0 = time.perf_counter()
+        t0 = self.clock()
         depth = self.depth.estimate(left, right, camera)
-        return self._from_depth(depth, camera, top_k, t0, time.perf_counter())
+        return self._from_depth(depth, camera, top_k, t0, self.clock())
 
     def localize_mono(self, image: np.ndarray, camera: CameraModel, top_k: int | None = None) -> LocalizeResult:
         """One uint8 image -> ranked map poses, through the mono depth backend."""
@@ -160,19 +163,19 @@ class Localizer:
             msg = ('no mono depth backend configured: localize_mono needs a monocular depth estimator '
                    '(pass mono_depth=...); use localize_stereo with a stereo pair meanwhile')
             raise DepthError(msg)
-        t0 = time.perf_counter()
+        t0 = self.clock()
         depth = self.mono_depth.estimate(image, None, camera)
-        return self._from_depth(depth, camera, top_k, t0, time.perf_counter())
+        return self._from_depth(depth, camera, top_k, t0, self.clock())
 
     def localize_depth(self, depth: np.ndarray, camera: CameraModel, top_k: int | None = None) -> LocalizeResult:
         """Any float [H, W] metric depth map of ``camera`` (0 = none), e.g. the LiDAR oracle -> ranked map poses."""
-        t0 = time.perf_counter()
+        t0 = self.clock()
         depth = check_depth(depth, (camera.height, camera.width), 'localize_depth')
         return self._from_depth(depth, camera, top_k, t0, t0)
 
     def localize_cloud(self, points_bev: np.ndarray, top_k: int | None = None) -> LocalizeResult:
         """float [N, >=3] points already in the BEV frame (x right, y forward, z up) -> ranked map poses."""
-        t0 = time.perf_counter()
+        t0 = self.clock()
         pts = np.asarray(points_bev)
         if pts.ndim != 2 or pts.shape[1] < 3:
             msg = f'points must be [N, >=3] in the BEV frame, got shape {pts.shape}'
@@ -181,11 +184,11 @@ class Localizer:
             msg = 'points hold NaN or inf'
             raise ConfigError(msg)
         pts = crop_window(pts[:, :3], self.bev_config)
-        return self._from_points(pts, top_k, {'depth': 0.0}, t0, time.perf_counter())
+        return self._from_points(pts, top_k, {'depth': 0.0}, t0, self.clock())
 
     def localize_bev(self, bev: np.ndarray, top_k: int | None = None) -> LocalizeResult:
         """A ready float32 [rows, cols] BEV image -> ranked map poses (describe + search only)."""
-        t0 = time.perf_counter()
+        t0 = self.clock()
         bev = np.asarray(bev, dtype=np.float32)
         return self._describe_and_search(bev, top_k, {'depth': 0.0, 'cloud': 0.0, 'bev': 0.0}, t0)
 
@@ -194,19 +197,19 @@ class Localizer:
         return self._from_points(pts, top_k, {'depth': (t1 - t0) * 1000}, t0, t1)
 
     def _from_points(self, pts: np.ndarray, top_k, timing: dict, t0: float, t1: float) -> LocalizeResult:
-        t2 = time.perf_counter()
+        t2 = self.clock()
         bev = bev_image(pts, self.bev_config)
-        t3 = time.perf_counter()
+        t3 = self.clock()
         timing = {**timing, 'cloud': (t2 - t1) * 1000, 'bev': (t3 - t2) * 1000}
         return self._describe_and_search(bev, top_k, timing, t0)
 
     def _describe_and_search(self, bev: np.ndarray, top_k, timing: dict, t0: float) -> LocalizeResult:
-        t3 = time.perf_counter()
+        t3 = self.clock()
         query = self.database.project_queries(self.describer.describe(bev[None]))
-        t4 = time.perf_counter()
+        t4 = self.clock()
         k = self.top_k if top_k is None else int(top_k)
         idx, dist = self.database.search(query, k, self.index)
-        t5 = time.perf_counter()
+        t5 = self.clock()
         db = self.database
         candidates = [
             Candidate(rank=r + 1, index=int(i), frame=int(db.frame_ids[i]), distance=float(d),
