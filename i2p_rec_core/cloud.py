@@ -38,8 +38,18 @@ class CropMode(StrEnum):
 
 
 def transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a 4x4 transform to float [N, 3] points."""
-    return points @ T[:3, :3].T + T[:3, 3]
+    """Apply a 4x4 transform to float [N, 3] points (float64 result).
+
+    Written element-wise rather than ``points @ R.T``: a 3x3 GEMM over 10^5 points goes through
+    multi-threaded BLAS, which on a loaded 2-core machine costs 10x more than the arithmetic.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    R, t = np.asarray(T[:3, :3], dtype=np.float64), np.asarray(T[:3, 3], dtype=np.float64)
+    out = p[:, 0:1] * R[:, 0]
+    out += p[:, 1:2] * R[:, 1]
+    out += p[:, 2:3] * R[:, 2]
+    out += t
+    return out
 
 
 def backproject(u: np.ndarray, v: np.ndarray, depth: np.ndarray, camera: CameraModel) -> np.ndarray:
@@ -55,11 +65,36 @@ def project(points_bev: np.ndarray, camera: CameraModel) -> tuple[np.ndarray, np
     return camera.fx * p[:, 0] / p[:, 2] + camera.cx, camera.fy * p[:, 1] / p[:, 2] + camera.cy, p[:, 2]
 
 
+def _pixel_rays(camera: CameraModel, stride: int) -> np.ndarray:
+    """float32 [H', W', 3] BEV-frame direction of each (strided) pixel at unit depth, cached per camera."""
+    key = (camera.K.tobytes(), camera.width, camera.height, camera.T_bev_cam.tobytes(), stride)
+    rays = _RAY_CACHE.get(key)
+    if rays is None:
+        v, u = np.mgrid[0:camera.height:stride, 0:camera.width:stride]
+        cam = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones(u.shape)], axis=-1)
+        rays = (cam @ camera.T_bev_cam[:3, :3].T).astype(np.float32)
+        if len(_RAY_CACHE) >= 8:
+            _RAY_CACHE.pop(next(iter(_RAY_CACHE)))
+        _RAY_CACHE[key] = rays
+    return rays
+
+
+_RAY_CACHE: dict[tuple, np.ndarray] = {}
+
+
 def depth_to_points(depth: np.ndarray, camera: CameraModel, stride: int = 1) -> np.ndarray:
-    """float32 [N, 3] BEV-frame points of every valid (> 0) depth pixel (every ``stride``-th)."""
-    d = depth[::stride, ::stride]
-    v, u = np.nonzero(d > 0)
-    return backproject(u * stride, v * stride, d[v, u], camera).astype(np.float32)
+    """float32 [N, 3] BEV-frame points of every valid (> 0) depth pixel (every ``stride``-th), row-major order.
+
+    The same points as :func:`backproject` of the valid pixels (to float32 precision), computed as
+    ``ray(u, v) * d + t`` with per-pixel rays cached per camera, because this runs on every query
+    frame (~450k pixels).
+    """
+    d = np.ascontiguousarray(depth[::stride, ::stride]).ravel()
+    idx = np.flatnonzero(d > 0)
+    pts = _pixel_rays(camera, stride).reshape(-1, 3)[idx]
+    pts *= d[idx, None]
+    pts += camera.T_bev_cam[:3, 3].astype(np.float32)
+    return pts
 
 
 def points_to_camera(points_bev: np.ndarray, camera: CameraModel) -> np.ndarray:

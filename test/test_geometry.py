@@ -12,7 +12,6 @@ from i2p_rec_core.cloud import (
     crop_frustum,
     depth_to_points,
     lidar_points,
-    points_to_camera,
     project,
     transform,
 )
@@ -32,13 +31,14 @@ def test_backprojection_roundtrip():
     uu, vv, dd = project(backproject(u, v, d, CAM), CAM)
     assert np.allclose(uu, u, rtol=0, atol=1e-6) and np.allclose(vv, v, rtol=0, atol=1e-6)
     assert np.allclose(dd, d, rtol=1e-6, atol=0)
-    # The depth-map path lands every valid pixel on its own (u, v, d) to float32 precision.
+    # The depth-map path gives the same points as backproject() of its valid pixels (float32 precision).
     depth = np.zeros((CAM.height, CAM.width), np.float32)
     depth[v.astype(int), u.astype(int)] = d
-    back = points_to_camera(depth_to_points(depth, CAM), CAM)
-    _, _, pd = project_points(back, CAM, min_depth=0.0)
-    assert np.count_nonzero(depth) == len(back)
-    assert np.allclose(np.sort(pd), np.sort(depth[depth > 0]), rtol=1e-6)
+    vi, ui = np.nonzero(depth)
+    pts = depth_to_points(depth, CAM)
+    assert pts.dtype == np.float32 and len(pts) == len(vi)
+    assert np.allclose(pts, backproject(ui, vi, depth[vi, ui], CAM), rtol=0, atol=1e-4)
+    assert len(depth_to_points(depth, CAM, stride=2)) == np.count_nonzero(depth[::2, ::2])
     # BEV frame: forward is +y, up is +z, right is +x.
     p = transform(CAM.T_bev_cam, np.array([[1.0, -2.0, 10.0]]))
     assert np.allclose(p, [[1.0, 10.0, 2.0]])
