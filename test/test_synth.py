@@ -232,3 +232,63 @@ def test_ground_intersection_is_exact():
     assert hit.mean() > 0.9
     p = o[:, None] + d[:, hit] * t[hit]
     assert np.abs(p[2] - g.height(p[0], p[1])).max() < 1e-3
+
+
+def _random_scene(rng: np.random.Generator):
+    from i2p_rec_core.datasets.synth.scene import Scene
+
+    ground = Ground(0.0, (0.01, 0.0), (2e-5, 0.0, -2e-5))
+    n = 60
+    xy = rng.uniform(-40, 40, (3, n, 2))
+    boxes = np.column_stack([xy[0], rng.uniform(-1, 0, n), rng.uniform(1, 15, n), rng.uniform(0.1, 8, (n, 2)),
+                             rng.uniform(-np.pi, np.pi, n)])
+    cyl = np.column_stack([xy[1], np.full(n, -0.5), rng.uniform(0.5, 8, n), rng.uniform(0.05, 0.6, n)])
+    ell = np.column_stack([xy[2], rng.uniform(1, 8, n), rng.uniform(0.5, 4, n), rng.uniform(0.5, 4, n)])
+    m = 3 * n
+    return Scene(ground, boxes, cyl, ell, np.zeros(m, np.int16), np.ones((m, 3), np.float32),
+                 np.zeros((m, 2), np.float32))
+
+
+def test_culled_casting_equals_brute_force(monkeypatch):
+    """Rectangles, wrap-around and occlusion culling drop no hit: same result as every ray against every primitive."""
+    from i2p_rec_core.datasets.synth import scene as sc
+    from i2p_rec_core.datasets.synth.lidar import SphericalGrid
+    from i2p_rec_core.datasets.synth.render import PinholeGrid
+
+    rng = np.random.default_rng(7)
+    scene = _random_scene(rng)
+    # A sensor inside the scene, slightly tilted, some boxes across its image plane and azimuth 0.
+    yaw = 0.3
+    R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]) @ \
+        np.array([[1, 0, 0], [0, np.cos(0.02), -np.sin(0.02)], [0, np.sin(0.02), np.cos(0.02)]])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = [1.0, -2.0, 1.7]
+    cam = np.eye(4)
+    cam[:3, :3] = R @ np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # optical axes, looking along x
+    cam[:3, 3] = T[:3, 3]
+    grids = [PinholeGrid(kitti_intrinsics(96, 40), 96, 40, cam), SphericalGrid(np.deg2rad(np.linspace(10, -25, 24)),
+                                                                                 180, T)]
+    nb, nc, _ = scene.counts
+    tables = (scene.boxes, scene.cylinders, scene.ellipsoids)
+    for grid in grids:
+        t, gid = sc.cast(scene, grid, 60.0)
+        best = np.full(grid.dirs.shape[1], np.inf, np.float32)
+        best_gid = np.full(grid.dirs.shape[1], sc.NO_HIT)
+        for kind, (prep, hitter) in enumerate(sc._KINDS):
+            terms = prep(tables[kind], grid.origin)
+            for j in range(len(tables[kind])):
+                tj = hitter([a[j:j + 1] for a in terms], *grid.dirs)
+                g = j + (0, nb, nb + nc)[kind]
+                closer = (tj < best) & (tj <= 60.0)
+                best[closer], best_gid[closer] = tj[closer], g
+        tg = scene.ground.intersect(grid.origin, *grid.dirs, 60.0)
+        best_gid[tg < best] = sc.GROUND_GID
+        best = np.minimum(best, tg)
+        assert (best_gid != sc.NO_HIT).mean() > 0.5
+        assert np.array_equal(gid, best_gid)
+        assert np.allclose(t, best, rtol=1e-6, atol=1e-6)
+        monkeypatch.setattr(sc, '_PASSES', ())
+        t2, gid2 = sc.cast(scene, grid, 60.0)
+        monkeypatch.undo()
+        assert np.array_equal(gid, gid2) and np.array_equal(t, t2)

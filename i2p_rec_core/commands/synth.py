@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from ..errors import ConfigError
@@ -57,8 +58,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='camera image WIDTHxHEIGHT; K is KITTI-like, scaled (default: 1242x375)')
     p.add_argument('--blocks', type=_blocks, default=(5, 5),
                    help='town size in blocks NXxNY, ~90 m each (default: 5x5)')
-    p.add_argument('--workers', type=int, default=1,
-                   help='processes rendering frames in parallel (default: %(default)s)')
+    p.add_argument('--workers', type=int, default=min(2, os.cpu_count() or 1),
+                   help='processes rendering frames in parallel, ~1 frame/s each at 1242x375 '
+                        '(default: %(default)s, the CPUs up to 2)')
     p.add_argument('--overwrite', action='store_true', help='replace a sequence made with other parameters')
 
 

@@ -82,11 +82,35 @@ def camera_pose(world: World, index: int, cam: int) -> np.ndarray:
     return world.drive.T_world_cam0[index] @ T
 
 
+_NOISE: dict[tuple, np.ndarray] = {}
+_NOISE_MARGIN = 64
+
+
+def _noise_tile(height: int, width: int) -> np.ndarray:
+    """int16 [H + 64, W + 64, 3] sensor noise, sigma 1.5 grey levels (one fixed draw, cached)."""
+    key = (height, width)
+    tile = _NOISE.get(key)
+    if tile is None:
+        rng = np.random.default_rng(np.random.SeedSequence([height, width, 0x5E75]))
+        shape = (height + _NOISE_MARGIN, width + _NOISE_MARGIN, 3)
+        tile = np.round(rng.standard_normal(shape) * 1.5).astype(np.int16)
+        _NOISE.clear()
+        _NOISE[key] = tile
+    return tile
+
+
 def _sensor(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """What a real camera adds to the ideal image: slight optical blur and sensor noise (sigma 1.5 DN)."""
+    """What a real camera adds to the ideal image: slight optical blur and sensor noise.
+
+    The noise is a window at a random offset into one fixed noise field: independent between
+    the two cameras and between frames as far as matching can tell, at a fraction of the cost of
+    fresh normal draws per pixel.
+    """
+    h, w = rgb.shape[:2]
+    dy, dx = (int(v) for v in rng.integers(0, _NOISE_MARGIN + 1, 2))
+    noise = _noise_tile(h, w)[dy:dy + h, dx:dx + w]
     blurred = cv2.GaussianBlur(rgb, (3, 3), 0.5)
-    noise = rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(1.5)
-    return np.clip(blurred + noise + 0.5, 0, 255).astype(np.uint8)
+    return np.clip(blurred.astype(np.int16) + noise, 0, 255).astype(np.uint8)
 
 
 def render_frame(world: World, index: int, lidar: bool = True) -> FrameData:

@@ -199,7 +199,7 @@ class PinholeGrid:
                 za, zb = z[:, a], z[:, b]
                 cross = (za > near) != (zb > near)
                 with np.errstate(divide='ignore', invalid='ignore'):
-                    s = (near - za) / (zb - za)
+                    s = np.where(cross, (near - za) / (zb - za), 0.0)
                 pts.append((pc[:, a] + s[:, None] * (pc[:, b] - pc[:, a]))[:, None])
                 valid.append(cross[:, None])
         p = np.concatenate(pts, axis=1)

@@ -87,21 +87,20 @@ class Ground:
         """
         o = np.asarray(origin, dtype=np.float64)
         c, d, e = self.curvature
-        gx, gy = self.gradient(o[0], o[1])
-        ddx, ddy, ddz = (np.asarray(v, dtype=np.float64) for v in (dx, dy, dz))
-        C = o[2] - float(self.height(o[0], o[1]))
-        B = ddz - gx * ddx - gy * ddy
-        A = -0.5 * (c * ddx * ddx + 2 * d * ddx * ddy + e * ddy * ddy)
+        gx, gy = (float(v) for v in self.gradient(o[0], o[1]))
+        # float32 is plenty relative to the origin (the coefficients are O(1) and O(1e-5)).
+        C = np.float32(o[2] - float(self.height(o[0], o[1])))
+        B = dz - np.float32(gx) * dx - np.float32(gy) * dy
+        A = np.float32(-0.5 * c) * dx * dx - np.float32(d) * dx * dy - np.float32(0.5 * e) * dy * dy
         disc = B * B - 4 * A * C
         with np.errstate(divide='ignore', invalid='ignore'):
             q = -0.5 * (B + np.copysign(np.sqrt(np.maximum(disc, 0.0)), B))
             r1 = q / A
             r2 = C / q
-        r1 = np.where(r1 > 0, r1, np.inf)
-        r2 = np.where(r2 > 0, r2, np.inf)
-        t = np.where(disc >= 0, np.minimum(r1, r2), np.inf)
-        t = np.where((t <= tmax) & (C > 0), t, np.inf)
-        return t.astype(np.float32)
+        r1 = np.where(r1 > 0, r1, np.float32(np.inf))
+        r2 = np.where(r2 > 0, r2, np.float32(np.inf))
+        t = np.where((disc >= 0) & (np.minimum(r1, r2) <= tmax) & (C > 0), np.minimum(r1, r2), np.float32(np.inf))
+        return t.astype(np.float32, copy=False)
 
 
 @dataclass(frozen=True)

@@ -356,13 +356,16 @@ def _fill(roads: Roads, b: _Builder, rng: np.random.Generator):
                 s = node_width[na] + 4.0
                 while s < stop - 6.0:
                     p = pa + u * s + nrm * (half - _PARK / 2)
-                    slots.append((p[0], p[1], yaw if side > 0 else yaw + np.pi, 0.0))
+                    # right-hand traffic: cars on the left of u face the other way
+                    slots.append((p[0], p[1], yaw + np.pi if side > 0 else yaw, 0.0))
                     s += rng.uniform(5.6, 7.0)
 
     # Keep what is clear of every street (junction corners, streets passing behind lots).
     for (cx, cy, hx, hy, yaw), clearance, lot, make in pending:
         c, s = np.cos(yaw), np.sin(yaw)
-        gu, gv = np.meshgrid(np.linspace(-1, 1, 4), np.linspace(-1, 1, 4))
+        # Sample points at most ~3 m apart: narrower than any street with its sidewalks.
+        gu, gv = np.meshgrid(np.linspace(-1, 1, max(4, int(np.ceil(2 * hx / 3)) + 1)),
+                             np.linspace(-1, 1, max(4, int(np.ceil(2 * hy / 3)) + 1)))
         pts = np.stack([cx + gu * hx * c - gv * hy * s, cy + gu * hx * s + gv * hy * c], axis=-1).reshape(-1, 2)
         if roads.clearance(pts, lot).min() >= clearance:
             make()
@@ -376,7 +379,7 @@ def _fill(roads: Roads, b: _Builder, rng: np.random.Generator):
                 d = np.linalg.norm(roads.nodes - p, axis=1) - node_width
                 ok.append(d.min() > 3.0)
             else:
-                ok.append(roads.clearance(np.array([[x, y]]))[0] > 2.5)
+                ok.append(roads.clearance(np.array([[x, y]]), lot=True)[0] > 2.6)
         slots_arr = slots_arr[np.array(ok, dtype=bool)]
     return slots_arr, yards
 
@@ -484,7 +487,7 @@ def make_town(seed: int, blocks: tuple[int, int] = (5, 5)) -> Town:
     slots, yards = _fill(roads, b, r_fill)
     yard_slots = np.array(b.yard_slots, dtype=np.float64).reshape(-1, 4)
     if len(yard_slots):
-        ok = roads.clearance(yard_slots[:, :2]) > 2.5
+        ok = roads.clearance(yard_slots[:, :2], lot=True) > 2.6  # a car's half length off any sidewalk
         slots = np.concatenate([slots, yard_slots[ok]])
     raster, origin = _draw_raster(roads, yards, r_raster)
     return Town(int(seed), roads, b.scene(), slots, raster, origin, Textures(seed))
