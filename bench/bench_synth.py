@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -74,11 +75,17 @@ def main() -> int:
 
     if args.frames > 0:
         with tempfile.TemporaryDirectory() as tmp:
-            _, w, _ = _timed(lambda: generate_sequence(Path(tmp), '00', town_seed=args.town_seed, drive_seed=1,
+            kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+            _, w, c = _timed(lambda: generate_sequence(Path(tmp), '00', town_seed=args.town_seed, drive_seed=1,
                                                        frames=args.frames, workers=args.workers, progress=False))
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            c += (after.ru_utime + after.ru_stime) - (kids.ru_utime + kids.ru_stime)  # worker processes
             size = sum(p.stat().st_size for p in Path(tmp).rglob('*') if p.is_file())
-            print(f'sequence of {args.frames} frames with {args.workers} worker(s): {w:.1f} s '
-                  f'({args.frames / w:.2f} frames/s incl. town, drive and writing), {size / 2**20:.0f} MiB')
+            # CPU time is what other jobs on the machine do not inflate: on idle cores, a sequence
+            # takes about CPU / min(workers, cores).
+            print(f'sequence of {args.frames} frames with {args.workers} worker(s): {w:.1f} s wall '
+                  f'({args.frames / w:.2f} frames/s incl. town, drive and writing), {c / args.frames:.3f} CPU s/frame '
+                  f'(idle-machine estimate {c / min(args.workers, os.cpu_count() or 1):.0f} s), {size / 2**20:.0f} MiB')
 
     camera = CameraModel(world.K, width, height, 0.54)
     sgbm = SgbmDepth()
