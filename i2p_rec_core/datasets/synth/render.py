@@ -181,7 +181,10 @@ class PinholeGrid:
         self.shape = (int(height), int(width))
         self.R = np.asarray(T_world_cam[:3, :3], dtype=np.float64)
         self.origin = np.asarray(T_world_cam[:3, 3], dtype=np.float64)
-        self.dirs = (self.R.astype(np.float32) @ _camera_rays(self.K, int(width), int(height)))
+        rays = _camera_rays(self.K, int(width), int(height))
+        R = self.R.astype(np.float32)
+        # R @ rays with rays[2] == 1, row by row (a 3x3 @ 3xN matmul takes numpy's slow path).
+        self.dirs = np.stack([R[i, 0] * rays[0] + R[i, 1] * rays[1] + R[i, 2] for i in range(3)])
 
     def rects(self, corners: np.ndarray, tmax: float):
         """Pixel rectangles of bounding boxes, clipped to the near plane (see :class:`.scene.RayGrid`)."""
