@@ -9,20 +9,24 @@ import numpy as np
 
 from ..calib import CameraModel
 
-__all__ = ['OracleDepth', 'project_points']
+__all__ = ['OracleDepth', 'project_points', 'sparse_depth_image']
 
 
 def project_points(
     points_cam: np.ndarray, camera: CameraModel, min_depth: float = 0.1,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Project float [N, 3] optical-frame points; gives (u int, v int, depth float32) of those in view."""
+    """Project float [N, 3] optical-frame points; gives (u int, v int, depth float32) of those in view.
+
+    Pixel centres sit at integer coordinates (K's convention, and :func:`depth_to_points`'), so a
+    point belongs to the pixel its projection rounds to.
+    """
     z = points_cam[:, 2]
     front = z > min_depth
     p = points_cam[front]
     u = camera.fx * p[:, 0] / p[:, 2] + camera.cx
     v = camera.fy * p[:, 1] / p[:, 2] + camera.cy
-    ui = np.floor(u).astype(np.int64)
-    vi = np.floor(v).astype(np.int64)
+    ui = np.rint(u).astype(np.int64)
+    vi = np.rint(v).astype(np.int64)
     inside = (ui >= 0) & (ui < camera.width) & (vi >= 0) & (vi < camera.height)
     return ui[inside], vi[inside], p[inside, 2].astype(np.float32)
 
