@@ -1,0 +1,144 @@
+"""Training: loss by hand, a few real steps on the tiny synthetic town, exact resume, CLI, evaluation CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from i2p_rec_core.errors import ConfigError, DataError, ModelError
+from i2p_rec_core.train import DataSpec, TrainConfig, lazy_triplet_loss, load_frame_set, sample_points, train
+
+# Small radii: the tiny town's drive is only a few tens of metres long.
+TINY = dict(epochs=2, batch_size=4, triplets_per_epoch=4, hard_after=1, pos_radius=2.0, neg_radius=6.0,
+            negatives=4, num_points=256)
+
+
+def test_lazy_triplet_loss_by_hand():
+    a = torch.tensor([[1.0, 0.0]])
+    pos = torch.tensor([[[0.0, 1.0], [1.0, 0.0]]])  # closest positive: distance 0
+    neg = torch.tensor([[[0.0, 1.0], [-1.0, 0.0]]])  # squared distances 2 and 4
+    # max_j [0.5 + 0 - d_j]_+ = max(0, 0) = 0; with margin 3: max(1, 0) -> 1
+    assert float(lazy_triplet_loss(a, pos, neg, 0.5)) == pytest.approx(0.0)
+    assert float(lazy_triplet_loss(a, pos, neg, 3.0)) == pytest.approx(1.0)
+    pos2 = torch.tensor([[[0.0, 1.0], [0.0, -1.0]]])  # best positive at squared distance 2
+    assert float(lazy_triplet_loss(a, pos2, neg, 0.5)) == pytest.approx(0.5)
+
+
+def test_specs_and_config_checks():
+    s = DataSpec.parse('data/towns:00:0:3000:2')
+    assert (str(s.root), s.sequence, s.frames) == ('data/towns', '00', '0:3000:2')
+    assert DataSpec.parse('r:04').frames is None
+    with pytest.raises(ConfigError, match='bad data spec'):
+        DataSpec.parse('nosequence')
+    with pytest.raises(ConfigError, match='pos_radius < neg_radius'):
+        TrainConfig(pos_radius=30.0)
+    with pytest.raises(ConfigError, match='representation'):
+        TrainConfig(representation='voxels')
+
+
+def test_sample_points_thins_and_fills():
+    rng = np.random.default_rng(0)
+    dense = np.repeat(np.array([[0.05, 0.05, 0.05], [5.0, 5.0, 0.0]], np.float32), 500, axis=0)
+    out = sample_points(dense, 8, rng)
+    assert out.shape == (8, 3) and out.dtype == np.float32
+    # two voxels only: both appear, whatever the density of each
+    np.testing.assert_allclose(np.unique(out, axis=0), [[0.05, 0.05, 0.05], [5.0, 5.0, 0.0]], rtol=1e-6)
+    assert not sample_points(np.zeros((0, 3)), 4, rng).any()
+
+
+@pytest.fixture(scope='module')
+def tiny_sets(tiny_town, tmp_path_factory):
+    cache = tmp_path_factory.mktemp('cache')
+    spec = DataSpec(tiny_town, '00')
+    fs = load_frame_set(spec, 'sgbm', num_points=TINY['num_points'], cache_dir=cache, progress=False)
+    again = load_frame_set(spec, 'sgbm', num_points=TINY['num_points'], cache_dir=cache, progress=False)
+    return fs, again, cache
+
+
+def test_frame_set_cached(tiny_sets):
+    fs, again, cache = tiny_sets
+    assert len(list(cache.glob('frames_00_*.npz'))) == 1
+    assert fs.anchor_bev.shape == fs.lidar_bev.shape == (len(fs), 125, 125)
+    assert fs.anchor_points.shape == (len(fs), TINY['num_points'], 3)
+    assert fs.anchor_bev.max() > 0 and fs.lidar_bev.max() > 0  # real clouds, not empty images
+    np.testing.assert_array_equal(fs.anchor_bev, again.anchor_bev)
+    np.testing.assert_array_equal(fs.poses, again.poses)
+
+
+def test_train_checkpoints_and_resumes_exactly(tiny_sets, tmp_path):
+    from i2p_rec_core.model.checkpoint import load_checkpoint
+
+    fs = tiny_sets[0]
+    torch.set_num_threads(2)
+    config = TrainConfig(**TINY)
+    logs: list[str] = []
+    straight = train([fs], [fs], tmp_path / 'straight', config, log=logs.append, progress=False)
+    lines = (tmp_path / 'straight' / 'metrics.jsonl').read_text().splitlines()
+    assert len(lines) == 2
+    rec = [json.loads(x) for x in lines]
+    assert [r['epoch'] for r in rec] == [1, 2]
+    assert rec[0]['hard_negatives'] is False and rec[1]['hard_negatives'] is True
+    assert all(np.isfinite(r['loss']) and r['triplets_per_s'] > 0 and 0 <= r['val_recall@1'] <= 1 for r in rec)
+    _, extra = load_checkpoint(straight)
+    assert extra['training']['epoch'] == 2
+    # Stop after one epoch, resume to two: the same weights as the straight run.
+    # (no validation here: it reads the weights, never changes them or the RNG)
+    train([fs], [], tmp_path / 'split', TrainConfig(**{**TINY, 'epochs': 1}), log=logs.append, progress=False)
+    resumed = train([fs], [], tmp_path / 'split', config, resume=True, log=logs.append, progress=False)
+    a, b = load_checkpoint(straight)[0].state_dict(), load_checkpoint(resumed)[0].state_dict()
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    with pytest.raises(ConfigError, match='other settings'):
+        train([fs], [], tmp_path / 'split', TrainConfig(**{**TINY, 'lr': 1e-3}), resume=True, progress=False)
+    with pytest.raises(ModelError, match='nothing to resume'):
+        train([fs], [], tmp_path / 'none', config, resume=True, progress=False)
+
+
+def test_train_refuses_too_short_data(tiny_sets, tmp_path):
+    with pytest.raises(DataError, match='too short'):
+        train([tiny_sets[0]], [], tmp_path, TrainConfig(**{**TINY, 'neg_radius': 10_000.0}), progress=False)
+
+
+def test_points_baseline_trains_and_roundtrips(tiny_sets, tmp_path):
+    from i2p_rec_core.model.pointnetvlad import load_pointnetvlad
+
+    fs = tiny_sets[0]
+    path = train([fs], [fs], tmp_path, TrainConfig(**{**TINY, 'representation': 'points', 'epochs': 1}),
+                 log=lambda s: None, progress=False)
+    model, _ = load_pointnetvlad(path)
+    d = model.describe_points(fs.lidar_points[:3])
+    assert d.shape == (3, model.dim)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-5)
+    (tmp_path / 'bad.pt').write_bytes(b'not a model')
+    with pytest.raises(ModelError, match='not a readable'):
+        load_pointnetvlad(tmp_path / 'bad.pt')
+
+
+def test_train_and_evaluate_cli(tiny_town, tmp_path, capsys):
+    from i2p_rec_core.cli import main
+
+    out = tmp_path / 'run'
+    args = ['train', '--train', f'{tiny_town}:00', '--out', str(out), '--epochs', '1', '--batch-size', '4',
+            '--triplets-per-epoch', '4', '--pos-radius', '2', '--neg-radius', '6', '--threads', '2']
+    assert main(args) == 0
+    assert (out / 'model.pt').is_file() and (out / 'train_state.pt').is_file()
+    assert main(['build-map', '--kitti-root', str(tiny_town), '--sequence', '00', '--model', str(out / 'model.pt'),
+                 '--out', str(tmp_path / 'map')]) == 0
+    report = tmp_path / 'eval.json'
+    evaluate = ['evaluate', '--map', str(tmp_path / 'map'), '--kitti-root', str(tiny_town), '--sequence', '00',
+                '--model', str(out / 'model.pt')]
+    assert main([*evaluate, '--json', str(report), '--plot', str(tmp_path / 'eval.png')]) == 0
+    r = json.loads(report.read_text())
+    for key in ('recall@1', 'recall@1%', 'recall_at_n', 'threshold_sweep', 'random_recall@1', 'top1_error_m',
+                'timing_ms', 'exact@1'):
+        assert key in r
+    assert r['describer'] == 'netvlad' and r['queries'] == r['map_size']
+    assert (tmp_path / 'eval.png').read_bytes()[:4] == b'\x89PNG'
+    # revisit on the map's own sequence: every query's own pass is excluded
+    assert main([*evaluate, '--frames', '0:30:3', '--protocol', 'revisit', '--exclude-seconds', '0.5',
+                 '--json', str(report)]) == 0
+    assert json.loads(report.read_text())['exclude_seconds'] == 0.5
