@@ -187,10 +187,25 @@ def sample_points(points: np.ndarray, n: int, rng: np.random.Generator, voxel: f
     return p[idx]
 
 
+#: the modules whose code decides what a cached frame holds (the depth source's own module is added)
+_CACHE_CODE = ('bev.py', 'cloud.py', 'calib.py', 'datasets/kitti.py', 'depth/base.py')
+
+
+def _code_fingerprint(depth: str) -> str:
+    """sha256 of the source of the modules a cached frame depends on, so a code change recomputes it."""
+    pkg = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for name in (*_CACHE_CODE, f'depth/{depth}.py'):
+        h.update(name.encode())
+        h.update((pkg / name).read_bytes())
+    return h.hexdigest()
+
+
 def _cache_key(spec: DataSpec, frames: list[int], depth: str, bev: BevConfig, crop: str, num_points: int,
                fingerprint: str) -> str:
     key = {'v': _CACHE_VERSION, 'root': str(spec.root.resolve()), 'seq': spec.sequence, 'frames': frames,
-           'depth': depth, 'bev': bev.to_dict(), 'crop': crop, 'points': num_points, 'data': fingerprint}
+           'depth': depth, 'bev': bev.to_dict(), 'crop': crop, 'points': num_points, 'data': fingerprint,
+           'code': _code_fingerprint(depth)}
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
 
 
@@ -200,8 +215,9 @@ def load_frame_set(
 ) -> FrameSet:
     """Anchor and LiDAR BEVs / point sets of a sequence range, from the cache or computed (then cached).
 
-    The cache key holds the resolved root, sequence, frames, depth source, BEV config, crop, point count
-    and the size/mtime of the sequence's poses and calib files, so a regenerated sequence is recomputed.
+    The cache key holds the resolved root, sequence, frames, depth source, BEV config, crop, point count,
+    the size/mtime of the sequence's poses and calib files (a regenerated sequence is recomputed) and a hash
+    of the geometry and depth code (a changed projection is recomputed).
     """
     from tqdm import tqdm
 
@@ -542,7 +558,8 @@ def train(
         return out_dir / 'model.pt'
     log(f'training {rep} model, {sum(p.numel() for p in model.parameters())} parameters, dim {model.dim}; '
         f'{n_anchor} anchors, {len(pool.lidar)} LiDAR items, {per_epoch} triplets/epoch')
-    for epoch in range(start_epoch, config.epochs):
+    def _epoch(epoch: int) -> None:
+        nonlocal best
         t0 = time.perf_counter()
         hard = epoch >= config.hard_after
         order = rng.permutation(n_anchor)[:per_epoch]
@@ -608,6 +625,14 @@ def train(
             'best': best,
         })
         log(json.dumps({k: v for k, v in record.items() if k != 'val'}))
+
+    try:
+        for epoch in range(start_epoch, config.epochs):
+            _epoch(epoch)
+    except KeyboardInterrupt:
+        # Every file is replaced atomically at an epoch's end: what is on disk is the last finished epoch.
+        log(f'interrupted: {out_dir} holds epoch {len(history)}, its last finished one (continue with --resume)')
+        raise
     return out_dir / 'model.pt'
 
 

@@ -84,9 +84,17 @@ def test_train_checkpoints_and_resumes_exactly(tiny_sets, tmp_path):
     assert all(np.isfinite(r['loss']) and r['triplets_per_s'] > 0 and 0 <= r['val_recall@1'] <= 1 for r in rec)
     _, extra = load_checkpoint(straight)
     assert extra['training']['epoch'] == 2
-    # Stop after one epoch, resume to two: the same weights as the straight run.
+    # Interrupted (Ctrl-C) right after epoch 1, resumed to two: the same weights as the straight run.
     # (no validation here: it reads the weights, never changes them or the RNG)
-    train([fs], [], tmp_path / 'split', TrainConfig(**{**TINY, 'epochs': 1}), log=logs.append, progress=False)
+    def stop_after_first_epoch(line: str) -> None:
+        logs.append(line)
+        if line.startswith('{'):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train([fs], [], tmp_path / 'split', config, log=stop_after_first_epoch, progress=False)
+    assert 'holds epoch 1' in logs[-1]
+    assert len((tmp_path / 'split' / 'metrics.jsonl').read_text().splitlines()) == 1
     resumed = train([fs], [], tmp_path / 'split', config, resume=True, log=logs.append, progress=False)
     a, b = load_checkpoint(straight)[0].state_dict(), load_checkpoint(resumed)[0].state_dict()
     assert a.keys() == b.keys()

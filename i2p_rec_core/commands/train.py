@@ -23,7 +23,8 @@ Query BEVs are computed once and cached (npz) in --cache-dir. Outputs in --out:
   best.pt         best validation recall@1 (revisit recall when the validation data has revisits)
   train_state.pt  model + optimizer + RNG state for --resume (continues exactly)
   metrics.jsonl   one JSON line per epoch (loss, triplets/s, validation recall), also printed
-Every file is written atomically at the end of each epoch: Ctrl-C leaves the last good epoch.
+Every file is written atomically at the end of each epoch: Ctrl-C (or SIGTERM) leaves the last
+finished epoch; --resume with the same settings (a larger --epochs is fine) continues it exactly.
 """
 
 
@@ -58,13 +59,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--resume', action='store_true', help='continue from OUT/train_state.pt')
 
 
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def run(args: argparse.Namespace) -> int:
+    import signal
+
     import torch
 
     from ..train import DataSpec, TrainConfig, load_frame_set, train
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    # `kill` (SIGTERM) stops a background run like Ctrl-C does: at once, leaving the last finished epoch.
+    signal.signal(signal.SIGTERM, _raise_interrupt)
     config = TrainConfig(
         representation=args.representation, depth=args.depth, epochs=args.epochs, batch_size=args.batch_size,
         lr=args.lr, margin=args.margin, pos_radius=args.pos_radius, neg_radius=args.neg_radius,
