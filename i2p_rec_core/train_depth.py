@@ -75,6 +75,8 @@ class DepthTrainConfig:
     flip: bool = True
     jitter: float = 1.0  # 0 = no photometric augmentation, 1 = the documented ranges
     silog_lambda: float = 0.85
+    structure_weight: float = 1.0  # loss weight of pixels off the road plane (walls, cars, trees) vs road ones
+    camera_height: float = 1.65  # metres above the road (KITTI, and the synthetic towns): finds the road pixels
     valid_weight: float = 0.2
     samples_per_epoch: int = 0  # 0 = every training frame once per epoch
     val_frames: int = 60  # validation frames used (evenly spaced), 0 = all
@@ -91,7 +93,8 @@ class DepthTrainConfig:
         if self.crop_width % 32:
             msg = f'crop_width must be a multiple of 32, got {self.crop_width}'
             raise ConfigError(msg)
-        if not self.lr > 0 or not self.lr_final > 0 or self.zoom_max < 1 or not 0 <= self.silog_lambda < 1:
+        if (not self.lr > 0 or not self.lr_final > 0 or self.zoom_max < 1 or not 0 <= self.silog_lambda < 1
+                or not self.structure_weight > 0 or not self.camera_height > 0):
             msg = f'need lr, lr_final > 0, zoom_max >= 1 and 0 <= silog_lambda < 1, got {self}'
             raise ConfigError(msg)
 
@@ -208,17 +211,19 @@ def load_depth_frames(
 # --------------------------------------------------------------------------- losses and metrics
 
 
-def silog_loss(pred, target, mask, lam: float):
+def silog_loss(pred, target, mask, lam: float, weight=None):
     """Scale-invariant log loss per image, averaged: sqrt(mean(g^2) - lam mean(g)^2), g = log pred - log target.
 
-    pred, target: float tensors [B, 1, H, W] (target > 0 where ``mask``); mask: bool [B, 1, H, W].
+    pred, target: float tensors [B, 1, H, W] (target > 0 where ``mask``); mask: bool [B, 1, H, W];
+    weight: optional float [B, 1, H, W] pixel weights of the means.
     """
     import torch
 
     g = torch.where(mask, torch.log(pred.clamp_min(1e-3)) - torch.log(target.clamp_min(1e-3)), 0.0)
-    n = mask.sum(dim=(1, 2, 3)).clamp_min(1)
-    m1 = g.sum(dim=(1, 2, 3)) / n
-    m2 = (g * g).sum(dim=(1, 2, 3)) / n
+    w = mask.float() if weight is None else weight * mask
+    n = w.sum(dim=(1, 2, 3)).clamp_min(1e-6)
+    m1 = (w * g).sum(dim=(1, 2, 3)) / n
+    m2 = (w * g * g).sum(dim=(1, 2, 3)) / n
     has = mask.flatten(1).any(dim=1)
     per = torch.sqrt((m2 - lam * m1 * m1).clamp_min(1e-8))
     return (per * has).sum() / has.sum().clamp_min(1)
@@ -256,7 +261,8 @@ def _jitter(img: np.ndarray, rng: np.random.Generator, strength: float) -> np.nd
 
 def _sample(fr: DepthFrames, i: int, config: DepthTrainConfig, model_config, rng: np.random.Generator | None):
     """One training (or, with rng None, validation) sample: image [3,H,W], rays [2,H,W], canonical target
-    [1,H,W] (0 = none), validity target [1,H,W], dense flag."""
+    [1,H,W] (0 = none), validity target [1,H,W], dense flag, focal length, loss weights [1,H,W]."""
+    from .depth.align import road_depth
     from .depth.learned import ray_planes, working_focal, working_size
 
     h_c, w_c = fr.images.shape[1:3]
@@ -286,28 +292,35 @@ def _sample(fr: DepthFrames, i: int, config: DepthTrainConfig, model_config, rng
     dep = cv2.resize(dep, (out_w, rows), interpolation=cv2.INTER_NEAREST)
     x = _jitter(img, rng, config.jitter) if rng is not None else img.astype(np.float32) / 255.0
     rays = ray_planes(crop_cam, out_w, rows, flip=flip)
+    weight = np.ones((1, rows, out_w), np.float32)
+    if config.structure_weight != 1.0:
+        # Road pixels are many and easy (their depth follows from the row); what places differ by stands on it.
+        road = road_depth(crop_cam, config.camera_height, (rows, out_w))
+        on_road = (road > 0) & (np.abs(dep - road) < 0.05 * road)
+        weight[0, (dep > 0) & ~on_road] = config.structure_weight
     if flip:
         x = x[:, ::-1]
         dep = dep[:, ::-1]
+        weight = weight[:, :, ::-1]
     focal = working_focal(crop_cam, out_w, rows)
     canon = dep * np.float32(model_config.f_ref / focal)
     return (np.ascontiguousarray(x.transpose(2, 0, 1)), rays, np.ascontiguousarray(canon[None]),
-            np.ascontiguousarray((dep > 0)[None]), bool(fr.dense[i]), focal)
+            np.ascontiguousarray((dep > 0)[None]), bool(fr.dense[i]), focal, np.ascontiguousarray(weight))
 
 
 def _batch(items):
     import torch
 
-    xs, rays, tg, valid, dense, _ = zip(*items)
+    xs, rays, tg, valid, dense, _, weight = zip(*items)
     return (torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(rays)), torch.from_numpy(np.stack(tg)),
-            torch.from_numpy(np.stack(valid)), torch.tensor(dense))
+            torch.from_numpy(np.stack(valid)), torch.tensor(dense), torch.from_numpy(np.stack(weight)))
 
 
 def _loss(model, batch, config: DepthTrainConfig):
     import torch
     from torch.nn import functional as F
 
-    x, rays, target, valid, dense = batch
+    x, rays, target, valid, dense, weight = batch
     outs = model(x, rays)
     mc = model.config
     mask = (target >= mc.min_depth) & (target <= mc.max_depth)
@@ -315,7 +328,7 @@ def _loss(model, batch, config: DepthTrainConfig):
     total = 0.0
     for s in range(4):
         sig = outs[s] if s == 0 else F.interpolate(outs[s], size=size, mode='bilinear', align_corners=False)
-        total = total + silog_loss(model.to_depth(sig), target, mask, config.silog_lambda) / 4
+        total = total + silog_loss(model.to_depth(sig), target, mask, config.silog_lambda, weight) / 4
     silog = total
     if dense.any() and config.valid_weight > 0:
         logits = outs[4][dense]
@@ -340,7 +353,7 @@ def validate_depth(model, sets: Sequence[DepthFrames], config: DepthTrainConfig)
             if config.val_frames and len(idx) > config.val_frames:
                 idx = idx[np.linspace(0, len(idx) - 1, config.val_frames).round().astype(np.int64)]
             for i in idx:
-                x, rays, canon, valid, dense, focal = _sample(fr, int(i), config, mc, None)
+                x, rays, canon, valid, dense, focal, _ = _sample(fr, int(i), config, mc, None)
                 outs = model(torch.from_numpy(x)[None], torch.from_numpy(rays)[None])
                 d = (model.to_depth(outs[0])[0, 0] * (focal / mc.f_ref)).numpy()
                 gt = canon[0] * (focal / mc.f_ref)

@@ -28,6 +28,16 @@ onnx = pytest.importorskip('onnx')
 pytest.importorskip('onnxruntime')
 from onnx import TensorProto, helper  # noqa: E402
 
+
+@pytest.fixture(autouse=True, scope='module')
+def _one_torch_thread():
+    """Tiny networks run fastest on one thread; two threads on a shared, busy machine spin at every barrier."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 W, H = 128, 64  # image size
 NW, NH = 64, 32  # network input size
 
@@ -374,6 +384,20 @@ def test_relative_torchscript_model_is_made_metric_by_the_road(tmp_path):
 
 
 # -- the factory ------------------------------------------------------------------------------------------
+
+def test_depth_fingerprint_follows_model_and_sidecar(tmp_path):
+    from i2p_rec_core.depth import depth_fingerprint
+
+    path = script(Constant(0.05), tmp_path / 'inv.pt')
+    write_sidecar(path, {**MONO, 'output': {'kind': 'inverse_depth'}})
+    first = depth_fingerprint(f'torchscript:{path}')
+    assert depth_fingerprint(f'torchscript:{path}') == first
+    write_sidecar(path, {**MONO, 'output': {'kind': 'inverse_depth', 'max_depth': 60.0}})
+    assert depth_fingerprint(f'torchscript:{path}') != first
+    assert depth_fingerprint('sgbm') != depth_fingerprint('oracle')
+    with pytest.raises(ConfigError, match='cannot read depth model file'):
+        depth_fingerprint(f'onnx:{tmp_path / "missing.onnx"}')
+
 
 def test_factory_names_and_errors(tmp_path):
     assert isinstance(build_depth('sgbm'), SgbmDepth)

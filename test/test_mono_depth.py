@@ -17,6 +17,7 @@ from i2p_rec_core.depth.learned import (
     LearnedMonoDepth,
     MonoDepthConfig,
     MonoDepthNet,
+    depth_edges,
     load_mono_depth,
     ray_planes,
     save_mono_depth,
@@ -25,6 +26,16 @@ from i2p_rec_core.depth.learned import (
 from i2p_rec_core.errors import ConfigError, DepthError, ModelError
 from i2p_rec_core.train import DataSpec
 from i2p_rec_core.train_depth import DepthTrainConfig, load_depth_frames, silog_loss, train_depth
+
+
+@pytest.fixture(autouse=True, scope='module')
+def _one_torch_thread():
+    """Tiny networks run fastest on one thread; two threads on a shared, busy machine spin at every barrier."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
 
 #: a small network so that tests train in seconds
 SMALL = {'width': 8, 'decoder': (4, 8, 8, 16, 16), 'height': 64}
@@ -76,6 +87,14 @@ def test_focal_length_is_handled_explicitly():
     np.testing.assert_allclose(d2, 2 * d1, rtol=1e-4)
     with pytest.raises(DepthError, match='image is 320x96 but the camera'):
         est.estimate(img, None, kitti_like(1242, 375))
+
+
+def test_edge_filter_marks_depth_jumps_only():
+    d = np.full((20, 30), 10.0, np.float32)
+    d[:, 15:] = 20.0  # a wall edge: 10 m in front of 20 m
+    d[5:, :] *= np.linspace(1.0, 1.02, 30, dtype=np.float32)  # a gentle slope is not an edge
+    edges = depth_edges(d, 0.1)
+    assert edges[:, 14:16].all() and not edges[:, :14].any() and not edges[:, 16:].any()
 
 
 def test_checkpoint_roundtrip_and_bad_files(tmp_path):

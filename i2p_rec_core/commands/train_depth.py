@@ -51,6 +51,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--jitter', type=float, default=d.jitter,
                    help='photometric augmentation strength, 0 = off (default: %(default)s)')
     p.add_argument('--no-flip', action='store_true', help='no horizontal flips')
+    p.add_argument('--structure-weight', type=float, default=d.structure_weight,
+                   help='loss weight of pixels off the road plane (walls, cars, trees; default: %(default)s)')
+    p.add_argument('--camera-height', type=float, default=d.camera_height,
+                   help='camera height above the road in metres, to tell road pixels (default: %(default)s)')
     p.add_argument('--samples-per-epoch', type=int, default=d.samples_per_epoch,
                    help='frames drawn per epoch, 0 = all (default: %(default)s)')
     p.add_argument('--val-frames', type=int, default=d.val_frames,
@@ -82,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_final=args.lr_final, seed=args.seed,
         supervision=args.supervision, crop_width=args.crop_width, zoom_max=args.zoom_max, flip=not args.no_flip,
         jitter=args.jitter, samples_per_epoch=args.samples_per_epoch, val_frames=args.val_frames, model=model,
+        structure_weight=args.structure_weight, camera_height=args.camera_height,
     )
     mc = MonoDepthConfig(**model)
     cache = args.cache_dir or args.out / 'cache'

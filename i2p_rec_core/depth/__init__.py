@@ -7,7 +7,7 @@ Build any of them by name with :func:`build_depth` (``sgbm``, ``mono``, ``mono:P
 
 from .align import GroundAligner, fit_ground, road_depth
 from .base import DepthEstimator, check_depth, check_pair
-from .factory import DEPTH_SPEC_HELP, build_depth, describe_depth, parse_depth_spec
+from .factory import DEPTH_SPEC_HELP, build_depth, depth_fingerprint, describe_depth, parse_depth_spec
 from .onnx import OnnxDepth
 from .oracle import OracleDepth, project_points, sparse_depth_image
 from .sgbm import SgbmConfig, SgbmDepth
@@ -27,6 +27,7 @@ __all__ = [
     'build_depth',
     'check_depth',
     'check_pair',
+    'depth_fingerprint',
     'describe_depth',
     'fit_ground',
     'load_spec',

@@ -19,7 +19,7 @@ from pathlib import Path
 from ..errors import ConfigError
 from .base import DepthEstimator
 
-__all__ = ['DEPTH_SPEC_HELP', 'build_depth', 'describe_depth', 'parse_depth_spec']
+__all__ = ['DEPTH_SPEC_HELP', 'build_depth', 'depth_fingerprint', 'describe_depth', 'parse_depth_spec']
 
 DEPTH_SPEC_HELP = ('depth back-end: sgbm (stereo), mono (shipped network), mono:PATH (own checkpoint), '
                    'torchscript:PATH or onnx:PATH (model + sidecar, see docs/depth_backends.md)')
@@ -67,7 +67,8 @@ def build_depth(
         spec: see the module docstring.
         require: ``'mono'`` or ``'stereo'``: the mode the caller runs in (None: either).
         sidecar: sidecar path or mapping for torchscript/onnx (default: found next to the model).
-        camera_height: metres above the road, for relative models' ground alignment (overrides the sidecar).
+        camera_height: metres from the camera down to the road: relative models' ground alignment (overrides the
+            sidecar); for ``mono`` it turns on the per-frame ground-plane scale refinement.
         threads: CPU threads for onnxruntime / the mono network (None: library default).
         device: torch device for torchscript and mono.
     """
@@ -83,7 +84,7 @@ def build_depth(
         elif kind == 'mono':
             from .learned import LearnedMonoDepth
 
-            estimator = LearnedMonoDepth.from_file(path, device=device, threads=threads)
+            estimator = LearnedMonoDepth.from_file(path, device=device, threads=threads, ground_height=camera_height)
         elif kind == 'torchscript':
             from .torchscript import TorchScriptDepth
 
@@ -109,3 +110,47 @@ def describe_depth(estimator: DepthEstimator) -> str:
     """A short human-readable name of an estimator (for logs and JSON outputs)."""
     path = getattr(estimator, 'path', None)
     return f'{type(estimator).__name__}({path})' if path else type(estimator).__name__
+
+
+#: source files each back-end's output depends on (relative to i2p_rec_core/depth/)
+_CODE = {
+    'sgbm': ('base.py', 'sgbm.py'),
+    'oracle': ('base.py', 'oracle.py'),
+    'mono': ('base.py', 'learned.py', 'align.py'),
+    'torchscript': ('base.py', 'external.py', 'sidecar.py', 'align.py', 'torchscript.py'),
+    'onnx': ('base.py', 'external.py', 'sidecar.py', 'align.py', 'onnx.py'),
+}
+
+
+def depth_fingerprint(spec: str, sidecar: str | Path | None = None) -> str:
+    """sha256 of everything the depth of back-end ``spec`` depends on: its source files, and for learned
+    back-ends the model file (and its sidecar). Caches of depth-derived data key on it, so a retrained
+    model or an edited sidecar recomputes them."""
+    import hashlib
+
+    from .sidecar import find_sidecar
+
+    kind = 'oracle' if isinstance(spec, str) and spec.strip().lower() == 'oracle' else parse_depth_spec(spec)[0]
+    path = None if kind in ('sgbm', 'oracle') else parse_depth_spec(spec)[1]
+    here = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for name in _CODE[kind]:
+        h.update(name.encode())
+        h.update((here / name).read_bytes())
+    files = []
+    if kind == 'mono':
+        from .learned import DEFAULT_DEPTH_MODEL
+
+        files.append(path or DEFAULT_DEPTH_MODEL)
+    elif kind in ('torchscript', 'onnx'):
+        files.append(path)
+        side = Path(sidecar) if sidecar is not None else find_sidecar(path)
+        if side is not None:
+            files.append(side)
+    for f in files:
+        try:
+            h.update(Path(f).read_bytes())
+        except OSError as err:
+            msg = f'{f}: cannot read depth model file ({err.strerror or err})'
+            raise ConfigError(msg) from None
+    return h.hexdigest()

@@ -48,6 +48,7 @@ __all__ = [
     'LearnedMonoDepth',
     'MonoDepthConfig',
     'MonoDepthNet',
+    'depth_edges',
     'load_mono_depth',
     'ray_planes',
     'save_mono_depth',
@@ -77,6 +78,9 @@ class MonoDepthConfig:
         f_ref: canonical focal length in working-resolution pixels.
         out_min_depth, out_max_depth: metric depths outside this range are reported invalid (0).
         valid_threshold: pixels whose validity probability is below this are reported invalid.
+        edge_filter: when > 0, pixels whose 3x3 neighbourhood spans a depth ratio above ``1 + edge_filter``
+            are reported invalid: depth edges that a network smooths would otherwise become "flying"
+            points between an object and what lies behind it in the BEV.
     """
 
     width: int = 32
@@ -89,6 +93,7 @@ class MonoDepthConfig:
     out_min_depth: float = 1.0
     out_max_depth: float = 80.0
     valid_threshold: float = 0.5
+    edge_filter: float = 0.0
 
     def __post_init__(self) -> None:
         if self.width < 4 or len(self.decoder) != 5 or any(int(c) < 1 for c in self.decoder):
@@ -150,6 +155,13 @@ def ray_planes(camera: CameraModel, cols: int, rows: int, flip: bool = False) ->
 def working_focal(camera: CameraModel, cols: int, rows: int) -> float:
     """Focal length at the working resolution: the geometric mean of the scaled fx, fy."""
     return float(np.sqrt(camera.fx * cols / camera.width * camera.fy * rows / camera.height))
+
+
+def depth_edges(depth: np.ndarray, ratio: float) -> np.ndarray:
+    """bool [H, W]: pixels whose 3x3 neighbourhood spans depths with ``max / min > 1 + ratio``."""
+    kernel = np.ones((3, 3), np.uint8)
+    d = depth.astype(np.float32)
+    return cv2.dilate(d, kernel) > cv2.erode(d, kernel) * np.float32(1.0 + ratio)
 
 
 def _conv(cin: int, cout: int) -> nn.Sequential:
@@ -289,22 +301,31 @@ class LearnedMonoDepth:
         model: the network (put in eval mode).
         device: torch device.
         threads: when given, ``torch.set_num_threads(threads)`` (process-wide; torch has no per-model setting).
+        ground_height: when given (metres from the camera centre down to the road), every frame's depth is
+            rescaled so that the road agrees with a flat road that far below the camera (the ground-plane
+            fit of :mod:`i2p_rec_core.depth.align`, ``scale`` mode, 10 % inlier tolerance). It corrects a
+            global scale error, e.g. of a network trained on one camera rig or on synthetic images and run
+            on another; frames where the fit fails keep the network's own scale (counted in ``ground_failed``).
     """
 
     needs_right = False
 
     def __init__(self, model: MonoDepthNet, device: str = 'cpu', threads: int | None = None,
-                 path: Path | None = None) -> None:
+                 path: Path | None = None, ground_height: float | None = None) -> None:
         self.model = model.to(device).eval()
         self.config = model.config
         self.device = device
         self.path = path
+        self.ground_height = ground_height
+        #: frames rescaled by the ground fit / frames where it failed (network scale kept)
+        self.ground_fitted = 0
+        self.ground_failed = 0
         if threads is not None:
             torch.set_num_threads(int(threads))
 
     @classmethod
     def from_file(cls, path: str | Path | None = None, device: str = 'cpu', threads: int | None = None,
-                  ) -> LearnedMonoDepth:
+                  ground_height: float | None = None) -> LearnedMonoDepth:
         """Load a checkpoint (default: the shipped model)."""
         path = Path(path) if path is not None else DEFAULT_DEPTH_MODEL
         if path == DEFAULT_DEPTH_MODEL and not path.is_file():
@@ -312,7 +333,7 @@ class LearnedMonoDepth:
                    'train one with i2p-rec train-depth and pass mono:PATH')
             raise ModelError(msg)
         model, _ = load_mono_depth(path)
-        return cls(model, device, threads, path)
+        return cls(model, device, threads, path, ground_height)
 
     def _inputs(self, image: np.ndarray, camera: CameraModel) -> tuple[torch.Tensor, torch.Tensor, float]:
         cols, rows = working_size(self.config, camera.width, camera.height)
@@ -340,6 +361,19 @@ class LearnedMonoDepth:
             msg = f'mono depth network {self.path}: output holds NaN or inf (corrupt weights?)'
             raise DepthError(msg)
         c = self.config
-        depth[(valid < c.valid_threshold) | (depth < c.out_min_depth) | (depth > c.out_max_depth)] = 0.0
+        if self.ground_height is not None:
+            from .align import fit_ground, road_depth
+
+            usable = np.where(valid >= c.valid_threshold, depth, 0.0)
+            fit = fit_ground(usable, road_depth(camera, self.ground_height, depth.shape), 'scale', tolerance=0.1)
+            if fit is not None and 0.5 <= fit.a <= 2.0:
+                depth *= np.float32(fit.a)
+                self.ground_fitted += 1
+            else:
+                self.ground_failed += 1
+        bad = (valid < c.valid_threshold) | (depth < c.out_min_depth) | (depth > c.out_max_depth)
+        if c.edge_filter > 0:
+            bad |= depth_edges(depth, c.edge_filter)
+        depth[bad] = 0.0
         full = cv2.resize(depth, (camera.width, camera.height), interpolation=cv2.INTER_NEAREST)
         return check_depth(full, (camera.height, camera.width), f'mono depth network {self.path}')
