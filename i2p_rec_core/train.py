@@ -126,7 +126,7 @@ class TrainConfig:
     representation: str = 'bev'
     depth: str = 'sgbm'
     epochs: int = 30
-    batch_size: int = 8
+    batch_size: int = 16
     lr: float = 1e-4
     margin: float = 0.5
     positives: int = 2
@@ -463,7 +463,7 @@ def _batch_negatives(idx: np.ndarray, pos: list[np.ndarray], pool: _Pool, config
     of LiDAR rows: the batch's positives plus ``2 x negatives`` random rows (random phase) or each
     anchor's 3 hardest negatives (hard phase). Every anchor still gets its own 10 negatives, all
     beyond its negative radius, chosen at random (random phase) or by smallest cached descriptor distance
-    (hard phase); the network then computes ~45 LiDAR BEVs for a batch of 8 instead of ~100, which is
+    (hard phase); the network then computes ~50 LiDAR BEVs for a batch of 16 instead of ~190, which is
     what makes an epoch of 1,000 triplets fit in minutes on 2 CPU cores. Rows missing after the shared set
     (an anchor with few valid ones) are topped up from the anchor's own negatives.
     """
