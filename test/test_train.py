@@ -149,4 +149,5 @@ def test_train_and_evaluate_cli(tiny_town, tmp_path, capsys):
     # revisit on the map's own sequence: every query's own pass is excluded
     assert main([*evaluate, '--frames', '0:30:3', '--protocol', 'revisit', '--exclude-seconds', '0.5',
                  '--json', str(report)]) == 0
-    assert json.loads(report.read_text())['exclude_seconds'] == 0.5
+    r = json.loads(report.read_text())
+    assert r['exclude_seconds'] == 0.5 and r['protocol'] == 'revisit' and 'exact@1' not in r

@@ -108,11 +108,13 @@ def run(args: argparse.Namespace) -> int:
         timings.append(res.timing_ms)
     elapsed = time.perf_counter() - t0
     ranked = rank_with_mask(order, candidates, k)
+    same_time = same_seq and args.protocol == 'same-time'
     query_xyz = np.stack([f.pose[:3, 3] for f in frames])
     ev = evaluate_retrieval(
         ranked, query_xyz, db.positions, args.threshold, candidates=candidates,
-        query_frames=np.array([f.index for f in frames]) if same_seq else None,
-        map_frames=db.frame_ids if same_seq else None, extra_thresholds=(3.0,),
+        # exact@1 only where the query's own scan can be retrieved: same-time on the map's own sequence
+        query_frames=np.array([f.index for f in frames]) if same_time else None,
+        map_frames=db.frame_ids if same_time else None, extra_thresholds=(3.0,),
     )
     report = {
         'protocol': args.protocol, 'depth': args.depth, 'map': str(args.map),
