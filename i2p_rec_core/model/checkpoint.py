@@ -143,7 +143,8 @@ def describer_for_map(identity: dict, model_path: str | Path | None = None):
     """The describer for a map whose schema names ``identity``.
 
     With ``model_path`` that file (or ``training-free``); without, the map's own: a training-free
-    map's describer is rebuilt from its recorded config, a NetVLAD map's is the shipped default model.
+    map's describer is rebuilt from its recorded config, a NetVLAD map's is the shipped model
+    (``i2p_rec_core/data/*.pt``) whose weights hash the schema records.
     The caller still checks the identity (``MapDatabase.check_describer``).
     """
     if model_path is not None:
@@ -156,10 +157,23 @@ def describer_for_map(identity: dict, model_path: str | Path | None = None):
             msg = f'map describer: {err}'
             raise ModelError(msg) from None
     if kind == 'netvlad':
-        if not DEFAULT_MODEL_PATH.is_file():
-            msg = (f'the map was built with a NetVLAD model (weights {str(identity.get("model_hash"))[:12]}); '
-                   f'pass its checkpoint (no default model at {DEFAULT_MODEL_PATH})')
-            raise ModelError(msg)
-        return load_describer(DEFAULT_MODEL_PATH)
+        return _shipped_model_with_hash(identity.get('model_hash'))
     msg = f'the map names an unknown describer kind {kind!r}'
+    raise ModelError(msg)
+
+
+def _shipped_model_with_hash(model_hash: str | None):
+    """The shipped checkpoint (default first) whose weights hash is ``model_hash``."""
+    from .descriptor import weights_hash
+
+    shipped = sorted(DEFAULT_MODEL_PATH.parent.glob('*.pt'), key=lambda p: (p != DEFAULT_MODEL_PATH, p.name))
+    for path in shipped:
+        try:
+            model, _ = load_checkpoint(path)
+        except ModelError:
+            continue  # another kind of shipped file (the Points baseline, the depth network)
+        if weights_hash(model) == model_hash:
+            return model
+    msg = (f'the map was built with a NetVLAD model (weights {str(model_hash)[:12]}) that is not one of the '
+           f'shipped models in {DEFAULT_MODEL_PATH.parent}: pass its checkpoint with --model')
     raise ModelError(msg)
