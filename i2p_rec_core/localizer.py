@@ -8,6 +8,7 @@ query gets is exactly ``pipeline.depth_bev``'s.
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -101,8 +102,14 @@ class Localizer:
         top_k: int = 10,
         bev_config: BevConfig | None = None,
         index: SearchIndex | str | None = None,
+        torch_threads: int | None = 1,
     ) -> None:
         database.check_describer(describer)
+        if torch_threads is not None and 'torch' in sys.modules:
+            # One query is a tiny workload: on 2 cores torch's second intra-op thread only adds
+            # synchronisation, and when another process holds a core it is ruinous (measured for the
+            # 8192-D network: 13 ms on 1 thread, 776 ms on 2). Process-wide, like every torch setting.
+            sys.modules['torch'].set_num_threads(int(torch_threads))
         self.bev_config = bev_config or describer.bev_config
         if self.bev_config != describer.bev_config:
             msg = f'query BEV config {self.bev_config} differs from the describer\'s {describer.bev_config}'
@@ -130,6 +137,7 @@ class Localizer:
         mono_depth: str | DepthEstimator | None = None,
         top_k: int = 10,
         index: str | None = None,
+        torch_threads: int | None = 1,
     ) -> Localizer:
         """Load a map and its describer.
 
@@ -140,12 +148,14 @@ class Localizer:
             depth: a back-end name (``sgbm``, ...; see :mod:`i2p_rec_core.depth.factory`) or an estimator;
                 None means SGBM too.
             mono_depth: a mono back-end name (``mono``, ``mono:PATH``, ...) or estimator for ``localize_mono``.
+            torch_threads: torch intra-op threads for the query networks (None leaves torch's setting).
         """
         from .model.checkpoint import describer_for_map
 
         database = MapDatabase.load(map_dir)
         describer = describer_for_map(database.describer_identity, model_path)
-        return cls(database, describer, make_depth(depth), make_depth(mono_depth, 'mono'), top_k, index=index)
+        return cls(database, describer, make_depth(depth), make_depth(mono_depth, 'mono'), top_k, index=index,
+                   torch_threads=torch_threads)
 
     # The stages -------------------------------------------------------------------------------------------
 
