@@ -147,9 +147,10 @@ class TrainConfig:
         if self.representation not in REPRESENTATIONS:
             msg = f'representation must be one of {REPRESENTATIONS}, got {self.representation!r}'
             raise ConfigError(msg)
-        if self.depth not in ('sgbm', 'oracle'):
-            msg = f"depth must be 'sgbm' or 'oracle', got {self.depth!r}"
-            raise ConfigError(msg)
+        if self.depth != 'oracle':
+            from .depth.factory import parse_depth_spec
+
+            parse_depth_spec(self.depth)  # sgbm, mono[:PATH], torchscript:PATH, onnx:PATH; else ConfigError
         for name in ('epochs', 'batch_size', 'positives', 'negatives', 'num_points'):
             if getattr(self, name) < 1:
                 msg = f'{name} must be >= 1, got {getattr(self, name)}'
@@ -195,9 +196,15 @@ def _code_fingerprint(depth: str) -> str:
     """sha256 of the source of the modules a cached frame depends on, so a code change recomputes it."""
     pkg = Path(__file__).resolve().parent
     h = hashlib.sha256()
-    for name in (*_CACHE_CODE, f'depth/{depth}.py'):
+    learned = depth not in ('sgbm', 'oracle')
+    for name in (*_CACHE_CODE, *(() if learned else (f'depth/{depth}.py',))):
         h.update(name.encode())
         h.update((pkg / name).read_bytes())
+    if learned:
+        # mono / torchscript / onnx: their code and the model file (and sidecar) decide the anchors.
+        from .depth.factory import depth_fingerprint
+
+        h.update(depth_fingerprint(depth).encode())
     return h.hexdigest()
 
 
@@ -223,7 +230,7 @@ def load_frame_set(
 
     from .cloud import crop_window, depth_to_points, lidar_points, transform
     from .datasets.kitti import KittiOdometry
-    from .depth import OracleDepth, SgbmDepth
+    from .depth import OracleDepth, build_depth
 
     bev_config = bev_config or BevConfig()
     seq = KittiOdometry(spec.root, spec.sequence)
@@ -251,7 +258,7 @@ def load_frame_set(
                 print(f'cache {path} unreadable ({err}); recomputing')
     calib = seq.calib
     camera = calib.camera
-    sgbm = SgbmDepth() if depth == 'sgbm' else None
+    built = None if depth == 'oracle' else build_depth(depth)  # sgbm, or a mono back-end (left image only)
     n, (rows, cols) = len(frames), bev_config.shape
     anchor_bev = np.zeros((n, rows, cols), np.float32)
     lidar = np.zeros((n, rows, cols), np.float32)
@@ -260,7 +267,7 @@ def load_frame_set(
     for i, frame in enumerate(tqdm(frames, desc=f'cache {spec}', unit='frame', disable=not progress or None)):
         scan = frame.read_scan()
         left, right = seq.read_pair(frame)
-        estimator = sgbm or OracleDepth(transform(calib.T_cam_velo, scan[:, :3].astype(np.float64)))
+        estimator = built or OracleDepth(transform(calib.T_cam_velo, scan[:, :3].astype(np.float64)))
         # The clouds of pipeline.depth_bev / pipeline.lidar_bev, computed once for the BEV and the point set.
         cam_pts = crop_window(depth_to_points(estimator.estimate(left, right, camera), camera), bev_config)
         lid_pts = lidar_points(scan, calib.T_bev_velo, bev_config, camera, crop)

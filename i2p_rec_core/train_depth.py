@@ -15,6 +15,11 @@ Supervision, per frame:
 Loss: the scale-invariant log loss (Eigen et al. 2014, with lambda = 0.85 as in BTS, which keeps 15 % of
 the mean log error so the metric scale is learned) of the canonical depth at all four output scales, each
 upsampled to the training resolution (as Monodepth2 does), plus a binary cross-entropy on validity.
+Pixels off the road plane (walls, cars, trees: where the target differs from the depth of a flat road
+``camera_height`` below the camera by more than 5 %) weigh ``structure_weight`` times a road pixel: the
+road's depth follows from the row alone, what tells places apart stands on it. Measured on a synthetic
+validation town, perfect road depth with the network's depth elsewhere recognises no better than the
+network alone, and perfect depth off the road as well as perfect depth everywhere.
 
 Augmentation teaches the focal-length handling and narrows the sim-to-real gap: random zoom crops
 (``zoom``: a crop of 1/s of the image resized to the working size is what a camera with an s-times

@@ -235,6 +235,11 @@ def test_train_depth_and_depth_eval_commands(tiny_town, tmp_path, capsys):
                  '--frames', '0:30:6', '--depth', f'mono:{out / "model.pt"}', '--json', str(tmp_path / 'ev.json')]) == 0
     report = json.loads((tmp_path / 'ev.json').read_text())
     assert report['depth'].startswith('mono:') and 0.0 <= report['recall@1'] <= 1.0
+    # paper-table's mono rows: query BEVs of the mono network, cached under a key that includes the model.
+    spec = f'mono:{out / "model.pt"}'
+    assert main(['paper-table', '--same-time', f'{tiny_town}:00:0:30:6', '--depth', spec,
+                 '--cache-dir', str(tmp_path / 'cache'), '--out', str(tmp_path / 'table.md')]) == 0
+    assert f'| training-free | {spec} |' in (tmp_path / 'table.md').read_text()
 
 
 @pytest.mark.skipif(not DEFAULT_DEPTH_MODEL.is_file(), reason='the shipped mono depth model is not built yet')

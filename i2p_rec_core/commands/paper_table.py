@@ -13,8 +13,9 @@ Evaluates, on the same queries and maps:
                  left out when not given)
   training-free  the describer that needs no training
 each with query depth from stereo SGBM and from the LiDAR oracle (the upper bound of the
-depth step), and writes a Markdown table: rows method x depth, columns recall@1 / recall@1 %
-per evaluation set.
+depth step), and with --depth ... mono also from the monocular network (the mono-I2P /
+mono-Points rows; any mono back-end name works), and writes a Markdown table: rows method x
+depth, columns recall@1 / recall@1 % per evaluation set.
 
 Evaluation sets (repeatable; specs ROOT:SEQUENCE[:a:b[:s]]):
   --same-time SPEC           map = LiDAR scans of SPEC, queries = its images (the paper's protocol)
@@ -31,8 +32,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--model', default=None, help='I2P checkpoint (default: the shipped model)')
     p.add_argument('--points-model', type=Path, default=None,
                    help='PointNetVLAD checkpoint (from train --representation points)')
-    p.add_argument('--depth', nargs='+', default=['sgbm', 'oracle'], choices=['sgbm', 'oracle'],
-                   help='query depth sources (default: sgbm oracle)')
+    p.add_argument('--depth', nargs='+', default=['sgbm', 'oracle'],
+                   help='query depth sources: sgbm, oracle, and mono back-ends (mono = the shipped network, '
+                        'mono:PATH, torchscript:PATH, onnx:PATH) for the mono-I2P / mono-Points rows '
+                        '(default: sgbm oracle)')
     p.add_argument('--threshold', type=float, default=10.0, help='positive radius in metres (default: %(default)s)')
     p.add_argument('--exclude-seconds', type=float, default=30.0, help='single-sequence revisit exclusion (s)')
     p.add_argument('--cache-dir', type=Path, default=Path('.i2p_rec_cache'), help='frame cache (default: %(default)s)')

@@ -39,8 +39,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--out', required=True, type=Path, help='checkpoint directory')
     p.add_argument('--representation', default=d.representation, choices=['bev', 'points'],
                    help='bev = I2P-Rec (default), points = PointNetVLAD baseline')
-    p.add_argument('--depth', default=d.depth, choices=['sgbm', 'oracle'],
-                   help='depth source of the anchors (default: %(default)s)')
+    p.add_argument('--depth', default=d.depth,
+                   help='depth source of the anchors: sgbm, oracle, or a mono back-end (mono, mono:PATH, '
+                        'torchscript:PATH, onnx:PATH; docs/depth_backends.md) for a mono-I2P model '
+                        '(default: %(default)s)')
     p.add_argument('--epochs', type=int, default=d.epochs, help='epochs (default: %(default)s)')
     p.add_argument('--batch-size', type=int, default=d.batch_size, help='anchors per step (default: %(default)s)')
     p.add_argument('--lr', type=float, default=d.lr, help='Adam learning rate (default: %(default)s)')

@@ -15,8 +15,9 @@ Data specs: ROOT:SEQUENCE[:a:b[:s]], e.g. --train towns:00 --train towns:01:0:30
 Supervision (--supervision): dense = the sequence's depth_2/ ground truth (synthetic towns from
 `i2p-rec synth`), lidar = the Velodyne scan projected into the left camera (KITTI), auto (default)
 = dense where depth_2/ exists, else LiDAR. Loss: scale-invariant log loss (lambda 0.85) at all
-scales + validity BCE; augmentation: random zoom crops (focal-length change), flips, photometric
-jitter. Frames are read once into --cache-dir (npz).
+scales, pixels off the road plane weighted by --structure-weight, + validity BCE; augmentation:
+random zoom crops (focal-length change), flips, photometric jitter. Frames are read once into
+--cache-dir (npz).
 
 Outputs in --out:
   model.pt        last epoch's network (use it as --depth mono:OUT/model.pt)

@@ -81,6 +81,9 @@ class MonoDepthConfig:
         edge_filter: when > 0, pixels whose 3x3 neighbourhood spans a depth ratio above ``1 + edge_filter``
             are reported invalid: depth edges that a network smooths would otherwise become "flying"
             points between an object and what lies behind it in the BEV.
+        flip_average: run the image and its mirror image (with mirrored ray planes) as a batch of two and
+            average their log depths: test-time augmentation that halves independent errors, at twice the
+            network time.
     """
 
     width: int = 32
@@ -94,6 +97,7 @@ class MonoDepthConfig:
     out_max_depth: float = 80.0
     valid_threshold: float = 0.5
     edge_filter: float = 0.0
+    flip_average: bool = False
 
     def __post_init__(self) -> None:
         if self.width < 4 or len(self.decoder) != 5 or any(int(c) < 1 for c in self.decoder):
@@ -342,6 +346,9 @@ class LearnedMonoDepth:
             small = np.repeat(small[:, :, None], 3, axis=2)
         img = torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1))).float().div_(255.0)[None]
         rays = torch.from_numpy(ray_planes(camera, cols, rows))[None]
+        if self.config.flip_average:
+            img = torch.cat([img, img.flip(-1)])
+            rays = torch.cat([rays, torch.from_numpy(ray_planes(camera, cols, rows, flip=True))[None]])
         return img.to(self.device), rays.to(self.device), working_focal(camera, cols, rows)
 
     def predict(self, image: np.ndarray, camera: CameraModel) -> tuple[np.ndarray, np.ndarray]:
@@ -349,9 +356,12 @@ class LearnedMonoDepth:
         img, rays, focal = self._inputs(image, camera)
         with torch.inference_mode():
             outs = self.model(img, rays)
-            depth = self.model.to_depth(outs[0])[0, 0] * (focal / self.config.f_ref)
-            valid = torch.sigmoid(outs[4])[0, 0]
-        return depth.cpu().numpy(), valid.cpu().numpy()
+            depth = self.model.to_depth(outs[0])[:, 0] * (focal / self.config.f_ref)
+            valid = torch.sigmoid(outs[4])[:, 0]
+            if len(depth) == 2:  # flip_average: un-mirror the second, average log depth and validity
+                depth = torch.exp(0.5 * (depth[0].log() + depth[1].flip(-1).log()))[None]
+                valid = (0.5 * (valid[0] + valid[1].flip(-1)))[None]
+        return depth[0].cpu().numpy(), valid[0].cpu().numpy()
 
     def estimate(self, left: np.ndarray, right: np.ndarray | None, camera: CameraModel) -> np.ndarray:
         """float32 [H, W] metric depth of the left image, 0 where invalid."""
