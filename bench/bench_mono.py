@@ -1,8 +1,9 @@
 """Monocular depth inference time on 2 cores for one KITTI-size image (1242x375, or the sample's 1226x370).
 
-Times :meth:`LearnedMonoDepth.estimate` end to end (resize to the 416x128 working resolution, network,
-validity mask, nearest resize back to the image) and the network alone, as medians over repeats, with the
-shipped model (an untrained network of the default architecture when it is not built yet: same cost).
+Times :meth:`LearnedMonoDepth.estimate` end to end (resize to the working resolution, 320x96 for the shipped
+model; the network, on the image and its mirror image with the shipped flip average; validity mask, edge
+filter, nearest resize back to the image) and the network alone, as medians over repeats, with the shipped
+model (an untrained network of the default architecture when it is not built yet).
 Target: <= 100 ms per image on 2 cores.
 Run: .venv/bin/python bench/bench_mono.py [--repeats 30] [--threads 2]
 """

@@ -62,6 +62,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='validation frames per epoch (evenly spaced), 0 = all (default: %(default)s)')
     p.add_argument('--width', type=int, default=None, help='network width (channels after the stem; default 32)')
     p.add_argument('--height', type=int, default=None, help='working rows, multiple of 32 (default 128)')
+    p.add_argument('--flip-average', action='store_true',
+                   help='inference setting stored with the model: average the image and its mirror image')
+    p.add_argument('--edge-filter', type=float, default=None,
+                   help='inference setting stored with the model: drop pixels whose 3x3 depth ratio exceeds '
+                        '1 + this (default 0 = off)')
     p.add_argument('--seed', type=int, default=d.seed, help='seed of init, sampling and augmentation '
                    '(default: %(default)s)')
     p.add_argument('--threads', type=int, default=0, help='torch CPU threads, 0 = torch default')
@@ -83,6 +88,11 @@ def run(args: argparse.Namespace) -> int:
         model['width'] = args.width
     if args.height is not None:
         model['height'] = args.height
+    # Inference settings: stored in the checkpoint's config, they do not change training.
+    if args.flip_average:
+        model['flip_average'] = True
+    if args.edge_filter is not None:
+        model['edge_filter'] = args.edge_filter
     config = DepthTrainConfig(
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_final=args.lr_final, seed=args.seed,
         supervision=args.supervision, crop_width=args.crop_width, zoom_max=args.zoom_max, flip=not args.no_flip,
