@@ -41,6 +41,7 @@ import numpy as np
 from .bev import BevConfig, bev_image
 from .commands.common import atomic_write_bytes
 from .errors import ConfigError, DataError, ModelError
+from .model.checkpoint import load_torch_state, save_torch_state
 
 __all__ = [
     'REPRESENTATIONS',
@@ -404,22 +405,8 @@ def _save_model(path: Path, model, representation: str, extra: dict) -> None:
         save_pointnetvlad(path, model, extra=extra)
 
 
-def _save_state(path: Path, state: dict) -> None:
-    import torch
-
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    atomic_write_bytes(path, buf.getvalue())
-
-
 def _load_state(path: Path) -> dict:
-    import torch
-
-    try:
-        state = torch.load(path, map_location='cpu', weights_only=True)
-    except Exception as err:  # torch raises many types for a bad file
-        msg = f'{path}: not a readable training state ({type(err).__name__}: {str(err)[:200]})'
-        raise ModelError(msg) from None
+    state = load_torch_state(path, 'training state')
     if not isinstance(state, dict) or state.get('format') != _STATE_FORMAT:
         got = state.get('format') if isinstance(state, dict) else type(state).__name__
         msg = f'{path}: training state format {got}, this code reads format {_STATE_FORMAT}'
@@ -625,7 +612,7 @@ def train(
             _save_model(out_dir / 'best.pt', model, rep, extra)
         lines = ''.join(json.dumps(h) + '\n' for h in history)
         atomic_write_bytes(out_dir / 'metrics.jsonl', lines.encode())
-        _save_state(state_path, {
+        save_torch_state(state_path, {
             'format': _STATE_FORMAT, 'config': config.run_key(), 'model_config': _model_config_dict(model),
             'model_state': model.state_dict(), 'optimizer': opt.state_dict(), 'epoch': epoch + 1,
             'np_rng': rng.bit_generator.state, 'torch_rng': torch.get_rng_state(), 'history': history,

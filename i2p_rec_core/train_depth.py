@@ -49,6 +49,7 @@ import numpy as np
 from .calib import CameraModel
 from .commands.common import atomic_write_bytes
 from .errors import ConfigError, DataError, ModelError
+from .model.checkpoint import load_torch_state, save_torch_state
 
 __all__ = [
     'DepthFrames',
@@ -380,22 +381,8 @@ def validate_depth(model, sets: Sequence[DepthFrames], config: DepthTrainConfig)
 # --------------------------------------------------------------------------- checkpoints and the loop
 
 
-def _save_state(path: Path, state: dict) -> None:
-    import torch
-
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    atomic_write_bytes(path, buf.getvalue())
-
-
 def _load_state(path: Path) -> dict:
-    import torch
-
-    try:
-        state = torch.load(path, map_location='cpu', weights_only=True)
-    except Exception as err:  # torch raises many types for a bad file
-        msg = f'{path}: not a readable depth training state ({type(err).__name__}: {str(err)[:200]})'
-        raise ModelError(msg) from None
+    state = load_torch_state(path, 'depth training state')
     if not isinstance(state, dict) or state.get('format') != _STATE_FORMAT or state.get('kind') != 'mono_depth':
         msg = f'{path}: not a depth training state of format {_STATE_FORMAT}'
         raise ModelError(msg)
@@ -516,7 +503,7 @@ def train_depth(
         if is_best or not val_sets:
             save_mono_depth(out_dir / 'best.pt', model, extra)
         atomic_write_bytes(out_dir / 'metrics.jsonl', ''.join(json.dumps(h) + '\n' for h in history).encode())
-        _save_state(state_path, {
+        save_torch_state(state_path, {
             'format': _STATE_FORMAT, 'kind': 'mono_depth', 'config': config.run_key(),
             'model_config': model.config.to_dict(), 'model_state': model.state_dict(),
             'optimizer': opt.state_dict(), 'epoch': epoch + 1, 'np_rng': rng.bit_generator.state,

@@ -177,3 +177,25 @@ def _shipped_model_with_hash(model_hash: str | None):
     msg = (f'the map was built with a NetVLAD model (weights {str(model_hash)[:12]}) that is not one of the '
            f'shipped models in {DEFAULT_MODEL_PATH.parent}: pass its checkpoint with --model')
     raise ModelError(msg)
+
+
+def save_torch_state(path: str | Path, state: dict) -> None:
+    """Write a torch-serialisable dict (a training job's resume state) atomically."""
+    import torch
+
+    from ..commands.common import atomic_write_bytes
+
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_torch_state(path: str | Path, what: str) -> object:
+    """Read a file written by :func:`save_torch_state` (``weights_only=True``); ``what`` names it in errors."""
+    import torch
+
+    try:
+        return torch.load(path, map_location='cpu', weights_only=True)
+    except Exception as err:  # torch raises many types for a bad file
+        msg = f'{path}: not a readable {what} ({type(err).__name__}: {str(err)[:200]})'
+        raise ModelError(msg) from None
