@@ -10,7 +10,8 @@ The per-stage split (depth, cloud, BEV, descriptor, search), the node's own over
 from the node's /diagnostics. DDS stays on loopback (domain --domain).
 
 Goal (issue 7): p95 <= 150 ms at 10 Hz on 2 cores; node overhead <= 5 ms per frame.
-Run: .venv/bin/python bench/bench_node.py [--frames 50] [--rate 10]
+Each --depth-backend gets its own node in turn on the same frames, so their figures compare within one run.
+Run: .venv/bin/python bench/bench_node.py [--frames 50] [--rate 10] [--depth-backend sgbm sgbm-fast]
 """
 
 from __future__ import annotations
@@ -50,6 +51,9 @@ def main() -> int:
     parser.add_argument('--rate', type=float, default=10.0, help='input rate in Hz (default: %(default)s)')
     parser.add_argument('--descriptor', default='default', choices=('default', 'training-free'),
                         help='describer of the map (default: %(default)s = shipped model, else training-free)')
+    parser.add_argument('--depth-backend', nargs='+', default=['', 'sgbm', 'sgbm-fast'],
+                        help="depth back-ends to run, one node each ('' = the node's default; "
+                             "default: %(default)s)")
     parser.add_argument('--domain', type=int, default=89, help='ROS_DOMAIN_ID (default: %(default)s)')
     args = parser.parse_args()
     root = Path(os.environ.get('I2P_REC_KITTI_DIR', REPO.parent / 'shared' / 'data' / 'kitti_odometry'))
@@ -57,9 +61,6 @@ def main() -> int:
         print(f'bench_node: KITTI sample not found at {root}; set I2P_REC_KITTI_DIR')
         return 0
 
-    from builtin_interfaces.msg import Time
-    from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import PoseArray
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import CameraInfo, Image
 
@@ -70,60 +71,73 @@ def main() -> int:
         run_cli(['kitti2bag', '--kitti-root', root, '--sequence', '04', '--frames', '0:51:5', '--out', tmp / 'bag'])
         frames = [{k: deserialize_message(raw, CameraInfo if k.endswith('info') else Image)
                    for k, raw in f.raw.items()} for f in bag_frames(tmp / 'bag')]
+        failed = 0
+        for backend in args.depth_backend:
+            failed += run_node(args, backend, tmp, frames)
+    return 1 if failed else 0
 
-        before = shm_files()
-        node = NodeProcess(node_command({'map_dir': tmp / 'map', 'diagnostics_period': 0.5}),
-                           dds_env(args.domain), tmp / 'logs')
-        client = RosClient(args.domain, 'bench_node')
-        try:
-            cands = client.subscribe(PoseArray, '/candidates')
-            diags = client.subscribe(DiagnosticArray, '/diagnostics')
-            pubs = stereo_publishers(client)
-            if not node.wait_log(r'\bready\b', 120):
-                print(f'bench_node: the node did not come up:\n{node.log()}')
-                return 1
-            client.wait_matched(list(pubs.values()))
-            for key in ('left_info', 'right_info'):
-                pubs[key].publish(frames[0][key])
-            time.sleep(0.3)
 
-            def publish(i: int) -> None:
-                now = time.time_ns()
-                stamp = Time(sec=now // 10**9, nanosec=now % 10**9)
-                m = frames[i % len(frames)]
-                for key in ('left_info', 'right_info', 'left', 'right'):
-                    m[key].header.stamp = stamp
-                    pubs[key].publish(m[key])
+def run_node(args: argparse.Namespace, backend: str, tmp: Path, frames: list[dict]) -> int:
+    """One node with depth back-end ``backend`` ('' = the node's default), fed --frames at --rate; prints figures."""
+    from builtin_interfaces.msg import Time
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseArray
 
-            publish(0)  # warm-up (first-call costs), not measured
-            client.wait_for(lambda: len(cands) == 1, 60)
-            n0 = len(cands)
-            t0 = time.monotonic()
-            for i in range(args.frames):
-                time.sleep(max(0.0, t0 + i / args.rate - time.monotonic()))
-                publish(i + 1)
-            seconds = time.monotonic() - t0
+    before = shm_files()
+    params = {'map_dir': tmp / 'map', 'diagnostics_period': 0.5}
+    if backend:
+        params['depth_backend'] = backend
+    node = NodeProcess(node_command(params), dds_env(args.domain), tmp / 'logs')
+    client = RosClient(args.domain, 'bench_node')
+    try:
+        cands = client.subscribe(PoseArray, '/candidates')
+        diags = client.subscribe(DiagnosticArray, '/diagnostics')
+        pubs = stereo_publishers(client)
+        if not node.wait_log(r'\bready\b', 120):
+            print(f'bench_node: the node did not come up:\n{node.log()}')
+            return 1
+        client.wait_matched(list(pubs.values()))
+        for key in ('left_info', 'right_info'):
+            pubs[key].publish(frames[0][key])
+        time.sleep(0.3)
 
-            def settled() -> bool:
-                v = diagnostic_values(diags)
-                done = sum(int(v.get(k, 0)) for k in ('frames answered', 'frames dropped', 'frames skipped'))
-                return bool(v) and int(v['frames received']) == args.frames + 1 and done == args.frames + 1
+        def publish(i: int) -> None:
+            now = time.time_ns()
+            stamp = Time(sec=now // 10**9, nanosec=now % 10**9)
+            m = frames[i % len(frames)]
+            for key in ('left_info', 'right_info', 'left', 'right'):
+                m[key].header.stamp = stamp
+                pubs[key].publish(m[key])
 
-            client.wait_for(settled, 60)
-            time.sleep(0.6)
-            values = diagnostic_values(diags)
-        finally:
-            code = node.stop()
-            client.close()
-            clean_shm(before)
+        publish(0)  # warm-up (first-call costs), not measured
+        client.wait_for(lambda: len(cands) == 1, 60)
+        n0 = len(cands)
+        t0 = time.monotonic()
+        for i in range(args.frames):
+            time.sleep(max(0.0, t0 + i / args.rate - time.monotonic()))
+            publish(i + 1)
+        seconds = time.monotonic() - t0
+
+        def settled() -> bool:
+            v = diagnostic_values(diags)
+            done = sum(int(v.get(k, 0)) for k in ('frames answered', 'frames dropped', 'frames skipped'))
+            return bool(v) and int(v['frames received']) == args.frames + 1 and done == args.frames + 1
+
+        client.wait_for(settled, 60)
+        time.sleep(0.6)
+        values = diagnostic_values(diags)
+    finally:
+        code = node.stop()
+        client.close()
+        clean_shm(before)
 
     lat = np.array([c.t - stamp_ns(c.msg) / 1e9 for c in cands[n0:]]) * 1e3
     if lat.size == 0:
         print(f'bench_node: no candidates received (node exit {code})')
         return 1
     load = os.getloadavg()
-    print(f'place_node, {args.frames} stereo frames (KITTI 04, 1226x370 rgb8) at {args.frames / seconds:.1f} Hz, '
-          f'{os.cpu_count()} cores, load average {load[0]:.1f}')
+    print(f'place_node, depth_backend {backend or "(default)"}: {args.frames} stereo frames (KITTI 04, 1226x370 rgb8) '
+          f'at {args.frames / seconds:.1f} Hz, {os.cpu_count()} cores, load average {load[0]:.1f}')
     print(f'  answered {lat.size}, dropped {values.get("frames dropped")} (a newer frame took over), '
           f'skipped {values.get("frames skipped")}, unmatched {values.get("frames unmatched")}')
     print(f'  stamp -> candidates latency  p50 {np.percentile(lat, 50):7.1f} ms   p95 {np.percentile(lat, 95):7.1f} ms'

@@ -17,7 +17,7 @@ import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ['BevConfig', 'bev_image']
+__all__ = ['BevConfig', 'bev_from_xy', 'bev_image']
 
 _NORMS = ('log', 'max', 'binary')
 
@@ -66,13 +66,19 @@ class BevConfig:
 def bev_image(points: np.ndarray, config: BevConfig | None = None) -> np.ndarray:
     """float32 [rows, cols] normalised density of float [N, >=3] BEV-frame points (out-of-window ignored)."""
     config = config or BevConfig()
-    rows, cols = config.shape
     p = np.asarray(points)
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     keep = ((x >= config.x_min) & (x < config.x_max) & (y >= config.y_min) & (y < config.y_max)
             & (z >= config.z_min) & (z < config.z_max))
-    col = ((x[keep] - config.x_min) / config.cell).astype(np.int64)
-    row = ((config.y_max - y[keep]) / config.cell).astype(np.int64)
+    return bev_from_xy(x[keep], y[keep], config)
+
+
+def bev_from_xy(x: np.ndarray, y: np.ndarray, config: BevConfig | None = None) -> np.ndarray:
+    """float32 [rows, cols] normalised density of points already inside the window, given as x and y [N]."""
+    config = config or BevConfig()
+    rows, cols = config.shape
+    col = ((x - config.x_min) / config.cell).astype(np.int64)
+    row = ((config.y_max - y) / config.cell).astype(np.int64)
     np.clip(col, 0, cols - 1, out=col)
     np.clip(row, 0, rows - 1, out=row)
     counts = np.bincount(row * cols + col, minlength=rows * cols).reshape(rows, cols).astype(np.float32)

@@ -21,6 +21,7 @@ __all__ = [
     'crop_frustum',
     'crop_window',
     'depth_to_points',
+    'depth_window_xy',
     'lidar_points',
     'points_to_camera',
     'project',
@@ -95,6 +96,44 @@ def depth_to_points(depth: np.ndarray, camera: CameraModel, stride: int = 1) -> 
     pts *= d[idx, None]
     pts += camera.T_bev_cam[:3, 3].astype(np.float32)
     return pts
+
+
+def depth_window_xy(depth: np.ndarray, camera: CameraModel, config: BevConfig) -> tuple[np.ndarray, np.ndarray]:
+    """float32 x and y [N] of the valid depth pixels whose point lies inside the BEV window.
+
+    Exactly ``crop_window(depth_to_points(depth, camera), config)[:, :2]`` (same float32 arithmetic,
+    same order), computed per component on the whole image instead of gathering [N, 3] points first:
+    ~6x faster on a 1226x370 frame, and this runs on every query.
+    """
+    d = np.asarray(depth, dtype=np.float32)
+    rays = _planar_rays(camera)
+    t = camera.T_bev_cam[:3, 3].astype(np.float32)
+    x = rays[0] * d
+    x += t[0]
+    y = rays[1] * d
+    y += t[1]
+    z = rays[2] * d
+    z += t[2]
+    keep = d > 0
+    keep &= x >= config.x_min
+    keep &= x < config.x_max
+    keep &= y >= config.y_min
+    keep &= y < config.y_max
+    keep &= z >= config.z_min
+    keep &= z < config.z_max
+    return x[keep], y[keep]
+
+
+def _planar_rays(camera: CameraModel) -> np.ndarray:
+    """float32 [3, H, W]: :func:`_pixel_rays` (stride 1) with each component contiguous, cached per camera."""
+    key = ('planar', camera.K.tobytes(), camera.width, camera.height, camera.T_bev_cam.tobytes())
+    rays = _RAY_CACHE.get(key)
+    if rays is None:
+        rays = np.ascontiguousarray(np.moveaxis(_pixel_rays(camera, 1), -1, 0))
+        if len(_RAY_CACHE) >= 8:
+            _RAY_CACHE.pop(next(iter(_RAY_CACHE)))
+        _RAY_CACHE[key] = rays
+    return rays
 
 
 def points_to_camera(points_bev: np.ndarray, camera: CameraModel) -> np.ndarray:

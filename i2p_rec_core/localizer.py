@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .bev import BevConfig, bev_image
+from .bev import BevConfig, bev_from_xy, bev_image
 from .calib import CameraModel
-from .cloud import crop_window, depth_to_points
+from .cloud import crop_window, depth_window_xy
 from .database import MapDatabase
 from .depth.base import DepthEstimator, check_depth
 from .errors import ConfigError, DepthError
@@ -203,8 +203,13 @@ class Localizer:
         return self._describe_and_search(bev, top_k, {'depth': 0.0, 'cloud': 0.0, 'bev': 0.0}, t0)
 
     def _from_depth(self, depth: np.ndarray, camera: CameraModel, top_k, t0: float, t1: float) -> LocalizeResult:
-        pts = crop_window(depth_to_points(depth, camera), self.bev_config)
-        return self._from_points(pts, top_k, {'depth': (t1 - t0) * 1000}, t0, t1)
+        # pipeline.depth_bev, stage by stage
+        x, y = depth_window_xy(depth, camera, self.bev_config)
+        t2 = self.clock()
+        bev = bev_from_xy(x, y, self.bev_config)
+        t3 = self.clock()
+        timing = {'depth': (t1 - t0) * 1000, 'cloud': (t2 - t1) * 1000, 'bev': (t3 - t2) * 1000}
+        return self._describe_and_search(bev, top_k, timing, t0)
 
     def _from_points(self, pts: np.ndarray, top_k, timing: dict, t0: float, t1: float) -> LocalizeResult:
         t2 = self.clock()

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .bev import BevConfig, bev_image
+from .bev import BevConfig, bev_from_xy, bev_image
 from .calib import CameraModel, StereoCalib
-from .cloud import CropMode, crop_window, depth_to_points, lidar_points
+from .cloud import CropMode, depth_window_xy, lidar_points
 from .depth.base import DepthEstimator
 
 __all__ = ['depth_bev', 'lidar_bev', 'stereo_bev']
@@ -14,7 +14,7 @@ __all__ = ['depth_bev', 'lidar_bev', 'stereo_bev']
 
 def depth_bev(depth: np.ndarray, camera: CameraModel, config: BevConfig) -> np.ndarray:
     """float32 [rows, cols] BEV of a depth map (paper eq. 2, window crop, density)."""
-    return bev_image(crop_window(depth_to_points(depth, camera), config), config)
+    return bev_from_xy(*depth_window_xy(depth, camera, config), config)
 
 
 def stereo_bev(

@@ -10,15 +10,17 @@ from i2p_rec_core.calib import CameraModel
 from i2p_rec_core.cloud import (
     backproject,
     crop_frustum,
+    crop_window,
     depth_to_points,
+    depth_window_xy,
     lidar_points,
     project,
     transform,
 )
-from i2p_rec_core.depth import SgbmDepth, project_points
+from i2p_rec_core.depth import SgbmConfig, SgbmDepth, build_depth, depth_fingerprint, project_points
 from i2p_rec_core.depth_eval import depth_errors, summarise
 from i2p_rec_core.errors import ConfigError, DepthError
-from i2p_rec_core.pipeline import lidar_bev, stereo_bev
+from i2p_rec_core.pipeline import depth_bev, lidar_bev, stereo_bev
 
 CAM = CameraModel(np.array([[700.0, 0, 600], [0, 700, 180], [0, 0, 1]]), 1200, 360, 0.54)
 
@@ -122,9 +124,42 @@ def test_stereo_bev_matches_own_lidar_bev(sample_bevs):
     assert checked >= 50
 
 
-def test_sgbm_accuracy_on_sample(kitti_seq):
+def test_fused_depth_bev_equals_points_path(kitti_seq):
+    """The per-component query path (depth_window_xy + bev_from_xy) is bit-identical to points -> crop -> BEV."""
+    cfg = BevConfig()
+    cam = kitti_seq.calib.camera
+    left, right = kitti_seq.read_pair(kitti_seq.frames[7])
+    rng = np.random.default_rng(3)
+    noise = rng.uniform(-80, 90, (cam.height, cam.width)).astype(np.float32)  # negatives, zeros and far points
+    for depth in (SgbmDepth().estimate(left, right, cam), noise):
+        pts = crop_window(depth_to_points(depth, cam), cfg)
+        x, y = depth_window_xy(depth, cam, cfg)
+        assert np.array_equal(x, pts[:, 0]) and np.array_equal(y, pts[:, 1])
+        assert np.array_equal(depth_bev(depth, cam, cfg), bev_image(pts, cfg))
+
+
+def test_sgbm_fast_backend():
+    est = build_depth('sgbm-fast')
+    assert isinstance(est, SgbmDepth) and est.config == SgbmConfig.fast() and est.config.downscale == 2
+    assert depth_fingerprint('sgbm-fast') != depth_fingerprint('sgbm')
+    with pytest.raises(ConfigError, match='takes no path'):
+        build_depth('sgbm-fast:x.pt')
+    with pytest.raises(ConfigError, match='downscale'):
+        SgbmConfig(downscale=3)
+    # Odd image sizes come back at full size, the unsearched left border masked.
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 255, (121, 301), dtype=np.uint8)
+    right = np.roll(left, -8, axis=1)
+    cam = CameraModel(np.array([[300.0, 0, 150], [0, 300, 60], [0, 0, 1]]), 301, 121, 0.54)
+    depth = est.estimate(left, right, cam)
+    assert depth.shape == (121, 301) and not depth[:, :96].any()
+    assert np.median(depth[depth > 0]) == pytest.approx(300 * 0.54 / 8, rel=0.05)
+
+
+@pytest.mark.parametrize('backend', ['sgbm', 'sgbm-fast'])
+def test_sgbm_accuracy_on_sample(kitti_seq, backend):
     calib = kitti_seq.calib
-    est = SgbmDepth()
+    est = build_depth(backend)
     es, gs, total = [], [], 0
     for f in kitti_seq.select('0:51:10'):
         left, right = kitti_seq.read_pair(f)

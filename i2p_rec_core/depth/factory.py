@@ -3,6 +3,7 @@
 Names (``spec``)::
 
     sgbm                 OpenCV semi-global matching on the stereo pair (needs the right image)
+    sgbm-fast            the same at half resolution: ~5x faster, a little less accurate far away
     mono                 the shipped monocular network (i2p_rec_core/data/default_depth.pt)
     mono:PATH            a monocular network trained with ``i2p-rec train-depth``
     torchscript:PATH     a user's TorchScript model + its sidecar (docs/depth_backends.md)
@@ -21,10 +22,12 @@ from .base import DepthEstimator
 
 __all__ = ['DEPTH_SPEC_HELP', 'build_depth', 'depth_fingerprint', 'describe_depth', 'parse_depth_spec']
 
-DEPTH_SPEC_HELP = ('depth back-end: sgbm (stereo), mono (shipped network), mono:PATH (own checkpoint), '
+DEPTH_SPEC_HELP = ('depth back-end: sgbm or sgbm-fast (stereo; -fast matches at half resolution), '
+                   'mono (shipped network), mono:PATH (own checkpoint), '
                    'torchscript:PATH or onnx:PATH (model + sidecar, see docs/depth_backends.md)')
 
-_KINDS = ('sgbm', 'mono', 'torchscript', 'onnx')
+_KINDS = ('sgbm', 'sgbm-fast', 'mono', 'torchscript', 'onnx')
+_SGBM = ('sgbm', 'sgbm-fast')
 
 
 def parse_depth_spec(spec: str) -> tuple[str, Path | None]:
@@ -41,9 +44,9 @@ def parse_depth_spec(spec: str) -> tuple[str, Path | None]:
     if kind not in _KINDS:
         msg = f'unknown depth back-end {spec!r}; {DEPTH_SPEC_HELP}'
         raise ConfigError(msg)
-    if kind == 'sgbm':
+    if kind in _SGBM:
         if sep:
-            msg = f'depth back-end sgbm takes no path, got {spec!r}'
+            msg = f'depth back-end {kind} takes no path, got {spec!r}'
             raise ConfigError(msg)
         return kind, None
     if kind in ('torchscript', 'onnx') and not path:
@@ -77,10 +80,10 @@ def build_depth(
         raise ConfigError(msg)
     if isinstance(spec, str):
         kind, path = parse_depth_spec(spec)
-        if kind == 'sgbm':
-            from .sgbm import SgbmDepth
+        if kind in _SGBM:
+            from .sgbm import SgbmConfig, SgbmDepth
 
-            estimator: DepthEstimator = SgbmDepth()
+            estimator: DepthEstimator = SgbmDepth(SgbmConfig.fast() if kind == 'sgbm-fast' else None)
         elif kind == 'mono':
             from .learned import LearnedMonoDepth
 
@@ -115,6 +118,7 @@ def describe_depth(estimator: DepthEstimator) -> str:
 #: source files each back-end's output depends on (relative to i2p_rec_core/depth/)
 _CODE = {
     'sgbm': ('base.py', 'sgbm.py'),
+    'sgbm-fast': ('base.py', 'sgbm.py'),
     'oracle': ('base.py', 'oracle.py'),
     'mono': ('base.py', 'learned.py', 'align.py'),
     'torchscript': ('base.py', 'external.py', 'sidecar.py', 'align.py', 'torchscript.py'),
@@ -131,9 +135,9 @@ def depth_fingerprint(spec: str, sidecar: str | Path | None = None) -> str:
     from .sidecar import find_sidecar
 
     kind = 'oracle' if isinstance(spec, str) and spec.strip().lower() == 'oracle' else parse_depth_spec(spec)[0]
-    path = None if kind in ('sgbm', 'oracle') else parse_depth_spec(spec)[1]
+    path = None if kind in ('oracle', *_SGBM) else parse_depth_spec(spec)[1]
     here = Path(__file__).resolve().parent
-    h = hashlib.sha256()
+    h = hashlib.sha256(kind.encode())  # sgbm and sgbm-fast share their code, not their output
     for name in _CODE[kind]:
         h.update(name.encode())
         h.update((here / name).read_bytes())

@@ -4,6 +4,11 @@ Parameters were chosen by measurement on the shared KITTI sample (see README, "S
 96 disparities and a 5x5 block match KITTI's 0.54 m baseline down to ~4 m, P1/P2 follow
 OpenCV's recommended 8/32 * channels * block^2, and the uniqueness / speckle filters mask the
 ambiguous pixels instead of guessing. Disparity is sub-pixel (OpenCV's fixed point, 1/16 px).
+
+``SgbmConfig.fast()`` (back-end ``sgbm-fast``) matches the pair at half resolution (area-averaged),
+48 disparities there (the same 4 m minimum depth), and brings the disparity back to full
+resolution by nearest-neighbour upsampling, so every later stage sees a full-size depth map.
+About 5x faster; its accuracy and recall cost are measured in docs/depth_backends.md.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import cv2
 import numpy as np
 
 from ..calib import CameraModel
+from ..errors import ConfigError
 from .base import check_pair
 
 __all__ = ['SgbmConfig', 'SgbmDepth']
@@ -31,6 +37,21 @@ class SgbmConfig:
     mode: str = '3way'  # 'sgbm' (5 paths), 'hh' (8 paths, slower), '3way' (faster)
     min_depth: float = 1.0
     max_depth: float = 80.0
+    #: 1 = match at full resolution; 2 = match at half resolution (num_disparities counts half-res pixels)
+    downscale: int = 1
+
+    def __post_init__(self) -> None:
+        if self.downscale not in (1, 2):
+            msg = f'SGBM downscale must be 1 or 2, got {self.downscale!r}'
+            raise ConfigError(msg)
+        if self.mode not in _MODES:
+            msg = f'SGBM mode must be one of {sorted(_MODES)}, got {self.mode!r}'
+            raise ConfigError(msg)
+
+    @classmethod
+    def fast(cls) -> SgbmConfig:
+        """Half-resolution matching (back-end ``sgbm-fast``): same minimum depth, ~5x less time."""
+        return cls(num_disparities=48, downscale=2)
 
 
 _MODES = {'sgbm': cv2.STEREO_SGBM_MODE_SGBM, 'hh': cv2.STEREO_SGBM_MODE_HH,
@@ -60,10 +81,19 @@ class SgbmDepth:
         )
 
     def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """float32 [H, W] disparity in pixels, <= 0 where invalid."""
+        """float32 [H, W] disparity in full-resolution pixels, <= 0 where invalid."""
         gl = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY) if left.ndim == 3 else left
         gr = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY) if right.ndim == 3 else right
-        return self.matcher.compute(gl, gr).astype(np.float32) / 16.0
+        s = self.config.downscale
+        if s == 1:
+            return self.matcher.compute(gl, gr).astype(np.float32) / 16.0
+        h, w = gl.shape[:2]
+        small = (max(w // s, 1), max(h // s, 1))
+        gl = cv2.resize(gl, small, interpolation=cv2.INTER_AREA)
+        gr = cv2.resize(gr, small, interpolation=cv2.INTER_AREA)
+        disp = self.matcher.compute(gl, gr).astype(np.float32) * (s / 16.0)
+        # Nearest neighbour: an invalid (negative) disparity never blends into a valid one.
+        return cv2.resize(disp, (w, h), interpolation=cv2.INTER_NEAREST)
 
     def estimate(self, left: np.ndarray, right: np.ndarray | None, camera: CameraModel) -> np.ndarray:
         check_pair(left, right, camera, stereo=True)
@@ -74,5 +104,5 @@ class SgbmDepth:
         c = self.config
         depth[(depth < c.min_depth) | (depth > c.max_depth)] = 0.0
         # The leftmost num_disparities columns have no full search range: masked.
-        depth[:, : c.num_disparities] = 0.0
+        depth[:, : c.num_disparities * c.downscale] = 0.0
         return depth
