@@ -143,6 +143,7 @@ class TrainConfig:
     num_points: int = 2048
     val_threshold: float = 10.0
     val_exclude_s: float = 30.0
+    init: str = ''  # checkpoint to start from (fine-tuning) instead of a fresh network; '' = fresh
 
     def __post_init__(self) -> None:
         if self.representation not in REPRESENTATIONS:
@@ -425,16 +426,19 @@ class _Pool:
     lidar: np.ndarray
     positives: list[np.ndarray] = field(default_factory=list)
     negatives: list[np.ndarray] = field(default_factory=list)
+    #: anchors with a positive from another pass (more than ``val_exclude_s`` seconds away): revisits
+    revisit_anchors: int = 0
 
 
 def _pool(sets: Sequence[FrameSet], config: TrainConfig) -> _Pool:
     rep = config.representation
-    anchors, lidar, pos_all, neg_all, offset = [], [], [], [], 0
+    anchors, lidar, pos_all, neg_all, offset, revisits = [], [], [], [], 0, 0
     for fs in sets:
         pos, neg = triplet_candidates(fs, config)
         for i, (p, n) in enumerate(zip(pos, neg)):
             if len(n) < config.negatives:
                 continue  # too few far frames to form this anchor's triplet
+            revisits += bool(np.any(np.abs(fs.times[p] - fs.times[i]) > config.val_exclude_s))
             anchors.append(offset + i)
             pos_all.append(offset + p)
             neg_all.append(offset + n)
@@ -446,7 +450,8 @@ def _pool(sets: Sequence[FrameSet], config: TrainConfig) -> _Pool:
         raise DataError(msg)
     all_anchor_data = np.concatenate([fs.anchors(rep) for fs in sets])
     idx = np.array(anchors)
-    return _Pool(anchors=all_anchor_data[idx], lidar=np.concatenate(lidar), positives=pos_all, negatives=neg_all)
+    return _Pool(anchors=all_anchor_data[idx], lidar=np.concatenate(lidar), positives=pos_all, negatives=neg_all,
+                 revisit_anchors=revisits)
 
 
 def _batch_negatives(idx: np.ndarray, pos: list[np.ndarray], pool: _Pool, config: TrainConfig,
@@ -496,6 +501,19 @@ def _init_model(model, pool: _Pool, config: TrainConfig, rng: np.random.Generato
     model.init_netvlad(sample)
 
 
+def _load_init(model, config: TrainConfig) -> None:
+    """Fine-tuning: the weights of checkpoint ``config.init`` (a BEV DescriptorNet; it may lack ``coords``,
+    whose new input planes then start at zero weight) instead of a fresh network and k-means centres."""
+    if config.representation != 'bev':
+        msg = f'--init starts a BEV model from a checkpoint; not supported for {config.representation!r}'
+        raise ConfigError(msg)
+    from .model.checkpoint import load_checkpoint
+
+    start, _ = load_checkpoint(config.init, expect_bev=model.bev_config)
+    model.load_from(start)
+    model.train()
+
+
 def train(
     train_sets: Sequence[FrameSet],
     val_sets: Sequence[FrameSet],
@@ -543,15 +561,25 @@ def train(
     else:
         torch.manual_seed(config.seed)
         model = build_model(rep, model_config)
-        _init_model(model, pool, config, rng)
+        if config.init:
+            _load_init(model, config)
+        else:
+            _init_model(model, pool, config, rng)
         opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    init_hash = ''
+    if config.init:
+        from .model.checkpoint import load_checkpoint
+        from .model.descriptor import weights_hash
+
+        init_hash = weights_hash(load_checkpoint(config.init)[0])  # which weights the run started from
     n_anchor = len(pool.anchors)
     per_epoch = min(config.triplets_per_epoch or n_anchor, n_anchor)
     if start_epoch >= config.epochs:
         log(f'{out_dir}: already trained for {start_epoch} epochs (asked {config.epochs}); nothing to do')
         return out_dir / 'model.pt'
     log(f'training {rep} model, {sum(p.numel() for p in model.parameters())} parameters, dim {model.dim}; '
-        f'{n_anchor} anchors, {len(pool.lidar)} LiDAR items, {per_epoch} triplets/epoch')
+        f'{n_anchor} anchors ({pool.revisit_anchors} with a positive from another pass, '
+        f'> {config.val_exclude_s:g} s away), {len(pool.lidar)} LiDAR items, {per_epoch} triplets/epoch')
     def _epoch(epoch: int) -> None:
         nonlocal best
         t0 = time.perf_counter()
@@ -602,7 +630,8 @@ def train(
         }
         history.append(record)
         extra = {'training': {'config': asdict(config), 'epoch': epoch + 1, 'data': [fs.name for fs in train_sets],
-                              'val': record['val_recall@1'], 'val_revisit': record['val_revisit_recall@1']}}
+                              'val': record['val_recall@1'], 'val_revisit': record['val_revisit_recall@1'],
+                              'init_hash': init_hash}}
         is_best = not math.isnan(score) and score > best
         if is_best or not val_sets:
             best = score if not math.isnan(score) else best

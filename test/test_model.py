@@ -189,6 +189,34 @@ def test_descriptor_net_shapes(net, bevs):
     assert ident['bev'] == BevConfig().to_dict() and len(ident['model_hash']) == 64
 
 
+def test_coordconv_option_fine_tunes_from_the_plain_net(net, bevs, tmp_path):
+    from i2p_rec_core.model.descriptor import coordinate_planes
+
+    # Off (the default): the original architecture, config dict and weights hash.
+    assert 'coords' not in ModelConfig().to_dict() and ModelConfig.from_dict(ModelConfig().to_dict()) == ModelConfig()
+    on = ModelConfig(coords=True)
+    assert on.to_dict()['coords'] is True and ModelConfig.from_dict(on.to_dict()) == on and on.dim == 8192
+    planes = coordinate_planes(2, 3, 5)
+    assert planes.shape == (2, 2, 3, 5)
+    assert planes[0, 0, :, 0].tolist() == [-1.0, 0.0, 1.0] and planes[1, 1, 0].tolist() == [-1.0, -0.5, 0.0, 0.5, 1.0]
+    coord = DescriptorNet(on)
+    assert coord.backbone.conv1.weight.shape[1] == 3
+    coord.load_from(net)
+    # zero weights on the coordinate planes: the same descriptors as the network it started from
+    np.testing.assert_allclose(coord.describe(bevs[:3]), net.describe(bevs[:3]), atol=1e-5)
+    assert weights_hash(coord) != weights_hash(net) and coord.identity()['config'] == on.to_dict()
+    with torch.no_grad():
+        coord.backbone.conv1.weight[:, 1:] = 0.1  # now position matters
+    assert not np.allclose(coord.describe(bevs[:1]), net.describe(bevs[:1]), atol=1e-3)
+    path = save_checkpoint(tmp_path / 'c.pt', coord)
+    back, _ = load_checkpoint(path)
+    assert back.config == on and np.array_equal(back.describe(bevs[:2]), coord.describe(bevs[:2]))
+    with pytest.raises(ModelError, match='cannot start'):
+        DescriptorNet(ModelConfig(num_clusters=16)).load_from(net)
+    with pytest.raises(ModelError, match='coords must be true or false'):
+        ModelConfig(coords=1)
+
+
 def test_checkpoint_roundtrip(net, bevs, tmp_path):
     path = save_checkpoint(tmp_path / 'm.pt', net, extra={'epoch': 3, 'recall': [0.5, 0.75], 'note': 'x'})
     model, extra = load_checkpoint(path)

@@ -106,6 +106,32 @@ def test_train_checkpoints_and_resumes_exactly(tiny_sets, tmp_path):
         train([fs], [], tmp_path / 'none', config, resume=True, progress=False)
 
 
+def test_fine_tune_with_coords_from_a_checkpoint(tiny_sets, tmp_path):
+    from i2p_rec_core.model.checkpoint import load_checkpoint, save_checkpoint
+    from i2p_rec_core.model.descriptor import DescriptorNet, weights_hash
+
+    fs = tiny_sets[0]
+    torch.set_num_threads(2)
+    one = {**TINY, 'epochs': 1}
+    torch.manual_seed(3)
+    start = save_checkpoint(tmp_path / 'start.pt', DescriptorNet())  # the plain architecture, as shipped
+    config = TrainConfig(**{**one, 'init': str(start), 'hard_after': 0})
+    logs: list[str] = []
+    tuned = train([fs], [], tmp_path / 'tuned', config, model_config={'coords': True}, log=logs.append,
+                  progress=False)
+    model, extra = load_checkpoint(tuned)
+    first, _ = load_checkpoint(start)
+    assert model.config.coords and extra['training']['init_hash'] == weights_hash(first)
+    assert extra['training']['config']['init'] == str(start)
+    assert json.loads(logs[-1])['hard_negatives'] is True
+    # trained on: the coordinate planes' weights moved off zero, the rest off the start
+    assert float(model.backbone.conv1.weight.detach()[:, 1:].abs().max()) > 0
+    assert not torch.equal(model.netvlad.centroids, first.netvlad.centroids)
+    with pytest.raises(ConfigError, match='BEV model'):
+        train([fs], [], tmp_path / 'p', TrainConfig(**{**one, 'representation': 'points', 'init': str(start)}),
+              progress=False)
+
+
 def test_train_refuses_too_short_data(tiny_sets, tmp_path):
     with pytest.raises(DataError, match='too short'):
         train([tiny_sets[0]], [], tmp_path, TrainConfig(**{**TINY, 'neg_radius': 10_000.0}), progress=False)

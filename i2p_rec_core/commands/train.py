@@ -55,6 +55,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='anchors drawn per epoch, 0 = all (default: %(default)s)')
     p.add_argument('--num-points', type=int, default=d.num_points,
                    help='points per set for the points baseline (default: %(default)s)')
+    p.add_argument('--coords', action='store_true',
+                   help='BEV model: append normalised row/column planes to the input (CoordConv), so the '
+                        'orderless NetVLAD pooling can use where structure lies around the vehicle')
+    p.add_argument('--init', type=Path, default=None, metavar='CHECKPOINT',
+                   help='BEV model: start from this checkpoint\'s weights (fine-tuning; with --coords the new '
+                        'coordinate planes start at zero weight) instead of a fresh network')
+    p.add_argument('--val-exclude-seconds', type=float, default=d.val_exclude_s,
+                   help='validation revisit protocol: map rows within this many seconds of a query are left out '
+                        '(also the gap that makes a training positive a revisit in the log) (default: %(default)s)')
     p.add_argument('--seed', type=int, default=d.seed, help='seed of init and sampling (default: %(default)s)')
     p.add_argument('--threads', type=int, default=0, help='torch CPU threads, 0 = torch default')
     p.add_argument('--cache-dir', type=Path, default=None, help='query-BEV cache (default: OUT/cache)')
@@ -70,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
+    from ..errors import ConfigError
     from ..train import DataSpec, TrainConfig, load_frame_set, train
 
     if args.threads:
@@ -80,13 +90,18 @@ def run(args: argparse.Namespace) -> int:
         representation=args.representation, depth=args.depth, epochs=args.epochs, batch_size=args.batch_size,
         lr=args.lr, margin=args.margin, pos_radius=args.pos_radius, neg_radius=args.neg_radius,
         hard_after=args.hard_after, triplets_per_epoch=args.triplets_per_epoch, seed=args.seed,
-        num_points=args.num_points,
+        num_points=args.num_points, init=str(args.init) if args.init else '',
+        val_exclude_s=args.val_exclude_seconds,
     )
     cache = args.cache_dir or args.out / 'cache'
     train_sets = [load_frame_set(DataSpec.parse(s), config.depth, crop=config.crop, num_points=config.num_points,
                                  cache_dir=cache) for s in args.train]
     val_sets = [load_frame_set(DataSpec.parse(s), config.depth, crop=config.crop, num_points=config.num_points,
                                cache_dir=cache) for s in args.val]
-    path = train(train_sets, val_sets, args.out, config, resume=args.resume)
+    model_config = {'coords': True} if args.coords else None
+    if args.coords and config.representation != 'bev':
+        msg = '--coords applies to the BEV model only'
+        raise ConfigError(msg)
+    path = train(train_sets, val_sets, args.out, config, model_config=model_config, resume=args.resume)
     print(f'wrote {path}')
     return 0

@@ -2,6 +2,12 @@
 
 Default (the paper's authors' BEVPlace++ choice): ResNet-34 cut after layer2, 128-channel
 features at stride 8 (16x16 for a 125x125 BEV), 64 NetVLAD clusters: 64 x 128 = 8192 dimensions.
+
+Option ``coords`` (CoordConv, Liu et al. 2018): two extra input planes holding each cell's normalised
+row and column (-1..1). NetVLAD sums its local features over positions, so without them a feature
+says *what* is there but hardly *where*; the BEV is ego-centric (the sensor at a fixed cell, forward
+up), so where structure lies relative to the vehicle is information the descriptor may use. Off by
+default: a config without it is the original architecture, with the same state dict and weights hash.
 """
 
 from __future__ import annotations
@@ -19,7 +25,7 @@ from .base import check_bevs
 from .netvlad import NetVLAD
 from .resnet import STAGES, resnet34
 
-__all__ = ['BACKBONES', 'DescriptorNet', 'ModelConfig', 'weights_hash']
+__all__ = ['BACKBONES', 'DescriptorNet', 'ModelConfig', 'coordinate_planes', 'weights_hash']
 
 BACKBONES: tuple[str, ...] = ('resnet34',)
 
@@ -33,12 +39,14 @@ class ModelConfig:
         in_channels: 1 (the BEV as is) or 3 (the BEV repeated, so RGB ImageNet weights fit conv1).
         truncate: last ResNet stage kept: ``layer2`` (default), ``layer3`` or ``layer4``.
         num_clusters: NetVLAD clusters.
+        coords: append two coordinate planes (normalised row, column) to the input (CoordConv).
     """
 
     backbone: str = 'resnet34'
     in_channels: int = 1
     truncate: str = 'layer2'
     num_clusters: int = 64
+    coords: bool = False
 
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
@@ -53,13 +61,26 @@ class ModelConfig:
         if not isinstance(self.num_clusters, int) or self.num_clusters < 1:
             msg = f'num_clusters must be a positive integer, got {self.num_clusters!r}'
             raise ModelError(msg)
+        if not isinstance(self.coords, bool):
+            msg = f'coords must be true or false, got {self.coords!r}'
+            raise ModelError(msg)
 
     @property
     def dim(self) -> int:
         return self.num_clusters * STAGES[self.truncate]
 
+    @property
+    def backbone_channels(self) -> int:
+        """Input planes of the backbone's conv1: the BEV (1 or 3) plus 2 coordinate planes with ``coords``."""
+        return self.in_channels + (2 if self.coords else 0)
+
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The config as a dict; ``coords`` only when on, so the original architecture's dict (recorded in
+        old checkpoints and map schemas) is unchanged."""
+        d = asdict(self)
+        if not self.coords:
+            del d['coords']
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
@@ -68,6 +89,13 @@ class ModelConfig:
         except TypeError as err:
             msg = f'bad model config {d}: {err}'
             raise ModelError(msg) from None
+
+
+def coordinate_planes(batch: int, rows: int, cols: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """[batch, 2, rows, cols]: plane 0 the row, plane 1 the column of each cell, both scaled to -1..1."""
+    r = torch.linspace(-1.0, 1.0, rows, dtype=dtype)[:, None].expand(rows, cols)
+    c = torch.linspace(-1.0, 1.0, cols, dtype=dtype)[None, :].expand(rows, cols)
+    return torch.stack([r, c])[None].expand(batch, 2, rows, cols)
 
 
 def weights_hash(model: nn.Module) -> str:
@@ -92,7 +120,7 @@ class DescriptorNet(nn.Module):
         super().__init__()
         self.config = config or ModelConfig()
         self.bev_config = bev_config or BevConfig()
-        self.backbone = resnet34(self.config.in_channels, self.config.truncate)
+        self.backbone = resnet34(self.config.backbone_channels, self.config.truncate)
         self.netvlad = NetVLAD(self.config.num_clusters, self.backbone.out_channels)
 
     @property
@@ -106,7 +134,31 @@ class DescriptorNet(nn.Module):
             raise ModelError(msg)
         if self.config.in_channels == 3:
             x = x.expand(-1, 3, -1, -1)
+        if self.config.coords:
+            x = torch.cat([x, coordinate_planes(x.shape[0], x.shape[2], x.shape[3], x.dtype)], dim=1)
         return self.backbone(x)
+
+    @torch.no_grad()
+    def load_from(self, other: DescriptorNet) -> None:
+        """Start from another DescriptorNet's weights (fine-tuning), which may lack ``coords``.
+
+        Every tensor is copied; a conv1 with fewer input planes fills the first ones and the coordinate
+        planes get zero weights, so the new network computes exactly what ``other`` does until training
+        moves them. Anything else that differs (stage, clusters, channels) is a ModelError.
+        """
+        a, b = self.config, other.config
+        if (a.backbone, a.in_channels, a.truncate, a.num_clusters) != (b.backbone, b.in_channels, b.truncate,
+                                                                      b.num_clusters) or (b.coords and not a.coords):
+            msg = f'cannot start a {a} network from a {b} one'
+            raise ModelError(msg)
+        own = self.state_dict()
+        src = other.state_dict()
+        w = src['backbone.conv1.weight']
+        if w.shape != own['backbone.conv1.weight'].shape:
+            full = torch.zeros_like(own['backbone.conv1.weight'])
+            full[:, : w.shape[1]] = w
+            src = {**src, 'backbone.conv1.weight': full}
+        self.load_state_dict(src, strict=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.netvlad(self.local_features(x))
