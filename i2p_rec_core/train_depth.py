@@ -10,7 +10,8 @@ Supervision, per frame:
   The validity head learns where there is no depth (0), so sky never becomes points in the BEV;
 * ``lidar``: the frame's Velodyne scan projected into the left camera (sparse, as on KITTI);
   the validity head is not trained on such frames (an empty pixel there means "not measured");
-* ``auto`` (default): dense where ``depth_2`` exists, LiDAR otherwise.
+* ``auto`` (default): dense where ``depth_2`` exists, LiDAR otherwise;
+* ``none``: no depth targets at all (pure stereo self-supervision; needs ``photometric_weight > 0``).
 
 Loss: the scale-invariant log loss (Eigen et al. 2014, with lambda = 0.85 as in BTS, which keeps 15 % of
 the mean log error so the metric scale is learned) of the canonical depth at all four output scales, each
@@ -27,6 +28,15 @@ longer focal length sees, and its target is rescaled to the canonical focal leng
 (the ray planes flip with the image), and photometric jitter (brightness, contrast, saturation, gamma,
 per-channel gain, noise). Training crops are ``crop_width`` columns of the working resolution (the
 network is fully convolutional; the ray planes tell it where the crop lies).
+
+Optional stereo photometric self-supervision (``photometric_weight > 0``, off by default): for every
+sample whose sequence has right images (``image_3``), the right image is warped into the left view with
+the disparity ``fx * baseline / depth`` of the predicted depth (the sample's own calibration, ``fx`` at the
+training crop's resolution, so zoom crops and flips stay consistent) and the reconstruction error
+``0.85 (1 - SSIM) / 2 + 0.15 L1`` is added (:mod:`i2p_rec_core.depth.photometric`: masks for pixels
+that warp outside the right image and, by default, Monodepth2's auto-mask), with an edge-aware smoothness
+term (``smoothness_weight``) on the mean-normalised inverse depth. The network input is the jittered
+image; the loss compares the un-jittered left and right images (the same crop of both).
 
 Frames are read once into a cache (``.npz`` per sequence range, keyed by everything it depends on) at
 ``zoom_max`` times the working resolution, so epochs never read PNGs.
@@ -63,7 +73,10 @@ __all__ = [
 
 _CACHE_VERSION = 1
 _STATE_FORMAT = 1
-SUPERVISION = ('auto', 'dense', 'lidar')
+SUPERVISION = ('auto', 'dense', 'lidar', 'none')
+# Settings added after the first runs, with the values those runs trained with: a resumed old run whose
+# saved config lacks them compares as if it had recorded these (so --resume of old runs keeps working).
+_LATER_DEFAULTS = {'photometric_weight': 0.0, 'smoothness_weight': 1e-3, 'photometric_automask': True, 'init': ''}
 
 
 @dataclass(frozen=True)
@@ -87,6 +100,10 @@ class DepthTrainConfig:
     samples_per_epoch: int = 0  # 0 = every training frame once per epoch
     val_frames: int = 60  # validation frames used (evenly spaced), 0 = all
     model: dict = field(default_factory=dict)  # MonoDepthConfig fields
+    photometric_weight: float = 0.0  # stereo photometric loss weight; 0 = off (no right images are read)
+    smoothness_weight: float = 1e-3  # edge-aware smoothness weight, only used with the photometric loss
+    photometric_automask: bool = True  # score a pixel only where warping beats the unwarped right image
+    init: str = ''  # mono depth checkpoint to start from (fine-tuning); '' = a fresh network
 
     def __post_init__(self) -> None:
         if self.supervision not in SUPERVISION:
@@ -102,6 +119,13 @@ class DepthTrainConfig:
         if (not self.lr > 0 or not self.lr_final > 0 or self.zoom_max < 1 or not 0 <= self.silog_lambda < 1
                 or not self.structure_weight > 0 or not self.camera_height > 0):
             msg = f'need lr, lr_final > 0, zoom_max >= 1 and 0 <= silog_lambda < 1, got {self}'
+            raise ConfigError(msg)
+        if not self.photometric_weight >= 0 or not self.smoothness_weight >= 0:
+            msg = (f'photometric_weight and smoothness_weight must be >= 0, got {self.photometric_weight} '
+                   f'and {self.smoothness_weight}')
+            raise ConfigError(msg)
+        if self.supervision == 'none' and not self.photometric_weight > 0:
+            msg = 'supervision none (no depth targets) needs photometric_weight > 0: nothing would be learned'
             raise ConfigError(msg)
 
     def run_key(self) -> dict:
@@ -119,6 +143,9 @@ class DepthFrames:
         images: uint8 [N, h, w, 3] RGB.  depth: float16 [N, h, w] metres, 0 = none.
         dense: bool [N], True where the depth is dense ground truth (validity is supervised).
         K: float64 [3, 3] intrinsics at the cached size.
+        right: uint8 [N, h, w, 3] rectified right images (same K), or None (not read / not there).
+        baseline: metres between the left and right cameras (0 without right images).
+        targets: False when no depth was read (``supervision='none'``: photometric loss only).
     """
 
     name: str
@@ -127,6 +154,9 @@ class DepthFrames:
     depth: np.ndarray
     dense: np.ndarray
     K: np.ndarray
+    right: np.ndarray | None = None
+    baseline: float = 0.0
+    targets: bool = True
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -154,9 +184,14 @@ def _cache_size(model_config, width: int, height: int, zoom_max: float) -> tuple
 
 def load_depth_frames(
     spec, supervision: str = 'auto', model_config=None, zoom_max: float = 1.35, cache_dir: Path | None = None,
-    progress: bool = True,
+    progress: bool = True, stereo: bool = False,
 ) -> DepthFrames:
-    """Images and depth targets of a sequence range (``train.DataSpec``), from the cache or read (then cached)."""
+    """Images and depth targets of a sequence range (``train.DataSpec``), from the cache or read (then cached).
+
+    ``stereo`` also reads the right images (``image_3``) for the photometric loss; a sequence without them
+    (or without a baseline) gives ``right=None``, which is an error only for ``supervision='none'``.
+    ``supervision='none'`` reads no depth at all (every target 0, the frames are not dense).
+    """
     from tqdm import tqdm
 
     from .cloud import transform
@@ -173,17 +208,33 @@ def load_depth_frames(
     if supervision == 'dense' and not has_dense:
         msg = f'{seq.seq_dir}: --supervision dense needs depth_2/ ground truth for every frame'
         raise DataError(msg)
-    dense = has_dense and supervision != 'lidar'
+    targets = supervision != 'none'
+    dense = targets and has_dense and supervision != 'lidar'
+    baseline = float(camera.baseline)
+    with_right = stereo and baseline > 0 and all(f.right.is_file() for f in frames)
+    if supervision == 'none' and not with_right:
+        msg = (f'{seq.seq_dir}: training without depth targets needs the right images (image_3/) of every '
+               f'frame and a stereo baseline in calib.txt (baseline {baseline:.3f} m)')
+        raise DataError(msg)
+    if stereo and not with_right:
+        print(f'{seq.seq_dir}: no right images (image_3/) or no baseline; no photometric loss on this sequence')
     ids = [f.index for f in frames]
     stats = [(p.stat().st_size, int(p.stat().st_mtime)) for p in (seq.seq_dir / 'calib.txt', seq.seq_dir / 'times.txt')]
-    key = hashlib.sha256(json.dumps({
-        'v': _CACHE_VERSION, 'root': str(Path(spec.root).resolve()), 'seq': seq.sequence, 'frames': ids,
-        'dense': dense, 'size': [w, h], 'data': stats}, sort_keys=True).encode()).hexdigest()[:20]
+    key_fields = {'v': _CACHE_VERSION, 'root': str(Path(spec.root).resolve()), 'seq': seq.sequence, 'frames': ids,
+                  'dense': dense, 'size': [w, h], 'data': stats}
+    # Only added when used, so that the caches of depth-only runs keep their names.
+    if with_right:
+        key_fields['right'] = True
+    if not targets:
+        key_fields['targets'] = 'none'
+    key = hashlib.sha256(json.dumps(key_fields, sort_keys=True).encode()).hexdigest()[:20]
     path = Path(cache_dir) / f'depth_{seq.sequence}_{key}.npz' if cache_dir is not None else None
     if path is not None and path.is_file():
         try:
             with np.load(path) as z:
-                return DepthFrames(str(spec), z['frames'], z['images'], z['depth'], z['dense'], z['K'])
+                right = z['right'] if with_right else None
+                return DepthFrames(str(spec), z['frames'], z['images'], z['depth'], z['dense'], z['K'], right,
+                                   baseline if with_right else 0.0, targets)
         except (OSError, KeyError, ValueError) as err:
             print(f'cache {path} unreadable ({err}); recomputing')
     sx, sy = w / camera.width, h / camera.height
@@ -191,12 +242,24 @@ def load_depth_frames(
     small_cam = CameraModel(K, w, h)
     images = np.zeros((len(frames), h, w, 3), np.uint8)
     depth = np.zeros((len(frames), h, w), np.float16)
+    right = np.zeros((len(frames), h, w, 3), np.uint8) if with_right else None
     for i, frame in enumerate(tqdm(frames, desc=f'read {spec}', unit='frame', disable=not progress or None)):
         img = frame.read_left()
         if img.ndim == 2:
             img = np.repeat(img[:, :, None], 3, axis=2)
         images[i] = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
-        if dense:
+        if right is not None:
+            img = frame.read_right()
+            if img.shape[:2] != (camera.height, camera.width):
+                msg = (f'{frame.right}: image is {img.shape[1]}x{img.shape[0]}, '
+                       f'the left ones {camera.width}x{camera.height}')
+                raise DataError(msg)
+            if img.ndim == 2:
+                img = np.repeat(img[:, :, None], 3, axis=2)
+            right[i] = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+        if not targets:
+            pass  # pure self-supervision: the depth stays 0 (no target anywhere)
+        elif dense:
             d = read_depth_png(frame.depth)
             if d.shape != (camera.height, camera.width):
                 msg = f'{frame.depth}: depth is {d.shape[1]}x{d.shape[0]}, the images {camera.width}x{camera.height}'
@@ -206,10 +269,12 @@ def load_depth_frames(
         else:
             pts = transform(seq.calib.T_cam_velo, frame.read_scan()[:, :3].astype(np.float64))
             depth[i] = sparse_depth_image(pts, small_cam)
-    out = DepthFrames(str(spec), np.array(ids, np.int64), images, depth, np.full(len(frames), dense), K)
+    out = DepthFrames(str(spec), np.array(ids, np.int64), images, depth, np.full(len(frames), dense), K, right,
+                      baseline if with_right else 0.0, targets)
     if path is not None:
         buf = io.BytesIO()
-        np.savez(buf, frames=out.frames, images=images, depth=depth, dense=out.dense, K=K)
+        extra = {'right': right} if right is not None else {}
+        np.savez(buf, frames=out.frames, images=images, depth=depth, dense=out.dense, K=K, **extra)
         atomic_write_bytes(path, buf.getvalue())
     return out
 
@@ -267,7 +332,12 @@ def _jitter(img: np.ndarray, rng: np.random.Generator, strength: float) -> np.nd
 
 def _sample(fr: DepthFrames, i: int, config: DepthTrainConfig, model_config, rng: np.random.Generator | None):
     """One training (or, with rng None, validation) sample: image [3,H,W], rays [2,H,W], canonical target
-    [1,H,W] (0 = none), validity target [1,H,W], dense flag, focal length, loss weights [1,H,W]."""
+    [1,H,W] (0 = none), validity target [1,H,W], dense flag, focal length, loss weights [1,H,W], and the
+    stereo part or None: (un-jittered left [3,H,W], right [3,H,W] float32 in [0, 1], disparity scale
+    ``fx * baseline * f_ref / focal`` (disparity in pixels = scale / canonical depth), warp direction
+    +1 / -1 (mirrored pair)). The stereo part exists for training samples of frames with a right image
+    when the photometric loss is on; it consumes no random numbers, so turning it on leaves the
+    sequence of crops and augmentations unchanged."""
     from .depth.align import road_depth
     from .depth.learned import ray_planes, working_focal, working_size
 
@@ -294,6 +364,11 @@ def _sample(fr: DepthFrames, i: int, config: DepthTrainConfig, model_config, rng
     Kc[0, 2] -= x0
     Kc[1, 2] -= y0
     crop_cam = CameraModel(Kc, cw, ch)
+    stereo_on = rng is not None and fr.right is not None and config.photometric_weight > 0
+    if stereo_on:
+        # The same window of the right image: rectified pairs share K, so the crop and resize keep the
+        # epipolar lines on the rows and scale disparities by the horizontal resize factor only.
+        right = cv2.resize(fr.right[i, y0:y0 + ch, x0:x0 + cw], (out_w, rows), interpolation=cv2.INTER_AREA)
     img = cv2.resize(img, (out_w, rows), interpolation=cv2.INTER_AREA)
     dep = cv2.resize(dep, (out_w, rows), interpolation=cv2.INTER_NEAREST)
     x = _jitter(img, rng, config.jitter) if rng is not None else img.astype(np.float32) / 255.0
@@ -304,29 +379,80 @@ def _sample(fr: DepthFrames, i: int, config: DepthTrainConfig, model_config, rng
         road = road_depth(crop_cam, config.camera_height, (rows, out_w))
         on_road = (road > 0) & (np.abs(dep - road) < 0.05 * road)
         weight[0, (dep > 0) & ~on_road] = config.structure_weight
+    focal = working_focal(crop_cam, out_w, rows)
+    stereo = None
+    if stereo_on:
+        clean = img.astype(np.float32) / 255.0
+        right = right.astype(np.float32) / 255.0
+        if flip:
+            clean, right = clean[:, ::-1], right[:, ::-1]
+        fx = crop_cam.fx * out_w / cw  # fx of the crop after its resize to the training size
+        stereo = (np.ascontiguousarray(clean.transpose(2, 0, 1)), np.ascontiguousarray(right.transpose(2, 0, 1)),
+                  float(fx * fr.baseline * model_config.f_ref / focal), -1.0 if flip else 1.0)
     if flip:
         x = x[:, ::-1]
         dep = dep[:, ::-1]
         weight = weight[:, :, ::-1]
-    focal = working_focal(crop_cam, out_w, rows)
     canon = dep * np.float32(model_config.f_ref / focal)
     return (np.ascontiguousarray(x.transpose(2, 0, 1)), rays, np.ascontiguousarray(canon[None]),
-            np.ascontiguousarray((dep > 0)[None]), bool(fr.dense[i]), focal, np.ascontiguousarray(weight))
+            np.ascontiguousarray((dep > 0)[None]), bool(fr.dense[i]), focal, np.ascontiguousarray(weight), stereo)
 
 
 def _batch(items):
+    """Tensors of a list of samples: (image, rays, target, valid, dense, weight) and, when any sample has a
+    stereo part, a 7th item (left, right, disparity scale [B], direction [B], has_right bool [B])."""
     import torch
 
-    xs, rays, tg, valid, dense, _, weight = zip(*items)
-    return (torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(rays)), torch.from_numpy(np.stack(tg)),
-            torch.from_numpy(np.stack(valid)), torch.tensor(dense), torch.from_numpy(np.stack(weight)))
+    xs, rays, tg, valid, dense, _, weight, stereo = zip(*items)
+    out = (torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(rays)), torch.from_numpy(np.stack(tg)),
+           torch.from_numpy(np.stack(valid)), torch.tensor(dense), torch.from_numpy(np.stack(weight)))
+    if all(s is None for s in stereo):
+        return out
+    blank = np.zeros_like(xs[0])
+    left = np.stack([s[0] if s is not None else blank for s in stereo])
+    right = np.stack([s[1] if s is not None else blank for s in stereo])
+    scale = torch.tensor([s[2] if s is not None else 0.0 for s in stereo], dtype=torch.float32)
+    direction = torch.tensor([s[3] if s is not None else 1.0 for s in stereo], dtype=torch.float32)
+    has = torch.tensor([s is not None for s in stereo])
+    return (*out, (torch.from_numpy(left), torch.from_numpy(right), scale, direction, has))
 
 
-def _loss(model, batch, config: DepthTrainConfig):
+def _photometric(model, outs, stereo, config: DepthTrainConfig, size):
+    """(photometric loss, smoothness loss, share of the stereo samples' pixels scored) of a batch.
+
+    The photometric error is taken at all four output scales, each upsampled to the training resolution
+    (as Monodepth2 does, and as the SILog term here): scoring coarse maps against full-resolution images
+    keeps every scale's gradient tied to the same pixels, where comparing downsampled images would let the
+    coarse scales fit texture-less blurs ("holes" in low-texture areas). The smoothness term is taken at each
+    output's own resolution against the image downsampled to it, weighted 1 / 2^s (Monodepth2's weights).
+    """
+    from torch.nn import functional as F
+
+    from .depth.photometric import smoothness_loss, stereo_photometric_loss
+
+    left, right, scale, direction, has = stereo
+    photo = smooth = 0.0
+    scored = 0.0
+    for s in range(4):
+        sig = outs[s] if s == 0 else F.interpolate(outs[s], size=size, mode='bilinear', align_corners=False)
+        disparity = scale.view(-1, 1, 1, 1) / model.to_depth(sig)
+        loss, mask = stereo_photometric_loss(left, right, disparity, direction, config.photometric_automask,
+                                             sample_mask=has)
+        photo = photo + loss / 4
+        scored += float(mask.float().sum()) / max(int(has.sum()) * size[0] * size[1], 1) / 4
+        inv = 1.0 / model.to_depth(outs[s][has])
+        img = left[has] if s == 0 else F.interpolate(left[has], size=outs[s].shape[-2:], mode='area')
+        smooth = smooth + smoothness_loss(inv, img) / (2 ** s) / 4
+    return photo, smooth, scored
+
+
+def _loss(model, batch, config: DepthTrainConfig, stats: dict | None = None):
+    """(total loss tensor, SILog value, validity BCE value) of a batch; with ``stats``, the photometric
+    terms' values are stored there (``photometric``, ``smoothness``, ``photometric_px``)."""
     import torch
     from torch.nn import functional as F
 
-    x, rays, target, valid, dense, weight = batch
+    x, rays, target, valid, dense, weight = batch[:6]
     outs = model(x, rays)
     mc = model.config
     mask = (target >= mc.min_depth) & (target <= mc.max_depth)
@@ -342,6 +468,13 @@ def _loss(model, batch, config: DepthTrainConfig):
         total = total + config.valid_weight * bce
     else:
         bce = torch.zeros(())
+    stereo = batch[6] if len(batch) > 6 else None
+    if stereo is not None and config.photometric_weight > 0 and bool(stereo[4].any()):
+        photo, smooth, scored = _photometric(model, outs, stereo, config, size)
+        total = total + config.photometric_weight * photo + config.smoothness_weight * smooth
+        if stats is not None:
+            stats.update(photometric=float(photo.detach()), smoothness=float(smooth.detach()),
+                         photometric_px=scored)
     return total, float(silog.detach()), float(bce.detach())
 
 
@@ -359,7 +492,7 @@ def validate_depth(model, sets: Sequence[DepthFrames], config: DepthTrainConfig)
             if config.val_frames and len(idx) > config.val_frames:
                 idx = idx[np.linspace(0, len(idx) - 1, config.val_frames).round().astype(np.int64)]
             for i in idx:
-                x, rays, canon, valid, dense, focal, _ = _sample(fr, int(i), config, mc, None)
+                x, rays, canon, valid, dense, focal, _, _ = _sample(fr, int(i), config, mc, None)
                 outs = model(torch.from_numpy(x)[None], torch.from_numpy(rays)[None])
                 d = (model.to_depth(outs[0])[0, 0] * (focal / mc.f_ref)).numpy()
                 gt = canon[0] * (focal / mc.f_ref)
@@ -414,7 +547,7 @@ def train_depth(
     import torch
     from tqdm import tqdm
 
-    from .depth.learned import MonoDepthConfig, MonoDepthNet, save_mono_depth
+    from .depth.learned import MonoDepthConfig, MonoDepthNet, load_mono_depth, save_mono_depth
 
     if not train_sets or not sum(len(s) for s in train_sets):
         msg = 'no training frames'
@@ -432,8 +565,8 @@ def train_depth(
             msg = f'{state_path}: nothing to resume (no training state in {out_dir})'
             raise ModelError(msg)
         st = _load_state(state_path)
-        if st['config'] != config.run_key():
-            saved, now = st['config'], config.run_key()
+        saved, now = {**_LATER_DEFAULTS, **st['config']}, config.run_key()
+        if saved != now:
             diff = {k: (saved.get(k), v) for k, v in now.items() if saved.get(k) != v}
             msg = f'{state_path}: the run was started with other settings (saved vs now): {diff}'
             raise ConfigError(msg)
@@ -448,15 +581,34 @@ def train_depth(
     else:
         torch.manual_seed(config.seed)
         model = MonoDepthNet(mc)
+        if config.init:
+            start, _ = load_mono_depth(config.init)
+            if start.config != mc:
+                msg = f'{config.init}: --init model config {start.config} differs from the run\'s {mc}'
+                raise ConfigError(msg)
+            model.load_state_dict(start.state_dict())
         opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    init_hash = ''
+    if config.init:  # which weights the run started from (the file may change after the run)
+        digest = hashlib.sha256()
+        for k, v in load_mono_depth(config.init)[0].state_dict().items():
+            digest.update(k.encode())
+            digest.update(v.numpy().tobytes())
+        init_hash = digest.hexdigest()
     if start_epoch >= config.epochs:
         log(f'{out_dir}: already trained for {start_epoch} epochs (asked {config.epochs}); nothing to do')
         return out_dir / 'model.pt'
     index = [(s, i) for s, fr in enumerate(train_sets) for i in range(len(fr))]
     per_epoch = min(config.samples_per_epoch or len(index), len(index))
+    photometric = config.photometric_weight > 0
+    if photometric and not any(fr.right is not None for fr in train_sets):
+        msg = 'photometric_weight > 0 but no training sequence has right images (load them with stereo=True)'
+        raise DataError(msg)
+    stereo_note = (f', {sum(len(fr) for fr in train_sets if fr.right is not None)} with right images '
+                   f'(photometric weight {config.photometric_weight:g})' if photometric else '')
     log(f'training mono depth network, {sum(p.numel() for p in model.parameters())} parameters; '
-        f'{len(index)} frames ({sum(int(fr.dense.sum()) for fr in train_sets)} dense), {per_epoch} samples/epoch, '
-        f'{torch.get_num_threads()} thread(s)')
+        f'{len(index)} frames ({sum(int(fr.dense.sum()) for fr in train_sets)} dense{stereo_note}), '
+        f'{per_epoch} samples/epoch, {torch.get_num_threads()} thread(s)')
     model.train()
     last = config.epochs if stop_after is None else min(config.epochs, start_epoch + stop_after)
     for epoch in range(start_epoch, last):
@@ -465,6 +617,7 @@ def train_depth(
             g['lr'] = _lr(config, epoch)
         order = rng.permutation(len(index))[:per_epoch]
         losses, silogs, bces, seen = [], [], [], 0
+        photo_stats: dict[str, list[float]] = {'photometric': [], 'smoothness': [], 'photometric_px': []}
         steps = range(0, per_epoch, config.batch_size)
         if max_steps is not None:
             steps = steps[:max_steps]
@@ -473,7 +626,10 @@ def train_depth(
         for b in bar:
             items = [_sample(train_sets[index[j][0]], index[j][1], config, mc, rng)
                      for j in order[b:b + config.batch_size]]
-            loss, silog, bce = _loss(model, _batch(items), config)
+            stats: dict = {}
+            loss, silog, bce = _loss(model, _batch(items), config, stats)
+            for k, v in stats.items():
+                photo_stats[k].append(v)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -490,11 +646,18 @@ def train_depth(
                   'valid_bce': float(np.mean(bces)), 'lr': _lr(config, epoch), 'samples': seen,
                   'samples_per_s': seen / max(t_train, 1e-9), 'epoch_s': time.perf_counter() - t0,
                   **{f'val_{k}': v for k, v in val.items()}}
+        if photometric:  # only then, so that depth-only runs log exactly what they always did
+            record.update({k: float(np.mean(v)) if v else None for k, v in photo_stats.items()})
         record = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in record.items()}
         history.append(record)
         extra = {'training': {'config': asdict(config), 'epoch': epoch + 1,
                               'data': [fr.name for fr in train_sets], 'val_data': [fr.name for fr in val_sets],
                               'val': val}}
+        if config.init:
+            extra['training']['init_hash'] = init_hash
+        if photometric:
+            extra['training']['photometric_data'] = [fr.name for fr in train_sets if fr.right is not None]
+            extra['training']['no_target_data'] = [fr.name for fr in train_sets if not fr.targets]
         is_best = not math.isnan(score) and score < best
         if is_best:
             best = score

@@ -254,3 +254,191 @@ def test_shipped_default_loads_and_runs_on_real_kitti(kitti_seq):
     # that is measured by depth-eval and stated in DEPTH_MODEL_CARD.md).
     bottom = depth[330:, 500:700]
     assert (bottom > 0).mean() > 0.9 and 2.0 < np.median(bottom[bottom > 0]) < 15.0
+
+
+# --------------------------------------------------------------------------- stereo photometric self-supervision
+
+
+def _texture(h=48, w=96, seed=0):
+    """float [1, 3, h, w] smooth random texture in [0, 1] (smooth, so bilinear sampling is near exact)."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.random((h, w, 3)).astype(np.float32), (0, 0), 1.5)
+    img = (img - img.min()) / (img.max() - img.min())
+    return torch.from_numpy(img.transpose(2, 0, 1).copy())[None]
+
+
+def test_ssim_of_identical_images_is_one_and_their_error_zero():
+    from i2p_rec_core.depth.photometric import photometric_error, ssim
+
+    x = _texture()
+    flat = torch.full((1, 3, 16, 16), 0.3)
+    for img in (x, flat):
+        torch.testing.assert_close(ssim(img, img), torch.ones_like(img), rtol=0, atol=1e-5)
+        assert float(photometric_error(img, img).abs().max()) < 1e-6
+    other = _texture(seed=1)
+    assert float(ssim(x, other).mean()) < 0.5 and float(photometric_error(x, other).mean()) > 0.05
+
+
+@pytest.mark.parametrize('flip', [False, True])
+def test_warp_with_the_right_depth_reconstructs_the_left_image(flip):
+    """Right image = left shifted by a known disparity d = fx B / depth: the true depth gives ~0 loss on
+    the scored pixels, a 20 % wrong depth a clearly larger one; the mirrored pair (direction -1) too."""
+    from i2p_rec_core.depth.photometric import stereo_photometric_loss, warp_right_to_left
+
+    fx, baseline, depth_m = 200.0, 0.5, 25.0
+    d = round(fx * baseline / depth_m)  # 4 px
+    big = _texture(48, 96 + d)
+    left, right = big[..., :-d], big[..., d:]  # a point at left column u is at right column u - d
+    direction = torch.ones(1)
+    if flip:  # mirror both images: the right camera now sits to the left (points at u + d)
+        left, right, direction = left.flip(-1), right.flip(-1), -direction
+    depth = torch.full((1, 1, 48, 96), depth_m)
+    true, mask = stereo_photometric_loss(left, right, fx * baseline / depth, direction, automask=False)
+    warped, inside = warp_right_to_left(right, fx * baseline / depth, direction)
+    assert inside.float().mean() == pytest.approx(1 - d / 96, abs=1e-6)  # the d columns that leave the image
+    assert torch.equal(mask, inside)
+    torch.testing.assert_close(warped[inside.expand_as(warped)], left[inside.expand_as(left)], rtol=0, atol=1e-5)
+    assert float(true) < 1e-3
+    for wrong in (0.8, 1.25):
+        loss, _ = stereo_photometric_loss(left, right, fx * baseline / (depth * wrong), direction, automask=False)
+        assert float(loss) > 20 * max(float(true), 1e-3)
+    # Auto-masking keeps the explained pixels (the unwarped right image does not explain this texture).
+    masked, mask = stereo_photometric_loss(left, right, fx * baseline / depth, direction, automask=True)
+    assert float(masked) < 1e-3 and mask.float().mean() > 0.9 * inside.float().mean()
+
+
+@pytest.fixture(scope='module')
+def tiny_stereo(tiny_town, tmp_path_factory):
+    cache = tmp_path_factory.mktemp('stereo_cache')
+    mc = MonoDepthConfig(**SMALL)
+    fr = load_depth_frames(DataSpec(tiny_town, '00', '0:30:3'), 'auto', mc, 1.35, cache, progress=False, stereo=True)
+    return fr, mc
+
+
+def test_training_samples_keep_the_stereo_geometry(tiny_stereo):
+    """On the tiny town's rendered pair, through the training pipeline (random zoom crops, flips): the
+    rendered depth as the prediction reconstructs the left crop better than a 20 % wrong depth does, for
+    every sample, flipped or not (so fx, the crop, the resize and the warp direction agree)."""
+    from i2p_rec_core.depth.photometric import stereo_photometric_loss
+    from i2p_rec_core.train_depth import _batch, _sample
+
+    fr, mc = tiny_stereo
+    assert fr.right is not None and fr.right.shape == fr.images.shape and fr.baseline == pytest.approx(0.54)
+    cfg = DepthTrainConfig(crop_width=96, model=SMALL, photometric_weight=1.0)
+    rng = np.random.default_rng(0)
+    batch = _batch([_sample(fr, i, cfg, mc, rng) for i in range(len(fr))])
+    left, right, scale, direction, has = batch[6]
+    assert has.all() and set(direction.tolist()) == {-1.0, 1.0}
+    target = batch[2]
+    for i in range(len(fr)):
+        sl = slice(i, i + 1)
+        losses = []
+        for k in (1.0, 0.8, 1.25):
+            disp = torch.where(target[sl] > 0, scale[sl].view(1, 1, 1, 1) / (k * target[sl]).clamp_min(1e-3), 0.0)
+            loss, _ = stereo_photometric_loss(left[sl], right[sl], disp, direction[sl], automask=False)
+            losses.append(float(loss))
+        assert losses[0] < 0.75 * min(losses[1:]), (i, losses)
+    # With the photometric loss off, samples carry no stereo part and consume the same random numbers.
+    rng_off, rng_on = np.random.default_rng(1), np.random.default_rng(1)
+    off = _sample(fr, 0, DepthTrainConfig(crop_width=96, model=SMALL), mc, rng_off)
+    on = _sample(fr, 0, cfg, mc, rng_on)
+    assert off[7] is None and on[7] is not None and np.array_equal(off[0], on[0])
+    assert rng_off.random() == rng_on.random()
+
+
+def test_gradient_reaches_the_network_from_the_photometric_term_alone(tiny_stereo):
+    from i2p_rec_core.train_depth import _batch, _photometric, _sample
+
+    fr, mc = tiny_stereo
+    # Whole-width crops: an untrained network's depth (~1 m canonical) is a disparity of ~130 px here,
+    # which leaves no pixel of a 96-column crop inside the right image (no gradient, by the mask).
+    cfg = DepthTrainConfig(crop_width=192, model=SMALL, photometric_weight=1.0, smoothness_weight=0.0)
+    rng = np.random.default_rng(0)
+    batch = _batch([_sample(fr, i, cfg, mc, rng) for i in (0, 4)])
+    torch.manual_seed(0)
+    net = MonoDepthNet(mc)
+    outs = net(batch[0], batch[1])
+    photo, _, scored = _photometric(net, outs, batch[6], cfg, batch[2].shape[-2:])
+    assert float(photo.detach()) > 0 and 0.05 < scored <= 1.0
+    photo.backward()
+    for name in ('conv1.weight', 'layer4.1.conv2.weight', 'heads.0.weight', 'heads.3.weight'):
+        grad = dict(net.named_parameters())[name].grad
+        assert grad is not None and float(grad.abs().sum()) > 0, name
+    assert net.valid_head.weight.grad is None  # the validity head is not part of the photometric term
+
+
+def test_photometric_training_records_its_settings_and_resumes_exactly(tiny_stereo, tiny_town, tmp_path):
+    fr, mc = tiny_stereo
+    unsup = load_depth_frames(DataSpec(tiny_town, '00', '1:30:7'), 'none', mc, 1.35, None, progress=False,
+                              stereo=True)
+    assert not unsup.targets and not unsup.depth.any() and unsup.right is not None
+    cfg = DepthTrainConfig(epochs=2, batch_size=2, crop_width=96, samples_per_epoch=4, val_frames=2, model=SMALL,
+                           lr=2e-3, photometric_weight=1.0, smoothness_weight=1e-2)
+    quiet = {'progress': False, 'log': lambda s: None}
+    train_depth([fr, unsup], [fr], tmp_path / 'a', cfg, **quiet)
+    history = [json.loads(line) for line in (tmp_path / 'a' / 'metrics.jsonl').read_text().splitlines()]
+    assert all(h['photometric'] > 0 and h['smoothness'] > 0 and 0 < h['photometric_px'] <= 1 for h in history)
+    _, extra = load_mono_depth(tmp_path / 'a' / 'model.pt')
+    saved = extra['training']
+    assert saved['config']['photometric_weight'] == 1.0 and saved['config']['smoothness_weight'] == 1e-2
+    assert saved['config']['photometric_automask'] is True and saved['no_target_data'] == [unsup.name]
+    assert saved['photometric_data'] == [fr.name, unsup.name]
+    state = torch.load(tmp_path / 'a' / 'train_state.pt', weights_only=True)
+    assert state['config']['photometric_weight'] == 1.0
+    train_depth([fr, unsup], [fr], tmp_path / 'b', cfg, stop_after=1, **quiet)
+    train_depth([fr, unsup], [fr], tmp_path / 'b', cfg, resume=True, **quiet)
+    a, _ = load_mono_depth(tmp_path / 'a' / 'model.pt')
+    b, _ = load_mono_depth(tmp_path / 'b' / 'model.pt')
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, b.state_dict()[k]), k
+    with pytest.raises(ConfigError, match='photometric_weight'):
+        train_depth([fr, unsup], [fr], tmp_path / 'b', DepthTrainConfig(**{**cfg.__dict__, 'photometric_weight': 0.5}),
+                    resume=True, **quiet)
+    with pytest.raises(ConfigError, match='needs photometric_weight > 0'):
+        DepthTrainConfig(supervision='none')
+
+
+def test_runs_from_before_the_photometric_settings_still_resume(tiny_frames, tmp_path):
+    """A resume state written before the photometric settings existed (its config lacks them) resumes."""
+    from i2p_rec_core.model.checkpoint import save_torch_state
+
+    dense, _ = tiny_frames
+    cfg = DepthTrainConfig(epochs=2, batch_size=2, crop_width=96, samples_per_epoch=2, val_frames=1, model=SMALL)
+    quiet = {'progress': False, 'log': lambda s: None}
+    train_depth([dense], [], tmp_path, cfg, stop_after=1, **quiet)
+    state = torch.load(tmp_path / 'train_state.pt', weights_only=True)
+    for k in ('photometric_weight', 'smoothness_weight', 'photometric_automask'):
+        del state['config'][k]
+    save_torch_state(tmp_path / 'train_state.pt', state)
+    train_depth([dense], [], tmp_path, cfg, resume=True, **quiet)
+    assert len((tmp_path / 'metrics.jsonl').read_text().splitlines()) == 2
+
+
+def test_train_depth_command_photometric_flags(tiny_town, tmp_path, capsys):
+    out = tmp_path / 'run'
+    args = ['train-depth', '--train', f'{tiny_town}:00:0:30:10', '--train-stereo', f'{tiny_town}:00:5:30:10',
+            '--out', str(out), '--epochs', '1', '--batch-size', '2', '--crop-width', '96', '--width', '8',
+            '--height', '64', '--threads', '1', '--photometric-weight', '0.5', '--smoothness-weight', '0.002',
+            '--no-automask']
+    assert main(args) == 0
+    _, extra = load_mono_depth(out / 'model.pt')
+    cfg = extra['training']['config']
+    assert (cfg['photometric_weight'], cfg['smoothness_weight'], cfg['photometric_automask']) == (0.5, 0.002, False)
+    assert main([a for a in args if a not in ('--photometric-weight', '0.5')] + ['--out', str(tmp_path / 'x')]) == 2
+    assert '--train-stereo sequences have no depth targets' in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(['train-depth', '--help'])
+    assert '--photometric-weight' in capsys.readouterr().out
+    # Fine-tuning from that model (--init): its architecture is the run's; the start weights are recorded.
+    assert main(['train-depth', '--train', f'{tiny_town}:00:0:30:10', '--out', str(tmp_path / 'ft'), '--epochs', '1',
+                 '--batch-size', '2', '--crop-width', '96', '--threads', '1', '--photometric-weight', '1',
+                 '--init', str(out / 'model.pt'), '--lr', '1e-4']) == 0
+    start, _ = load_mono_depth(out / 'model.pt')
+    tuned, extra = load_mono_depth(tmp_path / 'ft' / 'model.pt')
+    assert tuned.config == start.config and extra['training']['config']['init'] == str(out / 'model.pt')
+    assert len(extra['training']['init_hash']) == 64
+    assert main(['train-depth', '--train', f'{tiny_town}:00:0:30:10', '--out', str(tmp_path / 'bad'),
+                 '--init', str(out / 'model.pt'), '--width', '16']) == 2
+    assert '--init model config' in capsys.readouterr().err

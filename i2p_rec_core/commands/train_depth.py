@@ -19,6 +19,18 @@ scales, pixels off the road plane weighted by --structure-weight, + validity BCE
 random zoom crops (focal-length change), flips, photometric jitter. Frames are read once into
 --cache-dir (npz).
 
+Stereo photometric self-supervision (off by default): --photometric-weight W > 0 also reads the
+right images (image_3/, KITTI layout) of every training sequence that has them, warps each right
+crop into the left view with the disparity fx * baseline / depth of the predicted depth (calib.txt's
+baseline, fx of the training crop) and adds W x the reconstruction error 0.85 (1 - SSIM) / 2 + 0.15 L1
+(Monodepth2's), at all 4 scales, on pixels that stay inside the right image and, unless
+--no-automask, where the warp beats the unwarped right image; plus --smoothness-weight x an
+edge-aware smoothness term. Sequences without right images train on depth only. Sequences given
+with --train-stereo (or all of them with --supervision none) have no depth targets at all: pure
+self-supervision (they need image_3/ and a baseline). The settings go into every checkpoint and the
+resume state; metrics.jsonl gains photometric, smoothness and photometric_px (share of the pixels
+scored).
+
 Outputs in --out:
   model.pt        last epoch's network (use it as --depth mono:OUT/model.pt)
   best.pt         lowest validation AbsRel (every epoch's model when there is no --val)
@@ -33,8 +45,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from ..train_depth import SUPERVISION, DepthTrainConfig
 
     d = DepthTrainConfig()
-    p.add_argument('--train', action='append', required=True, metavar='ROOT:SEQ[:a:b[:s]]',
-                   help='training sequence and frame range (repeatable)')
+    p.add_argument('--train', action='append', default=[], metavar='ROOT:SEQ[:a:b[:s]]',
+                   help='training sequence and frame range (repeatable; --supervision picks its targets)')
+    p.add_argument('--train-stereo', action='append', default=[], metavar='ROOT:SEQ[:a:b[:s]]',
+                   help='training sequence used without depth targets, by the stereo photometric loss only '
+                        '(repeatable; needs image_3/ and --photometric-weight > 0)')
     p.add_argument('--val', action='append', default=[], metavar='ROOT:SEQ[:a:b[:s]]',
                    help='validation sequence (repeatable; AbsRel/RMSE/delta1 reported every epoch)')
     p.add_argument('--out', required=True, type=Path, help='checkpoint directory')
@@ -60,6 +75,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='frames drawn per epoch, 0 = all (default: %(default)s)')
     p.add_argument('--val-frames', type=int, default=d.val_frames,
                    help='validation frames per epoch (evenly spaced), 0 = all (default: %(default)s)')
+    p.add_argument('--photometric-weight', type=float, default=d.photometric_weight,
+                   help='weight of the stereo photometric loss on sequences with right images, 0 = off '
+                        '(default: %(default)s)')
+    p.add_argument('--smoothness-weight', type=float, default=d.smoothness_weight,
+                   help='weight of the edge-aware smoothness term, used only with the photometric loss '
+                        '(default: %(default)s)')
+    p.add_argument('--no-automask', action='store_true',
+                   help='score every in-image pixel in the photometric loss, also where the unwarped right '
+                        'image matches better (default: auto-masking on)')
+    p.add_argument('--init', type=Path, default=None, metavar='CHECKPOINT',
+                   help='fine-tune: start from this mono depth checkpoint (e.g. the shipped '
+                        'i2p_rec_core/data/default_depth.pt); its architecture and inference settings are '
+                        'the run\'s (--width/--height must agree or be left out)')
     p.add_argument('--width', type=int, default=None, help='network width (channels after the stem; default 32)')
     p.add_argument('--height', type=int, default=None, help='working rows, multiple of 32 (default 128)')
     p.add_argument('--flip-average', action='store_true',
@@ -78,12 +106,23 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from ..depth.learned import MonoDepthConfig
+    from ..errors import ConfigError
     from ..train import DataSpec
     from ..train_depth import DepthTrainConfig, load_depth_frames, train_depth
 
+    if not args.train and not args.train_stereo:
+        msg = 'train-depth needs at least one --train or --train-stereo sequence'
+        raise ConfigError(msg)
+    if args.train_stereo and not args.photometric_weight > 0:
+        msg = '--train-stereo sequences have no depth targets: they need --photometric-weight > 0'
+        raise ConfigError(msg)
     if args.threads:
         torch.set_num_threads(args.threads)
     model = {}
+    if args.init is not None:
+        from ..depth.learned import load_mono_depth
+
+        model = load_mono_depth(args.init)[0].config.to_dict()
     if args.width is not None:
         model['width'] = args.width
     if args.height is not None:
@@ -98,10 +137,16 @@ def run(args: argparse.Namespace) -> int:
         supervision=args.supervision, crop_width=args.crop_width, zoom_max=args.zoom_max, flip=not args.no_flip,
         jitter=args.jitter, samples_per_epoch=args.samples_per_epoch, val_frames=args.val_frames, model=model,
         structure_weight=args.structure_weight, camera_height=args.camera_height,
+        photometric_weight=args.photometric_weight, smoothness_weight=args.smoothness_weight,
+        photometric_automask=not args.no_automask, init=str(args.init) if args.init is not None else '',
     )
     mc = MonoDepthConfig(**model)
     cache = args.cache_dir or args.out / 'cache'
-    load = [load_depth_frames(DataSpec.parse(s), config.supervision, mc, config.zoom_max, cache) for s in args.train]
+    stereo = config.photometric_weight > 0
+    load = [load_depth_frames(DataSpec.parse(s), config.supervision, mc, config.zoom_max, cache, stereo=stereo)
+            for s in args.train]
+    load += [load_depth_frames(DataSpec.parse(s), 'none', mc, config.zoom_max, cache, stereo=True)
+             for s in args.train_stereo]
     val = [load_depth_frames(DataSpec.parse(s), 'auto', mc, config.zoom_max, cache) for s in args.val]
     path = train_depth(load, val, args.out, config, resume=args.resume)
     print(f'wrote {path}')

@@ -1,0 +1,123 @@
+"""Stereo photometric self-supervision for the monocular depth network (training only).
+
+Takes a rectified stereo pair at the network's working resolution and the network's disparity for the left
+image; gives the photometric reconstruction loss of the right image warped into the left view, and an
+edge-aware smoothness term. The formulation follows Monodepth2 (Godard et al., ICCV 2019):
+
+* **warp**: a left pixel ``u`` with disparity ``d`` (pixels) sees the point that the right camera sees at
+  ``u - d`` (the right camera sits ``baseline`` metres to the right, so everything shifts left in its
+  image); ``d = fx * baseline / depth`` with ``fx`` at the working resolution. The right image is sampled
+  there with bilinear interpolation (``grid_sample``, border padding). A horizontally mirrored pair swaps
+  the roles (the mirrored right camera sits to the left): ``direction = -1`` samples at ``u + d``.
+* **error**: ``alpha (1 - SSIM) / 2 + (1 - alpha) |I - I'|``, alpha = 0.85, SSIM over 3x3 windows,
+  averaged over the colour channels.
+* **masks**: pixels whose sample position falls outside the right image are not scored (border padding
+  would compare them with a smeared edge column); with ``automask``, a pixel counts only where the warped
+  error is *strictly* lower than the error of the unwarped right image (Monodepth2's auto-masking: sky,
+  far field and textureless areas, where no disparity explains the pixel better than none, teach nothing).
+  The strict comparison needs no random tie-breaking noise, so a run stays reproducible.
+* **smoothness**: ``mean(|dx d*| exp(-|dx I|) + |dy d*| exp(-|dy I|))`` on the mean-normalised inverse
+  depth ``d* = d / mean(d)`` (normalised so the term cannot be lowered by shrinking all disparities).
+
+Every function here works on float tensors in [0, 1] (RGB), shapes ``[B, C, H, W]``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.nn import functional as F
+
+__all__ = [
+    'ALPHA',
+    'photometric_error',
+    'smoothness_loss',
+    'ssim',
+    'stereo_photometric_loss',
+    'warp_right_to_left',
+]
+
+#: SSIM share of the photometric error (Monodepth2's value)
+ALPHA = 0.85
+# SSIM stabilisers for images in [0, 1]: (0.01 L)^2 and (0.03 L)^2 with L = 1 (Wang et al. 2004).
+_C1 = 0.01 ** 2
+_C2 = 0.03 ** 2
+
+
+def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Per-pixel SSIM of float [B, C, H, W] images over 3x3 windows (reflection padding): [B, C, H, W].
+
+    Identical images give 1 everywhere (a constant window included: both variance terms are then 0 and the
+    stabilisers make the ratio exactly 1).
+    """
+    x = F.pad(x, (1, 1, 1, 1), mode='reflect')
+    y = F.pad(y, (1, 1, 1, 1), mode='reflect')
+    mu_x = F.avg_pool2d(x, 3, 1)
+    mu_y = F.avg_pool2d(y, 3, 1)
+    var_x = F.avg_pool2d(x * x, 3, 1) - mu_x * mu_x
+    var_y = F.avg_pool2d(y * y, 3, 1) - mu_y * mu_y
+    cov = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    num = (2 * mu_x * mu_y + _C1) * (2 * cov + _C2)
+    den = (mu_x * mu_x + mu_y * mu_y + _C1) * (var_x + var_y + _C2)
+    return num / den
+
+
+def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = ALPHA) -> torch.Tensor:
+    """float [B, 1, H, W]: ``alpha (1 - SSIM) / 2 + (1 - alpha) L1``, each averaged over the channels."""
+    l1 = (pred - target).abs().mean(dim=1, keepdim=True)
+    dssim = ((1 - ssim(pred, target)) / 2).clamp(0, 1).mean(dim=1, keepdim=True)
+    return alpha * dssim + (1 - alpha) * l1
+
+
+def warp_right_to_left(
+    right: torch.Tensor, disparity: torch.Tensor, direction: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The right image seen from the left camera, and where that is defined.
+
+    right: float [B, C, H, W]; disparity: float [B, 1, H, W] in pixels of this resolution (>= 0);
+    direction: float [B], +1 (default) for a pair as recorded, -1 for a mirrored pair.
+    Returns (warped float [B, C, H, W], inside bool [B, 1, H, W]: the sample position lies in the image).
+    """
+    b, _, h, w = right.shape
+    u = torch.arange(w, dtype=disparity.dtype, device=disparity.device).view(1, 1, 1, w)
+    sign = torch.ones(b, dtype=disparity.dtype, device=disparity.device) if direction is None else direction
+    x_src = u - sign.view(b, 1, 1, 1).to(disparity.dtype) * disparity  # [B, 1, H, W], pixel units
+    v = torch.arange(h, dtype=disparity.dtype, device=disparity.device).view(1, 1, h, 1).expand_as(x_src)
+    # Normalised coordinates of pixel centres (align_corners=False: pixel i spans [i, i + 1), its centre at
+    # i + 0.5 maps to (2 i + 1) / W - 1).
+    grid = torch.stack([(2 * x_src + 1) / w - 1, (2 * v + 1) / h - 1], dim=-1)[:, 0]  # [B, H, W, 2]
+    warped = F.grid_sample(right, grid, mode='bilinear', padding_mode='border', align_corners=False)
+    inside = (x_src >= 0) & (x_src <= w - 1)
+    return warped, inside
+
+
+def smoothness_loss(disparity: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """Edge-aware smoothness of float [B, 1, H, W] inverse depth (or disparity) guided by float [B, C, H, W]
+    ``image`` at the same size: a scalar. The map is divided by its per-image mean first."""
+    d = disparity / disparity.mean(dim=(2, 3), keepdim=True).clamp_min(1e-7)
+    dx = (d[:, :, :, 1:] - d[:, :, :, :-1]).abs()
+    dy = (d[:, :, 1:, :] - d[:, :, :-1, :]).abs()
+    ix = (image[:, :, :, 1:] - image[:, :, :, :-1]).abs().mean(dim=1, keepdim=True)
+    iy = (image[:, :, 1:, :] - image[:, :, :-1, :]).abs().mean(dim=1, keepdim=True)
+    return (dx * torch.exp(-ix)).mean() + (dy * torch.exp(-iy)).mean()
+
+
+def stereo_photometric_loss(
+    left: torch.Tensor, right: torch.Tensor, disparity: torch.Tensor, direction: torch.Tensor | None = None,
+    automask: bool = True, alpha: float = ALPHA, sample_mask: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean photometric error of the warped right image over the scored pixels, and those pixels.
+
+    left, right: float [B, C, H, W]; disparity: float [B, 1, H, W] (pixels); direction: float [B] (see
+    :func:`warp_right_to_left`); sample_mask: bool [B], False for samples without a right image.
+    Returns (scalar loss, bool [B, 1, H, W] scored pixels); the loss is 0 when no pixel is scored.
+    """
+    warped, mask = warp_right_to_left(right, disparity, direction)
+    err = photometric_error(warped, left, alpha)
+    if automask:
+        identity = photometric_error(right, left, alpha)
+        mask = mask & (err < identity.detach())
+    if sample_mask is not None:
+        mask = mask & sample_mask.view(-1, 1, 1, 1)
+    n = mask.sum()
+    loss = torch.where(mask, err, 0.0).sum() / n.clamp_min(1)
+    return loss, mask
