@@ -6,7 +6,7 @@
     map_dir: ''                # map directory from `i2p-rec build-map` (required)
     model_path: ''             # descriptor model; '' = the model the map was built with
     mode: stereo               # stereo | mono
-    depth_backend: ''          # sgbm | mono | mono:PATH | torchscript:PATH | onnx:PATH; '' = sgbm (stereo) / mono (mono)
+    depth_backend: ''          # sgbm | sgbm-fast | mono | mono:PATH | torchscript:PATH | onnx:PATH; '' = sgbm-fast (stereo) / mono (mono)
     top_k: 10                  # ranked candidates per frame
     frame_id: map              # frame of the published poses
     qos: sensor_data           # input QoS: sensor_data (best effort) | reliable

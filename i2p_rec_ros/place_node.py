@@ -57,8 +57,9 @@ PARAMETERS: dict[str, tuple[Any, int, str, dict]] = {
     'model_path': ('', _S, "Descriptor model file; '' = the model the map was built with.", {}),
     'mode': ('stereo', _S, "'stereo' (left/right image_rect + camera_info) or 'mono' (image + camera_info).",
              {'additional_constraints': "one of 'stereo', 'mono'"}),
-    'depth_backend': ('', _S, "Depth back-end: sgbm, mono, mono:PATH, torchscript:PATH or onnx:PATH; "
-                      "'' = sgbm in mode stereo, mono (the shipped network) in mode mono.", {}),
+    'depth_backend': ('', _S, "Depth back-end: sgbm, sgbm-fast, mono, mono:PATH, torchscript:PATH or onnx:PATH; "
+                      "'' = sgbm-fast (half-resolution SGBM) in mode stereo, mono (the shipped network) in "
+                      "mode mono.", {}),
     'top_k': (10, _I, 'Number of ranked candidates published per frame.',
               {'integer_range': [IntegerRange(from_value=1, to_value=1000, step=1)]}),
     'frame_id': ('map', _S, 'frame_id of the published poses (the map frame).', {}),
@@ -193,10 +194,10 @@ class PlaceNode(Node):
     # -- start-up ---------------------------------------------------------------------------------
 
     def _build_localizer(self, p: NodeParams):
-        from i2p_rec_core.depth.factory import build_depth
+        from i2p_rec_core.depth.factory import build_depth, default_backend
         from i2p_rec_core.localizer import Localizer
 
-        spec = p.depth_backend or ('sgbm' if p.mode == 'stereo' else 'mono')
+        spec = p.depth_backend or default_backend(p.mode)
         try:
             depth = build_depth(spec, require=p.mode)
         except I2PRecError as err:

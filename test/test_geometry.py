@@ -18,6 +18,7 @@ from i2p_rec_core.cloud import (
     transform,
 )
 from i2p_rec_core.depth import SgbmConfig, SgbmDepth, build_depth, depth_fingerprint, project_points
+from i2p_rec_core.depth.factory import default_backend
 from i2p_rec_core.depth_eval import depth_errors, summarise
 from i2p_rec_core.errors import ConfigError, DepthError
 from i2p_rec_core.pipeline import depth_bev, lidar_bev, stereo_bev
@@ -146,6 +147,10 @@ def test_sgbm_fast_backend():
         build_depth('sgbm-fast:x.pt')
     with pytest.raises(ConfigError, match='downscale'):
         SgbmConfig(downscale=3)
+    # The node's and replay's default in stereo mode (10 Hz cameras on 2 cores), the shipped network in mono.
+    assert (default_backend('stereo'), default_backend('mono')) == ('sgbm-fast', 'mono')
+    with pytest.raises(ConfigError, match='mode'):
+        default_backend('rgbd')
     # Odd image sizes come back at full size, the unsearched left border masked.
     rng = np.random.default_rng(0)
     left = rng.integers(0, 255, (121, 301), dtype=np.uint8)

@@ -344,7 +344,9 @@ def test_flood_at_30hz_keeps_latency_flat_and_reports_drops(session_factory, kit
     frames = bag_frames(kitti_bag, 6)
     msgs = [{k: deserialize_message(raw, CameraInfo if k.endswith('info') else Image) for k, raw in f.raw.items()}
             for f in frames]
-    s = session_factory(85, map_dir=kitti_map, diagnostics_period=0.25)
+    # Full-resolution SGBM (~110 ms a frame) keeps the node slower than the 30 Hz input even on a quiet
+    # machine, so it really is a flood; the default sgbm-fast may keep up with it.
+    s = session_factory(85, map_dir=kitti_map, diagnostics_period=0.25, depth_backend='sgbm')
     cands, _, _, diags = _outputs(s.client)
     pubs = stereo_publishers(s.client)
     assert s.node.wait_log(r'\bready\b', 60), s.node.log()

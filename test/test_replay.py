@@ -47,8 +47,9 @@ def sample(kitti_dir, tmp_path_factory):
 def test_replay_equals_localize(kitti_dir, sample):
     root, bag, kitti_map = sample
     out, js = root / 'results', root / 'results.json'
+    # sgbm named: replay's own default is the node's (sgbm-fast), localize's is sgbm.
     assert cli_main(['replay', '--bag', str(bag), '--map', str(kitti_map), '--out', str(out), '--json', str(js),
-                     '--top-k', '5', '--no-progress']) == 0
+                     '--top-k', '5', '--no-progress', '--depth-backend', 'sgbm']) == 0
     report = json.loads(js.read_text())
     seq = KittiOdometry(kitti_dir, '04')
     frames = seq.select(FRAMES)

@@ -36,8 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="descriptor checkpoint (default: the describer the map's schema names)")
     p.add_argument('--mode', default='stereo', choices=['stereo', 'mono'], help='input images (default: %(default)s)')
     p.add_argument('--depth-backend', default='',
-                   help="depth back-end: '' = sgbm (stereo) / mono (mono), or sgbm | mono[:PATH] | "
-                        'torchscript:PATH | onnx:PATH')
+                   help="depth back-end: '' = the node's default, sgbm-fast (stereo) / mono (mono); or sgbm | "
+                        'sgbm-fast | mono[:PATH] | torchscript:PATH | onnx:PATH')
     p.add_argument('--top-k', type=int, default=10, help='candidates per frame (default: %(default)s)')
     p.add_argument('--out', required=True, type=Path, help='results bag directory to write (must not exist)')
     p.add_argument('--json', default=None, help='also write the summary + per-frame candidates as JSON (- = stdout)')
@@ -65,7 +65,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from msg_tools.replay import ReplayTopics, build_map_from_bag, replay_bag
 
-    from ..depth.factory import build_depth
+    from ..depth.factory import build_depth, default_backend
     from ..errors import ConfigError
     from ..localizer import Localizer
     from ..model.checkpoint import load_describer
@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         print(f'built map {args.map} from {source}: {report["scans_in_bag"] - skipped} scans '
               f'({describer.kind} descriptor), {report["seconds"]:.1f} s'
               + (f'; skipped {report["skipped"]}' if skipped else ''))
-    spec = args.depth_backend or ('sgbm' if args.mode == 'stereo' else 'mono')
+    spec = args.depth_backend or default_backend(args.mode)
     depth = build_depth(spec, require=args.mode)
     if args.mode == 'stereo':
         localizer = Localizer.from_paths(args.map, args.model, depth=depth, top_k=args.top_k)

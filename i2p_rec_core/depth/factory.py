@@ -20,7 +20,8 @@ from pathlib import Path
 from ..errors import ConfigError
 from .base import DepthEstimator
 
-__all__ = ['DEPTH_SPEC_HELP', 'build_depth', 'depth_fingerprint', 'describe_depth', 'parse_depth_spec']
+__all__ = ['DEPTH_SPEC_HELP', 'build_depth', 'default_backend', 'depth_fingerprint', 'describe_depth',
+           'parse_depth_spec']
 
 DEPTH_SPEC_HELP = ('depth back-end: sgbm or sgbm-fast (stereo; -fast matches at half resolution), '
                    'mono (shipped network), mono:PATH (own checkpoint), '
@@ -53,6 +54,17 @@ def parse_depth_spec(spec: str) -> tuple[str, Path | None]:
         msg = f'depth back-end {kind} needs a model file: {kind}:PATH'
         raise ConfigError(msg)
     return kind, (Path(path).expanduser() if path else None)
+
+
+def default_backend(mode: str) -> str:
+    """The back-end of ``place_node`` and ``i2p-rec replay`` when none is named: ``sgbm-fast`` in stereo mode
+    (the full-resolution ``sgbm`` takes ~110 ms per 1226x370 pair on 2 cores, more than a 10 Hz camera's
+    period; the half-resolution one ~25 ms for about a point of recall, see README "Stereo depth"),
+    ``mono`` (the shipped network) in mono mode."""
+    if mode not in ('stereo', 'mono'):
+        msg = f'mode must be stereo or mono, got {mode!r}'
+        raise ConfigError(msg)
+    return 'sgbm-fast' if mode == 'stereo' else 'mono'
 
 
 def build_depth(
