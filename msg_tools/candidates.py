@@ -23,7 +23,7 @@ from i2p_rec_core.geometry import matrix_to_quaternion
 
 from .errors import MessageError
 from .header import Stamp, make_header
-from .poses import matrix_to_pose
+from .poses import matrices_to_poses, matrix_to_pose
 from .types import MessageTypes
 
 __all__ = [
@@ -93,7 +93,7 @@ def candidates_covariance(
 def candidates_to_pose_array(candidates: Sequence[Any], stamp: Stamp, frame_id: str, types: MessageTypes) -> Any:
     """geometry_msgs/PoseArray of the candidates' poses, order kept (best first)."""
     return types.cls('PoseArray')(header=make_header(stamp, frame_id, types),
-                                  poses=[matrix_to_pose(T, types) for T in _poses(candidates)])
+                                  poses=matrices_to_poses(_poses(candidates), types))
 
 
 def candidates_to_scores(candidates: Sequence[Any], types: MessageTypes) -> Any:

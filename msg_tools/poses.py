@@ -23,6 +23,7 @@ from .types import MessageTypes
 
 __all__ = [
     'matrices_to_pose_array',
+    'matrices_to_poses',
     'matrix_to_pose',
     'matrix_to_pose_stamped',
     'matrix_to_transform_stamped',
@@ -92,12 +93,27 @@ def matrix_to_pose_stamped(T: np.ndarray, stamp: Stamp, frame_id: str, types: Me
     return types.cls('PoseStamped')(header=make_header(stamp, frame_id, types), pose=matrix_to_pose(T, types))
 
 
+def matrices_to_poses(poses: np.ndarray | Sequence[np.ndarray], types: MessageTypes) -> list[Any]:
+    """geometry_msgs/Pose list of ``types`` from float [N, 4, 4], order kept: the same values as
+    :func:`matrix_to_pose` of each, with the quaternions computed in one batch (the node does this
+    every frame; one by one it cost ~2 ms for 10 candidates)."""
+    T = np.asarray(poses, dtype=np.float64)
+    if len(T) == 0:
+        return []
+    if T.ndim != 3 or T.shape[1:] != (4, 4) or not np.all(np.isfinite(T)):
+        msg = f'poses must be finite [N, 4, 4] matrices, got shape {T.shape}'
+        raise MessageError(msg)
+    positions, quats = pose_to_position_quaternion(T)
+    Pose, Point, Quaternion = types.cls('Pose'), types.cls('Point'), types.cls('Quaternion')
+    return [Pose(position=Point(x=p[0], y=p[1], z=p[2]), orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))
+            for p, q in zip(positions.tolist(), quats.tolist())]
+
+
 def matrices_to_pose_array(
     poses: np.ndarray | Sequence[np.ndarray], stamp: Stamp, frame_id: str, types: MessageTypes,
 ) -> Any:
     """geometry_msgs/PoseArray of ``types`` from float [N, 4, 4] (order kept)."""
-    return types.cls('PoseArray')(header=make_header(stamp, frame_id, types),
-                                  poses=[matrix_to_pose(T, types) for T in poses])
+    return types.cls('PoseArray')(header=make_header(stamp, frame_id, types), poses=matrices_to_poses(poses, types))
 
 
 def pose_array_to_matrices(msg: Any) -> np.ndarray:

@@ -291,6 +291,17 @@ def test_pose_roundtrip(tmp_path, family):
     assert np.allclose(pose_array_to_matrices(back[2]), T, atol=1e-12)
     assert back[3].child_frame_id == 'velodyne' and back[3].header.frame_id == 'base_link'
     assert np.allclose(transform_to_matrix(back[3]), T[2], atol=1e-12)
+    # The batched conversion gives exactly the one-by-one values (and refuses what matrix_to_pose refuses).
+    arr = matrices_to_pose_array(T, STAMP, 'map', types)
+    for T_i, p in zip(T, arr.poses):
+        one = matrix_to_pose(T_i, types)
+        assert (p.position.x, p.position.y, p.position.z) == (one.position.x, one.position.y, one.position.z)
+        assert [getattr(p.orientation, k) for k in 'xyzw'] == [getattr(one.orientation, k) for k in 'xyzw']
+    assert matrices_to_pose_array(np.zeros((0, 4, 4)), STAMP, 'map', types).poses == []
+    bad = T.copy()
+    bad[1, 0, 3] = np.nan
+    with pytest.raises(MessageError, match='finite'):
+        matrices_to_pose_array(bad, STAMP, 'map', types)
 
 
 @dataclass(frozen=True)
