@@ -51,7 +51,7 @@ def main() -> int:
     parser.add_argument('--rate', type=float, default=10.0, help='input rate in Hz (default: %(default)s)')
     parser.add_argument('--descriptor', default='default', choices=('default', 'training-free'),
                         help='describer of the map (default: %(default)s = shipped model, else training-free)')
-    parser.add_argument('--depth-backend', nargs='+', default=['', 'sgbm', 'sgbm-fast'],
+    parser.add_argument('--depth-backend', nargs='+', default=['', 'sgbm'],
                         help="depth back-ends to run, one node each ('' = the node's default; "
                              "default: %(default)s)")
     parser.add_argument('--domain', type=int, default=89, help='ROS_DOMAIN_ID (default: %(default)s)')
@@ -136,7 +136,10 @@ def run_node(args: argparse.Namespace, backend: str, tmp: Path, frames: list[dic
         print(f'bench_node: no candidates received (node exit {code})')
         return 1
     load = os.getloadavg()
-    print(f'place_node, depth_backend {backend or "(default)"}: {args.frames} stereo frames (KITTI 04, 1226x370 rgb8) '
+    from i2p_rec_core.depth.factory import default_backend
+
+    name = backend or f'{default_backend("stereo")} (the default)'
+    print(f'place_node, depth_backend {name}: {args.frames} stereo frames (KITTI 04, 1226x370 rgb8) '
           f'at {args.frames / seconds:.1f} Hz, {os.cpu_count()} cores, load average {load[0]:.1f}')
     print(f'  answered {lat.size}, dropped {values.get("frames dropped")} (a newer frame took over), '
           f'skipped {values.get("frames skipped")}, unmatched {values.get("frames unmatched")}')
