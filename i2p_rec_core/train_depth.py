@@ -428,16 +428,17 @@ def _photometric(model, outs, stereo, config: DepthTrainConfig, size):
     """
     from torch.nn import functional as F
 
-    from .depth.photometric import smoothness_loss, stereo_photometric_loss
+    from .depth.photometric import photometric_error, smoothness_loss, stereo_photometric_loss
 
     left, right, scale, direction, has = stereo
     photo = smooth = 0.0
     scored = 0.0
+    identity = photometric_error(right, left) if config.photometric_automask else None  # the same at every scale
     for s in range(4):
         sig = outs[s] if s == 0 else F.interpolate(outs[s], size=size, mode='bilinear', align_corners=False)
         disparity = scale.view(-1, 1, 1, 1) / model.to_depth(sig)
         loss, mask = stereo_photometric_loss(left, right, disparity, direction, config.photometric_automask,
-                                             sample_mask=has)
+                                             sample_mask=has, identity=identity)
         photo = photo + loss / 4
         scored += float(mask.float().sum()) / max(int(has.sum()) * size[0] * size[1], 1) / 4
         inv = 1.0 / model.to_depth(outs[s][has])

@@ -104,17 +104,21 @@ def smoothness_loss(disparity: torch.Tensor, image: torch.Tensor) -> torch.Tenso
 def stereo_photometric_loss(
     left: torch.Tensor, right: torch.Tensor, disparity: torch.Tensor, direction: torch.Tensor | None = None,
     automask: bool = True, alpha: float = ALPHA, sample_mask: torch.Tensor | None = None,
+    identity: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean photometric error of the warped right image over the scored pixels, and those pixels.
 
     left, right: float [B, C, H, W]; disparity: float [B, 1, H, W] (pixels); direction: float [B] (see
-    :func:`warp_right_to_left`); sample_mask: bool [B], False for samples without a right image.
+    :func:`warp_right_to_left`); sample_mask: bool [B], False for samples without a right image;
+    identity: float [B, 1, H, W] ``photometric_error(right, left)`` when already computed (it does not depend
+    on the disparity: a caller scoring several disparity maps of one pair computes it once).
     Returns (scalar loss, bool [B, 1, H, W] scored pixels); the loss is 0 when no pixel is scored.
     """
     warped, mask = warp_right_to_left(right, disparity, direction)
     err = photometric_error(warped, left, alpha)
     if automask:
-        identity = photometric_error(right, left, alpha)
+        if identity is None:
+            identity = photometric_error(right, left, alpha)
         mask = mask & (err < identity.detach())
     if sample_mask is not None:
         mask = mask & sample_mask.view(-1, 1, 1, 1)
