@@ -310,8 +310,40 @@ class PlaceNode(Node):
         super().destroy_node()
 
 
+_USAGE = """\
+place_node: where am I on the LiDAR map? Camera images + CameraInfo in, the top-K map poses out.
+
+usage: place_node [--help] --ros-args -p map_dir:=MAP [--params-file place_node.yaml]
+                  [-p NAME:=VALUE ...] [-r FROM:=TO ...]
+       (or: ros2 run i2p_rec_ros place_node --ros-args ...)
+
+subscribes (relative names, remap with -r): stereo mode  left/image_rect, left/camera_info,
+    right/image_rect, right/camera_info (pairs matched by stamp); mono mode  image, camera_info
+publishes: candidates (geometry_msgs/PoseArray in frame_id, best first, image stamp),
+    candidate_scores (std_msgs/Float32MultiArray, descriptor distances aligned with candidates),
+    best_pose (geometry_msgs/PoseWithCovarianceStamped; remap to /initialpose for AMCL-style localizers),
+    bev (sensor_msgs/Image mono8, when publish_bev), /diagnostics (rates, latency, drops, last error)
+Only the newest frame is processed; frames that arrive meanwhile are dropped (counted), so there is no backlog.
+
+parameters (name (default): meaning):
+"""
+
+
+def usage() -> str:
+    """The ``--help`` text: what the node does, how to run it, its topics and parameters (with defaults)."""
+    lines = [f'  {name} ({default!r}): {description}' for name, (default, _, description, _) in PARAMETERS.items()]
+    return (_USAGE + '\n'.join(lines) + '\n\nA bad map, model or parameter stops the node at start with one line '
+            '(exit code 2); a bad frame is\nskipped with a throttled warning and counted in /diagnostics. '
+            'See docs/place_node.md.')
+
+
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``place_node`` (``ros2 run i2p_rec_ros place_node``); returns the exit code."""
+    argv = list(sys.argv[1:] if args is None else args)
+    own = argv[:argv.index('--ros-args')] if '--ros-args' in argv else argv
+    if '-h' in own or '--help' in own:
+        print(usage())
+        return 0
     rclpy.init(args=args)
     node = None
     code = 0

@@ -137,6 +137,20 @@ def test_yaml_defaults_are_the_declared_parameters():
         assert description
 
 
+def test_help_lists_parameters_and_topics_without_starting_ros():
+    import subprocess
+    import sys
+
+    from i2p_rec_ros.place_node import PARAMETERS
+
+    out = subprocess.run([sys.executable, '-m', 'i2p_rec_ros.place_node', '--help'], capture_output=True, text=True,
+                         timeout=60, check=False)
+    assert out.returncode == 0, out.stderr
+    for name in (*PARAMETERS, 'left/image_rect', 'camera_info', 'candidates', 'best_pose', '/diagnostics'):
+        assert name in out.stdout, name
+    assert 'cannot start' not in out.stdout + out.stderr
+
+
 def test_node_params_refuse_bad_values():
     from i2p_rec_core.errors import ConfigError
     from i2p_rec_ros.place_node import PARAMETERS, NodeParams
