@@ -1,6 +1,9 @@
 """Per-stage time of the geometric half (depth, cloud, BEV) for one 1226x370 pair of the KITTI sample.
 
-Prints medians over repeats. Target on 2 cores: depth + cloud + BEV <= 130 ms.
+Prints medians over repeats, for the full-resolution ``sgbm`` and the half-resolution ``sgbm-fast``
+back-end (interleaved in one loop, so their ratio is fair on a noisy machine), and for the query path
+(``depth_window_xy`` + ``bev_from_xy``) next to the [N, 3] points path it replaced.
+Target on 2 cores: depth + cloud + BEV <= 130 ms.
 Run: .venv/bin/python bench/bench_geometry.py [--repeats 15]
 """
 
@@ -14,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from i2p_rec_core.bev import BevConfig, bev_image
-from i2p_rec_core.cloud import crop_window, depth_to_points, lidar_points
+from i2p_rec_core.bev import BevConfig, bev_from_xy, bev_image
+from i2p_rec_core.cloud import crop_window, depth_to_points, depth_window_xy, lidar_points
 from i2p_rec_core.datasets.kitti import KittiOdometry
-from i2p_rec_core.depth import SgbmDepth
+from i2p_rec_core.depth import build_depth
 
 
 def main() -> int:
@@ -31,29 +34,35 @@ def main() -> int:
     seq = KittiOdometry(root, '04')
     cam = seq.calib.camera
     cfg = BevConfig()
-    est = SgbmDepth()
+    estimators = {name: build_depth(name) for name in ('sgbm', 'sgbm-fast')}
     left, right = seq.read_pair(seq.frames[0])
     scan = seq.frames[0].read_scan()
-    t = {'depth': [], 'cloud': [], 'bev': [], 'lidar_bev': []}
-    for _ in range(args.repeats):
+    t: dict[str, list[float]] = {}
+
+    def timed(key: str, fn):
         t0 = time.perf_counter()
-        depth = est.estimate(left, right, cam)
-        t1 = time.perf_counter()
-        pts = crop_window(depth_to_points(depth, cam), cfg)
-        t2 = time.perf_counter()
-        bev_image(pts, cfg)
-        t3 = time.perf_counter()
-        bev_image(lidar_points(scan, seq.calib.T_bev_velo, cfg, cam), cfg)
-        t4 = time.perf_counter()
-        for k, v in zip(t, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
-            t[k].append(v * 1000)
+        out = fn()
+        t.setdefault(key, []).append((time.perf_counter() - t0) * 1000)
+        return out
+
+    for _ in range(args.repeats):
+        for name, est in estimators.items():
+            depth = timed(f'{name} depth', lambda est=est: est.estimate(left, right, cam))
+            xy = timed(f'{name} cloud', lambda depth=depth: depth_window_xy(depth, cam, cfg))
+            timed(f'{name} bev', lambda xy=xy: bev_from_xy(*xy, cfg))
+        pts = timed('points path: cloud', lambda depth=depth: crop_window(depth_to_points(depth, cam), cfg))
+        timed('points path: bev', lambda pts=pts: bev_image(pts, cfg))
+        timed('lidar bev', lambda: bev_image(lidar_points(scan, seq.calib.T_bev_velo, cfg, cam), cfg))
     med = {k: float(np.median(v)) for k, v in t.items()}
-    total = med['depth'] + med['cloud'] + med['bev']
-    print(f'geometry, 1226x370 pair, median of {args.repeats} (ms):')
+    print(f'geometry, 1226x370 pair, median of {args.repeats} (ms), load average {os.getloadavg()[0]:.1f}:')
     for k, v in med.items():
-        print(f'  {k:10s} {v:7.1f}')
-    print(f'  {"total":10s} {total:7.1f}  (depth+cloud+bev; target <= 130 ms) '
-          f'{"OK" if total <= 130 else "MISSED"}')
+        print(f'  {k:20s} {v:7.1f}')
+    for name in estimators:
+        total = sum(med[f'{name} {s}'] for s in ('depth', 'cloud', 'bev'))
+        print(f'  {name + " total":20s} {total:7.1f}  (depth+cloud+bev; target <= 130 ms) '
+              f'{"OK" if total <= 130 else "MISSED"}')
+    print(f'  sgbm-fast / sgbm depth time: {med["sgbm-fast depth"] / med["sgbm depth"]:.2f}; query path / points '
+          f'path: {(med["sgbm cloud"] + med["sgbm bev"]) / (med["points path: cloud"] + med["points path: bev"]):.2f}')
     return 0
 
 
