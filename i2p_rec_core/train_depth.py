@@ -52,6 +52,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import TYPE_CHECKING, NamedTuple
 
 import cv2
 import numpy as np
@@ -60,6 +61,9 @@ from .calib import CameraModel
 from .commands.common import atomic_write_bytes
 from .errors import ConfigError, DataError, ModelError
 from .model.checkpoint import load_torch_state, save_torch_state
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = [
     'DepthFrames',
@@ -333,11 +337,11 @@ def _jitter(img: np.ndarray, rng: np.random.Generator, strength: float) -> np.nd
 def _sample(fr: DepthFrames, i: int, config: DepthTrainConfig, model_config, rng: np.random.Generator | None):
     """One training (or, with rng None, validation) sample: image [3,H,W], rays [2,H,W], canonical target
     [1,H,W] (0 = none), validity target [1,H,W], dense flag, focal length, loss weights [1,H,W], and the
-    stereo part or None: (un-jittered left [3,H,W], right [3,H,W] float32 in [0, 1], disparity scale
+    stereo part or None: (un-jittered left [3,H,W], right band [3,H,Wr] float32 in [0, 1], disparity scale
     ``fx * baseline * f_ref / focal`` (disparity in pixels = scale / canonical depth), warp direction
-    +1 / -1 (mirrored pair)). The stereo part exists for training samples of frames with a right image
-    when the photometric loss is on; it consumes no random numbers, so turning it on leaves the
-    sequence of crops and augmentations unchanged."""
+    +1 / -1 (mirrored pair), column offset of the left crop in the band). The stereo part exists for
+    training samples of frames with a right image when the photometric loss is on; it consumes no random
+    numbers, so turning it on leaves the sequence of crops and augmentations unchanged."""
     from .depth.align import road_depth
     from .depth.learned import ray_planes, working_focal, working_size
 
@@ -366,9 +370,16 @@ def _sample(fr: DepthFrames, i: int, config: DepthTrainConfig, model_config, rng
     crop_cam = CameraModel(Kc, cw, ch)
     stereo_on = rng is not None and fr.right is not None and config.photometric_weight > 0
     if stereo_on:
-        # The same window of the right image: rectified pairs share K, so the crop and resize keep the
-        # epipolar lines on the rows and scale disparities by the horizontal resize factor only.
-        right = cv2.resize(fr.right[i, y0:y0 + ch, x0:x0 + cw], (out_w, rows), interpolation=cv2.INTER_AREA)
+        # The crop's rows of the right image over its whole width, resized by exactly the crop's scale
+        # (cv2.resize with fx/fy and no dsize maps pixel centres by those factors): a left pixel's match
+        # lies left of the crop's window (by its disparity), and is then still in the band. Rectified pairs
+        # share K, so rows stay epipolar lines and disparities scale by the horizontal factor only.
+        sx = out_w / cw
+        right = cv2.resize(fr.right[i, y0:y0 + ch], None, fx=sx, fy=rows / ch, interpolation=cv2.INTER_AREA)
+        if right.shape[0] != rows:  # ch * (rows / ch) rounds to rows; a guard, not an expected case
+            msg = f'{fr.name}: right band resized to {right.shape[0]} rows, expected {rows}'
+            raise DataError(msg)
+        offset = x0 * sx  # left crop column u' <-> band column u' + offset (pixel centres, same scale)
     img = cv2.resize(img, (out_w, rows), interpolation=cv2.INTER_AREA)
     dep = cv2.resize(dep, (out_w, rows), interpolation=cv2.INTER_NEAREST)
     x = _jitter(img, rng, config.jitter) if rng is not None else img.astype(np.float32) / 255.0
@@ -385,10 +396,12 @@ def _sample(fr: DepthFrames, i: int, config: DepthTrainConfig, model_config, rng
         clean = img.astype(np.float32) / 255.0
         right = right.astype(np.float32) / 255.0
         if flip:
+            # Mirrored crop column m = out_w - 1 - u', mirrored band column Wr - 1 - (u' + offset).
             clean, right = clean[:, ::-1], right[:, ::-1]
+            offset = right.shape[1] - out_w - offset
         fx = crop_cam.fx * out_w / cw  # fx of the crop after its resize to the training size
         stereo = (np.ascontiguousarray(clean.transpose(2, 0, 1)), np.ascontiguousarray(right.transpose(2, 0, 1)),
-                  float(fx * fr.baseline * model_config.f_ref / focal), -1.0 if flip else 1.0)
+                  float(fx * fr.baseline * model_config.f_ref / focal), -1.0 if flip else 1.0, float(offset))
     if flip:
         x = x[:, ::-1]
         dep = dep[:, ::-1]
@@ -398,9 +411,23 @@ def _sample(fr: DepthFrames, i: int, config: DepthTrainConfig, model_config, rng
             np.ascontiguousarray((dep > 0)[None]), bool(fr.dense[i]), focal, np.ascontiguousarray(weight), stereo)
 
 
+class _Stereo(NamedTuple):
+    """The stereo part of a batch: left float [B, 3, H, W] (un-jittered), right float [B, 3, H, Wmax]
+    (bands, zero-padded on the right to the widest), and per sample float [B] disparity scale, warp
+    direction, band offset, band width, and bool [B] has_right."""
+
+    left: torch.Tensor
+    right: torch.Tensor
+    scale: torch.Tensor
+    direction: torch.Tensor
+    offset: torch.Tensor
+    width: torch.Tensor
+    has: torch.Tensor
+
+
 def _batch(items):
     """Tensors of a list of samples: (image, rays, target, valid, dense, weight) and, when any sample has a
-    stereo part, a 7th item (left, right, disparity scale [B], direction [B], has_right bool [B])."""
+    stereo part, a 7th item, a :class:`_Stereo`."""
     import torch
 
     xs, rays, tg, valid, dense, _, weight, stereo = zip(*items)
@@ -410,11 +437,16 @@ def _batch(items):
         return out
     blank = np.zeros_like(xs[0])
     left = np.stack([s[0] if s is not None else blank for s in stereo])
-    right = np.stack([s[1] if s is not None else blank for s in stereo])
-    scale = torch.tensor([s[2] if s is not None else 0.0 for s in stereo], dtype=torch.float32)
-    direction = torch.tensor([s[3] if s is not None else 1.0 for s in stereo], dtype=torch.float32)
+    wmax = max(s[1].shape[2] for s in stereo if s is not None)
+    right = np.zeros((len(items), 3, left.shape[2], wmax), np.float32)
+    for k, s in enumerate(stereo):
+        if s is not None:
+            right[k, :, :, :s[1].shape[2]] = s[1]
+    scale, direction, offset, width = (torch.tensor(
+        [(s[2], s[3], s[4], s[1].shape[2]) if s is not None else (0.0, 1.0, 0.0, wmax) for s in stereo],
+        dtype=torch.float32).T)
     has = torch.tensor([s is not None for s in stereo])
-    return (*out, (torch.from_numpy(left), torch.from_numpy(right), scale, direction, has))
+    return (*out, _Stereo(torch.from_numpy(left), torch.from_numpy(right), scale, direction, offset, width, has))
 
 
 def _photometric(model, outs, stereo, config: DepthTrainConfig, size):
@@ -426,19 +458,23 @@ def _photometric(model, outs, stereo, config: DepthTrainConfig, size):
     coarse scales fit texture-less blurs ("holes" in low-texture areas). The smoothness term is taken at each
     output's own resolution against the image downsampled to it, weighted 1 / 2^s (Monodepth2's weights).
     """
+    import torch
     from torch.nn import functional as F
 
-    from .depth.photometric import photometric_error, smoothness_loss, stereo_photometric_loss
+    from .depth.photometric import photometric_error, smoothness_loss, stereo_photometric_loss, warp_right_to_left
 
-    left, right, scale, direction, has = stereo
+    left, right, scale, direction, offset, width, has = stereo
     photo = smooth = 0.0
     scored = 0.0
-    identity = photometric_error(right, left) if config.photometric_automask else None  # the same at every scale
+    identity = None
+    if config.photometric_automask:  # the unwarped right image (disparity 0) is the same at every scale
+        zero = torch.zeros_like(left[:, :1])
+        identity = photometric_error(warp_right_to_left(right, zero, direction, offset, width)[0], left)
     for s in range(4):
         sig = outs[s] if s == 0 else F.interpolate(outs[s], size=size, mode='bilinear', align_corners=False)
         disparity = scale.view(-1, 1, 1, 1) / model.to_depth(sig)
         loss, mask = stereo_photometric_loss(left, right, disparity, direction, config.photometric_automask,
-                                             sample_mask=has, identity=identity)
+                                             sample_mask=has, identity=identity, offset=offset, width=width)
         photo = photo + loss / 4
         scored += float(mask.float().sum()) / max(int(has.sum()) * size[0] * size[1], 1) / 4
         inv = 1.0 / model.to_depth(outs[s][has])
@@ -470,7 +506,7 @@ def _loss(model, batch, config: DepthTrainConfig, stats: dict | None = None):
     else:
         bce = torch.zeros(())
     stereo = batch[6] if len(batch) > 6 else None
-    if stereo is not None and config.photometric_weight > 0 and bool(stereo[4].any()):
+    if stereo is not None and config.photometric_weight > 0 and bool(stereo.has.any()):
         photo, smooth, scored = _photometric(model, outs, stereo, config, size)
         total = total + config.photometric_weight * photo + config.smoothness_weight * smooth
         if stats is not None:

@@ -308,6 +308,23 @@ def test_warp_with_the_right_depth_reconstructs_the_left_image(flip):
     masked, mask = stereo_photometric_loss(left, right, fx * baseline / depth, direction, automask=True)
     assert float(masked) < 1e-3 and mask.float().mean() > 0.9 * inside.float().mean()
 
+    # A left crop (columns 40-135) against the whole right image (160 columns, padded to 170 as in a
+    # batch): every pixel's match is inside, at offset 40 (mirrored: 160 - 96 - 40 = 24).
+    scene = _texture(48, 160 + d, seed=2)
+    left_full, right_full = scene[..., :160], scene[..., d:]
+    crop, band, offset = left_full[..., 40:136], right_full, torch.tensor([40.0])
+    if flip:
+        crop, band, offset = crop.flip(-1), band.flip(-1), torch.tensor([24.0])
+    band = torch.cat([band, torch.zeros(1, 3, 48, 10)], dim=-1)
+    loss, mask = stereo_photometric_loss(crop, band, fx * baseline / depth, direction, automask=True,
+                                         offset=offset, width=torch.tensor([160.0]))
+    assert float(loss) < 1e-3 and mask.float().mean() > 0.9
+    _, inside = warp_right_to_left(band, torch.full((1, 1, 48, 96), 30.0), direction, offset, torch.tensor([160.0]))
+    # Disparity 30: a match at u - 30 + 40 (mirrored: u + 30 + 24) must lie in columns 0..159.
+    u = torch.arange(96.0)
+    expect = (u + 10 >= 0) & (u + 10 <= 159) if not flip else (u + 54 >= 0) & (u + 54 <= 159)
+    assert torch.equal(inside[0, 0, 0], expect)
+
 
 @pytest.fixture(scope='module')
 def tiny_stereo(tiny_town, tmp_path_factory):
@@ -329,17 +346,27 @@ def test_training_samples_keep_the_stereo_geometry(tiny_stereo):
     cfg = DepthTrainConfig(crop_width=96, model=SMALL, photometric_weight=1.0)
     rng = np.random.default_rng(0)
     batch = _batch([_sample(fr, i, cfg, mc, rng) for i in range(len(fr))])
-    left, right, scale, direction, has = batch[6]
-    assert has.all() and set(direction.tolist()) == {-1.0, 1.0}
+    st = batch[6]
+    assert st.has.all() and set(st.direction.tolist()) == {-1.0, 1.0}
+    # The right images are whole-width bands at each crop's scale, wider than the left crops.
+    assert st.right.shape[-1] > st.left.shape[-1] and (st.width > st.left.shape[-1]).all()
     target = batch[2]
+
+    def loss_at(k, sl=slice(None)):
+        disp = torch.where(target[sl] > 0, st.scale[sl].view(-1, 1, 1, 1) / (k * target[sl]).clamp_min(1e-3), 0.0)
+        return stereo_photometric_loss(st.left[sl], st.right[sl], disp, st.direction[sl], automask=False,
+                                       offset=st.offset[sl], width=st.width[sl])
+
     for i in range(len(fr)):
-        sl = slice(i, i + 1)
-        losses = []
-        for k in (1.0, 0.8, 1.25):
-            disp = torch.where(target[sl] > 0, scale[sl].view(1, 1, 1, 1) / (k * target[sl]).clamp_min(1e-3), 0.0)
-            loss, _ = stereo_photometric_loss(left[sl], right[sl], disp, direction[sl], automask=False)
-            losses.append(float(loss))
+        losses = [float(loss_at(k, slice(i, i + 1))[0]) for k in (1.0, 0.8, 1.25)]
         assert losses[0] < 0.75 * min(losses[1:]), (i, losses)
+    # Nearly every pixel with a rendered depth finds its match inside the band.
+    assert loss_at(1.0)[1].float().mean() > 0.9 * float((target > 0).float().mean())
+    # Over the batch, the depth scale that best explains the pairs is the rendered one to a few per cent
+    # (measured: 0.98; a wrong fx, baseline or crop scale would move it by their error).
+    ks = np.linspace(0.9, 1.1, 21)
+    batch_losses = [float(loss_at(k)[0]) for k in ks]
+    assert 0.96 <= ks[int(np.argmin(batch_losses))] <= 1.04, batch_losses
     # With the photometric loss off, samples carry no stereo part and consume the same random numbers.
     rng_off, rng_on = np.random.default_rng(1), np.random.default_rng(1)
     off = _sample(fr, 0, DepthTrainConfig(crop_width=96, model=SMALL), mc, rng_off)
@@ -352,8 +379,8 @@ def test_gradient_reaches_the_network_from_the_photometric_term_alone(tiny_stere
     from i2p_rec_core.train_depth import _batch, _photometric, _sample
 
     fr, mc = tiny_stereo
-    # Whole-width crops: an untrained network's depth (~1 m canonical) is a disparity of ~130 px here,
-    # which leaves no pixel of a 96-column crop inside the right image (no gradient, by the mask).
+    # Whole-width crops: an untrained network's depth (~1 m canonical) is a disparity of ~130 px here, so
+    # only pixels ~130 px from the image's left edge find their match inside the right image.
     cfg = DepthTrainConfig(crop_width=192, model=SMALL, photometric_weight=1.0, smoothness_weight=0.0)
     rng = np.random.default_rng(0)
     batch = _batch([_sample(fr, i, cfg, mc, rng) for i in (0, 4)])

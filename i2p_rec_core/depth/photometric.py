@@ -81,23 +81,32 @@ def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = A
 
 def warp_right_to_left(
     right: torch.Tensor, disparity: torch.Tensor, direction: torch.Tensor | None = None,
+    offset: torch.Tensor | None = None, width: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The right image seen from the left camera, and where that is defined.
 
-    right: float [B, C, H, W]; disparity: float [B, 1, H, W] in pixels of this resolution (>= 0);
-    direction: float [B], +1 (default) for a pair as recorded, -1 for a mirrored pair.
+    right: float [B, C, H, Wr]; disparity: float [B, 1, H, W] in pixels of this resolution (>= 0), W <= Wr;
+    direction: float [B], +1 (default) for a pair as recorded, -1 for a mirrored pair;
+    offset: float [B], the right column of left column 0 at zero disparity (default 0: the same window;
+    training crops sample a wider band of the right image, see ``train_depth``); width: float [B], the
+    columns of each right image that hold data (default Wr; the rest is batch padding).
     Returns (warped float [B, C, H, W], inside bool [B, 1, H, W]: the sample position lies in the image).
     """
-    b, _, h, w = right.shape
-    u = torch.arange(w, dtype=disparity.dtype, device=disparity.device).view(1, 1, 1, w)
-    sign = torch.ones(b, dtype=disparity.dtype, device=disparity.device) if direction is None else direction
-    x_src = u - sign.view(b, 1, 1, 1).to(disparity.dtype) * disparity  # [B, 1, H, W], pixel units
-    v = torch.arange(h, dtype=disparity.dtype, device=disparity.device).view(1, 1, h, 1).expand_as(x_src)
+    b, _, h, w = disparity.shape
+    wr = right.shape[-1]
+    dtype, device = disparity.dtype, disparity.device
+    u = torch.arange(w, dtype=dtype, device=device).view(1, 1, 1, w)
+    sign = torch.ones(b, dtype=dtype, device=device) if direction is None else direction.to(dtype)
+    x_src = u - sign.view(b, 1, 1, 1) * disparity  # [B, 1, H, W], pixel units
+    if offset is not None:
+        x_src = x_src + offset.to(dtype).view(b, 1, 1, 1)
+    v = torch.arange(h, dtype=dtype, device=device).view(1, 1, h, 1).expand_as(x_src)
     # Normalised coordinates of pixel centres (align_corners=False: pixel i spans [i, i + 1), its centre at
     # i + 0.5 maps to (2 i + 1) / W - 1).
-    grid = torch.stack([(2 * x_src + 1) / w - 1, (2 * v + 1) / h - 1], dim=-1)[:, 0]  # [B, H, W, 2]
+    grid = torch.stack([(2 * x_src + 1) / wr - 1, (2 * v + 1) / right.shape[-2] - 1], dim=-1)[:, 0]  # [B, H, W, 2]
     warped = F.grid_sample(right, grid, mode='bilinear', padding_mode='border', align_corners=False)
-    inside = (x_src >= 0) & (x_src <= w - 1)
+    last = (width.to(dtype).view(b, 1, 1, 1) if width is not None else torch.tensor(float(wr), dtype=dtype)) - 1
+    inside = (x_src >= 0) & (x_src <= last)
     return warped, inside
 
 
@@ -115,21 +124,23 @@ def smoothness_loss(disparity: torch.Tensor, image: torch.Tensor) -> torch.Tenso
 def stereo_photometric_loss(
     left: torch.Tensor, right: torch.Tensor, disparity: torch.Tensor, direction: torch.Tensor | None = None,
     automask: bool = True, alpha: float = ALPHA, sample_mask: torch.Tensor | None = None,
-    identity: torch.Tensor | None = None,
+    identity: torch.Tensor | None = None, offset: torch.Tensor | None = None, width: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean photometric error of the warped right image over the scored pixels, and those pixels.
 
     left, right: float [B, C, H, W]; disparity: float [B, 1, H, W] (pixels); direction: float [B] (see
     :func:`warp_right_to_left`); sample_mask: bool [B], False for samples without a right image;
     identity: float [B, 1, H, W] ``photometric_error(right, left)`` when already computed (it does not depend
-    on the disparity: a caller scoring several disparity maps of one pair computes it once).
+    on the disparity: a caller scoring several disparity maps of one pair computes it once);
+    offset, width: see :func:`warp_right_to_left` (right may then be wider than left).
     Returns (scalar loss, bool [B, 1, H, W] scored pixels); the loss is 0 when no pixel is scored.
     """
-    warped, mask = warp_right_to_left(right, disparity, direction)
+    warped, mask = warp_right_to_left(right, disparity, direction, offset, width)
     err = photometric_error(warped, left, alpha)
     if automask:
-        if identity is None:
-            identity = photometric_error(right, left, alpha)
+        if identity is None:  # the right image at the same pixels, unwarped (disparity 0)
+            unwarped = warp_right_to_left(right, torch.zeros_like(disparity), direction, offset, width)[0]
+            identity = photometric_error(unwarped, left, alpha)
         mask = mask & (err < identity.detach())
     if sample_mask is not None:
         mask = mask & sample_mask.view(-1, 1, 1, 1)
