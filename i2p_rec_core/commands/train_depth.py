@@ -20,16 +20,17 @@ random zoom crops (focal-length change), flips, photometric jitter. Frames are r
 --cache-dir (npz).
 
 Stereo photometric self-supervision (off by default): --photometric-weight W > 0 also reads the
-right images (image_3/, KITTI layout) of every training sequence that has them, warps each right
-crop into the left view with the disparity fx * baseline / depth of the predicted depth (calib.txt's
-baseline, fx of the training crop) and adds W x the reconstruction error 0.85 (1 - SSIM) / 2 + 0.15 L1
-(Monodepth2's), at all 4 scales, on pixels that stay inside the right image and, unless
---no-automask, where the warp beats the unwarped right image; plus --smoothness-weight x an
-edge-aware smoothness term. Sequences without right images train on depth only. Sequences given
-with --train-stereo (or all of them with --supervision none) have no depth targets at all: pure
-self-supervision (they need image_3/ and a baseline). The settings go into every checkpoint and the
-resume state; metrics.jsonl gains photometric, smoothness and photometric_px (share of the pixels
-scored).
+right images (image_3/, KITTI layout) of every training sequence that has them, warps the right
+image (the crop's rows, full width, at the crop's scale) into the left crop with the disparity fx *
+baseline / depth of the predicted depth (calib.txt's baseline, fx of the training crop) and adds W x
+the reconstruction error 0.85 (1 - SSIM) / 2 + 0.15 L1 (Monodepth2's), at all 4 scales, on pixels
+that stay inside the right image and, unless --no-automask, where the warp beats the unwarped right
+image; plus --smoothness-weight x an edge-aware smoothness term. Sequences without right images
+train on depth only. Sequences given with --train-stereo (or all of them with --supervision none)
+have no depth targets at all: pure self-supervision (they need image_3/ and a baseline). The
+settings go into every checkpoint and the resume state; metrics.jsonl gains photometric, smoothness
+and photometric_px (share of the pixels scored). --init fine-tunes a checkpoint (e.g. the shipped
+model) instead of a fresh network.
 
 Outputs in --out:
   model.pt        last epoch's network (use it as --depth mono:OUT/model.pt)

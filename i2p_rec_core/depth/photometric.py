@@ -8,7 +8,9 @@ edge-aware smoothness term. The formulation follows Monodepth2 (Godard et al., I
   ``u - d`` (the right camera sits ``baseline`` metres to the right, so everything shifts left in its
   image); ``d = fx * baseline / depth`` with ``fx`` at the working resolution. The right image is sampled
   there with bilinear interpolation (``grid_sample``, border padding). A horizontally mirrored pair swaps
-  the roles (the mirrored right camera sits to the left): ``direction = -1`` samples at ``u + d``.
+  the roles (the mirrored right camera sits to the left): ``direction = -1`` samples at ``u + d``. The
+  right image may be wider than the left one (training crops warp from the crop's rows of the whole right
+  image): ``offset`` is then the right column of left column 0 at zero disparity.
 * **error**: ``alpha (1 - SSIM) / 2 + (1 - alpha) |I - I'|``, alpha = 0.85, SSIM over 3x3 windows,
   averaged over the colour channels.
 * **masks**: pixels whose sample position falls outside the right image are not scored (border padding
