@@ -36,7 +36,8 @@ training crop's resolution, so zoom crops and flips stay consistent) and the rec
 ``0.85 (1 - SSIM) / 2 + 0.15 L1`` is added (:mod:`i2p_rec_core.depth.photometric`: masks for pixels
 that warp outside the right image and, by default, Monodepth2's auto-mask), with an edge-aware smoothness
 term (``smoothness_weight``) on the mean-normalised inverse depth. The network input is the jittered
-image; the loss compares the un-jittered left and right images (the same crop of both).
+image; the loss compares the un-jittered left crop with the crop's rows of the right image (whole width,
+at the crop's scale, so matches left of the crop's window are found).
 
 Frames are read once into a cache (``.npz`` per sequence range, keyed by everything it depends on) at
 ``zoom_max`` times the working resolution, so epochs never read PNGs.
@@ -597,6 +598,7 @@ def train_depth(
     history: list[dict] = []
     best = math.inf
     start_epoch = 0
+    init_hash = ''
     if resume:
         if not state_path.is_file():
             msg = f'{state_path}: nothing to resume (no training state in {out_dir})'
@@ -612,6 +614,7 @@ def train_depth(
         rng.bit_generator.state = st['np_rng']
         torch.set_rng_state(st['torch_rng'])
         history, best, start_epoch = list(st['history']), float(st['best']), int(st['epoch'])
+        init_hash = str(st.get('init_hash', ''))
         opt = torch.optim.Adam(model.parameters(), lr=config.lr)
         opt.load_state_dict(st['optimizer'])
         log(f'resumed {out_dir} after epoch {start_epoch}')
@@ -624,14 +627,13 @@ def train_depth(
                 msg = f'{config.init}: --init model config {start.config} differs from the run\'s {mc}'
                 raise ConfigError(msg)
             model.load_state_dict(start.state_dict())
+            # Which weights the run started from (the file may change or go after the run).
+            digest = hashlib.sha256()
+            for k, v in start.state_dict().items():
+                digest.update(k.encode())
+                digest.update(v.numpy().tobytes())
+            init_hash = digest.hexdigest()
         opt = torch.optim.Adam(model.parameters(), lr=config.lr)
-    init_hash = ''
-    if config.init:  # which weights the run started from (the file may change after the run)
-        digest = hashlib.sha256()
-        for k, v in load_mono_depth(config.init)[0].state_dict().items():
-            digest.update(k.encode())
-            digest.update(v.numpy().tobytes())
-        init_hash = digest.hexdigest()
     if start_epoch >= config.epochs:
         log(f'{out_dir}: already trained for {start_epoch} epochs (asked {config.epochs}); nothing to do')
         return out_dir / 'model.pt'
@@ -707,7 +709,7 @@ def train_depth(
             'format': _STATE_FORMAT, 'kind': 'mono_depth', 'config': config.run_key(),
             'model_config': model.config.to_dict(), 'model_state': model.state_dict(),
             'optimizer': opt.state_dict(), 'epoch': epoch + 1, 'np_rng': rng.bit_generator.state,
-            'torch_rng': torch.get_rng_state(), 'history': history, 'best': best,
+            'torch_rng': torch.get_rng_state(), 'history': history, 'best': best, 'init_hash': init_hash,
         })
         log(json.dumps(record))
     return out_dir / 'model.pt'

@@ -469,3 +469,27 @@ def test_train_depth_command_photometric_flags(tiny_town, tmp_path, capsys):
     assert main(['train-depth', '--train', f'{tiny_town}:00:0:30:10', '--out', str(tmp_path / 'bad'),
                  '--init', str(out / 'model.pt'), '--width', '16']) == 2
     assert '--init model config' in capsys.readouterr().err
+
+
+def test_fine_tuning_starts_from_the_init_weights_and_resumes_without_the_file(tiny_frames, tmp_path):
+    dense, mc = tiny_frames
+    torch.manual_seed(5)
+    start = MonoDepthNet(mc)
+    save_mono_depth(tmp_path / 'start.pt', start)
+    cfg = DepthTrainConfig(epochs=2, batch_size=2, crop_width=96, samples_per_epoch=2, model=SMALL, lr=1e-12,
+                           lr_final=1e-12, init=str(tmp_path / 'start.pt'))
+    quiet = {'progress': False, 'log': lambda s: None}
+    train_depth([dense], [], tmp_path / 'run', cfg, stop_after=1, **quiet)
+    tuned, extra = load_mono_depth(tmp_path / 'run' / 'model.pt')
+    # A vanishing learning rate: the weights are the start's, not a fresh seed-0 network's.
+    assert torch.allclose(tuned.conv1.weight, start.conv1.weight, atol=1e-6)
+    assert not torch.allclose(MonoDepthNet(mc).conv1.weight, start.conv1.weight, atol=1e-3)
+    first_hash = extra['training']['init_hash']
+    (tmp_path / 'start.pt').unlink()  # the resume state holds everything, the start's hash included
+    train_depth([dense], [], tmp_path / 'run', cfg, resume=True, **quiet)
+    _, extra = load_mono_depth(tmp_path / 'run' / 'model.pt')
+    assert extra['training']['epoch'] == 2 and extra['training']['init_hash'] == first_hash
+    save_mono_depth(tmp_path / 'wide.pt', MonoDepthNet(MonoDepthConfig(**{**SMALL, 'width': 16})))
+    wide = DepthTrainConfig(**{**cfg.__dict__, 'init': str(tmp_path / 'wide.pt')})
+    with pytest.raises(ConfigError, match='--init model config'):
+        train_depth([dense], [], tmp_path / 'x', wide, **quiet)
