@@ -18,3 +18,18 @@ def test_map_of_a_shipped_model_resolves_by_weights_hash():
     assert again.identity() == identity
     with pytest.raises(ModelError, match='not one of the shipped models.*--model'):
         describer_for_map({**identity, 'model_hash': '0' * 64})
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason=f'{SHIPPED} is not shipped in this checkout')
+def test_shipped_bev_model_is_the_fine_tuned_plain_network():
+    from i2p_rec_core.model import ModelConfig, load_checkpoint
+    from i2p_rec_core.model.descriptor import weights_hash
+
+    assert SHIPPED.stat().st_size <= 10 * 2**20  # the size limit for a shipped model
+    model, extra = load_checkpoint(SHIPPED)
+    assert model.config == ModelConfig()  # the original architecture (no CoordConv planes)
+    # The weights MODEL_CARD.md describes: fine-tuned (stage 2, epoch 7) from the first version 9fbf09b086cc.
+    assert weights_hash(model).startswith('de0f82de0873')
+    training = extra['training']
+    assert training['epoch'] == 7 and training['init_hash'].startswith('9fbf09b086cc')
+    assert training['config']['margin'] == 0.5 and training['config']['negatives'] == 10
