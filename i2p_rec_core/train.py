@@ -566,12 +566,13 @@ def train(
         else:
             _init_model(model, pool, config, rng)
         opt = torch.optim.Adam(model.parameters(), lr=config.lr)
-    init_hash = ''
-    if config.init:
+    # which weights the run started from; a resumed run reads it from its state (the file may be gone)
+    init_hash = str(st.get('init_hash', '')) if resume else ''
+    if config.init and not init_hash:
         from .model.checkpoint import load_checkpoint
         from .model.descriptor import weights_hash
 
-        init_hash = weights_hash(load_checkpoint(config.init)[0])  # which weights the run started from
+        init_hash = weights_hash(load_checkpoint(config.init)[0])
     n_anchor = len(pool.anchors)
     per_epoch = min(config.triplets_per_epoch or n_anchor, n_anchor)
     if start_epoch >= config.epochs:
@@ -645,7 +646,7 @@ def train(
             'format': _STATE_FORMAT, 'config': config.run_key(), 'model_config': _model_config_dict(model),
             'model_state': model.state_dict(), 'optimizer': opt.state_dict(), 'epoch': epoch + 1,
             'np_rng': rng.bit_generator.state, 'torch_rng': torch.get_rng_state(), 'history': history,
-            'best': best,
+            'best': best, 'init_hash': init_hash,
         })
         log(json.dumps({k: v for k, v in record.items() if k != 'val'}))
 

@@ -124,6 +124,11 @@ def test_fine_tune_with_coords_from_a_checkpoint(tiny_sets, tmp_path):
     assert model.config.coords and extra['training']['init_hash'] == weights_hash(first)
     assert extra['training']['config']['init'] == str(start)
     assert json.loads(logs[-1])['hard_negatives'] is True
+    # resuming needs the state only, not the start checkpoint
+    start.unlink()
+    again = train([fs], [], tmp_path / 'tuned', TrainConfig(**{**config.__dict__, 'epochs': 2}),
+                  model_config={'coords': True}, resume=True, log=logs.append, progress=False)
+    assert load_checkpoint(again)[1]['training']['init_hash'] == extra['training']['init_hash']
     # trained on: the coordinate planes' weights moved off zero, the rest off the start
     assert float(model.backbone.conv1.weight.detach()[:, 1:].abs().max()) > 0
     assert not torch.equal(model.netvlad.centroids, first.netvlad.centroids)
