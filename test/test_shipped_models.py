@@ -33,3 +33,24 @@ def test_shipped_bev_model_is_the_fine_tuned_plain_network():
     training = extra['training']
     assert training['epoch'] == 7 and training['init_hash'].startswith('9fbf09b086cc')
     assert training['config']['margin'] == 0.5 and training['config']['negatives'] == 10
+
+
+MONO = DEFAULT_MODEL_PATH.parent / 'i2p_mono_bev.pt'
+
+
+@pytest.mark.skipif(not MONO.is_file(), reason=f'{MONO} is not shipped in this checkout')
+def test_shipped_mono_descriptor_is_the_mono_anchor_fine_tune():
+    """The mono-I2P describer (DEPTH_MODEL_CARD.md): anchors through the shipped mono network, selected on
+    the validation town, and a map built with it finds it again by weights hash."""
+    from i2p_rec_core.model import ModelConfig, load_checkpoint
+    from i2p_rec_core.model.descriptor import weights_hash
+
+    assert MONO.stat().st_size <= 10 * 2**20
+    model, extra = load_checkpoint(MONO)
+    assert model.config == ModelConfig()
+    training = extra['training']
+    assert training['config']['depth'] == 'mono' and training['config']['margin'] == 0.5
+    assert training['epoch'] == 23 and training['init_hash'].startswith('9fbf09b086cc')
+    assert weights_hash(model) != weights_hash(load_checkpoint(SHIPPED)[0])
+    identity = load_describer(MONO).identity()
+    assert describer_for_map(identity).identity() == identity
