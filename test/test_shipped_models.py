@@ -50,7 +50,9 @@ def test_shipped_mono_descriptor_is_the_mono_anchor_fine_tune():
     assert model.config == ModelConfig()
     training = extra['training']
     assert training['config']['depth'] == 'mono' and training['config']['margin'] == 0.5
-    assert training['epoch'] == 23 and training['init_hash'].startswith('9fbf09b086cc')
+    # Stage 2, epoch 7, fine-tuned from stage 1 (bce8ba4d5fc8), itself from the first BEV model (9fbf09b086cc).
+    assert weights_hash(model).startswith('4e8a4b048fc1')
+    assert training['epoch'] == 7 and training['init_hash'].startswith('bce8ba4d5fc8')
     assert weights_hash(model) != weights_hash(load_checkpoint(SHIPPED)[0])
     identity = load_describer(MONO).identity()
     assert describer_for_map(identity).identity() == identity
