@@ -46,11 +46,13 @@ def main() -> int:
         return out
 
     for _ in range(args.repeats):
+        depths = {}
         for name, est in estimators.items():
-            depth = timed(f'{name} depth', lambda est=est: est.estimate(left, right, cam))
+            depth = depths[name] = timed(f'{name} depth', lambda est=est: est.estimate(left, right, cam))
             xy = timed(f'{name} cloud', lambda depth=depth: depth_window_xy(depth, cam, cfg))
             timed(f'{name} bev', lambda xy=xy: bev_from_xy(*xy, cfg))
-        pts = timed('points path: cloud', lambda depth=depth: crop_window(depth_to_points(depth, cam), cfg))
+        # The old path on the same sgbm depth map as the "sgbm cloud/bev" rows it is compared with.
+        pts = timed('points path: cloud', lambda d=depths['sgbm']: crop_window(depth_to_points(d, cam), cfg))
         timed('points path: bev', lambda pts=pts: bev_image(pts, cfg))
         timed('lidar bev', lambda: bev_image(lidar_points(scan, seq.calib.T_bev_velo, cfg, cam), cfg))
     med = {k: float(np.median(v)) for k, v in t.items()}

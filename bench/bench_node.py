@@ -34,8 +34,10 @@ from node_harness import (  # noqa: E402 - the shared DDS harness lives beside t
     bag_frames,
     clean_shm,
     dds_env,
+    decoded_frames,
     diagnostic_values,
     node_command,
+    publish_restamped,
     run_cli,
     shm_files,
     stamp_ns,
@@ -61,16 +63,13 @@ def main() -> int:
         print(f'bench_node: KITTI sample not found at {root}; set I2P_REC_KITTI_DIR')
         return 0
 
-    from rclpy.serialization import deserialize_message
-    from sensor_msgs.msg import CameraInfo, Image
 
     with tempfile.TemporaryDirectory(prefix='bench_node_') as tmp:
         tmp = Path(tmp)
         run_cli(['build-map', '--kitti-root', root, '--sequence', '04', '--descriptor', args.descriptor,
                  '--out', tmp / 'map'])
         run_cli(['kitti2bag', '--kitti-root', root, '--sequence', '04', '--frames', '0:51:5', '--out', tmp / 'bag'])
-        frames = [{k: deserialize_message(raw, CameraInfo if k.endswith('info') else Image)
-                   for k, raw in f.raw.items()} for f in bag_frames(tmp / 'bag')]
+        frames = decoded_frames(bag_frames(tmp / 'bag'))
         failed = 0
         for backend in args.depth_backend:
             failed += run_node(args, backend, tmp, frames)
@@ -79,7 +78,6 @@ def main() -> int:
 
 def run_node(args: argparse.Namespace, backend: str, tmp: Path, frames: list[dict]) -> int:
     """One node with depth back-end ``backend`` ('' = the node's default), fed --frames at --rate; prints figures."""
-    from builtin_interfaces.msg import Time
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseArray
 
@@ -102,12 +100,7 @@ def run_node(args: argparse.Namespace, backend: str, tmp: Path, frames: list[dic
         time.sleep(0.3)
 
         def publish(i: int) -> None:
-            now = time.time_ns()
-            stamp = Time(sec=now // 10**9, nanosec=now % 10**9)
-            m = frames[i % len(frames)]
-            for key in ('left_info', 'right_info', 'left', 'right'):
-                m[key].header.stamp = stamp
-                pubs[key].publish(m[key])
+            publish_restamped(pubs, frames[i % len(frames)])
 
         publish(0)  # warm-up (first-call costs), not measured
         client.wait_for(lambda: len(cands) == 1, 60)

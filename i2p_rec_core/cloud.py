@@ -68,19 +68,27 @@ def project(points_bev: np.ndarray, camera: CameraModel) -> tuple[np.ndarray, np
 
 def _pixel_rays(camera: CameraModel, stride: int) -> np.ndarray:
     """float32 [H', W', 3] BEV-frame direction of each (strided) pixel at unit depth, cached per camera."""
-    key = (camera.K.tobytes(), camera.width, camera.height, camera.T_bev_cam.tobytes(), stride)
-    rays = _RAY_CACHE.get(key)
-    if rays is None:
+    def make() -> np.ndarray:
         v, u = np.mgrid[0:camera.height:stride, 0:camera.width:stride]
         cam = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones(u.shape)], axis=-1)
-        rays = (cam @ camera.T_bev_cam[:3, :3].T).astype(np.float32)
+        return (cam @ camera.T_bev_cam[:3, :3].T).astype(np.float32)
+
+    return _cached_rays(('interleaved', stride), camera, make)
+
+
+_RAY_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def _cached_rays(kind: tuple, camera: CameraModel, make) -> np.ndarray:
+    """``make()`` once per (kind, camera), kept in a small cache (the oldest of 8 entries goes first)."""
+    key = (*kind, camera.K.tobytes(), camera.width, camera.height, camera.T_bev_cam.tobytes())
+    rays = _RAY_CACHE.get(key)
+    if rays is None:
+        rays = make()
         if len(_RAY_CACHE) >= 8:
             _RAY_CACHE.pop(next(iter(_RAY_CACHE)))
         _RAY_CACHE[key] = rays
     return rays
-
-
-_RAY_CACHE: dict[tuple, np.ndarray] = {}
 
 
 def depth_to_points(depth: np.ndarray, camera: CameraModel, stride: int = 1) -> np.ndarray:
@@ -126,14 +134,7 @@ def depth_window_xy(depth: np.ndarray, camera: CameraModel, config: BevConfig) -
 
 def _planar_rays(camera: CameraModel) -> np.ndarray:
     """float32 [3, H, W]: :func:`_pixel_rays` (stride 1) with each component contiguous, cached per camera."""
-    key = ('planar', camera.K.tobytes(), camera.width, camera.height, camera.T_bev_cam.tobytes())
-    rays = _RAY_CACHE.get(key)
-    if rays is None:
-        rays = np.ascontiguousarray(np.moveaxis(_pixel_rays(camera, 1), -1, 0))
-        if len(_RAY_CACHE) >= 8:
-            _RAY_CACHE.pop(next(iter(_RAY_CACHE)))
-        _RAY_CACHE[key] = rays
-    return rays
+    return _cached_rays(('planar',), camera, lambda: np.ascontiguousarray(np.moveaxis(_pixel_rays(camera, 1), -1, 0)))
 
 
 def points_to_camera(points_bev: np.ndarray, camera: CameraModel) -> np.ndarray:

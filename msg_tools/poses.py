@@ -104,9 +104,7 @@ def matrices_to_poses(poses: np.ndarray | Sequence[np.ndarray], types: MessageTy
         msg = f'poses must be finite [N, 4, 4] matrices, got shape {T.shape}'
         raise MessageError(msg)
     positions, quats = pose_to_position_quaternion(T)
-    Pose, Point, Quaternion = types.cls('Pose'), types.cls('Point'), types.cls('Quaternion')
-    return [Pose(position=Point(x=p[0], y=p[1], z=p[2]), orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))
-            for p, q in zip(positions.tolist(), quats.tolist())]
+    return [position_quaternion_to_pose(p, q, types) for p, q in zip(positions, quats)]
 
 
 def matrices_to_pose_array(

@@ -50,3 +50,15 @@ def tiny_town(tmp_path_factory) -> Path:
 
     return generate_sequence(tmp_path_factory.mktemp('tiny_town'), '00', town_seed=0, drive_seed=0, frames=30,
                              image_size=(416, 128), blocks=(3, 3), progress=False)
+
+
+@pytest.fixture(scope='module')
+def one_torch_thread():
+    """Tiny networks run fastest on one thread; two threads on a shared, busy machine spin at every barrier.
+    Use in a module with ``pytestmark = pytest.mark.usefixtures('one_torch_thread')``."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

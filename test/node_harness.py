@@ -276,6 +276,28 @@ def publish_frame(pubs: dict[str, Any], frame: BagFrame,
         pubs[key].publish(frame.raw[key])
 
 
+def decoded_frames(frames: list[BagFrame]) -> list[dict[str, Any]]:
+    """The frames' raw CDR as rclpy messages (CameraInfo / Image), so they can be re-stamped before sending."""
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import CameraInfo, Image
+
+    return [{k: deserialize_message(raw, CameraInfo if k.endswith('info') else Image) for k, raw in f.raw.items()}
+            for f in frames]
+
+
+def publish_restamped(pubs: dict[str, Any], msgs: dict[str, Any],
+                      keys: tuple[str, ...] = ('left_info', 'right_info', 'left', 'right')) -> int:
+    """Stamp the decoded frame ``msgs`` with the wall clock now, publish ``keys`` in order; returns that stamp (ns)."""
+    from builtin_interfaces.msg import Time
+
+    now = time.time_ns()
+    stamp = Time(sec=now // 10**9, nanosec=now % 10**9)
+    for key in keys:
+        msgs[key].header.stamp = stamp
+        pubs[key].publish(msgs[key])
+    return now
+
+
 def stamp_ns(msg: Any) -> int:
     return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
 

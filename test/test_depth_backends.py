@@ -28,14 +28,7 @@ onnx = pytest.importorskip('onnx')
 pytest.importorskip('onnxruntime')
 from onnx import TensorProto, helper  # noqa: E402
 
-
-@pytest.fixture(autouse=True, scope='module')
-def _one_torch_thread():
-    """Tiny networks run fastest on one thread; two threads on a shared, busy machine spin at every barrier."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures('one_torch_thread')
 
 
 W, H = 128, 64  # image size

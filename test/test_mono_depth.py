@@ -27,14 +27,7 @@ from i2p_rec_core.errors import ConfigError, DepthError, ModelError
 from i2p_rec_core.train import DataSpec
 from i2p_rec_core.train_depth import DepthTrainConfig, load_depth_frames, silog_loss, train_depth
 
-
-@pytest.fixture(autouse=True, scope='module')
-def _one_torch_thread():
-    """Tiny networks run fastest on one thread; two threads on a shared, busy machine spin at every barrier."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures('one_torch_thread')
 
 
 #: a small network so that tests train in seconds

@@ -23,9 +23,11 @@ from node_harness import (
     bag_frames,
     clean_shm,
     dds_env,
+    decoded_frames,
     diagnostic_values,
     node_command,
     publish_frame,
+    publish_restamped,
     run_cli,
     shm_files,
     stamp_ns,
@@ -351,13 +353,7 @@ def test_bad_input_is_skipped_with_warnings_and_the_next_good_frame_answered(ses
 
 
 def test_flood_at_30hz_keeps_latency_flat_and_reports_drops(session_factory, kitti_map, kitti_bag):
-    from builtin_interfaces.msg import Time
-    from rclpy.serialization import deserialize_message
-    from sensor_msgs.msg import CameraInfo, Image
-
-    frames = bag_frames(kitti_bag, 6)
-    msgs = [{k: deserialize_message(raw, CameraInfo if k.endswith('info') else Image) for k, raw in f.raw.items()}
-            for f in frames]
+    msgs = decoded_frames(bag_frames(kitti_bag, 6))
     # Full-resolution SGBM (~110 ms a frame) keeps the node slower than the 30 Hz input even on a quiet
     # machine, so it really is a flood; the default sgbm-fast may keep up with it.
     s = session_factory(85, map_dir=kitti_map, diagnostics_period=0.25, depth_backend='sgbm')
@@ -367,13 +363,7 @@ def test_flood_at_30hz_keeps_latency_flat_and_reports_drops(session_factory, kit
     assert s.client.wait_matched(list(pubs.values()))
 
     def publish(i: int) -> int:
-        now = time.time_ns()
-        stamp = Time(sec=now // 10**9, nanosec=now % 10**9)
-        m = msgs[i % len(msgs)]
-        for key in ('left_info', 'right_info', 'left', 'right'):
-            m[key].header.stamp = stamp
-            pubs[key].publish(m[key])
-        return now
+        return publish_restamped(pubs, msgs[i % len(msgs)])
 
     for key in ('left_info', 'right_info'):  # calibration first, as from a driver running a while
         pubs[key].publish(msgs[0][key])

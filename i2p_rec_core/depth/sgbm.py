@@ -8,7 +8,7 @@ ambiguous pixels instead of guessing. Disparity is sub-pixel (OpenCV's fixed poi
 ``SgbmConfig.fast()`` (back-end ``sgbm-fast``) matches the pair at half resolution (area-averaged),
 48 disparities there (the same 4 m minimum depth), and brings the disparity back to full
 resolution by nearest-neighbour upsampling, so every later stage sees a full-size depth map.
-About 5x faster; its accuracy and recall cost are measured in docs/depth_backends.md.
+About 5x faster; its accuracy and recall cost are measured in README.md, "Stereo depth".
 """
 
 from __future__ import annotations
