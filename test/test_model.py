@@ -217,6 +217,56 @@ def test_coordconv_option_fine_tunes_from_the_plain_net(net, bevs, tmp_path):
         ModelConfig(coords=1)
 
 
+def test_area_matrix_is_cv2_inter_area():
+    import cv2
+
+    from i2p_rec_core.model.descriptor import area_matrix
+
+    rng = np.random.default_rng(4)
+    for rows, cols, out in ((125, 125, 32), (125, 125, 16), (10, 6, 5), (8, 8, 8)):
+        img = rng.random((rows, cols)).astype(np.float32)
+        want = cv2.resize(img, (out, out), interpolation=cv2.INTER_AREA)
+        got = area_matrix(rows, out) @ img.astype(np.float64) @ area_matrix(cols, out).T
+        np.testing.assert_allclose(got, want, atol=1e-5, err_msg=f'{rows}x{cols} -> {out}')
+    np.testing.assert_allclose(area_matrix(125, 32).sum(1), 1.0)  # each output a mean
+    with pytest.raises(ModelError, match='finer'):
+        area_matrix(8, 9)
+
+
+def test_grid_fusion_option(net, bevs, tmp_path):
+    """The fused descriptor: the training-free grid and NetVLAD, cosine = w cos(grid) + (1-w) cos(NetVLAD)."""
+    assert 'grid' not in ModelConfig().to_dict() and 'grid_weight' not in ModelConfig().to_dict()
+    on = ModelConfig(grid=32, grid_weight=0.8)
+    assert on.dim == 8192 + 1024 and on.to_dict()['grid'] == 32 and ModelConfig.from_dict(on.to_dict()) == on
+    fused = DescriptorNet(on)
+    fused.load_from(net)
+    assert fused.state_dict().keys() == net.state_dict().keys()  # the grid holds no weights
+    d = fused.describe(bevs)
+    g, v = TrainingFreeDescriptor().describe(bevs), net.describe(bevs)
+    assert d.shape == (len(bevs), 9216)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(d[:, :1024] / np.sqrt(0.8), g, atol=1e-5)
+    np.testing.assert_allclose(d @ d.T, 0.8 * (g @ g.T) + 0.2 * (v @ v.T), atol=1e-5)
+    # an empty BEV: a zero grid part, the network part as usual
+    empty = fused.describe(np.zeros((1, 125, 125), np.float32))
+    assert not empty[0, :1024].any() and np.isfinite(empty).all()
+    # its own hash (the weights are the plain net's), kept through a checkpoint
+    assert weights_hash(fused) != weights_hash(net)
+    assert weights_hash(DescriptorNet(ModelConfig(grid=32, grid_weight=0.7))) != weights_hash(
+        DescriptorNet(ModelConfig(grid=32, grid_weight=0.8)))
+    back, _ = load_checkpoint(save_checkpoint(tmp_path / 'f.pt', fused))
+    assert back.config == on and weights_hash(back) == weights_hash(fused)
+    assert np.array_equal(back.describe(bevs[:2]), d[:2])
+    bad_configs = (({'grid': 1, 'grid_weight': 0.5}, 'grid must be 0'), ({'grid': 32, 'grid_weight': 1.0}, r'\(0, 1\)'),
+                   ({'grid_weight': 0.5}, 'needs a grid'), ({'grid': 32, 'grid_weight': float('nan')}, 'number'),
+                   ({'grid': True, 'grid_weight': 0.5}, 'grid must be 0'))
+    for bad, match in bad_configs:
+        with pytest.raises(ModelError, match=match):
+            ModelConfig(**bad)
+    with pytest.raises(ModelError, match='finer'):
+        DescriptorNet(ModelConfig(grid=200, grid_weight=0.5))
+
+
 def test_checkpoint_roundtrip(net, bevs, tmp_path):
     path = save_checkpoint(tmp_path / 'm.pt', net, extra={'epoch': 3, 'recall': [0.5, 0.75], 'note': 'x'})
     model, extra = load_checkpoint(path)

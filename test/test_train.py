@@ -182,3 +182,33 @@ def test_train_and_evaluate_cli(tiny_town, tmp_path, capsys):
                  '--json', str(report)]) == 0
     r = json.loads(report.read_text())
     assert r['exclude_seconds'] == 0.5 and r['protocol'] == 'revisit' and 'exact@1' not in r
+
+
+def test_train_cli_fuses_the_grid_and_the_map_uses_it(tiny_town, tmp_path):
+    """`train --grid --init`: a fused model fine-tuned from a plain one, through build-map and evaluate."""
+    from i2p_rec_core.cli import main
+    from i2p_rec_core.database import MapDatabase
+    from i2p_rec_core.model.checkpoint import load_checkpoint, save_checkpoint
+    from i2p_rec_core.model.descriptor import DescriptorNet, ModelConfig, weights_hash
+
+    torch.manual_seed(5)
+    start = save_checkpoint(tmp_path / 'start.pt', DescriptorNet())
+    out = tmp_path / 'run'
+    args = ['train', '--train', f'{tiny_town}:00', '--out', str(out), '--epochs', '1', '--batch-size', '4',
+            '--triplets-per-epoch', '4', '--pos-radius', '2', '--neg-radius', '6', '--threads', '2',
+            '--init', str(start), '--hard-after', '0', '--grid', '16', '--grid-weight', '0.7']
+    assert main(args) == 0
+    model, _ = load_checkpoint(out / 'model.pt')
+    assert model.config == ModelConfig(grid=16, grid_weight=0.7) and model.dim == 8192 + 256
+    plain, _ = load_checkpoint(start)
+    assert not torch.equal(model.netvlad.centroids, plain.netvlad.centroids)  # the network part was trained
+    assert main(['build-map', '--kitti-root', str(tiny_town), '--sequence', '00', '--model', str(out / 'model.pt'),
+                 '--out', str(tmp_path / 'map')]) == 0
+    identity = MapDatabase.load(tmp_path / 'map').describer_identity
+    assert identity['model_hash'] == weights_hash(model) and identity['config']['grid'] == 16
+    report = tmp_path / 'eval.json'
+    assert main(['evaluate', '--map', str(tmp_path / 'map'), '--kitti-root', str(tiny_town), '--sequence', '00',
+                 '--model', str(out / 'model.pt'), '--json', str(report)]) == 0
+    assert json.loads(report.read_text())['describer'] == 'netvlad'
+    for bad in (['--representation', 'points', '--grid', '16'], ['--grid', '16', '--grid-weight', '1.5']):
+        assert main(['train', '--train', f'{tiny_town}:00', '--out', str(tmp_path / 'p'), *bad]) == 2

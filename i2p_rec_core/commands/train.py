@@ -58,6 +58,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--coords', action='store_true',
                    help='BEV model: append normalised row/column planes to the input (CoordConv), so the '
                         'orderless NetVLAD pooling can use where structure lies around the vehicle')
+    p.add_argument('--grid', type=int, default=0, metavar='CELLS',
+                   help='BEV model: fuse the training-free grid descriptor (CELLS x CELLS) into the descriptor; '
+                        'the network is trained through the fused distance (default: 0, the paper\'s network)')
+    p.add_argument('--grid-weight', type=float, default=0.8, metavar='W',
+                   help='with --grid: the grid\'s share W of the fused cosine, 0 < W < 1 (default: %(default)s)')
     p.add_argument('--init', type=Path, default=None, metavar='CHECKPOINT',
                    help='BEV model: start from this checkpoint\'s weights (fine-tuning; with --coords the new '
                         'coordinate planes start at zero weight) instead of a fresh network')
@@ -93,15 +98,24 @@ def run(args: argparse.Namespace) -> int:
         num_points=args.num_points, init=str(args.init) if args.init else '',
         val_exclude_s=args.val_exclude_seconds,
     )
+    model_config = {}
+    if args.coords:
+        model_config['coords'] = True
+    if args.grid:
+        model_config.update(grid=args.grid, grid_weight=args.grid_weight)
+    if model_config and config.representation != 'bev':
+        msg = '--coords and --grid apply to the BEV model only'
+        raise ConfigError(msg)
+    model_config = model_config or None
+    if model_config:
+        from ..model.descriptor import ModelConfig
+
+        ModelConfig(**model_config)  # a bad --grid / --grid-weight fails now, before the data is read
     cache = args.cache_dir or args.out / 'cache'
     train_sets = [load_frame_set(DataSpec.parse(s), config.depth, crop=config.crop, num_points=config.num_points,
                                  cache_dir=cache) for s in args.train]
     val_sets = [load_frame_set(DataSpec.parse(s), config.depth, crop=config.crop, num_points=config.num_points,
                                cache_dir=cache) for s in args.val]
-    model_config = {'coords': True} if args.coords else None
-    if args.coords and config.representation != 'bev':
-        msg = '--coords applies to the BEV model only'
-        raise ConfigError(msg)
     path = train(train_sets, val_sets, args.out, config, model_config=model_config, resume=args.resume)
     print(f'wrote {path}')
     return 0

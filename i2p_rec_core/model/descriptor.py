@@ -8,11 +8,19 @@ row and column (-1..1). NetVLAD sums its local features over positions, so witho
 says *what* is there but hardly *where*; the BEV is ego-centric (the sensor at a fixed cell, forward
 up), so where structure lies relative to the vehicle is information the descriptor may use. Off by
 default: a config without it is the original architecture, with the same state dict and weights hash.
+
+Option ``grid`` (a fused descriptor): the training-free descriptor of the same BEV (the BEV area-averaged to
+``grid x grid`` cells, mean removed, L2-normalised; :mod:`.training_free`) is concatenated with the NetVLAD
+vector, weighted so that the cosine of two fused descriptors is ``grid_weight * cos(grids) + (1 - grid_weight)
+* cos(NetVLADs)``. The grid keeps *where* structure lies (what the exact-scan metric needs and NetVLAD's
+orderless pooling loses); the network, trained through the fused distance, learns what the grid misses. The
+grid has no weights, so the state dict is NetVLAD's; the weights hash also covers the grid settings.
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -25,7 +33,7 @@ from .base import check_bevs
 from .netvlad import NetVLAD
 from .resnet import STAGES, resnet34
 
-__all__ = ['BACKBONES', 'DescriptorNet', 'ModelConfig', 'coordinate_planes', 'weights_hash']
+__all__ = ['BACKBONES', 'DescriptorNet', 'ModelConfig', 'area_matrix', 'coordinate_planes', 'weights_hash']
 
 BACKBONES: tuple[str, ...] = ('resnet34',)
 
@@ -40,6 +48,8 @@ class ModelConfig:
         truncate: last ResNet stage kept: ``layer2`` (default), ``layer3`` or ``layer4``.
         num_clusters: NetVLAD clusters.
         coords: append two coordinate planes (normalised row, column) to the input (CoordConv).
+        grid: side of the training-free grid fused into the descriptor (0: none, the paper's network).
+        grid_weight: the grid's share of the fused cosine, in (0, 1) (with ``grid`` only).
     """
 
     backbone: str = 'resnet34'
@@ -47,6 +57,8 @@ class ModelConfig:
     truncate: str = 'layer2'
     num_clusters: int = 64
     coords: bool = False
+    grid: int = 0
+    grid_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
@@ -64,10 +76,23 @@ class ModelConfig:
         if not isinstance(self.coords, bool):
             msg = f'coords must be true or false, got {self.coords!r}'
             raise ModelError(msg)
+        if isinstance(self.grid, bool) or not isinstance(self.grid, int) or (self.grid != 0 and self.grid < 2):
+            msg = f'grid must be 0 (off) or an integer >= 2, got {self.grid!r}'
+            raise ModelError(msg)
+        w = self.grid_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w):
+            msg = f'grid_weight must be a number, got {w!r}'
+            raise ModelError(msg)
+        if self.grid and not 0.0 < w < 1.0:
+            msg = f'grid_weight must lie in (0, 1) with a grid, got {w!r}'
+            raise ModelError(msg)
+        if not self.grid and w != 0.0:
+            msg = f'grid_weight {w!r} needs a grid (grid >= 2)'
+            raise ModelError(msg)
 
     @property
     def dim(self) -> int:
-        return self.num_clusters * STAGES[self.truncate]
+        return self.num_clusters * STAGES[self.truncate] + self.grid**2
 
     @property
     def backbone_channels(self) -> int:
@@ -75,11 +100,15 @@ class ModelConfig:
         return self.in_channels + (2 if self.coords else 0)
 
     def to_dict(self) -> dict:
-        """The config as a dict; ``coords`` only when on, so the original architecture's dict (recorded in
-        old checkpoints and map schemas) is unchanged."""
+        """The config as a dict; ``coords`` and the grid only when on, so the original architecture's dict
+        (recorded in old checkpoints and map schemas) is unchanged."""
         d = asdict(self)
         if not self.coords:
             del d['coords']
+        if not self.grid:
+            del d['grid'], d['grid_weight']
+        else:
+            d['grid_weight'] = float(d['grid_weight'])
         return d
 
     @classmethod
@@ -98,9 +127,30 @@ def coordinate_planes(batch: int, rows: int, cols: int, dtype: torch.dtype = tor
     return torch.stack([r, c])[None].expand(batch, 2, rows, cols)
 
 
+def area_matrix(size_in: int, size_out: int) -> np.ndarray:
+    """float64 [size_out, size_in]: each output cell the area-weighted mean of the input cells it covers
+    (``cv2.resize(..., INTER_AREA)`` when shrinking, as one linear map per axis)."""
+    if size_out > size_in:
+        msg = f'the grid ({size_out}) must not be finer than the BEV ({size_in})'
+        raise ModelError(msg)
+    scale = size_in / size_out
+    a = np.zeros((size_out, size_in))
+    for i in range(size_out):
+        lo, hi = i * scale, (i + 1) * scale
+        for j in range(math.floor(lo), min(size_in, math.ceil(hi))):
+            a[i, j] = (min(hi, j + 1) - max(lo, j)) / scale
+    return a
+
+
 def weights_hash(model: nn.Module) -> str:
-    """sha256 hex over the state dict (names, dtypes, shapes, values): equal weights, equal hash."""
+    """sha256 hex over the state dict (names, dtypes, shapes, values): equal weights, equal hash.
+
+    A fused model (``grid``) also hashes its grid settings, so it never shares a hash with the plain
+    network whose weights it holds."""
     h = hashlib.sha256()
+    config = getattr(model, 'config', None)
+    if getattr(config, 'grid', 0):
+        h.update(f'grid|{config.grid}|{float(config.grid_weight)!r}|'.encode())
     for name, t in sorted(model.state_dict().items()):
         t = t.detach().cpu().contiguous()
         h.update(f'{name}|{t.dtype}|{tuple(t.shape)}|'.encode())
@@ -122,10 +172,25 @@ class DescriptorNet(nn.Module):
         self.bev_config = bev_config or BevConfig()
         self.backbone = resnet34(self.config.backbone_channels, self.config.truncate)
         self.netvlad = NetVLAD(self.config.num_clusters, self.backbone.out_channels)
+        if self.config.grid:
+            g = self.config.grid
+            # not persistent: the state dict (and so old checkpoints' loading) is the network's alone
+            self.register_buffer('grid_rows', torch.from_numpy(area_matrix(self.bev_config.shape[0], g)).float(),
+                                 persistent=False)
+            self.register_buffer('grid_cols', torch.from_numpy(area_matrix(self.bev_config.shape[1], g)).float(),
+                                 persistent=False)
 
     @property
     def dim(self) -> int:
-        return self.netvlad.out_dim
+        return self.netvlad.out_dim + self.config.grid**2
+
+    def grid_descriptor(self, x: torch.Tensor) -> torch.Tensor:
+        """[B, 1, H, W] BEV -> [B, grid**2]: the training-free descriptor (area mean, mean removed, unit norm;
+        an empty BEV gives the zero vector)."""
+        g = (self.grid_rows @ x[:, 0] @ self.grid_cols.T).flatten(1)
+        g = g - g.mean(dim=1, keepdim=True)
+        norm = g.norm(dim=1, keepdim=True)
+        return torch.where(norm > 0, g / norm.clamp_min(1e-12), torch.zeros_like(g))
 
     def local_features(self, x: torch.Tensor) -> torch.Tensor:
         """[B, 1, H, W] -> [B, C, H/s, W/s] backbone features."""
@@ -140,7 +205,8 @@ class DescriptorNet(nn.Module):
 
     @torch.no_grad()
     def load_from(self, other: DescriptorNet) -> None:
-        """Start from another DescriptorNet's weights (fine-tuning), which may lack ``coords``.
+        """Start from another DescriptorNet's weights (fine-tuning), which may lack ``coords`` (and may have
+        other grid settings: the grid has no weights).
 
         Every tensor is copied; a conv1 with fewer input planes fills the first ones and the coordinate
         planes get zero weights, so the new network computes exactly what ``other`` does until training
@@ -161,7 +227,11 @@ class DescriptorNet(nn.Module):
         self.load_state_dict(src, strict=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.netvlad(self.local_features(x))
+        v = self.netvlad(self.local_features(x))
+        if not self.config.grid:
+            return v
+        w = self.config.grid_weight
+        return torch.cat([self.grid_descriptor(x) * math.sqrt(w), v * math.sqrt(1.0 - w)], dim=1)
 
     @torch.no_grad()
     def init_netvlad(
