@@ -26,6 +26,7 @@ COMMANDS: dict[str, str] = {
     'kitti2bag': 'i2p_rec_core.commands.kitti2bag',
     'replay': 'i2p_rec_core.commands.replay',
     'train': 'i2p_rec_core.commands.train',
+    'fuse-grid': 'i2p_rec_core.commands.fuse_grid',
     'evaluate': 'i2p_rec_core.commands.evaluate',
     'paper-table': 'i2p_rec_core.commands.paper_table',
     'train-depth': 'i2p_rec_core.commands.train_depth',

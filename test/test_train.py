@@ -9,7 +9,15 @@ import pytest
 import torch
 
 from i2p_rec_core.errors import ConfigError, DataError, ModelError
-from i2p_rec_core.train import DataSpec, TrainConfig, lazy_triplet_loss, load_frame_set, sample_points, train
+from i2p_rec_core.train import (
+    DataSpec,
+    TrainConfig,
+    lazy_triplet_loss,
+    load_frame_set,
+    sample_points,
+    train,
+    validate,
+)
 
 # Small radii: the tiny town's drive is only a few tens of metres long.
 TINY = dict(epochs=2, batch_size=4, triplets_per_epoch=4, hard_after=1, pos_radius=2.0, neg_radius=6.0,
@@ -212,3 +220,35 @@ def test_train_cli_fuses_the_grid_and_the_map_uses_it(tiny_town, tmp_path):
     assert json.loads(report.read_text())['describer'] == 'netvlad'
     for bad in (['--representation', 'points', '--grid', '16'], ['--grid', '16', '--grid-weight', '1.5']):
         assert main(['train', '--train', f'{tiny_town}:00', '--out', str(tmp_path / 'p'), *bad]) == 2
+
+
+def test_fuse_grid_cli_chooses_the_weight_on_validation(tiny_town, tmp_path, capsys):
+    from i2p_rec_core.cli import main
+    from i2p_rec_core.model.checkpoint import load_checkpoint, save_checkpoint
+    from i2p_rec_core.model.descriptor import DescriptorNet, weights_hash
+
+    torch.manual_seed(6)
+    plain = DescriptorNet()
+    start = save_checkpoint(tmp_path / 'plain.pt', plain, extra={'note': 'kept'})
+    out = tmp_path / 'fused.pt'
+    val = f'{tiny_town}:00'
+    assert main(['fuse-grid', '--model', str(start), '--val', val, '--weights', '0.7,0.3', '--grid', '16',
+                 '--val-exclude-seconds', '0.5', '--out', str(out), '--cache-dir', str(tmp_path / 'c')]) == 0
+    lines = [json.loads(ln) for ln in capsys.readouterr().out.splitlines() if ln.startswith('{')]
+    assert [ln['grid_weight'] for ln in lines] == [0.3, 0.7]
+    model, extra = load_checkpoint(out)
+    fuse = extra['fuse']
+    best = max(fuse['scores'], key=lambda s: (s['score'], -s['grid_weight']))
+    assert model.config.grid == 16 and model.config.grid_weight == fuse['chosen'] == best['grid_weight']
+    assert extra['note'] == 'kept' and fuse['from_hash'] == weights_hash(plain) and fuse['val'] == [val]
+    for k, v in plain.state_dict().items():  # the network is unchanged
+        assert torch.equal(model.state_dict()[k], v), k
+    # the recorded score is what the training loop's validation gives the written model
+    fs = load_frame_set(DataSpec(tiny_town, '00'), 'sgbm', cache_dir=tmp_path / 'c', progress=False)
+    v = validate(model, [fs], TrainConfig(val_exclude_s=0.5))
+    assert v['revisit_recall@1'] == pytest.approx(best['revisit_recall@1'], nan_ok=True)
+    assert v['recall@1'] == pytest.approx(best['recall@1'])
+    for bad in (['--model', str(out), '--weights', '0.5'], ['--model', str(start), '--weights', '1.5'],
+                ['--model', str(start), '--weights', 'x'], ['--model', str(tmp_path / 'none.pt')]):
+        assert main(['fuse-grid', '--val', val, '--out', str(tmp_path / 'bad.pt'), *bad]) == 2
+    assert not (tmp_path / 'bad.pt').exists()
