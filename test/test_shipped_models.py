@@ -28,10 +28,10 @@ def test_shipped_bev_model_is_the_fine_tuned_plain_network():
     assert SHIPPED.stat().st_size <= 10 * 2**20  # the issue's size limit for a shipped model
     model, extra = load_checkpoint(SHIPPED)
     assert model.config == ModelConfig()  # the original architecture (no CoordConv planes)
-    # The weights MODEL_CARD.md describes: fine-tuned (stage 2, epoch 7) from the first version 9fbf09b086cc.
-    assert weights_hash(model).startswith('de0f82de0873')
+    # The weights MODEL_CARD.md describes (v3): fine-tuned (epoch 11) from v2 de0f82de0873, itself from v1.
+    assert weights_hash(model).startswith('5a3b398f1213')
     training = extra['training']
-    assert training['epoch'] == 7 and training['init_hash'].startswith('9fbf09b086cc')
+    assert training['epoch'] == 11 and training['init_hash'].startswith('de0f82de0873')
     assert training['config']['margin'] == 0.5 and training['config']['negatives'] == 10
 
 
@@ -56,3 +56,42 @@ def test_shipped_mono_descriptor_is_the_mono_anchor_fine_tune():
     assert weights_hash(model) != weights_hash(load_checkpoint(SHIPPED)[0])
     identity = load_describer(MONO).identity()
     assert describer_for_map(identity).identity() == identity
+
+
+FUSED = DEFAULT_MODEL_PATH.parent / 'i2p_fused_bev.pt'
+MONO_FUSED = DEFAULT_MODEL_PATH.parent / 'i2p_mono_fused_bev.pt'
+
+
+@pytest.mark.parametrize(('path', 'network', 'weight', 'depth', 'hashes'), [
+    (FUSED, SHIPPED, 0.8, 'sgbm', ('32e1b3fce9c5', '5a3b398f1213')),
+    (MONO_FUSED, None, 0.7, 'mono', ('cac99194596c', '4378997ca202')),
+])
+def test_shipped_fused_models_are_their_networks_with_the_validated_grid(path, network, weight, depth, hashes):
+    """The fused describers (MODEL_CARD.md, DEPTH_MODEL_CARD.md): a trained network and the training-free grid,
+    the weight chosen by fuse-grid on the validation town; maps built with them find them by weights hash."""
+    import numpy as np
+
+    from i2p_rec_core.model import ModelConfig, TrainingFreeDescriptor, load_checkpoint
+    from i2p_rec_core.model.descriptor import weights_hash
+
+    if not path.is_file():
+        pytest.skip(f'{path} is not shipped in this checkout')
+    assert path.stat().st_size <= 10 * 2**20
+    model, extra = load_checkpoint(path)
+    assert model.config == ModelConfig(grid=32, grid_weight=weight)
+    fuse = extra['fuse']
+    assert weights_hash(model).startswith(hashes[0]) and fuse['from_hash'].startswith(hashes[1])
+    assert fuse['chosen'] == weight == max(fuse['scores'], key=lambda s: (s['score'], -s['grid_weight']))['grid_weight']
+    assert fuse['depth'] == depth == extra['training']['config']['depth'] and fuse['val_exclude_s'] == 10
+    assert [s['grid_weight'] for s in fuse['scores']] == [0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]
+    if network is not None and network.is_file():  # the stereo one holds exactly the shipped plain network
+        plain, _ = load_checkpoint(network)
+        assert fuse['from_hash'] == weights_hash(plain)
+        rng = np.random.default_rng(0)
+        bevs = np.where(rng.random((3, 125, 125)) < 0.05, rng.random((3, 125, 125)), 0).astype(np.float32)
+        d = model.describe(bevs)
+        np.testing.assert_allclose(d[:, 1024:] / np.sqrt(1 - weight), plain.describe(bevs), atol=1e-5)
+        np.testing.assert_allclose(d[:, :1024] / np.sqrt(weight), TrainingFreeDescriptor().describe(bevs), atol=1e-5)
+    identity = load_describer(path).identity()
+    assert describer_for_map(identity).identity() == identity
+    assert weights_hash(model) not in {weights_hash(load_checkpoint(p)[0]) for p in (SHIPPED, MONO) if p.is_file()}
