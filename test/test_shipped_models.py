@@ -28,10 +28,10 @@ def test_shipped_bev_model_is_the_fine_tuned_plain_network():
     assert SHIPPED.stat().st_size <= 10 * 2**20  # the issue's size limit for a shipped model
     model, extra = load_checkpoint(SHIPPED)
     assert model.config == ModelConfig()  # the original architecture (no CoordConv planes)
-    # The weights MODEL_CARD.md describes (v3): fine-tuned (epoch 11) from v2 de0f82de0873, itself from v1.
-    assert weights_hash(model).startswith('5a3b398f1213')
+    # The weights MODEL_CARD.md describes (v3): fine-tuned (epoch 14) from v2 de0f82de0873, itself from v1.
+    assert weights_hash(model).startswith('e396d71e9604')
     training = extra['training']
-    assert training['epoch'] == 11 and training['init_hash'].startswith('de0f82de0873')
+    assert training['epoch'] == 14 and training['init_hash'].startswith('de0f82de0873')
     assert training['config']['margin'] == 0.5 and training['config']['negatives'] == 10
 
 
@@ -63,8 +63,8 @@ MONO_FUSED = DEFAULT_MODEL_PATH.parent / 'i2p_mono_fused_bev.pt'
 
 
 @pytest.mark.parametrize(('path', 'network', 'weight', 'depth', 'hashes'), [
-    (FUSED, SHIPPED, 0.8, 'sgbm', ('32e1b3fce9c5', '5a3b398f1213')),
-    (MONO_FUSED, None, 0.7, 'mono', ('cac99194596c', '4378997ca202')),
+    (FUSED, SHIPPED, 0.8, 'sgbm', ('a1d5babfab50', 'e396d71e9604')),
+    (MONO_FUSED, None, 0.6, 'mono', ('41c67f7277c1', 'e749f91e2b0f')),
 ])
 def test_shipped_fused_models_are_their_networks_with_the_validated_grid(path, network, weight, depth, hashes):
     """The fused describers (MODEL_CARD.md, DEPTH_MODEL_CARD.md): a trained network and the training-free grid,
