@@ -80,10 +80,10 @@ def run(args: argparse.Namespace) -> int:
     cache = args.cache_dir or args.out.parent / 'fuse_cache'
     sets = [load_frame_set(DataSpec.parse(s), config.depth, base.bev_config, crop=config.crop, cache_dir=cache)
             for s in args.val]
-    scores = []
+    scores, models = [], {}
     for w in weights:
-        fused = DescriptorNet(ModelConfig(**{**base.config.to_dict(), 'grid': args.grid, 'grid_weight': w}),
-                              base.bev_config)
+        fused = models[w] = DescriptorNet(
+            ModelConfig(**{**base.config.to_dict(), 'grid': args.grid, 'grid_weight': w}), base.bev_config)
         fused.load_from(base)
         v = validate(fused, sets, config)
         score = v['recall@1'] if math.isnan(v['revisit_recall@1']) else v['revisit_recall@1']
@@ -92,12 +92,11 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({k: scores[-1][k] for k in ('grid_weight', 'score', 'recall@1', 'revisit_recall@1')}),
               flush=True)
     best = max(scores, key=lambda s: (s['score'], -s['grid_weight']))
-    fused = DescriptorNet(ModelConfig(**{**base.config.to_dict(), 'grid': args.grid,
-                                         'grid_weight': best['grid_weight']}), base.bev_config)
-    fused.load_from(base)
+    fused = models[best['grid_weight']]
     fuse = {'from': str(args.model), 'from_hash': weights_hash(base), 'val': list(args.val), 'depth': args.depth,
             'val_exclude_s': args.val_exclude_seconds, 'grid': args.grid, 'scores': scores,
             'chosen': best['grid_weight']}
+    # through JSON: plain floats / lists / dicts only, what the checkpoint's safe loader accepts
     save_checkpoint(args.out, fused, extra={**extra, 'fuse': json.loads(json.dumps(fuse))})
     print(f'wrote {args.out} (grid {args.grid}, weight {best["grid_weight"]}, validation {best["score"]:.3f})')
     return 0

@@ -103,11 +103,10 @@ def run(args: argparse.Namespace) -> int:
         model_config['coords'] = True
     if args.grid:
         model_config.update(grid=args.grid, grid_weight=args.grid_weight)
-    if model_config and config.representation != 'bev':
-        msg = '--coords and --grid apply to the BEV model only'
-        raise ConfigError(msg)
-    model_config = model_config or None
     if model_config:
+        if config.representation != 'bev':
+            msg = '--coords and --grid apply to the BEV model only'
+            raise ConfigError(msg)
         from ..model.descriptor import ModelConfig
 
         ModelConfig(**model_config)  # a bad --grid / --grid-weight fails now, before the data is read
@@ -116,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
                                  cache_dir=cache) for s in args.train]
     val_sets = [load_frame_set(DataSpec.parse(s), config.depth, crop=config.crop, num_points=config.num_points,
                                cache_dir=cache) for s in args.val]
-    path = train(train_sets, val_sets, args.out, config, model_config=model_config, resume=args.resume)
+    path = train(train_sets, val_sets, args.out, config, model_config=model_config or None,
+                 resume=args.resume)
     print(f'wrote {path}')
     return 0

@@ -189,8 +189,7 @@ class DescriptorNet(nn.Module):
         an empty BEV gives the zero vector)."""
         g = (self.grid_rows @ x[:, 0] @ self.grid_cols.T).flatten(1)
         g = g - g.mean(dim=1, keepdim=True)
-        norm = g.norm(dim=1, keepdim=True)
-        return torch.where(norm > 0, g / norm.clamp_min(1e-12), torch.zeros_like(g))
+        return g / g.norm(dim=1, keepdim=True).clamp_min(1e-12)  # a zero grid stays zero
 
     def local_features(self, x: torch.Tensor) -> torch.Tensor:
         """[B, 1, H, W] -> [B, C, H/s, W/s] backbone features."""
