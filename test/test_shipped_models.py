@@ -64,7 +64,7 @@ MONO_FUSED = DEFAULT_MODEL_PATH.parent / 'i2p_mono_fused_bev.pt'
 
 @pytest.mark.parametrize(('path', 'network', 'weight', 'depth', 'hashes'), [
     (FUSED, SHIPPED, 0.8, 'sgbm', ('a1d5babfab50', 'e396d71e9604')),
-    (MONO_FUSED, None, 0.6, 'mono', ('41c67f7277c1', 'e749f91e2b0f')),
+    (MONO_FUSED, None, 0.7, 'mono', ('a68b8d8f20df', '31b118644090')),
 ])
 def test_shipped_fused_models_are_their_networks_with_the_validated_grid(path, network, weight, depth, hashes):
     """The fused describers (MODEL_CARD.md, DEPTH_MODEL_CARD.md): a trained network and the training-free grid,
@@ -95,3 +95,28 @@ def test_shipped_fused_models_are_their_networks_with_the_validated_grid(path, n
     identity = load_describer(path).identity()
     assert describer_for_map(identity).identity() == identity
     assert weights_hash(model) not in {weights_hash(load_checkpoint(p)[0]) for p in (SHIPPED, MONO) if p.is_file()}
+
+
+DEPTH = DEFAULT_MODEL_PATH.parent / 'default_depth.pt'
+
+
+@pytest.mark.skipif(not DEPTH.is_file(), reason=f'{DEPTH} is not shipped in this checkout')
+def test_shipped_depth_model_is_the_session_4_fine_tune():
+    """The mono depth network DEPTH_MODEL_CARD.md describes: v2, the first shipped network (weights sha256
+    efd0adfc50fc...) fine-tuned 36 epochs on 18 synthetic depth towns, none of them a descriptor or test town."""
+    import hashlib
+
+    from i2p_rec_core.depth.learned import load_mono_depth
+
+    assert DEPTH.stat().st_size <= 20 * 2**20  # the issue's size limit for the shipped depth model
+    model, extra = load_mono_depth(DEPTH)
+    training = extra['training']
+    assert training['epoch'] == 36 and training['init_hash'].startswith('efd0adfc50fc')
+    assert len(training['data']) == 18 and training['config']['seed'] == 2
+    assert training['val']['absrel'] < 0.16  # town 02; the first network's last epoch had 0.185
+    assert model.config.height == 96 and model.config.flip_average and model.config.edge_filter == 0.1
+    digest = hashlib.sha256()
+    for k, v in model.state_dict().items():
+        digest.update(k.encode())
+        digest.update(v.numpy().tobytes())
+    assert not digest.hexdigest().startswith('efd0adfc50fc')
