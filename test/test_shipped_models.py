@@ -28,10 +28,10 @@ def test_shipped_bev_model_is_the_fine_tuned_plain_network():
     assert SHIPPED.stat().st_size <= 10 * 2**20  # the size limit for a shipped model
     model, extra = load_checkpoint(SHIPPED)
     assert model.config == ModelConfig()  # the original architecture (no CoordConv planes)
-    # The weights MODEL_CARD.md describes (v3): fine-tuned (epoch 14) from v2 de0f82de0873, itself from v1.
-    assert weights_hash(model).startswith('e396d71e9604')
+    # The weights MODEL_CARD.md describes (v4): fine-tuned (epoch 12) from v3 e396d71e9604, itself from v2 and v1.
+    assert weights_hash(model).startswith('e6b457a0dc5e')
     training = extra['training']
-    assert training['epoch'] == 14 and training['init_hash'].startswith('de0f82de0873')
+    assert training['epoch'] == 12 and training['init_hash'].startswith('e396d71e9604')
     assert training['config']['margin'] == 0.5 and training['config']['negatives'] == 10
 
 
@@ -63,7 +63,7 @@ MONO_FUSED = DEFAULT_MODEL_PATH.parent / 'i2p_mono_fused_bev.pt'
 
 
 @pytest.mark.parametrize(('path', 'network', 'weight', 'depth', 'hashes'), [
-    (FUSED, SHIPPED, 0.8, 'sgbm', ('a1d5babfab50', 'e396d71e9604')),
+    (FUSED, SHIPPED, 0.7, 'sgbm', ('8a544159b57e', 'e6b457a0dc5e')),
     (MONO_FUSED, None, 0.7, 'mono', ('a68b8d8f20df', '31b118644090')),
 ])
 def test_shipped_fused_models_are_their_networks_with_the_validated_grid(path, network, weight, depth, hashes):
