@@ -585,7 +585,7 @@ def train_depth(
     import torch
     from tqdm import tqdm
 
-    from .depth.learned import MonoDepthConfig, MonoDepthNet, load_mono_depth, save_mono_depth
+    from .depth.learned import MonoDepthConfig, MonoDepthNet, load_mono_depth, mono_weights_hash, save_mono_depth
 
     if not train_sets or not sum(len(s) for s in train_sets):
         msg = 'no training frames'
@@ -628,11 +628,7 @@ def train_depth(
                 raise ConfigError(msg)
             model.load_state_dict(start.state_dict())
             # Which weights the run started from (the file may change or go after the run).
-            digest = hashlib.sha256()
-            for k, v in start.state_dict().items():
-                digest.update(k.encode())
-                digest.update(v.numpy().tobytes())
-            init_hash = digest.hexdigest()
+            init_hash = mono_weights_hash(start)
         opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     if start_epoch >= config.epochs:
         log(f'{out_dir}: already trained for {start_epoch} epochs (asked {config.epochs}); nothing to do')

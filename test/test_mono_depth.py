@@ -19,6 +19,7 @@ from i2p_rec_core.depth.learned import (
     MonoDepthNet,
     depth_edges,
     load_mono_depth,
+    mono_weights_hash,
     ray_planes,
     save_mono_depth,
     working_size,
@@ -458,7 +459,7 @@ def test_train_depth_command_photometric_flags(tiny_town, tmp_path, capsys):
     start, _ = load_mono_depth(out / 'model.pt')
     tuned, extra = load_mono_depth(tmp_path / 'ft' / 'model.pt')
     assert tuned.config == start.config and extra['training']['config']['init'] == str(out / 'model.pt')
-    assert len(extra['training']['init_hash']) == 64
+    assert extra['training']['init_hash'] == mono_weights_hash(start) != mono_weights_hash(tuned)
     assert main(['train-depth', '--train', f'{tiny_town}:00:0:30:10', '--out', str(tmp_path / 'bad'),
                  '--init', str(out / 'model.pt'), '--width', '16']) == 2
     assert '--init model config' in capsys.readouterr().err
@@ -478,6 +479,7 @@ def test_fine_tuning_starts_from_the_init_weights_and_resumes_without_the_file(t
     assert torch.allclose(tuned.conv1.weight, start.conv1.weight, atol=1e-6)
     assert not torch.allclose(MonoDepthNet(mc).conv1.weight, start.conv1.weight, atol=1e-3)
     first_hash = extra['training']['init_hash']
+    assert first_hash == mono_weights_hash(start)
     (tmp_path / 'start.pt').unlink()  # the resume state holds everything, the start's hash included
     train_depth([dense], [], tmp_path / 'run', cfg, resume=True, **quiet)
     _, extra = load_mono_depth(tmp_path / 'run' / 'model.pt')

@@ -102,21 +102,15 @@ DEPTH = DEFAULT_MODEL_PATH.parent / 'default_depth.pt'
 
 @pytest.mark.skipif(not DEPTH.is_file(), reason=f'{DEPTH} is not shipped in this checkout')
 def test_shipped_depth_model_is_the_session_4_fine_tune():
-    """The mono depth network DEPTH_MODEL_CARD.md describes: v2, the first shipped network (weights sha256
-    efd0adfc50fc...) fine-tuned 36 epochs on 18 synthetic depth towns, none of them a descriptor or test town."""
-    import hashlib
-
-    from i2p_rec_core.depth.learned import load_mono_depth
+    """The mono depth network DEPTH_MODEL_CARD.md describes: v2 (weights 555a410a9bb9...), the first shipped
+    network (efd0adfc50fc...) fine-tuned 36 epochs on 18 synthetic depth towns, none a descriptor or test town."""
+    from i2p_rec_core.depth.learned import load_mono_depth, mono_weights_hash
 
     assert DEPTH.stat().st_size <= 20 * 2**20  # the issue's size limit for the shipped depth model
     model, extra = load_mono_depth(DEPTH)
+    assert mono_weights_hash(model).startswith('555a410a9bb9')
     training = extra['training']
     assert training['epoch'] == 36 and training['init_hash'].startswith('efd0adfc50fc')
     assert len(training['data']) == 18 and training['config']['seed'] == 2
     assert training['val']['absrel'] < 0.16  # town 02; the first network's last epoch had 0.185
     assert model.config.height == 96 and model.config.flip_average and model.config.edge_filter == 0.1
-    digest = hashlib.sha256()
-    for k, v in model.state_dict().items():
-        digest.update(k.encode())
-        digest.update(v.numpy().tobytes())
-    assert not digest.hexdigest().startswith('efd0adfc50fc')

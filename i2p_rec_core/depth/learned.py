@@ -27,6 +27,7 @@ Checkpoints (:func:`save_mono_depth` / :func:`load_mono_depth`) hold the format 
 
 from __future__ import annotations
 
+import hashlib
 import io
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -50,6 +51,7 @@ __all__ = [
     'MonoDepthNet',
     'depth_edges',
     'load_mono_depth',
+    'mono_weights_hash',
     'ray_planes',
     'save_mono_depth',
     'working_size',
@@ -251,6 +253,16 @@ def save_mono_depth(path: str | Path, model: MonoDepthNet, extra: dict | None = 
     buf = io.BytesIO()
     torch.save(blob, buf)
     atomic_write_bytes(path, buf.getvalue())
+
+
+def mono_weights_hash(model: MonoDepthNet) -> str:
+    """sha256 hex over the state dict's names and values (what ``train-depth --init`` records as
+    ``init_hash``): equal weights, equal hash."""
+    digest = hashlib.sha256()
+    for k, v in model.state_dict().items():
+        digest.update(k.encode())
+        digest.update(v.detach().cpu().numpy().tobytes())
+    return digest.hexdigest()
 
 
 def load_mono_depth(path: str | Path) -> tuple[MonoDepthNet, dict]:
