@@ -222,8 +222,23 @@ def test_train_cli_fuses_the_grid_and_the_map_uses_it(tiny_town, tmp_path):
         assert main(['train', '--train', f'{tiny_town}:00', '--out', str(tmp_path / 'p'), *bad]) == 2
 
 
+def test_fuse_grid_choice_rule():
+    from i2p_rec_core.commands.fuse_grid import choose
+
+    def s(w, score, exact):
+        return {'grid_weight': w, 'score': score, 'exact@1': exact}
+
+    # the score first; equal scores go to the higher exact-scan recall, then to the smaller weight
+    assert choose([s(0.3, 0.90, 0.99), s(0.5, 0.91, 0.5)])['grid_weight'] == 0.5
+    assert choose([s(0.7, 0.943, 0.930), s(0.8, 0.943, 0.933)])['grid_weight'] == 0.8
+    assert choose([s(0.7, 0.943, 0.93), s(0.8, 0.943, 0.93), s(0.2, 0.5, 1.0)])['grid_weight'] == 0.7
+    assert choose([s(0.4, 0.9, float('nan')), s(0.6, 0.9, 0.1)])['grid_weight'] == 0.6
+    assert choose([s(0.4, 0.9, None), s(0.6, 0.9, None)])['grid_weight'] == 0.4
+
+
 def test_fuse_grid_cli_chooses_the_weight_on_validation(tiny_town, tmp_path, capsys):
     from i2p_rec_core.cli import main
+    from i2p_rec_core.commands import fuse_grid
     from i2p_rec_core.model.checkpoint import load_checkpoint, save_checkpoint
     from i2p_rec_core.model.descriptor import DescriptorNet, weights_hash
 
@@ -238,7 +253,8 @@ def test_fuse_grid_cli_chooses_the_weight_on_validation(tiny_town, tmp_path, cap
     assert [ln['grid_weight'] for ln in lines] == [0.3, 0.7]
     model, extra = load_checkpoint(out)
     fuse = extra['fuse']
-    best = max(fuse['scores'], key=lambda s: (s['score'], -s['grid_weight']))
+    best = fuse_grid.choose(fuse['scores'])
+    assert all('exact@1' in s for s in fuse['scores'])
     assert model.config.grid == 16 and model.config.grid_weight == fuse['chosen'] == best['grid_weight']
     assert extra['note'] == 'kept' and fuse['from_hash'] == weights_hash(plain) and fuse['val'] == [val]
     for k, v in plain.state_dict().items():  # the network is unchanged

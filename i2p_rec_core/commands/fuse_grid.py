@@ -14,8 +14,10 @@ in, so that the fused cosine is W cos(grids) + (1 - W) cos(networks) (docs/train
 Every weight of --weights is scored on the --val data with the training loop's own validation
 (train.validate: anchors through --depth, LiDAR map of the same sequence; revisit recall@1 with
 map rows within --val-exclude-seconds of a query left out, or same-time recall@1 when no query
-has a revisit). The best weight is kept (ties: the smaller W, i.e. more of the network); the
-scores of all of them go into the checkpoint's extra.fuse and are printed as JSON lines.
+has a revisit). The best weight is kept; ties go to the higher validation exact-scan recall@1
+(same-time: the top-1 is the query's own LiDAR scan, mean over the --val sets), then to the smaller
+W (more of the network). The scores of all of them go into the checkpoint's extra.fuse and are
+printed as JSON lines.
 Choose the validation data as you would for training: never the data you will test on.
 
 The result is a normal checkpoint for build-map / localize / evaluate / place_node (--model).
@@ -57,10 +59,23 @@ def parse_weights(text: str) -> list[float]:
     return sorted(set(weights))
 
 
+def choose(scores: list[dict]) -> dict:
+    """The best of ``scores`` (dicts with score, exact@1, grid_weight): highest score, then highest
+    exact@1 (NaN counts as lowest), then the smallest grid_weight."""
+    import math
+
+    def exact(s: dict) -> float:
+        e = s.get('exact@1')
+        return -1.0 if e is None or math.isnan(e) else e
+
+    return max(scores, key=lambda s: (s['score'], exact(s), -s['grid_weight']))
+
+
 def run(args: argparse.Namespace) -> int:
     import json
     import math
 
+    import numpy as np
     import torch
 
     from ..errors import ConfigError
@@ -87,11 +102,13 @@ def run(args: argparse.Namespace) -> int:
         fused.load_from(base)
         v = validate(fused, sets, config)
         score = v['recall@1'] if math.isnan(v['revisit_recall@1']) else v['revisit_recall@1']
+        exacts = [s['exact@1'] for s in v['sets'].values() if s.get('exact@1') is not None]
         scores.append({'grid_weight': w, 'score': score, 'recall@1': v['recall@1'],
-                       'revisit_recall@1': v['revisit_recall@1'], 'sets': v['sets']})
-        print(json.dumps({k: scores[-1][k] for k in ('grid_weight', 'score', 'recall@1', 'revisit_recall@1')}),
-              flush=True)
-    best = max(scores, key=lambda s: (s['score'], -s['grid_weight']))
+                       'revisit_recall@1': v['revisit_recall@1'],
+                       'exact@1': float(np.mean(exacts)) if exacts else float('nan'), 'sets': v['sets']})
+        print(json.dumps({k: scores[-1][k]
+                          for k in ('grid_weight', 'score', 'recall@1', 'revisit_recall@1', 'exact@1')}), flush=True)
+    best = choose(scores)
     fused = models[best['grid_weight']]
     fuse = {'from': str(args.model), 'from_hash': weights_hash(base), 'val': list(args.val), 'depth': args.depth,
             'val_exclude_s': args.val_exclude_seconds, 'grid': args.grid, 'scores': scores,
