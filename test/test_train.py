@@ -254,7 +254,6 @@ def test_fuse_grid_cli_chooses_the_weight_on_validation(tiny_town, tmp_path, cap
     model, extra = load_checkpoint(out)
     fuse = extra['fuse']
     best = fuse_grid.choose(fuse['scores'])
-    assert all('exact@1' in s for s in fuse['scores'])
     assert model.config.grid == 16 and model.config.grid_weight == fuse['chosen'] == best['grid_weight']
     assert extra['note'] == 'kept' and fuse['from_hash'] == weights_hash(plain) and fuse['val'] == [val]
     for k, v in plain.state_dict().items():  # the network is unchanged
@@ -264,6 +263,7 @@ def test_fuse_grid_cli_chooses_the_weight_on_validation(tiny_town, tmp_path, cap
     v = validate(model, [fs], TrainConfig(val_exclude_s=0.5))
     assert v['revisit_recall@1'] == pytest.approx(best['revisit_recall@1'], nan_ok=True)
     assert v['recall@1'] == pytest.approx(best['recall@1'])
+    assert 0.0 <= best['exact@1'] == pytest.approx(v['sets'][val]['exact@1'])  # the tie-break figure (one --val set)
     for bad in (['--model', str(out), '--weights', '0.5'], ['--model', str(start), '--weights', '1.5'],
                 ['--model', str(start), '--weights', 'x'], ['--model', str(tmp_path / 'none.pt')]):
         assert main(['fuse-grid', '--val', val, '--out', str(tmp_path / 'bad.pt'), *bad]) == 2
