@@ -8,6 +8,8 @@
     mode: stereo               # stereo | mono
     depth_backend: ''          # sgbm | sgbm-fast | mono | mono:PATH | torchscript:PATH | onnx:PATH; '' = sgbm-fast (stereo) / mono (mono)
     top_k: 10                  # ranked candidates per frame
+    check_k: 10                # BEV check: re-rank the first check_k candidates (maps with BEVs); 0 = off
+    check_radius: 5.0          # [m] the check only moves the answer to a scan this close to the top-1
     frame_id: map              # frame of the published poses
     qos: sensor_data           # input QoS: sensor_data (best effort) | reliable
     sync_slop: 0.01            # [s] largest left/right stamp difference of one stereo pair

@@ -10,6 +10,8 @@ Layout of a map directory (format version 1)::
     frame_ids.npy      int64 [N] source frame numbers
     pca_mean.npy       float32 [D_in]     } only with PCA-whitening: descriptors are stored after it,
     pca_projection.npy float32 [D_in, D]  } queries are mapped through it before the search
+    bevs.npy           uint8 [N, rows, cols] the scans' BEVs (1/255 steps), for the BEV check
+                       (:mod:`i2p_rec_core.verify`); optional (schema ``bevs``), about 15 kB a scan
 
 A map is written into a hidden temporary directory beside the target and renamed into place
 when complete, so an interrupted build never leaves a directory that loads.
@@ -53,6 +55,7 @@ MAP_VERSION = 1
 _SCHEMA = 'schema.json'
 _ARRAYS = ('descriptors', 'poses', 'stamps', 'frame_ids')
 _PCA_ARRAYS = ('pca_mean', 'pca_projection')
+_BEVS = 'bevs.npy'
 
 
 @dataclass(frozen=True)
@@ -83,6 +86,7 @@ class MapDatabase:
         frame_ids: int64 [N].
         schema: the parsed ``schema.json``.
         pca: the map's PCA-whitening (queries go through it), or None.
+        bevs: uint8 [N, rows, cols] the scans' BEVs (memory-mapped), or None for a map built without them.
         path: the directory it was loaded from (None when built in memory).
         positions: float64 [N, 3], orientations: float64 [N, 4] (qx, qy, qz, qw); derived from ``poses``
             when not given.
@@ -97,6 +101,7 @@ class MapDatabase:
     path: Path | None = None
     positions: np.ndarray | None = field(default=None, repr=False)
     orientations: np.ndarray | None = field(default=None, repr=False)
+    bevs: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.positions is None or self.orientations is None:
@@ -194,9 +199,10 @@ class MapDatabase:
             msg = f'{path}/poses.npy: quaternions (columns 3..6) are not unit length'
             raise DatabaseError(msg)
         pca = _load_pca(path, schema)
+        bevs = _load_bevs(path, schema)
         # Positions and quaternions are handed out exactly as stored; the 4x4 poses are rebuilt from them.
         return cls(desc, pose_from_position_quaternion(xyzq[:, :3], xyzq[:, 3:]), arrays['stamps'],
-                   arrays['frame_ids'], schema, pca, path, xyzq[:, :3].copy(), xyzq[:, 3:].copy())
+                   arrays['frame_ids'], schema, pca, path, xyzq[:, :3].copy(), xyzq[:, 3:].copy(), bevs)
 
 
 def _read_schema(path: Path) -> dict:
@@ -227,6 +233,8 @@ def _read_schema(path: Path) -> dict:
         msg = f'{file}: unsupported metric {schema["metric"]!r} or dtype {schema["dtype"]!r}'
         raise DatabaseError(msg)
     names = {f'{a}.npy' for a in _ARRAYS} | ({f'{a}.npy' for a in _PCA_ARRAYS} if schema['pca'] else set())
+    if schema.get('bevs'):
+        names.add(_BEVS)
     if not isinstance(schema['files'], dict) or set(schema['files']) != names:
         msg = f'{file}: file list {sorted(schema["files"])} is not the expected {sorted(names)}'
         raise DatabaseError(msg)
@@ -279,6 +287,22 @@ def _load_pca(path: Path, schema: dict) -> PcaWhitening | None:
     return pca
 
 
+def _load_bevs(path: Path, schema: dict) -> np.ndarray | None:
+    if not schema.get('bevs'):
+        return None
+    file = path / _BEVS
+    try:
+        bevs = np.load(file, mmap_mode='r', allow_pickle=False)
+    except (OSError, ValueError, EOFError) as err:
+        msg = f'{file}: not a readable .npy array ({err})'
+        raise DatabaseError(msg) from None
+    want = (int(schema['count']), *BevConfig.from_dict(schema['bev']).shape)
+    if bevs.dtype != np.uint8 or bevs.shape != want:
+        msg = f'{file}: expected uint8 {list(want)}, got {bevs.dtype} {list(bevs.shape)}'
+        raise DatabaseError(msg)
+    return bevs
+
+
 def _npy_bytes(a: np.ndarray) -> bytes:
     buf = io.BytesIO()
     np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
@@ -298,6 +322,7 @@ def write_map(
     pca: PcaWhitening | None = None,
     dtype: str = 'float32',
     overwrite: bool = False,
+    bevs: np.ndarray | None = None,
 ) -> Path:
     """Write a map directory atomically; returns its path.
 
@@ -310,6 +335,7 @@ def write_map(
         source: what the scans came from (dataset, root, sequence, frames), recorded as given.
         dtype: ``float32`` or ``float16`` for the stored descriptors.
         overwrite: replace an existing map at ``out_dir`` (otherwise that is an error).
+        bevs: [N, rows, cols] the scans' BEVs (float in [0, 1], or uint8 already), stored for the BEV check.
     """
     out = Path(out_dir)
     if dtype not in ('float32', 'float16'):
@@ -340,6 +366,14 @@ def write_map(
     }
     if pca is not None:
         arrays |= {'pca_mean': pca.mean, 'pca_projection': pca.projection}
+    if bevs is not None:
+        from .verify import quantize_bevs
+
+        shape = tuple(BevConfig.from_dict(identity.get('bev') or {}).shape)
+        if np.shape(bevs) != (n, *shape):
+            msg = f'map BEVs are {list(np.shape(bevs))}, want [{n}, {shape[0]}, {shape[1]}] (one per scan)'
+            raise DatabaseError(msg)
+        arrays['bevs'] = bevs if np.asarray(bevs).dtype == np.uint8 else quantize_bevs(bevs)
     schema = {
         'format': MAP_FORMAT,
         'version': MAP_VERSION,
@@ -352,6 +386,7 @@ def write_map(
         'crop': str(CropMode(crop)),
         'pca': None if pca is None else {'dim_in': pca.dim_in, 'dim_out': pca.dim_out, 'whiten': pca.whiten},
         'source': source or {},
+        'bevs': bevs is not None,
         'files': {},
     }
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -417,6 +452,7 @@ def build_map(
     crop: CropMode | str = CropMode.FRUSTUM,
     source: dict | None = None,
     overwrite: bool = False,
+    store_bevs: bool = True,
 ) -> Path:
     """Describe map scans in batches and write the map (atomically); returns its path.
 
@@ -424,13 +460,19 @@ def build_map(
         scans: MapScan records (e.g. :func:`kitti_map_scans`); wrap in tqdm for progress.
         describer: what computes the descriptors (its identity goes into the schema).
         pca_dim: fit PCA(-whitening) on the map's descriptors down to this many dimensions.
+        store_bevs: keep each scan's BEV (uint8) in the map for the BEV check (:mod:`i2p_rec_core.verify`).
     """
     if batch_size < 1:
         msg = f'batch size must be >= 1, got {batch_size}'
         raise ConfigError(msg)
-    desc, poses, stamps, frames = [], [], [], []
+    from .verify import quantize_bevs
+
+    desc, poses, stamps, frames, bevs = [], [], [], [], []
     for batch in _batches(scans, batch_size):
-        desc.append(describer.describe(np.stack([s.bev for s in batch])))
+        stack = np.stack([s.bev for s in batch])
+        desc.append(describer.describe(stack))
+        if store_bevs:
+            bevs.append(quantize_bevs(stack))
         poses.extend(np.asarray(s.pose, dtype=np.float64) for s in batch)
         stamps.extend(float(s.stamp) for s in batch)
         frames.extend(int(s.frame) for s in batch)
@@ -443,7 +485,8 @@ def build_map(
         pca = fit_pca(descriptors, pca_dim, whiten)
         descriptors = pca.apply(descriptors)
     return write_map(out_dir, descriptors, np.stack(poses), np.array(stamps), np.array(frames),
-                     describer.identity(), crop=crop, source=source, pca=pca, dtype=dtype, overwrite=overwrite)
+                     describer.identity(), crop=crop, source=source, pca=pca, dtype=dtype, overwrite=overwrite,
+                     bevs=np.concatenate(bevs) if store_bevs else None)
 
 
 def kitti_map_scans(

@@ -23,6 +23,7 @@ from .depth.base import DepthEstimator, check_depth
 from .errors import ConfigError, DepthError
 from .model.base import Describer
 from .search import SearchIndex
+from .verify import VerifyConfig, verify_ranking
 
 __all__ = ['Candidate', 'LocalizeResult', 'Localizer', 'make_depth']
 
@@ -38,6 +39,7 @@ class Candidate:
         distance: L2 distance between the (normalised) descriptors.
         pose: float64 [4, 4] base_link -> map.
         position: float64 [3]; orientation: float64 [4] (qx, qy, qz, qw).
+        check: the BEV check's cosine (:mod:`i2p_rec_core.verify`), None where the scan was not checked.
     """
 
     rank: int
@@ -47,11 +49,12 @@ class Candidate:
     pose: np.ndarray
     position: np.ndarray
     orientation: np.ndarray
+    check: float | None = None
 
     def to_dict(self) -> dict:
-        """JSON-ready: rank, index, frame, distance, position, orientation."""
+        """JSON-ready: rank, index, frame, distance, check, position, orientation."""
         return {'rank': self.rank, 'index': self.index, 'frame': self.frame, 'distance': self.distance,
-                'position': self.position.tolist(), 'orientation': self.orientation.tolist()}
+                'check': self.check, 'position': self.position.tolist(), 'orientation': self.orientation.tolist()}
 
 
 @dataclass(frozen=True)
@@ -88,6 +91,8 @@ class Localizer:
         top_k: candidates returned by default.
         bev_config: the query BEV; default (and it must equal) the describer's.
         index: None for exact numpy search, or a FAISS :class:`SearchIndex` kind/object over the map.
+        verify: the BEV check of the first candidates (default ``VerifyConfig()``: top 10 within 5 m);
+            it runs when the map stores BEVs and ``verify.k > 1``.
     """
 
     #: the timer behind ``timing_ms`` (wall clock; a benchmark may set ``time.thread_time`` for CPU time)
@@ -103,6 +108,7 @@ class Localizer:
         bev_config: BevConfig | None = None,
         index: SearchIndex | str | None = None,
         torch_threads: int | None = 1,
+        verify: VerifyConfig | None = None,
     ) -> None:
         database.check_describer(describer)
         if torch_threads is not None and 'torch' in sys.modules:
@@ -123,6 +129,12 @@ class Localizer:
         self.mono_depth = mono_depth
         self.top_k = int(top_k)
         self.index = database.build_index(index) if isinstance(index, str) else index
+        self.verify = verify or VerifyConfig()
+
+    @property
+    def checks(self) -> bool:
+        """Whether queries get the BEV check (the map stores BEVs and ``verify.k > 1``)."""
+        return self.verify.enabled and self.database.bevs is not None
 
     def __repr__(self) -> str:
         return (f'Localizer(map={self.database!r}, describer={self.describer!r}, '
@@ -138,6 +150,7 @@ class Localizer:
         top_k: int = 10,
         index: str | None = None,
         torch_threads: int | None = 1,
+        verify: VerifyConfig | None = None,
     ) -> Localizer:
         """Load a map and its describer.
 
@@ -149,13 +162,14 @@ class Localizer:
                 None means SGBM too.
             mono_depth: a mono back-end name (``mono``, ``mono:PATH``, ...) or estimator for ``localize_mono``.
             torch_threads: torch intra-op threads for the query networks (None leaves torch's setting).
+            verify: the BEV check (see the class).
         """
         from .model.checkpoint import describer_for_map
 
         database = MapDatabase.load(map_dir)
         describer = describer_for_map(database.describer_identity, model_path)
         return cls(database, describer, make_depth(depth), make_depth(mono_depth, 'mono'), top_k, index=index,
-                   torch_threads=torch_threads)
+                   torch_threads=torch_threads, verify=verify)
 
     # The stages -------------------------------------------------------------------------------------------
 
@@ -223,13 +237,25 @@ class Localizer:
         query = self.database.project_queries(self.describer.describe(bev[None]))
         t4 = self.clock()
         k = self.top_k if top_k is None else int(top_k)
-        idx, dist = self.database.search(query, k, self.index)
-        t5 = self.clock()
         db = self.database
+        idx, dist = db.search(query, max(k, self.verify.k) if self.checks else k, self.index)
+        t5 = self.clock()
+        keep = idx[0] >= 0
+        idx, dist = idx[0][keep], dist[0][keep]
+        check = np.full(len(idx), np.nan, dtype=np.float32)
+        if self.checks and len(idx) > 1:
+            new, check = verify_ranking(idx[None], bev[None], db.bevs, db.positions, self.verify)
+            where = {int(i): j for j, i in enumerate(idx)}
+            dist = dist[[where[int(i)] for i in new[0]]]
+            idx, check = new[0], check[0]
+        idx, dist, check = idx[:k], dist[:k], check[:k]
+        t6 = self.clock()
         candidates = [
             Candidate(rank=r + 1, index=int(i), frame=int(db.frame_ids[i]), distance=float(d),
-                      pose=db.poses[i].copy(), position=db.positions[i].copy(), orientation=db.orientations[i].copy())
-            for r, (i, d) in enumerate(zip(idx[0][idx[0] >= 0], dist[0][idx[0] >= 0]))
+                      pose=db.poses[i].copy(), position=db.positions[i].copy(), orientation=db.orientations[i].copy(),
+                      check=None if np.isnan(c) else float(c))
+            for r, (i, d, c) in enumerate(zip(idx, dist, check))
         ]
-        timing = {**timing, 'descriptor': (t4 - t3) * 1000, 'search': (t5 - t4) * 1000, 'total': (t5 - t0) * 1000}
+        timing = {**timing, 'descriptor': (t4 - t3) * 1000, 'search': (t5 - t4) * 1000, 'check': (t6 - t5) * 1000,
+                  'total': (t6 - t0) * 1000}
         return LocalizeResult(candidates, timing, bev)

@@ -17,7 +17,7 @@ import numpy as np
 __all__ = ['STAGES', 'DiagnosticsSnapshot', 'NodeStats', 'RateMeter', 'diagnostic_array']
 
 #: Localizer stages reported per frame (LocalizeResult.timing_ms keys).
-STAGES = ('depth', 'cloud', 'bev', 'descriptor', 'search', 'total')
+STAGES = ('depth', 'cloud', 'bev', 'descriptor', 'search', 'check', 'total')
 
 # diagnostic_msgs/DiagnosticStatus levels (bytes in the message).
 OK, WARN, ERROR, STALE = 0, 1, 2, 3

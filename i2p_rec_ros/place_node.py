@@ -62,6 +62,11 @@ PARAMETERS: dict[str, tuple[Any, int, str, dict]] = {
                       "mode mono.", {}),
     'top_k': (10, _I, 'Number of ranked candidates published per frame.',
               {'integer_range': [IntegerRange(from_value=1, to_value=1000, step=1)]}),
+    'check_k': (10, _I, 'BEV check: re-rank the first check_k retrieved scans within check_radius of the top-1 '
+                'by full-resolution BEV similarity (maps built with BEVs); 0 = off.',
+                {'integer_range': [IntegerRange(from_value=0, to_value=1000, step=1)]}),
+    'check_radius': (5.0, _D, 'BEV check radius [m]: how far the check may move the answer.',
+                     {'floating_point_range': [FloatingPointRange(from_value=0.0, to_value=1000.0, step=0.0)]}),
     'frame_id': ('map', _S, 'frame_id of the published poses (the map frame).', {}),
     'qos': ('sensor_data', _S, "QoS of the input subscriptions: 'sensor_data' (best effort) or 'reliable'.",
             {'additional_constraints': "one of 'sensor_data', 'reliable'"}),
@@ -90,6 +95,8 @@ class NodeParams:
     mode: str
     depth_backend: str
     top_k: int
+    check_k: int
+    check_radius: float
     frame_id: str
     qos: str
     sync_slop: float
@@ -196,7 +203,9 @@ class PlaceNode(Node):
     def _build_localizer(self, p: NodeParams):
         from i2p_rec_core.depth.factory import build_depth, default_backend
         from i2p_rec_core.localizer import Localizer
+        from i2p_rec_core.verify import VerifyConfig
 
+        check = VerifyConfig(p.check_k, p.check_radius)
         spec = p.depth_backend or default_backend(p.mode)
         try:
             depth = build_depth(spec, require=p.mode)
@@ -204,8 +213,9 @@ class PlaceNode(Node):
             msg = f'mode {p.mode}, depth_backend {spec!r}: {err}'
             raise type(err)(msg) from None
         if p.mode == 'stereo':
-            return Localizer.from_paths(p.map_dir, p.model_path or None, depth=depth, top_k=p.top_k)
-        return Localizer.from_paths(p.map_dir, p.model_path or None, mono_depth=depth, top_k=p.top_k)
+            return Localizer.from_paths(p.map_dir, p.model_path or None, depth=depth, top_k=p.top_k, verify=check)
+        return Localizer.from_paths(p.map_dir, p.model_path or None, mono_depth=depth, top_k=p.top_k,
+                                    verify=check)
 
     def _map_size(self) -> int:
         db = getattr(self.localizer, 'database', None)

@@ -105,13 +105,16 @@ def test_result_records(kitti_seq, stereo_results, localizer):
     r = stereo_results[7]
     assert len(r.candidates) == 5 and [c.rank for c in r.candidates] == [1, 2, 3, 4, 5]
     assert all(isinstance(c, Candidate) for c in r.candidates)
-    dists = [c.distance for c in r.candidates]
-    assert dists == sorted(dists)
+    # The BEV check re-orders the checked candidates by its cosine; the others keep the descriptor order.
+    checked = [c.check for c in r.candidates if c.check is not None]
+    unchecked = [c.distance for c in r.candidates if c.check is None]
+    assert localizer.checks and len(checked) >= 1 and r.candidates[0].check is not None
+    assert checked == sorted(checked, reverse=True) and unchecked == sorted(unchecked)
     c = r.candidates[0]
     db = localizer.database
     assert c.frame == int(db.frame_ids[c.index]) and np.allclose(c.pose, kitti_seq.poses[c.frame], atol=1e-5)
     assert np.allclose(c.position, c.pose[:3, 3]) and np.allclose(quaternion_to_matrix(c.orientation), c.pose[:3, :3])
-    assert set(r.timing_ms) == {'depth', 'cloud', 'bev', 'descriptor', 'search', 'total'}
+    assert set(r.timing_ms) == {'depth', 'cloud', 'bev', 'descriptor', 'search', 'check', 'total'}
     assert r.timing_ms['total'] >= r.timing_ms['depth'] > 0
     assert r.bev.shape == (125, 125) and r.bev.dtype == np.float32
     json.dumps(r.to_dict())
@@ -210,8 +213,8 @@ def test_cli_build_map_and_localize(kitti_dir, tmp_path, capsys):
     assert 'best: map index' in capsys.readouterr().out
     assert [c['rank'] for c in result['candidates']] == [1, 2, 3]
     assert result['candidates'][0]['frame'] == 12
-    assert set(result['candidates'][0]) == {'rank', 'index', 'frame', 'distance', 'position', 'orientation'}
-    assert set(result['timing_ms']) == {'depth', 'cloud', 'bev', 'descriptor', 'search', 'total'}
+    assert set(result['candidates'][0]) == {'rank', 'index', 'frame', 'distance', 'check', 'position', 'orientation'}
+    assert set(result['timing_ms']) == {'depth', 'cloud', 'bev', 'descriptor', 'search', 'check', 'total'}
 
     seq_dir = kitti_dir / 'sequences' / '04'
     assert cli_main(['localize', '--map', str(out), '--left', str(seq_dir / 'image_2' / '000012.png'),
@@ -222,3 +225,21 @@ def test_cli_build_map_and_localize(kitti_dir, tmp_path, capsys):
     assert cli_main(['localize', '--map', str(tmp_path / 'missing'), '--kitti-root', str(kitti_dir),
                      '--frame', '0', '--json', '-']) == 2
     assert 'no such map directory' in capsys.readouterr().err
+
+
+def test_bev_check_on_kitti(kitti_seq, kitti_map, stereo_results):
+    """The check only re-orders scans near the descriptor's top-1; with k = 0 the ranking is the descriptor's."""
+    from i2p_rec_core.verify import VerifyConfig
+
+    plain = Localizer.from_paths(kitti_map, top_k=5, verify=VerifyConfig(k=0))
+    assert not plain.checks and plain.database.bevs is not None
+    exact = {'descriptor': 0, 'checked': 0}
+    for i, r in enumerate(stereo_results):
+        p = plain.localize_bev(r.bev)
+        assert all(c.check is None for c in p.candidates) and p.timing_ms['check'] >= 0
+        assert [c.distance for c in p.candidates] == sorted(c.distance for c in p.candidates)
+        moved = np.linalg.norm(r.candidates[0].position - p.candidates[0].position)
+        assert moved <= 5.0 + 1e-9
+        exact['descriptor'] += p.candidates[0].frame == i
+        exact['checked'] += r.candidates[0].frame == i
+    print(f'\ntraining-free on KITTI, exact same-time scan of 51: {exact}')

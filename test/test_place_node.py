@@ -273,13 +273,17 @@ def test_replayed_bag_gives_offline_replay_top1(session_factory, kitti_bag, kitt
     for c, sc in zip(cands, scores):
         assert c.msg.header.frame_id == 'map' and len(c.msg.poses) == TOP_K
         d = np.asarray(sc.msg.data)
-        assert d.shape == (TOP_K,) and np.all(np.diff(d) >= 0)
+        # Aligned with the poses; not monotone, since the BEV check re-orders the first candidates.
+        assert d.shape == (TOP_K,) and np.all(d >= 0)
     best_by_stamp = {stamp_ns(b.msg): b.msg for b in best}
     assert set(best_by_stamp) == set(stamps)
     reference = offline(mode)
+    scores_by_stamp = {stamp_ns(c.msg): np.asarray(sc.msg.data) for c, sc in zip(cands, scores)}
     for c in cands:
-        top1 = reference[stamp_ns(c.msg)]['candidates'][0]
+        ref = reference[stamp_ns(c.msg)]['candidates']
+        top1 = ref[0]
         np.testing.assert_allclose(_position(c.msg.poses[0]), top1['position'], atol=1e-6)
+        np.testing.assert_allclose(scores_by_stamp[stamp_ns(c.msg)], [r['distance'] for r in ref], atol=1e-5)
         np.testing.assert_allclose(_position(best_by_stamp[stamp_ns(c.msg)].pose.pose), top1['position'], atol=1e-6)
     print(f'\n{mode} replay at 10 Hz: {answered}/{len(frames)} answered, {dropped} dropped (newer frame took '
           f'over); latency p50 {values["latency p50 (ms)"]} ms, p95 {values["latency p95 (ms)"]} ms, '

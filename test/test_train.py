@@ -190,6 +190,34 @@ def test_train_and_evaluate_cli(tiny_town, tmp_path, capsys):
                  '--json', str(report)]) == 0
     r = json.loads(report.read_text())
     assert r['exclude_seconds'] == 0.5 and r['protocol'] == 'revisit' and 'exact@1' not in r
+    assert r['check'] == {'applied': True, 'k': 10, 'radius_m': 5.0} and r['timing_ms']['check'] > 0
+    assert main([*evaluate, '--frames', '0:30:3', '--check-k', '0', '--json', str(report)]) == 0
+    r = json.loads(report.read_text())
+    assert not r['check']['applied'] and r['timing_ms']['check'] == 0.0
+    assert main([*evaluate, '--check-radius', '-1', '--json', str(report)]) == 2
+
+
+def test_paper_table_check_rows(tiny_town, tmp_path):
+    """paper-table: each method with and without the BEV check; --check-k 0 leaves the check rows out."""
+    from i2p_rec_core.cli import main
+    from i2p_rec_core.model.checkpoint import save_checkpoint
+    from i2p_rec_core.model.descriptor import DescriptorNet
+
+    torch.manual_seed(7)
+    model = save_checkpoint(tmp_path / 'm.pt', DescriptorNet())
+    table = ['paper-table', '--same-time', f'{tiny_town}:00:0:30:3', '--revisit', f'{tiny_town}:00',
+             '--exclude-seconds', '0.5', '--depth', 'oracle', '--model', str(model),
+             '--cache-dir', str(tmp_path / 'cache'), '--out', str(tmp_path / 't.md')]
+    assert main([*table, '--json', str(tmp_path / 't.json')]) == 0
+    rows = json.loads((tmp_path / 't.json').read_text())
+    assert set(rows) == {'I2P (netvlad) | oracle', 'I2P (netvlad) + BEV check | oracle',
+                         'training-free | oracle', 'training-free + BEV check | oracle'}
+    for cells in rows.values():
+        same = next(v for k, v in cells.items() if k.endswith('same-time'))
+        assert 0.0 <= same['exact@1'] <= 1.0
+    assert '| training-free + BEV check | oracle |' in (tmp_path / 't.md').read_text()
+    assert main([*table, '--check-k', '0', '--json', str(tmp_path / 't0.json')]) == 0
+    assert set(json.loads((tmp_path / 't0.json').read_text())) == {'I2P (netvlad) | oracle', 'training-free | oracle'}
 
 
 def test_train_cli_fuses_the_grid_and_the_map_uses_it(tiny_town, tmp_path):

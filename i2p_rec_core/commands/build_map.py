@@ -18,6 +18,8 @@ the BEVs in batches and writes a map directory:
   OUT/descriptors.npy  float32 [N, D] (float16 with --float16)
   OUT/poses.npy        float64 [N, 7]: x y z qx qy qz qw of base_link in map (REP-103)
   OUT/stamps.npy, OUT/frame_ids.npy
+  OUT/bevs.npy         uint8 [N, 125, 125] the scans' BEVs, for the BEV check of queries
+                       (about 15 kB a scan; --no-bevs leaves them out)
 
 The directory is written beside OUT under a hidden name and renamed into place when complete:
 an interrupted build leaves no map. Descriptor: --model PATH (a checkpoint), or --descriptor
@@ -43,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--no-whiten', action='store_true', help='with --pca-dim: plain PCA, no whitening')
     p.add_argument('--float16', action='store_true', help='store descriptors as float16 (half the size)')
     p.add_argument('--overwrite', action='store_true', help='replace an existing map at --out')
+    p.add_argument('--no-bevs', action='store_true',
+                   help='do not store the scans\' BEVs (smaller map; queries then get no BEV check)')
 
 
 def run(args: argparse.Namespace) -> int:
@@ -68,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     out = build_map(tqdm(scans, total=len(frames), desc='build-map', unit='scan', disable=None), describer,
                     args.out, batch_size=args.batch_size, pca_dim=args.pca_dim, whiten=not args.no_whiten,
                     dtype='float16' if args.float16 else 'float32', crop=args.crop, source=source,
-                    overwrite=args.overwrite)
+                    overwrite=args.overwrite, store_bevs=not args.no_bevs)
     dt = time.perf_counter() - t0
     dim = args.pca_dim or describer.dim
     print(f'built {out}: {len(frames)} scans, {describer.kind} descriptor, dim {dim}, '

@@ -9,7 +9,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-__all__ = ['add_kitti_arguments', 'atomic_write_bytes', 'write_json']
+__all__ = ['add_check_arguments', 'add_kitti_arguments', 'atomic_write_bytes', 'check_config', 'write_json']
 
 
 def add_kitti_arguments(parser: argparse.ArgumentParser, frames_default: str | None = None) -> None:
@@ -18,6 +18,24 @@ def add_kitti_arguments(parser: argparse.ArgumentParser, frames_default: str | N
     parser.add_argument('--sequence', default='04', help='sequence number (default: %(default)s)')
     parser.add_argument('--frames', default=frames_default,
                         help='frame range a:b[:s] (Python slice; default: %(default)s = all)')
+
+
+def add_check_arguments(parser: argparse.ArgumentParser) -> None:
+    """--check-k / --check-radius: the BEV check of the first candidates (i2p_rec_core.verify)."""
+    parser.add_argument('--check-k', type=int, default=10,
+                        help='BEV check: re-rank the first K retrieved scans lying within --check-radius of the '
+                             'top-1 by full-resolution BEV similarity (needs a map that stores BEVs; '
+                             '0 = off; default: %(default)s)')
+    parser.add_argument('--check-radius', type=float, default=5.0,
+                        help='BEV check radius in metres: how far the check may move the answer '
+                             '(default: %(default)s)')
+
+
+def check_config(args: argparse.Namespace):
+    """The VerifyConfig of --check-k / --check-radius."""
+    from ..verify import VerifyConfig
+
+    return VerifyConfig(int(args.check_k), float(args.check_radius))
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import add_kitti_arguments
+from .common import add_check_arguments, add_kitti_arguments
 
 HELP = 'evaluate place recognition: image queries of a sequence against a map (recall@N, plots)'
 DESCRIPTION = """\
@@ -27,6 +27,10 @@ threshold_sweep {5..50 m: recall@1}, random_recall@1 (exact expectation of a uni
 top1_error_m {median, p90}, recall@1_at_3m, exact@1 (same-time), timing_ms (mean per stage),
 queries_per_s, counts. --plot: Top-N curve, recall@1 vs threshold, trajectory coloured by
 correct / wrong top-1. Without --model the describer the map was built with is used.
+
+The BEV check (--check-k, default on when the map stores BEVs) re-ranks each query's first
+candidates after the protocol's exclusions, as the node does; the JSON's "check" says whether
+it ran. --check-k 0 scores the descriptor ranking alone.
 """
 
 
@@ -46,6 +50,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='revisit on the map\'s own sequence: ignore map rows this close in time (default: %(default)s)')
     p.add_argument('--json', default='-', help='output JSON path, or - for stdout (default: %(default)s)')
     p.add_argument('--plot', type=Path, default=None, help='output PNG with the curves and the trajectory')
+    add_check_arguments(p)
 
 
 def _same_sequence(schema: dict, root: Path, sequence: str) -> bool:
@@ -70,18 +75,21 @@ def run(args: argparse.Namespace) -> int:
     from ..errors import DataError
     from ..evaluate import evaluate_retrieval, exclude_by_time, rank_with_mask, save_evaluation_plot
     from ..localizer import Localizer
-    from .common import write_json
+    from ..verify import VerifyConfig, verify_ranking
+    from .common import check_config, write_json
 
     seq = KittiOdometry(args.kitti_root, args.sequence)
     if seq.poses is None:
         msg = f'{args.kitti_root}/poses/{seq.sequence}.txt: evaluation needs ground-truth poses'
         raise DataError(msg)
     frames = seq.select(args.frames)
+    check = check_config(args)
     estimator = None if args.depth == 'oracle' else build_depth(args.depth)
     mono = estimator is not None and not estimator.needs_right
     loc = Localizer.from_paths(args.map, args.model, depth=None if mono else estimator,
-                               mono_depth=estimator if mono else None)
+                               mono_depth=estimator if mono else None, verify=VerifyConfig(k=0))
     db = loc.database
+    checks = check.enabled and db.bevs is not None
     calib = seq.calib
     camera = calib.camera
     query_times = np.array([f.time for f in frames])
@@ -93,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
     k_search = min(len(db), k + (0 if candidates is None else int((~candidates).sum(1).max(initial=0))))
     order = np.full((len(frames), k_search), -1, dtype=np.int64)
     timings: list[dict] = []
+    bevs = []
     t0 = time.perf_counter()
     for i, frame in enumerate(tqdm(frames, desc='evaluate', unit='query', disable=None)):
         left, right = (frame.read_left(), None) if mono else seq.read_pair(frame)
@@ -106,8 +115,17 @@ def run(args: argparse.Namespace) -> int:
         idx = [c.index for c in res.candidates]
         order[i, : len(idx)] = idx
         timings.append(res.timing_ms)
-    elapsed = time.perf_counter() - t0
+        bevs.append(res.bev)
     ranked = rank_with_mask(order, candidates, k)
+    # The check comes after the protocol's exclusions, so it only re-orders allowed map rows.
+    t1 = time.perf_counter()
+    if checks:
+        ranked, _ = verify_ranking(ranked, np.stack(bevs), db.bevs, db.positions, check)
+    check_ms = (time.perf_counter() - t1) * 1000 / len(frames)
+    for t in timings:
+        t['check'] = check_ms if checks else 0.0
+        t['total'] += t['check']
+    elapsed = time.perf_counter() - t0
     same_time = same_seq and args.protocol == 'same-time'
     query_xyz = np.stack([f.pose[:3, 3] for f in frames])
     ev = evaluate_retrieval(
@@ -120,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
         'protocol': args.protocol, 'depth': args.depth, 'map': str(args.map),
         'describer': loc.describer.kind, 'sequence': seq.sequence, 'frames': args.frames or ':',
         'exclude_seconds': args.exclude_seconds if candidates is not None else None,
+        'check': {'applied': checks, 'k': check.k, 'radius_m': check.radius_m},
         **ev.report,
         'timing_ms': {key: float(np.mean([t[key] for t in timings])) for key in timings[0]},
         'queries_per_s': len(frames) / elapsed,

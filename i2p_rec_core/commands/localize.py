@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .common import add_check_arguments
+
 HELP = 'localize one stereo pair (or, with --mode mono, one image) on a map: top-K map poses as JSON'
 DESCRIPTION = """\
 Input, either a KITTI-format frame (--kitti-root DIR --sequence 04 --frame i) or explicit files
@@ -15,10 +17,13 @@ left image is used (--right is not needed), through a monocular depth back-end (
 shipped network, `mono`).
 
 Output JSON (--json PATH, or - for stdout):
-  {"candidates": [{"rank": 1, "index": i, "frame": f, "distance": d,
+  {"candidates": [{"rank": 1, "index": i, "frame": f, "distance": d, "check": c,
                    "position": [x, y, z], "orientation": [qx, qy, qz, qw]}, ...],
-   "timing_ms": {"depth": .., "cloud": .., "bev": .., "descriptor": .., "search": .., "total": ..}}
+   "timing_ms": {"depth": .., "cloud": .., "bev": .., "descriptor": .., "search": .., "check": .., "total": ..}}
 Poses are base_link in the map frame (REP-103); distance is L2 between normalised descriptors.
+When the map stores BEVs, the first --check-k candidates within --check-radius of the top-1 are
+re-ranked by full-resolution BEV similarity (the BEV check; "check" is its cosine, null where a
+candidate was not checked).
 """
 
 
@@ -39,6 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='depth back-end: sgbm, or mono / mono:PATH / torchscript:PATH / onnx:PATH '
                         '(see docs/depth_backends.md; default: sgbm in stereo mode, mono in mono mode)')
     p.add_argument('--json', default='-', help='output path, or - for stdout (default: %(default)s)')
+    add_check_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -48,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from ..datasets.kitti import KittiOdometry, parse_frames, read_image
     from ..errors import ConfigError, DataError
     from ..localizer import Localizer
-    from .common import write_json
+    from .common import check_config, write_json
 
     mono = args.mode == 'mono'
     explicit = (args.left, args.calib) if mono else (args.left, args.right, args.calib)
@@ -70,10 +76,12 @@ def run(args: argparse.Namespace) -> int:
         msg = 'give either --kitti-root with --frame, or --left, --right and --calib (no --right with --mode mono)'
         raise ConfigError(msg)
     if mono:
-        localizer = Localizer.from_paths(args.map, args.model, mono_depth=args.depth or 'mono', top_k=args.top_k)
+        localizer = Localizer.from_paths(args.map, args.model, mono_depth=args.depth or 'mono', top_k=args.top_k,
+                                         verify=check_config(args))
         result = localizer.localize_mono(left, camera)
     else:
-        localizer = Localizer.from_paths(args.map, args.model, depth=args.depth or 'sgbm', top_k=args.top_k)
+        localizer = Localizer.from_paths(args.map, args.model, depth=args.depth or 'sgbm', top_k=args.top_k,
+                                         verify=check_config(args))
         result = localizer.localize_stereo(left, right, camera)
     write_json(result.to_dict(), args.json)
     if str(args.json) != '-':

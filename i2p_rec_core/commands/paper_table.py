@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .common import add_check_arguments
+
 HELP = "run I2P, the -Points baseline and the training-free descriptor with SGBM/oracle depth: Markdown table"
 DESCRIPTION = """\
 Evaluates, on the same queries and maps:
@@ -22,6 +24,10 @@ Evaluation sets (repeatable; specs ROOT:SEQUENCE[:a:b[:s]]):
   --revisit MAP_SPEC=QUERY   map from one drive, queries from another drive of the same town
   --revisit SPEC             one sequence, map rows within --exclude-seconds of a query ignored
 Query BEVs and point sets are cached (--cache-dir) exactly as `i2p-rec train` caches them.
+With --check-k > 1 (default 10) every method also gets a "+ BEV check" row: its ranking after the
+BEV check of the node and `evaluate` (the first K candidates within --check-radius m of the top-1
+re-ranked by full-resolution BEV similarity against the map's uint8 BEVs, after the protocol's
+exclusions). The rows without it are the descriptors alone, the paper's comparison.
 Also writes --json with every metric of every cell.
 """
 
@@ -41,6 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--cache-dir', type=Path, default=Path('.i2p_rec_cache'), help='frame cache (default: %(default)s)')
     p.add_argument('--out', type=Path, required=True, help='Markdown table to write')
     p.add_argument('--json', type=Path, default=None, help='all metrics as JSON')
+    add_check_arguments(p)
 
 
 def _label(spec, query=None) -> str:
@@ -60,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
     from ..model.checkpoint import default_describer_name, load_describer
     from ..model.training_free import TrainingFreeDescriptor
     from ..train import DataSpec, load_frame_set
-    from .common import atomic_write_bytes
+    from ..verify import quantize_bevs, verify_ranking
+    from .common import atomic_write_bytes, check_config
 
     sets = []  # (label, protocol, map spec, query spec or None)
     for s in args.same_time:
@@ -70,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
         m, _, q = s.partition('=')
         ms, qs = DataSpec.parse(m), DataSpec.parse(q) if q else None
         sets.append((_label(ms, qs) + ' revisit', 'revisit', ms, qs))
+    check = check_config(args)
     if not sets:
         msg = 'give at least one --same-time or --revisit evaluation set'
         raise ConfigError(msg)
@@ -92,17 +101,24 @@ def run(args: argparse.Namespace) -> int:
             cand = None
             if protocol == 'revisit' and query_spec is None:
                 cand = exclude_by_time(q_fs.times, map_fs.times, args.exclude_seconds)
+            map_bevs = quantize_bevs(map_fs.lidar_bev) if check.enabled else None
             for name, rep, model in methods:
                 m_desc = describe(model, rep, map_fs.lidar(rep))
                 q_desc = describe(model, rep, q_fs.anchors(rep))
                 ranked = retrieve(q_desc, m_desc, 25, cand)
+                rankings = [(name, ranked)]
+                if check.enabled:
+                    checked, _ = verify_ranking(ranked, q_fs.anchor_bev, map_bevs, map_fs.positions, check)
+                    rankings.append((f'{name} + BEV check', checked))
                 same = protocol == 'same-time'
-                ev = evaluate_retrieval(ranked, q_fs.positions, map_fs.positions, args.threshold, candidates=cand,
-                                        query_frames=q_fs.frames if same else None,
-                                        map_frames=map_fs.frames if same else None, extra_thresholds=(3.0,))
-                results.setdefault(f'{name} | {depth}', {})[label] = ev.report
-                print(f'{label:40s} {name:24s} {depth:6s} recall@1 {ev.report["recall@1"]:.3f} '
-                      f'recall@1% {ev.report["recall@1%"]:.3f}', flush=True)
+                for row, r in rankings:
+                    ev = evaluate_retrieval(r, q_fs.positions, map_fs.positions, args.threshold, candidates=cand,
+                                            query_frames=q_fs.frames if same else None,
+                                            map_frames=map_fs.frames if same else None, extra_thresholds=(3.0,))
+                    results.setdefault(f'{row} | {depth}', {})[label] = ev.report
+                    exact = f' exact@1 {ev.report["exact@1"]:.3f}' if 'exact@1' in ev.report else ''
+                    print(f'{label:40s} {row:36s} {depth:6s} recall@1 {ev.report["recall@1"]:.3f} '
+                          f'recall@1% {ev.report["recall@1%"]:.3f}{exact}', flush=True)
     labels = [s[0] for s in sets]
     lines = ['| Method | Depth | ' + ' | '.join(f'{lb} R@1 / R@1%' for lb in labels) + ' |',
              '|---|---|' + '---|' * len(labels)]
@@ -112,7 +128,11 @@ def run(args: argparse.Namespace) -> int:
         lines.append(f'| {name} | {depth} | ' + ' | '.join(vals) + ' |')
     rand = ['{:.1f}'.format(100 * next(iter(results.values()))[lb]['random_recall@1']) for lb in labels]
     lines.append('| random guess | - | ' + ' | '.join(f'{r} / -' for r in rand) + ' |')
-    text = '\n'.join(lines) + f'\n\nrecall in %, positives within {args.threshold:g} m.\n'
+    text = '\n'.join(lines) + f'\n\nrecall in %, positives within {args.threshold:g} m.'
+    if check.enabled:
+        text += (f' "+ BEV check": the first {check.k} candidates within {check.radius_m:g} m of the top-1 '
+                 're-ranked by full-resolution BEV similarity.')
+    text += '\n'
     atomic_write_bytes(args.out, text.encode())
     if args.json is not None:
         atomic_write_bytes(args.json, (json.dumps(results, indent=2) + '\n').encode())

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .common import add_check_arguments
+
 HELP = 'localize every frame of a rosbag2 offline and write the node\'s output topics to a results bag'
 DESCRIPTION = """\
 Reads the image + CameraInfo topics of a rosbag2 (default: the topics `i2p-rec kitti2bag` writes),
@@ -60,6 +62,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--gt-topic', default='/kitti/ground_truth/pose', help='ground-truth PoseStamped topic')
     p.add_argument('--cloud-topic', default='/kitti/velodyne/points', help='LiDAR PointCloud2 topic (map building)')
     p.add_argument('--no-progress', action='store_true', help='no progress bars')
+    add_check_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -69,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     from ..errors import ConfigError
     from ..localizer import Localizer
     from ..model.checkpoint import load_describer
-    from .common import write_json
+    from .common import check_config, write_json
 
     if args.top_k < 1:
         msg = f'--top-k must be >= 1, got {args.top_k}'
@@ -89,9 +92,11 @@ def run(args: argparse.Namespace) -> int:
     spec = args.depth_backend or default_backend(args.mode)
     depth = build_depth(spec, require=args.mode)
     if args.mode == 'stereo':
-        localizer = Localizer.from_paths(args.map, args.model, depth=depth, top_k=args.top_k)
+        localizer = Localizer.from_paths(args.map, args.model, depth=depth, top_k=args.top_k,
+                                         verify=check_config(args))
     else:
-        localizer = Localizer.from_paths(args.map, args.model, mono_depth=depth, top_k=args.top_k)
+        localizer = Localizer.from_paths(args.map, args.model, mono_depth=depth, top_k=args.top_k,
+                                         verify=check_config(args))
     res = replay_bag(args.bag, localizer, args.out, mode=args.mode, top_k=args.top_k, topics=topics,
                      sync_slop_s=args.sync_slop, threshold_m=args.threshold, storage=args.storage,
                      publish_best_pose=not args.no_best_pose, publish_bev=args.bev, progress=progress)
