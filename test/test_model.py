@@ -338,12 +338,9 @@ def test_map_of_a_network_and_its_refusals(net, bevs, tmp_path):
         Localizer.from_paths(out, other)
     with pytest.raises(DatabaseError, match='kind: netvlad vs training-free'):
         Localizer.from_paths(out, 'training-free')
-    # With no model named and no shipped default, a NetVLAD map asks for its checkpoint.
-    from i2p_rec_core.model.checkpoint import DEFAULT_MODEL_PATH
-
-    if not DEFAULT_MODEL_PATH.is_file():
-        with pytest.raises(ModelError, match='pass its checkpoint'):
-            describer_for_map(db.describer_identity)
+    # With no model named, a NetVLAD map whose weights are not a shipped model asks for its checkpoint.
+    with pytest.raises(ModelError, match='not one of the shipped models.*pass its checkpoint'):
+        describer_for_map(db.describer_identity)
 
 
 def test_training_free_describer(bevs, tmp_path):

@@ -114,3 +114,14 @@ def test_shipped_depth_model_is_the_session_4_fine_tune():
     assert len(training['data']) == 18 and training['config']['seed'] == 2
     assert training['val']['absrel'] < 0.16  # town 02; the first network's last epoch had 0.185
     assert model.config.height == 96 and model.config.flip_average and model.config.edge_filter == 0.1
+
+
+@pytest.mark.skipif(not FUSED.is_file(), reason=f'{FUSED} is not shipped in this checkout')
+def test_the_default_describer_is_the_fused_model():
+    from i2p_rec_core.model.checkpoint import default_describer_name
+    from i2p_rec_core.model.descriptor import weights_hash
+
+    assert DEFAULT_MODEL_PATH == FUSED and default_describer_name() == str(FUSED)
+    model = load_describer('default')
+    assert model.kind == 'netvlad' and weights_hash(model).startswith('8a544159b57e')
+    assert model.config.grid == 32 and model.config.grid_weight == 0.7

@@ -23,7 +23,7 @@ the BEVs in batches and writes a map directory:
 
 The directory is written beside OUT under a hidden name and renamed into place when complete:
 an interrupted build leaves no map. Descriptor: --model PATH (a checkpoint), or --descriptor
-training-free | default (default: the shipped model i2p_rec_core/data/default_model.pt when it is
+training-free | default (default: the shipped model i2p_rec_core/data/i2p_fused_bev.pt when it is
 installed, else training-free). Prints scans/s at the end.
 """
 

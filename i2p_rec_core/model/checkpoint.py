@@ -32,8 +32,9 @@ __all__ = [
 
 CHECKPOINT_FORMAT = 'i2p_rec_descriptor'
 CHECKPOINT_VERSION = 1
-#: the model Step 5 ships; until the file exists the default describer is the training-free one
-DEFAULT_MODEL_PATH = Path(__file__).resolve().parent.parent / 'data' / 'default_model.pt'
+#: the default describer (Step 5, session 6): the fused v4 network, see MODEL_CARD.md; were the file
+#: missing (a stripped install), the default would fall back to the training-free describer
+DEFAULT_MODEL_PATH = Path(__file__).resolve().parent.parent / 'data' / 'i2p_fused_bev.pt'
 TRAINING_FREE = 'training-free'
 
 
