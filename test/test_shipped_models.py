@@ -125,3 +125,21 @@ def test_the_default_describer_is_the_fused_model():
     model = load_describer('default')
     assert model.kind == 'netvlad' and weights_hash(model).startswith('8a544159b57e')
     assert model.config.grid == 32 and model.config.grid_weight == 0.7
+
+
+@pytest.mark.skipif(not FUSED.is_file(), reason=f'{FUSED} is not shipped in this checkout')
+def test_the_default_model_meets_issue_6_kitti_targets(kitti_dir, tmp_path):
+    """Issue 6's KITTI targets for the shipped default, through build-map + evaluate (SGBM, frustum crop):
+    same-time recall@1 at 3 m >= 0.98 and exact same-time scan >= 0.9 (the BEV check on, as by default)."""
+    import json
+
+    from i2p_rec_core.cli import main
+
+    assert main(['build-map', '--kitti-root', str(kitti_dir), '--sequence', '04', '--out', str(tmp_path / 'map')]) == 0
+    assert main(['evaluate', '--map', str(tmp_path / 'map'), '--kitti-root', str(kitti_dir), '--sequence', '04',
+                 '--json', str(tmp_path / 'ev.json')]) == 0
+    r = json.loads((tmp_path / 'ev.json').read_text())
+    print(f"\ndefault model on KITTI 04 (51 frames): recall@1 {r['recall@1']:.3f}, at 3 m {r['recall@1_at_3m']:.3f}, "
+          f"exact {r['exact@1']:.3f}, check {r['check']}")
+    assert r['describer'] == 'netvlad' and r['check']['applied']
+    assert r['recall@1_at_3m'] >= 0.98 and r['exact@1'] >= 0.9
