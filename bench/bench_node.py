@@ -44,7 +44,7 @@ from node_harness import (  # noqa: E402 - the shared DDS harness lives beside t
     stereo_publishers,
 )
 
-STAGES = ('depth', 'cloud', 'bev', 'descriptor', 'search', 'total')
+STAGES = ('depth', 'cloud', 'bev', 'descriptor', 'search', 'check', 'total')
 
 
 def main() -> int:

@@ -34,7 +34,7 @@ from i2p_rec_core.datasets.kitti import KittiOdometry
 from i2p_rec_core.localizer import Localizer
 from i2p_rec_core.model import DescriptorNet, TrainingFreeDescriptor, save_checkpoint
 
-STAGES = ('depth', 'cloud', 'bev', 'descriptor', 'search', 'total')
+STAGES = ('depth', 'cloud', 'bev', 'descriptor', 'search', 'check', 'total')
 
 
 def main() -> int:
