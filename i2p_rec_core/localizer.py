@@ -243,7 +243,7 @@ class Localizer:
         keep = idx[0] >= 0
         idx, dist = idx[0][keep], dist[0][keep]
         check = np.full(len(idx), np.nan, dtype=np.float32)
-        if self.checks and len(idx) > 1:
+        if self.checks:
             new, check = verify_ranking(idx[None], bev[None], db.bevs, db.positions, self.verify)
             where = {int(i): j for j, i in enumerate(idx)}
             dist = dist[[where[int(i)] for i in new[0]]]

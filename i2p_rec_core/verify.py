@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import ConfigError
+from .model.training_free import center_and_normalize
 
 __all__ = ['VerifyConfig', 'bev_features', 'quantize_bevs', 'verify_ranking']
 
@@ -57,11 +58,7 @@ def bev_features(bevs: np.ndarray) -> np.ndarray:
     Scale-free, so float BEVs in [0, 1] and their uint8 copies give the same cosines up to rounding.
     """
     b = np.asarray(bevs)
-    x = b.reshape(len(b), -1).astype(np.float32)
-    x -= x.mean(axis=1, keepdims=True)
-    norm = np.linalg.norm(x, axis=1, keepdims=True)
-    np.divide(x, norm, out=x, where=norm > 0)
-    return x
+    return center_and_normalize(b.reshape(len(b), -1).astype(np.float32))
 
 
 def verify_ranking(
@@ -101,8 +98,7 @@ def verify_ranking(
             continue
         near = np.linalg.norm(xyz[top] - xyz[top[0]], axis=1) <= config.radius_m
         cand = top[near]
-        s = bev_features(map_bevs[np.sort(cand)]) @ q[i]
-        s = s[np.searchsorted(np.sort(cand), cand)]
+        s = bev_features(map_bevs[cand]) @ q[i]
         order = np.argsort(-s, kind='stable')
         # Candidates outside the radius keep their places; the checked ones fill the others, best first.
         slots = np.flatnonzero(near)

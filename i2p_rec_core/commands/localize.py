@@ -75,13 +75,14 @@ def run(args: argparse.Namespace) -> int:
     else:
         msg = 'give either --kitti-root with --frame, or --left, --right and --calib (no --right with --mode mono)'
         raise ConfigError(msg)
+    check = check_config(args)
     if mono:
         localizer = Localizer.from_paths(args.map, args.model, mono_depth=args.depth or 'mono', top_k=args.top_k,
-                                         verify=check_config(args))
+                                         verify=check)
         result = localizer.localize_mono(left, camera)
     else:
         localizer = Localizer.from_paths(args.map, args.model, depth=args.depth or 'sgbm', top_k=args.top_k,
-                                         verify=check_config(args))
+                                         verify=check)
         result = localizer.localize_stereo(left, right, camera)
     write_json(result.to_dict(), args.json)
     if str(args.json) != '-':

@@ -91,12 +91,11 @@ def run(args: argparse.Namespace) -> int:
               + (f'; skipped {report["skipped"]}' if skipped else ''))
     spec = args.depth_backend or default_backend(args.mode)
     depth = build_depth(spec, require=args.mode)
+    check = check_config(args)
     if args.mode == 'stereo':
-        localizer = Localizer.from_paths(args.map, args.model, depth=depth, top_k=args.top_k,
-                                         verify=check_config(args))
+        localizer = Localizer.from_paths(args.map, args.model, depth=depth, top_k=args.top_k, verify=check)
     else:
-        localizer = Localizer.from_paths(args.map, args.model, mono_depth=depth, top_k=args.top_k,
-                                         verify=check_config(args))
+        localizer = Localizer.from_paths(args.map, args.model, mono_depth=depth, top_k=args.top_k, verify=check)
     res = replay_bag(args.bag, localizer, args.out, mode=args.mode, top_k=args.top_k, topics=topics,
                      sync_slop_s=args.sync_slop, threshold_m=args.threshold, storage=args.storage,
                      publish_best_pose=not args.no_best_pose, publish_bev=args.bev, progress=progress)

@@ -18,10 +18,19 @@ from ..bev import BevConfig
 from ..errors import ConfigError
 from .base import check_bevs, config_hash
 
-__all__ = ['TrainingFreeConfig', 'TrainingFreeDescriptor']
+__all__ = ['TrainingFreeConfig', 'TrainingFreeDescriptor', 'center_and_normalize']
 
 #: bump when the computation changes, so maps built with the old one are refused
 _VERSION = 1
+
+
+def center_and_normalize(x: np.ndarray) -> np.ndarray:
+    """float32 [N, D] rows, in place: mean removed, L2-normalised; an all-constant row becomes zero."""
+    x -= x.mean(axis=1, keepdims=True)
+    norm = np.linalg.norm(x, axis=1, keepdims=True)
+    # An empty BEV has no structure: it stays the zero vector (equally far from every map scan).
+    np.divide(x, norm, out=x, where=norm > 0)
+    return x
 
 
 @dataclass(frozen=True)
@@ -55,11 +64,7 @@ class TrainingFreeDescriptor:
         out = np.empty((len(b), s * s), dtype=np.float32)
         for i, img in enumerate(b):
             out[i] = cv2.resize(img, (s, s), interpolation=cv2.INTER_AREA).ravel()
-        out -= out.mean(axis=1, keepdims=True)
-        norm = np.linalg.norm(out, axis=1, keepdims=True)
-        # An empty BEV has no structure: it stays the zero vector (equally far from every map scan).
-        np.divide(out, norm, out=out, where=norm > 0)
-        return out
+        return center_and_normalize(out)
 
     def identity(self) -> dict:
         config = {**asdict(self.config), 'version': _VERSION}
