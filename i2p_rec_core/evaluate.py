@@ -11,6 +11,10 @@ Conventions (the paper's, and the usual visual-place-recognition ones):
 * **recall@1 %** uses N = round(1 % of the map size), at least 1.
 * **random-guess recall@1** is exact, not sampled: a uniform pick among a query's candidate rows
   is right with probability ``#positives / #candidates``; its mean over the answerable queries.
+* **recall@1 by heading**: the answerable queries split by how far the best-aligned positive is turned
+  from the query (the smallest heading difference among its positives; 0-30, 30-60, 60-90, 90-180
+  degrees). The camera sees a cone and the map scans are cut to the same cone, so a place revisited
+  only from another direction (a crossing, a drive the other way) shares little of the view.
 
 Arrays: ``predictions`` int64 [Q, K] map rows best first (-1 = none), positions float [Q|N, 3]
 in one map frame, ``candidates`` bool [Q, N] (None = every row).
@@ -27,6 +31,7 @@ import numpy as np
 from .errors import ConfigError
 
 __all__ = [
+    'HEADING_EDGES_DEG',
     'THRESHOLDS',
     'TOP_N',
     'Evaluation',
@@ -34,6 +39,7 @@ __all__ = [
     'error_stats',
     'evaluate_retrieval',
     'exclude_by_time',
+    'heading_recall',
     'one_percent_n',
     'positives_mask',
     'random_recall_at_1',
@@ -49,6 +55,8 @@ __all__ = [
 TOP_N: tuple[int, ...] = tuple(range(1, 26))
 #: positive thresholds of the recall@1-vs-threshold curve (metres)
 THRESHOLDS: tuple[float, ...] = (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0)
+#: bucket edges of recall@1 by heading (degrees; the training positives' limit is 60)
+HEADING_EDGES_DEG: tuple[float, ...] = (0.0, 30.0, 60.0, 90.0, 180.0)
 
 
 def distance_matrix(query_xyz: np.ndarray, map_xyz: np.ndarray) -> np.ndarray:
@@ -152,6 +160,45 @@ def random_recall_at_1(positives: np.ndarray, candidates: np.ndarray | None = No
     return float(np.mean(n_pos[ans] / n_cand[ans]))
 
 
+def heading_recall(
+    predictions: np.ndarray, positives: np.ndarray, query_yaw: np.ndarray, map_yaw: np.ndarray,
+    edges_deg: Sequence[float] = HEADING_EDGES_DEG,
+) -> dict[str, dict]:
+    """recall@1 of the answerable queries, bucketed by the heading of their best-aligned positive.
+
+    Args:
+        predictions: int [Q, K] map rows best first (-1 pads).  positives: bool [Q, N].
+        query_yaw, map_yaw: float [Q], [N] headings in radians (any common reference).
+        edges_deg: increasing bucket edges in degrees, from 0 to 180; a bucket is [lo, hi), the last [lo, hi].
+    Returns:
+        {"lo-hi": {"queries": count, "recall@1": share, or None for an empty bucket (JSON null)}}, in order.
+    """
+    pos = np.asarray(positives, dtype=bool)
+    qy = np.asarray(query_yaw, dtype=np.float64)
+    my = np.asarray(map_yaw, dtype=np.float64)
+    edges = np.asarray(edges_deg, dtype=np.float64)
+    if qy.shape != (pos.shape[0],) or my.shape != (pos.shape[1],):
+        msg = f'headings {qy.shape} / {my.shape} do not fit positives {pos.shape}'
+        raise ConfigError(msg)
+    if len(edges) < 2 or edges[0] != 0 or edges[-1] != 180 or np.any(np.diff(edges) <= 0):
+        msg = f'heading bucket edges must rise from 0 to 180 degrees, got {list(edges_deg)}'
+        raise ConfigError(msg)
+    turn = np.degrees(np.abs(np.angle(np.exp(1j * (qy[:, None] - my[None, :])))))  # [Q, N] in [0, 180]
+    best = np.where(pos, turn, np.inf).min(axis=1)
+    bucket = np.clip(np.searchsorted(edges, best, side='right') - 1, 0, len(edges) - 2)
+    pred = np.asarray(predictions, dtype=np.int64)
+    top1 = pred[:, 0]
+    correct = np.where(top1 >= 0, pos[np.arange(len(pred)), np.clip(top1, 0, None)], False)
+    answerable = pos.any(axis=1)
+    out: dict[str, dict] = {}
+    for b in range(len(edges) - 1):
+        sel = answerable & (bucket == b)
+        n = int(sel.sum())
+        out[f'{edges[b]:g}-{edges[b + 1]:g}'] = {
+            'queries': n, 'recall@1': float(correct[sel].mean()) if n else None}
+    return out
+
+
 def rank_with_mask(
     order: np.ndarray, candidates: np.ndarray | None, k: int,
 ) -> np.ndarray:
@@ -209,6 +256,8 @@ def evaluate_retrieval(
     query_frames: np.ndarray | None = None,
     map_frames: np.ndarray | None = None,
     extra_thresholds: Sequence[float] = (),
+    query_yaw: np.ndarray | None = None,
+    map_yaw: np.ndarray | None = None,
 ) -> Evaluation:
     """Every metric of the issue from one ranking.
 
@@ -220,6 +269,8 @@ def evaluate_retrieval(
         query_frames, map_frames: source frame ids; when both are given and the map holds the query's
             own frame (same-time protocol), ``exact@1`` = share of queries whose top-1 is that frame.
         extra_thresholds: more recall@1 thresholds to report as ``recall@1_at_{t}m``.
+        query_yaw, map_yaw: float [Q], [N] headings (radians); when both are given the report gets
+            ``recall@1_by_heading`` (:func:`heading_recall`).
     Returns:
         Evaluation with report keys ``recall@1``, ``recall@1%``, ``recall_at_n``, ``threshold_sweep``,
         ``random_recall@1``, ``top1_error_m`` and counts.
@@ -248,6 +299,8 @@ def evaluate_retrieval(
     }
     for t in extra_thresholds:
         report[f'recall@1_at_{t:g}m'] = recall_at_n(pred, positives_mask(dist, t, candidates), (1,))[1]
+    if query_yaw is not None and map_yaw is not None:
+        report['recall@1_by_heading'] = heading_recall(pred, pos, query_yaw, map_yaw)
     if query_frames is not None and map_frames is not None:
         mf = np.asarray(map_frames, dtype=np.int64)
         qf = np.asarray(query_frames, dtype=np.int64)

@@ -16,6 +16,7 @@ __all__ = [
     'pose_to_position_quaternion',
     'quaternion_to_matrix',
     'rotation_angle',
+    'yaw',
 ]
 
 
@@ -106,3 +107,10 @@ def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     rel = np.swapaxes(np.asarray(R_a, dtype=np.float64), -1, -2) @ np.asarray(R_b, dtype=np.float64)
     cos = (np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0
     return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+def yaw(T: np.ndarray) -> np.ndarray:
+    """float64 [...] heading in radians of float [..., 4, 4] (or [..., 3, 3]) poses: the angle of their x axis
+    in the x-y plane of the reference frame (REP-103 ``map``: x forward, y left, z up)."""
+    T = np.asarray(T, dtype=np.float64)
+    return np.arctan2(T[..., 1, 0], T[..., 0, 0])

@@ -41,6 +41,7 @@ import numpy as np
 from .bev import BevConfig, bev_image
 from .commands.common import atomic_write_bytes
 from .errors import ConfigError, DataError, ModelError
+from .geometry import yaw as pose_yaw
 from .model.checkpoint import load_torch_state, save_torch_state
 
 __all__ = [
@@ -290,16 +291,12 @@ def load_frame_set(
     return fs
 
 
-def _yaw(poses: np.ndarray) -> np.ndarray:
-    return np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
-
-
 def triplet_candidates(fs: FrameSet, config: TrainConfig) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Per anchor (row of ``fs``): the LiDAR rows that are positives and those that are negatives."""
     from .evaluate import distance_matrix
 
     d = distance_matrix(fs.positions, fs.positions)
-    yaw = _yaw(fs.poses)
+    yaw = pose_yaw(fs.poses)
     dyaw = np.abs(np.angle(np.exp(1j * (yaw[:, None] - yaw[None, :]))))
     pos = (d <= config.pos_radius) & (dyaw <= math.radians(config.pos_max_yaw_deg))
     neg = d > config.neg_radius

@@ -467,13 +467,16 @@ def replay_bag(
 def _metrics(frames: list[FrameResult], gt_msgs: list[Any], database: Any, slop_ns: int,
              threshold_m: float) -> tuple[dict | None, np.ndarray]:
     from i2p_rec_core.evaluate import evaluate_retrieval
+    from i2p_rec_core.geometry import yaw
 
     stamps, poses = _gt_table(gt_msgs)
     xyz = np.full((len(frames), 3), np.nan)
+    heading = np.zeros(len(frames))
     for i, f in enumerate(frames):
         pose = _nearest(stamps, poses, f.stamp_ns, slop_ns)
         if pose is not None:
             xyz[i] = pose[:3, 3]
+            heading[i] = yaw(pose)
     ok = np.all(np.isfinite(xyz), axis=1)
     if not ok.any():
         return None, xyz
@@ -483,7 +486,8 @@ def _metrics(frames: list[FrameResult], gt_msgs: list[Any], database: Any, slop_
         pred[i, :len(f.ranking)] = f.ranking
     qf = np.array([f.frame for f in frames], dtype=np.int64)
     ev = evaluate_retrieval(pred[ok], xyz[ok], database.positions, threshold=threshold_m,
-                            query_frames=qf[ok], map_frames=database.frame_ids)
+                            query_frames=qf[ok], map_frames=database.frame_ids,
+                            query_yaw=heading[ok], map_yaw=yaw(database.poses))
     report = dict(ev.report)
     report['frames_with_ground_truth'] = int(ok.sum())
     report['correct_top1'] = [bool(c) for c in ev.correct]

@@ -13,6 +13,7 @@ from i2p_rec_core.evaluate import (
     error_stats,
     evaluate_retrieval,
     exclude_by_time,
+    heading_recall,
     one_percent_n,
     positives_mask,
     random_recall_at_1,
@@ -105,3 +106,25 @@ def test_evaluate_retrieval_report_and_plot(tmp_path):
     out = tmp_path / 'eval.png'
     save_evaluation_plot(ev, out, title='tiny')
     assert out.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+
+
+def test_recall_by_heading_by_hand():
+    # Map headings: places 0, 1 face +x; place 2 is turned 90 deg; place 3 faces -3 rad; place 4 faces +x.
+    map_yaw = np.array([0.0, 0.0, math.pi / 2, -3.0, 0.0])
+    # Query 2 faces 3 rad: place 3 is only 2*pi - 6 rad = 16.2 deg away across the +-pi wrap.
+    query_yaw = np.array([0.0, 0.0, 3.0, 0.0])
+    pos = positives_mask(distance_matrix(QUERIES, MAP), 10.0)
+    # positives: q0 {0, 1}: best turn 0; q1 {2, 3}: 90 and 171.9 deg -> 90; q2 {3, 4}: 16.2 and 171.9 -> 16.2
+    pred = np.array([[0], [1], [4], [0]])  # q1's top-1 (place 1, 11 m away) is wrong
+    out = heading_recall(pred, pos, query_yaw, map_yaw)
+    assert list(out) == ['0-30', '30-60', '60-90', '90-180']
+    assert out['0-30'] == {'queries': 2, 'recall@1': 1.0}
+    assert out['30-60'] == out['60-90'] == {'queries': 0, 'recall@1': None}
+    assert out['90-180'] == {'queries': 1, 'recall@1': 0.0}  # exactly 90 deg falls in [90, 180]
+    ev = evaluate_retrieval(pred, QUERIES, MAP, 10.0, query_yaw=query_yaw, map_yaw=map_yaw)
+    assert ev.report['recall@1_by_heading'] == out
+    assert 'recall@1_by_heading' not in evaluate_retrieval(pred, QUERIES, MAP, 10.0).report
+    with pytest.raises(ConfigError, match='do not fit'):
+        heading_recall(pred, pos, query_yaw[:3], map_yaw)
+    with pytest.raises(ConfigError, match='from 0 to 180'):
+        heading_recall(pred, pos, query_yaw, map_yaw, edges_deg=(0, 90))

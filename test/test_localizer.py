@@ -19,6 +19,7 @@ from i2p_rec_core.geometry import (
     pose_to_position_quaternion,
     quaternion_to_matrix,
     rotation_angle,
+    yaw,
 )
 from i2p_rec_core.localizer import Candidate, Localizer, LocalizeResult
 from i2p_rec_core.model import TrainingFreeConfig, TrainingFreeDescriptor
@@ -38,6 +39,11 @@ def test_quaternion_known_values():
     assert np.allclose(matrix_to_quaternion(np.diag([1.0, -1.0, -1.0])), [1, 0, 0, 0])
     assert np.allclose(matrix_to_quaternion(np.diag([-1.0, 1.0, -1.0])), [0, 1, 0, 0])
     assert np.allclose(matrix_to_quaternion(np.diag([-1.0, -1.0, 1.0])), [0, 0, 1, 0])
+    # heading: 90 degrees about z faces +y; a 4x4 pose and a stack work alike
+    T = np.eye(4)
+    T[:3, :3] = R
+    assert np.isclose(yaw(T), np.pi / 2) and np.isclose(yaw(np.eye(3)), 0.0)
+    assert np.allclose(yaw(np.stack([T, np.eye(4)])), [np.pi / 2, 0.0])
 
 
 def test_quaternion_roundtrip_random():

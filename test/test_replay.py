@@ -94,6 +94,8 @@ def test_replay_equals_localize(kitti_dir, sample):
     m = report['metrics']
     assert m['queries'] == len(frames) and 0.0 <= m['recall@1'] <= 1.0 and 'recall@1%' in m
     assert m['recall@1'] >= m['random_recall@1']
+    # the ground-truth headings reach the report: the sample drives one way, so every query is in 0-30 degrees
+    assert m['recall@1_by_heading']['0-30']['queries'] == m['queries'] - m['queries_without_positive']
 
 
 def test_map_from_bag_equals_map_from_kitti(sample):

@@ -184,6 +184,12 @@ def test_train_and_evaluate_cli(tiny_town, tmp_path, capsys):
                 'timing_ms', 'exact@1'):
         assert key in r
     assert r['describer'] == 'netvlad' and r['queries'] == r['map_size']
+    by_heading = r['recall@1_by_heading']
+    assert list(by_heading) == ['0-30', '30-60', '60-90', '90-180']
+    answerable = r['queries'] - r['queries_without_positive']
+    assert sum(b['queries'] for b in by_heading.values()) == answerable
+    # same-time: every query's own scan is a positive facing its way
+    assert by_heading['0-30']['queries'] == answerable
     assert (tmp_path / 'eval.png').read_bytes()[:4] == b'\x89PNG'
     # revisit on the map's own sequence: every query's own pass is excluded
     assert main([*evaluate, '--frames', '0:30:3', '--protocol', 'revisit', '--exclude-seconds', '0.5',

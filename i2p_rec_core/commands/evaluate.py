@@ -24,8 +24,10 @@ Queries with no positive in the map are left out of the recalls (counted in the 
 
 Output (--json): recall@1, recall@1% (N = round(1 % of the map), >= 1), recall_at_n {1..25},
 threshold_sweep {5..50 m: recall@1}, random_recall@1 (exact expectation of a uniform pick),
-top1_error_m {median, p90}, recall@1_at_3m, exact@1 (same-time), timing_ms (mean per stage),
-queries_per_s, counts. --plot: Top-N curve, recall@1 vs threshold, trajectory coloured by
+top1_error_m {median, p90}, recall@1_at_3m, exact@1 (same-time), recall@1_by_heading (the
+queries split by how far their best-aligned positive is turned: 0-30/30-60/60-90/90-180 degrees;
+a place seen again only from another direction shares little of the camera's view),
+timing_ms (mean per stage), queries_per_s, counts. --plot: Top-N curve, recall@1 vs threshold, trajectory coloured by
 correct / wrong top-1. Without --model the describer the map was built with is used.
 
 The BEV check (--check-k, default on when the map stores BEVs) re-ranks each query's first
@@ -74,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     from ..depth import OracleDepth, build_depth
     from ..errors import DataError
     from ..evaluate import evaluate_retrieval, exclude_by_time, rank_with_mask, save_evaluation_plot
+    from ..geometry import yaw
     from ..localizer import Localizer
     from ..verify import VerifyConfig, verify_ranking
     from .common import check_config, write_json
@@ -133,6 +136,7 @@ def run(args: argparse.Namespace) -> int:
         # exact@1 only where the query's own scan can be retrieved: same-time on the map's own sequence
         query_frames=np.array([f.index for f in frames]) if same_time else None,
         map_frames=db.frame_ids if same_time else None, extra_thresholds=(3.0,),
+        query_yaw=yaw(np.stack([f.pose for f in frames])), map_yaw=yaw(db.poses),
     )
     report = {
         'protocol': args.protocol, 'depth': args.depth, 'map': str(args.map),

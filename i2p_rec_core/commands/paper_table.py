@@ -64,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ..errors import ConfigError
     from ..evaluate import evaluate_retrieval, exclude_by_time, retrieve
+    from ..geometry import yaw
     from ..model.checkpoint import default_describer_name, load_describer
     from ..model.training_free import TrainingFreeDescriptor
     from ..train import DataSpec, load_frame_set
@@ -114,7 +115,8 @@ def run(args: argparse.Namespace) -> int:
                 for row, r in rankings:
                     ev = evaluate_retrieval(r, q_fs.positions, map_fs.positions, args.threshold, candidates=cand,
                                             query_frames=q_fs.frames if same else None,
-                                            map_frames=map_fs.frames if same else None, extra_thresholds=(3.0,))
+                                            map_frames=map_fs.frames if same else None, extra_thresholds=(3.0,),
+                                            query_yaw=yaw(q_fs.poses), map_yaw=yaw(map_fs.poses))
                     results.setdefault(f'{row} | {depth}', {})[label] = ev.report
                     exact = f' exact@1 {ev.report["exact@1"]:.3f}' if 'exact@1' in ev.report else ''
                     print(f'{label:40s} {row:36s} {depth:6s} recall@1 {ev.report["recall@1"]:.3f} '
