@@ -11,6 +11,11 @@ Conventions (the paper's, and the usual visual-place-recognition ones):
 * **recall@1 %** uses N = round(1 % of the map size), at least 1.
 * **random-guess recall@1** is exact, not sampled: a uniform pick among a query's candidate rows
   is right with probability ``#positives / #candidates``; its mean over the answerable queries.
+* **confidence metrics**: how well a per-query confidence (:mod:`i2p_rec_core.confidence`) tells a
+  right top-1 from a wrong one, over the answerable queries: the AUC (the chance that a right answer
+  scores above a wrong one), the average precision of the answers sorted by confidence, and for a
+  precision p the largest recall (right answers kept / answerable queries) when only answers with
+  confidence >= a threshold are kept, with that threshold.
 * **recall@1 by heading**: the answerable queries split by how far the best-aligned positive is turned
   from the query (the smallest heading difference among its positives; 0-30, 30-60, 60-90, 90-180
   degrees). The camera sees a cone and the map scans are cut to the same cone, so a place revisited
@@ -32,9 +37,11 @@ from .errors import ConfigError
 
 __all__ = [
     'HEADING_EDGES_DEG',
+    'PRECISIONS',
     'THRESHOLDS',
     'TOP_N',
     'Evaluation',
+    'confidence_metrics',
     'distance_matrix',
     'error_stats',
     'evaluate_retrieval',
@@ -57,6 +64,8 @@ TOP_N: tuple[int, ...] = tuple(range(1, 26))
 THRESHOLDS: tuple[float, ...] = (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0)
 #: bucket edges of recall@1 by heading (degrees; the training positives' limit is 60)
 HEADING_EDGES_DEG: tuple[float, ...] = (0.0, 30.0, 60.0, 90.0, 180.0)
+#: precisions at which the confidence metrics report the recall kept and the threshold
+PRECISIONS: tuple[float, ...] = (0.95, 0.99)
 
 
 def distance_matrix(query_xyz: np.ndarray, map_xyz: np.ndarray) -> np.ndarray:
@@ -160,6 +169,46 @@ def random_recall_at_1(positives: np.ndarray, candidates: np.ndarray | None = No
     return float(np.mean(n_pos[ans] / n_cand[ans]))
 
 
+def confidence_metrics(
+    confidence: np.ndarray, correct: np.ndarray, precisions: Sequence[float] = PRECISIONS,
+) -> dict:
+    """How well ``confidence`` float [Q] separates right (``correct`` bool [Q]) from wrong top-1 answers.
+
+    Pass the answerable queries only; NaN confidences count as 0 (an answer nobody would keep).
+    Returns:
+        ``{"auc", "average_precision", "recall_at_precision": {"0.95": {"recall", "min_confidence"}, ...}}``;
+        ``auc`` is None unless both right and wrong answers exist, ``min_confidence`` None where no
+        threshold reaches the precision (``recall`` then 0).
+    """
+    c = np.nan_to_num(np.asarray(confidence, dtype=np.float64), nan=0.0)
+    y = np.asarray(correct, dtype=bool)
+    if c.shape != y.shape or c.ndim != 1:
+        msg = f'confidence {c.shape} and correct {y.shape} must be one list of the same length'
+        raise ConfigError(msg)
+    n, n_right = len(y), int(y.sum())
+    auc = None
+    if 0 < n_right < n:
+        right, wrong = c[y], c[~y]
+        auc = float((right[:, None] > wrong[None, :]).mean() + 0.5 * (right[:, None] == wrong[None, :]).mean())
+    order = np.argsort(-c, kind='stable')
+    cs, ys = c[order], y[order]
+    kept_right = np.cumsum(ys)
+    kept = np.arange(1, n + 1)
+    # A threshold keeps whole groups of equal confidence: only the last index of each group is a choice.
+    ends = np.flatnonzero(np.r_[cs[1:] != cs[:-1], True]) if n else np.array([], dtype=np.int64)
+    precision, recall = kept_right[ends] / kept[ends], kept_right[ends] / max(n, 1)
+    ap = float((kept_right / kept)[ys].sum() / n_right) if n_right else 0.0
+    at: dict[str, dict] = {}
+    for p in precisions:
+        ok = np.flatnonzero(precision >= p)
+        if len(ok) == 0:
+            at[f'{p:g}'] = {'recall': 0.0, 'min_confidence': None}
+            continue
+        best = ok[np.argmax(recall[ok])]
+        at[f'{p:g}'] = {'recall': float(recall[best]), 'min_confidence': float(cs[ends[best]])}
+    return {'auc': auc, 'average_precision': ap, 'recall_at_precision': at}
+
+
 def heading_recall(
     predictions: np.ndarray, positives: np.ndarray, query_yaw: np.ndarray, map_yaw: np.ndarray,
     edges_deg: Sequence[float] = HEADING_EDGES_DEG,
@@ -258,6 +307,7 @@ def evaluate_retrieval(
     extra_thresholds: Sequence[float] = (),
     query_yaw: np.ndarray | None = None,
     map_yaw: np.ndarray | None = None,
+    confidence: np.ndarray | None = None,
 ) -> Evaluation:
     """Every metric of the issue from one ranking.
 
@@ -271,6 +321,8 @@ def evaluate_retrieval(
         extra_thresholds: more recall@1 thresholds to report as ``recall@1_at_{t}m``.
         query_yaw, map_yaw: float [Q], [N] headings (radians); when both are given the report gets
             ``recall@1_by_heading`` (:func:`heading_recall`).
+        confidence: float [Q] each query's confidence in its top-1; when given the report gets
+            ``confidence`` (:func:`confidence_metrics` over the answerable queries).
     Returns:
         Evaluation with report keys ``recall@1``, ``recall@1%``, ``recall_at_n``, ``threshold_sweep``,
         ``random_recall@1``, ``top1_error_m`` and counts.
@@ -299,6 +351,10 @@ def evaluate_retrieval(
     }
     for t in extra_thresholds:
         report[f'recall@1_at_{t:g}m'] = recall_at_n(pred, positives_mask(dist, t, candidates), (1,))[1]
+    if confidence is not None:
+        conf = np.asarray(confidence, dtype=np.float64)
+        ans = pos.any(1)
+        report['confidence'] = confidence_metrics(conf[ans], correct[ans])
     if query_yaw is not None and map_yaw is not None:
         report['recall@1_by_heading'] = heading_recall(pred, pos, query_yaw, map_yaw)
     if query_frames is not None and map_frames is not None:

@@ -18,6 +18,7 @@ import numpy as np
 from .bev import BevConfig, bev_from_xy, bev_image
 from .calib import CameraModel
 from .cloud import crop_window, depth_window_xy
+from .confidence import CONFIDENCE_ROWS, place_confidence
 from .database import MapDatabase
 from .depth.base import DepthEstimator, check_depth
 from .errors import ConfigError, DepthError
@@ -59,15 +60,20 @@ class Candidate:
 
 @dataclass(frozen=True)
 class LocalizeResult:
-    """Ranked candidates (best first), per-stage times in ms and the query BEV (float32 [rows, cols])."""
+    """Ranked candidates (best first), per-stage times in ms and the query BEV (float32 [rows, cols]).
+
+    ``confidence``: how distinct the top-1's place is from the best other place in the map, in [0, 1]
+    (:mod:`i2p_rec_core.confidence`); None when the map holds no other row.
+    """
 
     candidates: list[Candidate]
     timing_ms: dict[str, float]
     bev: np.ndarray
+    confidence: float | None = None
 
     def to_dict(self) -> dict:
-        """The JSON of ``i2p-rec localize``: ``{"candidates": [...], "timing_ms": {...}}``."""
-        return {'candidates': [c.to_dict() for c in self.candidates],
+        """The JSON of ``i2p-rec localize``: ``{"candidates": [...], "confidence": c, "timing_ms": {...}}``."""
+        return {'candidates': [c.to_dict() for c in self.candidates], 'confidence': self.confidence,
                 'timing_ms': {k: round(v, 3) for k, v in self.timing_ms.items()}}
 
 
@@ -238,7 +244,8 @@ class Localizer:
         t4 = self.clock()
         k = self.top_k if top_k is None else int(top_k)
         db = self.database
-        idx, dist = db.search(query, max(k, self.verify.k) if self.checks else k, self.index)
+        # The confidence's best other place is looked for among the first CONFIDENCE_ROWS rows.
+        idx, dist = db.search(query, max(k, self.verify.k if self.checks else 1, CONFIDENCE_ROWS), self.index)
         t5 = self.clock()
         keep = idx[0] >= 0
         idx, dist = idx[0][keep], dist[0][keep]
@@ -248,6 +255,7 @@ class Localizer:
             where = {int(i): j for j, i in enumerate(idx)}
             dist = dist[[where[int(i)] for i in new[0]]]
             idx, check = new[0], check[0]
+        confidence = place_confidence(int(idx[0]), idx, dist, db.positions) if len(idx) else None
         idx, dist, check = idx[:k], dist[:k], check[:k]
         t6 = self.clock()
         candidates = [
@@ -258,4 +266,4 @@ class Localizer:
         ]
         timing = {**timing, 'descriptor': (t4 - t3) * 1000, 'search': (t5 - t4) * 1000, 'check': (t6 - t5) * 1000,
                   'total': (t6 - t0) * 1000}
-        return LocalizeResult(candidates, timing, bev)
+        return LocalizeResult(candidates, timing, bev, confidence)

@@ -7,8 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from i2p_rec_core.confidence import place_confidence
 from i2p_rec_core.errors import ConfigError
 from i2p_rec_core.evaluate import (
+    confidence_metrics,
     distance_matrix,
     error_stats,
     evaluate_retrieval,
@@ -128,3 +130,54 @@ def test_recall_by_heading_by_hand():
         heading_recall(pred, pos, query_yaw[:3], map_yaw)
     with pytest.raises(ConfigError, match='from 0 to 180'):
         heading_recall(pred, pos, query_yaw, map_yaw, edges_deg=(0, 90))
+
+
+def test_confidence_metrics_by_hand():
+    # sorted by confidence: 0.9 R, 0.8 R, 0.7 W, 0.6 R, 0.5 W (R = right top-1, W = wrong)
+    conf = np.array([0.6, 0.9, 0.5, 0.7, 0.8])
+    right = np.array([True, True, False, False, True])
+    m = confidence_metrics(conf, right)
+    # right vs wrong pairs: (0.9, 0.8, 0.6) x (0.7, 0.5): 5 of 6 ordered right
+    assert m['auc'] == pytest.approx(5 / 6)
+    # precision at each right answer: 1/1, 2/2, 3/4
+    assert m['average_precision'] == pytest.approx((1 + 1 + 0.75) / 3)
+    # keeping >= 0.8 gives precision 1.0 and recall 2/5; no threshold keeps 3 right at >= 0.95
+    assert m['recall_at_precision']['0.95'] == {'recall': pytest.approx(0.4), 'min_confidence': 0.8}
+    assert m['recall_at_precision']['0.99'] == m['recall_at_precision']['0.95']
+    low = confidence_metrics(conf, right, precisions=(0.6,))['recall_at_precision']['0.6']
+    # >= 0.6 keeps 3 right of 4 (precision 0.75), keeping all adds only a wrong one: the same recall 3/5, and
+    # of equal recalls the higher threshold (the better precision) is reported
+    assert low == {'recall': pytest.approx(0.6), 'min_confidence': 0.6}
+    # ties are kept or dropped together: two answers at 0.5, one right, one wrong
+    tie = confidence_metrics(np.array([0.5, 0.5]), np.array([True, False]))
+    assert tie['auc'] == 0.5 and tie['recall_at_precision']['0.95'] == {'recall': 0.0, 'min_confidence': None}
+    assert confidence_metrics(np.array([0.2]), np.array([True]))['auc'] is None
+    with pytest.raises(ConfigError, match='same length'):
+        confidence_metrics(conf, right[:4])
+    # through evaluate_retrieval: only the answerable queries count (the 4th query has no positive)
+    pred = np.array([[0], [1], [4], [0]])  # q1's top-1 is wrong
+    ev = evaluate_retrieval(pred, QUERIES, MAP, 10.0, confidence=np.array([0.9, 0.1, 0.8, 0.99]))
+    assert ev.report['confidence']['auc'] == 1.0
+    assert ev.report['confidence']['recall_at_precision']['0.99'] == {'recall': pytest.approx(2 / 3),
+                                                                       'min_confidence': 0.8}
+
+
+def test_place_confidence_by_hand():
+    xyz = np.array([[0.0, 0, 0], [5, 0, 0], [30, 0, 0], [60, 0, 0]])
+    rows = np.array([0, 1, 2, 3])
+    dist = np.array([0.4, 0.5, 0.8, 1.0])
+    # the best other place is row 2 (30 m away; row 1 is the same place, 5 m away): 1 - 0.4 / 0.8
+    assert place_confidence(0, rows, dist, xyz) == pytest.approx(0.5)
+    # order and pads do not matter
+    assert place_confidence(0, np.array([2, -1, 0, 1]), np.array([0.8, 9.0, 0.4, 0.5]), xyz) == pytest.approx(0.5)
+    # the BEV check may answer with a row that is not the nearest descriptor: it is its own distance that counts
+    assert place_confidence(1, rows, dist, xyz) == pytest.approx(1 - 0.5 / 0.8)
+    # nothing beyond the radius in the list: the last distance, a lower bound of d2 (never overstated)
+    assert place_confidence(0, rows[:2], dist[:2], xyz) == pytest.approx(1 - 0.4 / 0.5)
+    assert place_confidence(0, rows[:1], dist[:1], xyz) is None
+    # a better-matching other place clips to 0
+    assert place_confidence(0, rows, np.array([0.9, 0.5, 0.8, 1.0]), xyz) == 0.0
+    with pytest.raises(ConfigError, match='not in the ranking'):
+        place_confidence(3, rows[:2], dist[:2], xyz)
+    with pytest.raises(ConfigError, match='same length'):
+        place_confidence(0, rows, dist[:2], xyz)

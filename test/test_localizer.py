@@ -123,10 +123,26 @@ def test_result_records(kitti_seq, stereo_results, localizer):
     assert set(r.timing_ms) == {'depth', 'cloud', 'bev', 'descriptor', 'search', 'check', 'total'}
     assert r.timing_ms['total'] >= r.timing_ms['depth'] > 0
     assert r.bev.shape == (125, 125) and r.bev.dtype == np.float32
-    json.dumps(r.to_dict())
+    assert json.loads(json.dumps(r.to_dict()))['confidence'] == r.confidence
+    # The confidence against a brute-force search: the 51-scan map is searched whole (< CONFIDENCE_ROWS).
+    dist = np.linalg.norm(db.descriptors - localizer.describer.describe(r.bev[None]), axis=1)
+    far = np.linalg.norm(db.positions - c.position, axis=1) > 20.0
+    assert r.confidence == pytest.approx(1 - dist[c.index] / dist[far].min(), abs=1e-5)
     # The query BEV is exactly the pipeline's.
     left, right = kitti_seq.read_pair(kitti_seq.frames[7])
     assert np.array_equal(r.bev, stereo_bev(left, right, kitti_seq.calib.camera, SgbmDepth(), localizer.bev_config))
+
+
+def test_confidence_is_low_off_the_map(kitti_seq, stereo_results, tmp_path):
+    # A map of the first 25 scans (0-33 m of the drive); queries 40-50 (55-69 m) have no place in it.
+    half = Localizer.from_paths(build_map(kitti_map_scans(kitti_seq, frames=range(25)), TrainingFreeDescriptor(),
+                                          tmp_path / 'half'), top_k=5)
+    conf = np.array([half.localize_bev(r.bev).confidence for r in stereo_results])
+    on, off = conf[:25], conf[40:]
+    print(f'\nconfidence on the map: median {np.median(on):.3f}, min {on.min():.3f}; '
+          f'off it: median {np.median(off):.3f}, max {off.max():.3f}')
+    assert np.all((conf >= 0) & (conf <= 1))
+    assert off.max() < np.median(on) and np.median(off) < 0.6 * np.median(on)
 
 
 def test_localize_depth_and_cloud(kitti_seq, localizer):

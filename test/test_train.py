@@ -190,6 +190,8 @@ def test_train_and_evaluate_cli(tiny_town, tmp_path, capsys):
     assert sum(b['queries'] for b in by_heading.values()) == answerable
     # same-time: every query's own scan is a positive facing its way
     assert by_heading['0-30']['queries'] == answerable
+    assert set(r['confidence']) == {'auc', 'average_precision', 'recall_at_precision'}
+    assert set(r['confidence']['recall_at_precision']) == {'0.95', '0.99'}
     assert (tmp_path / 'eval.png').read_bytes()[:4] == b'\x89PNG'
     # revisit on the map's own sequence: every query's own pass is excluded
     assert main([*evaluate, '--frames', '0:30:3', '--protocol', 'revisit', '--exclude-seconds', '0.5',

@@ -27,6 +27,9 @@ threshold_sweep {5..50 m: recall@1}, random_recall@1 (exact expectation of a uni
 top1_error_m {median, p90}, recall@1_at_3m, exact@1 (same-time), recall@1_by_heading (the
 queries split by how far their best-aligned positive is turned: 0-30/30-60/60-90/90-180 degrees;
 a place seen again only from another direction shares little of the camera's view),
+confidence {auc, average_precision, recall_at_precision {0.95, 0.99: recall, min_confidence}}:
+how well the answer's confidence (1 - its descriptor distance / the best other place's, 20 m away
+or more) tells right from wrong answers, and which min_confidence (place_node) keeps that precision,
 timing_ms (mean per stage), queries_per_s, counts. --plot: Top-N curve, recall@1 vs threshold, trajectory coloured by
 correct / wrong top-1. Without --model the describer the map was built with is used.
 
@@ -72,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from ..cloud import transform
+    from ..confidence import CONFIDENCE_ROWS, place_confidence
     from ..datasets.kitti import KittiOdometry
     from ..depth import OracleDepth, build_depth
     from ..errors import DataError
@@ -101,8 +105,10 @@ def run(args: argparse.Namespace) -> int:
     if args.protocol == 'revisit' and same_seq:
         candidates = exclude_by_time(query_times, db.stamps, args.exclude_seconds)
     k = 25
-    k_search = min(len(db), k + (0 if candidates is None else int((~candidates).sum(1).max(initial=0))))
+    excluded = 0 if candidates is None else int((~candidates).sum(1).max(initial=0))
+    k_search = min(len(db), max(k, CONFIDENCE_ROWS) + excluded)
     order = np.full((len(frames), k_search), -1, dtype=np.int64)
+    distance = np.full((len(frames), k_search), np.nan)
     timings: list[dict] = []
     bevs = []
     t0 = time.perf_counter()
@@ -117,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
             res = loc.localize_stereo(left, right, camera, k_search)
         idx = [c.index for c in res.candidates]
         order[i, : len(idx)] = idx
+        distance[i, : len(idx)] = [c.distance for c in res.candidates]
         timings.append(res.timing_ms)
         bevs.append(res.bev)
     ranked = rank_with_mask(order, candidates, k)
@@ -125,6 +132,15 @@ def run(args: argparse.Namespace) -> int:
     if checks:
         ranked, _ = verify_ranking(ranked, np.stack(bevs), db.bevs, db.positions, check)
     check_ms = (time.perf_counter() - t1) * 1000 / len(frames)
+    # The confidence of each final top-1 against the best other allowed place (as the Localizer does).
+    allowed = rank_with_mask(order, candidates, CONFIDENCE_ROWS)
+    confidence = np.full(len(frames), np.nan)
+    for i in range(len(frames)):
+        if ranked[i, 0] >= 0:
+            dist_of = dict(zip(order[i].tolist(), distance[i].tolist()))
+            rows = allowed[i][allowed[i] >= 0]
+            c = place_confidence(int(ranked[i, 0]), rows, np.array([dist_of[int(r)] for r in rows]), db.positions)
+            confidence[i] = np.nan if c is None else c
     for t in timings:
         t['check'] = check_ms if checks else 0.0
         t['total'] += t['check']
@@ -136,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
         # exact@1 only where the query's own scan can be retrieved: same-time on the map's own sequence
         query_frames=np.array([f.index for f in frames]) if same_time else None,
         map_frames=db.frame_ids if same_time else None, extra_thresholds=(3.0,),
-        query_yaw=yaw(np.stack([f.pose for f in frames])), map_yaw=yaw(db.poses),
+        query_yaw=yaw(np.stack([f.pose for f in frames])), map_yaw=yaw(db.poses), confidence=confidence,
     )
     report = {
         'protocol': args.protocol, 'depth': args.depth, 'map': str(args.map),
