@@ -16,6 +16,7 @@
     sync_queue_size: 5         # unpaired stereo images kept per side
     max_rate: 0.0              # [Hz] most frames processed per second; 0 = no limit
     publish_best_pose: true    # best_pose (PoseWithCovarianceStamped); remap to /initialpose for AMCL
+    min_confidence: 0.0        # best_pose only for answers at least this confident (0..1); 0 = every answer
     publish_bev: false         # query BEV as a mono8 debug image on `bev`
     diagnostics_period: 1.0    # [s] between /diagnostics messages
     warn_period: 5.0           # [s] between two warnings about the same input problem

@@ -23,7 +23,7 @@ import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ['CONFIDENCE_RADIUS_M', 'CONFIDENCE_ROWS', 'place_confidence']
+__all__ = ['CONFIDENCE_RADIUS_M', 'CONFIDENCE_ROWS', 'confident_enough', 'place_confidence']
 
 #: [m] rows farther than this from the answer count as another place
 CONFIDENCE_RADIUS_M = 20.0
@@ -67,3 +67,14 @@ def place_confidence(
     if d2 <= 0.0:
         return 0.0
     return float(np.clip(1.0 - d1 / d2, 0.0, 1.0))
+
+
+def confident_enough(confidence: float | None, min_confidence: float) -> bool:
+    """Whether an answer passes a ``min_confidence`` gate (place_node's and replay's ``best_pose``).
+
+    A gate of 0 passes every answer, also one whose confidence cannot be told (None); any other gate
+    passes only answers with a confidence of at least ``min_confidence``.
+    """
+    if min_confidence <= 0.0:
+        return True
+    return confidence is not None and confidence >= min_confidence

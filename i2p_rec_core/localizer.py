@@ -250,12 +250,19 @@ class Localizer:
         keep = idx[0] >= 0
         idx, dist = idx[0][keep], dist[0][keep]
         check = np.full(len(idx), np.nan, dtype=np.float32)
+        # The confidence looks at the first CONFIDENCE_ROWS rows of the descriptor ranking, however deep
+        # the caller asked, so the node and an offline replay (which asks deeper) agree.
+        conf_rows, conf_dist = idx[:CONFIDENCE_ROWS], dist[:CONFIDENCE_ROWS]
         if self.checks:
             new, check = verify_ranking(idx[None], bev[None], db.bevs, db.positions, self.verify)
             where = {int(i): j for j, i in enumerate(idx)}
             dist = dist[[where[int(i)] for i in new[0]]]
             idx, check = new[0], check[0]
-        confidence = place_confidence(int(idx[0]), idx, dist, db.positions) if len(idx) else None
+        confidence = None
+        if len(idx):
+            if idx[0] not in conf_rows:  # a check deeper than CONFIDENCE_ROWS moved the answer up
+                conf_rows, conf_dist = np.append(conf_rows, idx[0]), np.append(conf_dist, dist[0])
+            confidence = place_confidence(int(idx[0]), conf_rows, conf_dist, db.positions)
         idx, dist, check = idx[:k], dist[:k], check[:k]
         t6 = self.clock()
         candidates = [

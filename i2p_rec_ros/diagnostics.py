@@ -89,6 +89,8 @@ class NodeStats:
         self.answered = 0
         self.skipped = 0
         self.errors = 0
+        self.withheld = 0
+        self._confidence: deque[float] = deque(maxlen=window)
         self.last_error = ''
         self._last_error_t: float | None = None
 
@@ -99,12 +101,17 @@ class NodeStats:
             self._input.tick()
 
     def frame_out(self, latency_ms: float, convert_ms: float, publish_ms: float, timing_ms: dict[str, float],
-                  overhead_cpu_ms: float | None = None) -> None:
+                  overhead_cpu_ms: float | None = None, confidence: float | None = None,
+                  withheld: bool = False) -> None:
         """A frame was answered: receive -> publish latency, the node's own work (messages -> numpy;
         building + publishing the outputs; wall clock, and the worker thread's CPU time for both) and
-        the Localizer's stage times, all in ms."""
+        the Localizer's stage times, all in ms; the answer's confidence, and whether best_pose was
+        withheld for being under min_confidence."""
         with self._lock:
             self.answered += 1
+            self.withheld += int(withheld)
+            if confidence is not None:
+                self._confidence.append(float(confidence))
             self._output.tick()
             self._latency.append(float(latency_ms))
             self._convert.append(float(convert_ms))
@@ -149,6 +156,9 @@ class NodeStats:
                 ('frames skipped', str(self.skipped)),
                 ('frame errors', str(self.errors)),
                 ('frames waiting', str(pending)),
+                ('best_pose withheld (low confidence)', str(self.withheld)),
+                ('confidence p50', _pct(np.asarray(self._confidence, dtype=np.float64), 50, 3)),
+                ('confidence last', f'{self._confidence[-1]:.3f}' if self._confidence else 'n/a'),
                 ('latency p50 (ms)', _pct(lat, 50)),
                 ('latency p95 (ms)', _pct(lat, 95)),
                 ('latency last (ms)', f'{lat[-1]:.1f}' if lat.size else 'n/a'),
@@ -174,8 +184,8 @@ class NodeStats:
             return DiagnosticsSnapshot(level, message, values)
 
 
-def _pct(a: np.ndarray, q: float) -> str:
-    return f'{np.percentile(a, q):.1f}' if a.size else 'n/a'
+def _pct(a: np.ndarray, q: float, digits: int = 1) -> str:
+    return f'{np.percentile(a, q):.{digits}f}' if a.size else 'n/a'
 
 
 def diagnostic_array(snapshot: DiagnosticsSnapshot, stamp, name: str, hardware_id: str):

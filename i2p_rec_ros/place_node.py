@@ -30,6 +30,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
+from i2p_rec_core.confidence import confident_enough
 from i2p_rec_core.errors import ConfigError, I2PRecError
 from msg_tools import (
     RclpyTypes,
@@ -77,6 +78,11 @@ PARAMETERS: dict[str, tuple[Any, int, str, dict]] = {
     'max_rate': (0.0, _D, 'Most frames processed per second; 0 = as many as the Localizer manages.',
                  {'floating_point_range': [FloatingPointRange(from_value=0.0, to_value=1000.0, step=0.0)]}),
     'publish_best_pose': (True, _B, 'Publish best_pose (PoseWithCovarianceStamped; remap to /initialpose).', {}),
+    'min_confidence': (0.0, _D, "Publish best_pose only for answers whose confidence (1 - the answer's descriptor "
+                       "distance / the best other place's, 20 m or more away) is at least this; candidates are "
+                       "always published. 0 = every answer. `i2p-rec evaluate` reports the value that keeps a "
+                       "given precision.",
+                       {'floating_point_range': [FloatingPointRange(from_value=0.0, to_value=1.0, step=0.0)]}),
     'publish_bev': (False, _B, 'Publish the query BEV as a mono8 debug image on bev.', {}),
     'diagnostics_period': (1.0, _D, 'Seconds between /diagnostics messages.',
                            {'floating_point_range': [FloatingPointRange(from_value=0.05, to_value=3600.0,
@@ -103,6 +109,7 @@ class NodeParams:
     sync_queue_size: int
     max_rate: float
     publish_best_pose: bool
+    min_confidence: float
     publish_bev: bool
     diagnostics_period: float
     warn_period: float
@@ -272,14 +279,15 @@ class PlaceNode(Node):
         cands = result.candidates
         self.pub_candidates.publish(candidates_to_pose_array(cands, stamp, self.params.frame_id, self.types))
         self.pub_scores.publish(candidates_to_scores(cands, self.types))
-        if self.pub_best is not None and cands:
+        withheld = not confident_enough(result.confidence, self.params.min_confidence)
+        if self.pub_best is not None and cands and not withheld:
             self.pub_best.publish(candidates_to_pose_with_covariance(cands, stamp, self.params.frame_id, self.types))
         if self.pub_bev is not None:
             bev = (result.bev.clip(0.0, 1.0) * 255.0 + 0.5).astype('uint8')
             self.pub_bev.publish(numpy_to_image(bev, 'mono8', stamp, frame.header.frame_id, self.types))
         t3, c3 = time.perf_counter(), time.thread_time()
         self.stats.frame_out((t3 - frame.received) * 1e3, (t1 - t0) * 1e3, (t3 - t2) * 1e3, result.timing_ms,
-                             ((c1 - c0) + (c3 - c2)) * 1e3)
+                             ((c1 - c0) + (c3 - c2)) * 1e3, result.confidence, withheld and self.pub_best is not None)
 
     def _on_worker_error(self, err: BaseException) -> None:
         # Not an I2PRecError: a bug or an unexpected input; keep serving and say what it was.

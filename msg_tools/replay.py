@@ -91,6 +91,8 @@ class FrameResult:
         ranking: int64 [K'] map rows of the deeper ranking kept for the metrics (K' >= top-K).
         timing_ms: the Localizer's per-stage times.
         bev: float32 [rows, cols] query BEV, when ``keep_bevs``.
+        confidence: the answer's confidence (:mod:`i2p_rec_core.confidence`), None when it cannot be told.
+        best_pose: whether ``/best_pose`` was written for it (not when under ``min_confidence``).
     """
 
     stamp_ns: int
@@ -99,6 +101,8 @@ class FrameResult:
     ranking: np.ndarray
     timing_ms: dict[str, float]
     bev: np.ndarray | None = None
+    confidence: float | None = None
+    best_pose: bool = False
 
 
 @dataclass(frozen=True)
@@ -130,6 +134,7 @@ class ReplayResult:
             **self.extra,
             'frames': [
                 {'stamp_ns': f.stamp_ns, 'frame': f.frame, 'candidates': [c.to_dict() for c in f.candidates],
+                 'confidence': f.confidence, 'best_pose': f.best_pose,
                  'timing_ms': {k: round(v, 3) for k, v in f.timing_ms.items()}}
                 for f in self.frames
             ],
@@ -314,6 +319,7 @@ def replay_bag(
     topics: ReplayTopics = ReplayTopics(), sync_slop_s: float = 0.01, sync_queue_size: int = 5,
     gt_slop_s: float = 0.05, threshold_m: float = 10.0, storage: str = 'mcap', frame_id: str = T.MAP_FRAME,
     publish_best_pose: bool = True, publish_bev: bool = False, keep_bevs: bool = False, progress: bool = True,
+    min_confidence: float = 0.0,
 ) -> ReplayResult:
     """Localize every frame of ``bag`` and write the node's topics to the results bag ``out``.
 
@@ -324,9 +330,11 @@ def replay_bag(
         sync_slop_s, sync_queue_size: the stereo pairing, as the node's parameters.
         gt_slop_s: a ground-truth pose counts for a frame within this many seconds of its stamp.
         threshold_m: positive radius of the recall metrics.
+        min_confidence: write ``/best_pose`` only for answers at least this confident (place_node's parameter).
     """
     from tqdm import tqdm
 
+    from i2p_rec_core.confidence import confident_enough
     from i2p_rec_ros.sync import StereoSynchronizer
 
     if mode not in ('stereo', 'mono'):
@@ -334,6 +342,9 @@ def replay_bag(
         raise I2PRecError(msg)
     if mode == 'mono' and getattr(localizer, 'mono_depth', None) is None:
         msg = 'mono replay needs a Localizer with a mono depth backend (none configured)'
+        raise I2PRecError(msg)
+    if not 0.0 <= min_confidence <= 1.0:
+        msg = f'min_confidence must be in [0, 1], got {min_confidence}'
         raise I2PRecError(msg)
     bag, out = Path(bag), Path(out)
     k = int(top_k or localizer.top_k)
@@ -387,7 +398,8 @@ def replay_bag(
         stamp = p.left.header.stamp
         writer.write(T.CANDIDATES_TOPIC, candidates_to_pose_array(cands, stamp, frame_id, types), p.stamp_ns)
         writer.write(T.SCORES_TOPIC, candidates_to_scores(cands, types), p.stamp_ns)
-        if publish_best_pose and cands:
+        best = publish_best_pose and bool(cands) and confident_enough(result.confidence, min_confidence)
+        if best:
             writer.write(T.BEST_POSE_TOPIC, candidates_to_pose_with_covariance(cands, stamp, frame_id, types),
                          p.stamp_ns)
         if publish_bev:
@@ -395,7 +407,7 @@ def replay_bag(
             writer.write('/bev', numpy_to_image(bev8, 'mono8', stamp, p.left.header.frame_id, types), p.stamp_ns)
         ranking = np.array([c.index for c in result.candidates], dtype=np.int64)
         frames.append(FrameResult(p.stamp_ns, p.frame, cands, ranking, result.timing_ms,
-                                  result.bev if keep_bevs else None))
+                                  result.bev if keep_bevs else None, result.confidence, best))
 
     with BagWriter(out, storage, types) as writer:
         for name, msgtype in ((T.CANDIDATES_TOPIC, 'geometry_msgs/msg/PoseArray'),
@@ -485,9 +497,10 @@ def _metrics(frames: list[FrameResult], gt_msgs: list[Any], database: Any, slop_
     for i, f in enumerate(frames):
         pred[i, :len(f.ranking)] = f.ranking
     qf = np.array([f.frame for f in frames], dtype=np.int64)
+    conf = np.array([np.nan if f.confidence is None else f.confidence for f in frames])
     ev = evaluate_retrieval(pred[ok], xyz[ok], database.positions, threshold=threshold_m,
                             query_frames=qf[ok], map_frames=database.frame_ids,
-                            query_yaw=heading[ok], map_yaw=yaw(database.poses))
+                            query_yaw=heading[ok], map_yaw=yaw(database.poses), confidence=conf[ok])
     report = dict(ev.report)
     report['frames_with_ground_truth'] = int(ok.sum())
     report['correct_top1'] = [bool(c) for c in ev.correct]

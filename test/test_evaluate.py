@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from i2p_rec_core.confidence import place_confidence
+from i2p_rec_core.confidence import confident_enough, place_confidence
 from i2p_rec_core.errors import ConfigError
 from i2p_rec_core.evaluate import (
     confidence_metrics,
@@ -181,3 +181,9 @@ def test_place_confidence_by_hand():
         place_confidence(3, rows[:2], dist[:2], xyz)
     with pytest.raises(ConfigError, match='same length'):
         place_confidence(0, rows, dist[:2], xyz)
+
+
+def test_confidence_gate():
+    assert confident_enough(None, 0.0) and confident_enough(0.0, 0.0)  # a zero gate passes everything
+    assert confident_enough(0.3, 0.3) and not confident_enough(0.29, 0.3)
+    assert not confident_enough(None, 0.1)  # a confidence that cannot be told passes no real gate

@@ -250,7 +250,12 @@ def _replay(session: Session, frames, rate_hz: float, keys: tuple[str, ...]):
 def test_replayed_bag_gives_offline_replay_top1(session_factory, kitti_bag, kitti_map, offline, mode, domain):
     frames = bag_frames(kitti_bag)
     assert len(frames) == REPLAY_FRAMES
-    s = session_factory(domain, map_dir=kitti_map, mode=mode, top_k=TOP_K, diagnostics_period=0.25)
+    reference = offline(mode)
+    # min_confidence between two of the offline answers' confidences: best_pose only for the frames above it.
+    conf = sorted(r['confidence'] for r in reference.values())
+    gate = (conf[len(conf) // 2 - 1] + conf[len(conf) // 2]) / 2
+    s = session_factory(domain, map_dir=kitti_map, mode=mode, top_k=TOP_K, diagnostics_period=0.25,
+                        min_confidence=gate)
     cands, scores, best, diags = _replay(s, frames, 10.0, MODE_KEYS[mode])
     sent = {f.stamp_ns for f in frames}
     values = _settled(s.client, diags, len(frames), 60)
@@ -276,16 +281,22 @@ def test_replayed_bag_gives_offline_replay_top1(session_factory, kitti_bag, kitt
         # Aligned with the poses; not monotone, since the BEV check re-orders the first candidates.
         assert d.shape == (TOP_K,) and np.all(d >= 0)
     best_by_stamp = {stamp_ns(b.msg): b.msg for b in best}
-    assert set(best_by_stamp) == set(stamps)
-    reference = offline(mode)
+    confident = {st for st in stamps if reference[st]['confidence'] >= gate}
+    assert set(best_by_stamp) == confident
+    assert values['best_pose withheld (low confidence)'] == str(len(stamps) - len(confident)), values
+    last = reference[stamps[-1]]['confidence']
+    assert float(values['confidence last']) == pytest.approx(last, abs=1e-3), values
     scores_by_stamp = {stamp_ns(c.msg): np.asarray(sc.msg.data) for c, sc in zip(cands, scores)}
     for c in cands:
         ref = reference[stamp_ns(c.msg)]['candidates']
         top1 = ref[0]
         np.testing.assert_allclose(_position(c.msg.poses[0]), top1['position'], atol=1e-6)
         np.testing.assert_allclose(scores_by_stamp[stamp_ns(c.msg)], [r['distance'] for r in ref], atol=1e-5)
-        np.testing.assert_allclose(_position(best_by_stamp[stamp_ns(c.msg)].pose.pose), top1['position'], atol=1e-6)
-    print(f'\n{mode} replay at 10 Hz: {answered}/{len(frames)} answered, {dropped} dropped (newer frame took '
+        if stamp_ns(c.msg) in best_by_stamp:
+            np.testing.assert_allclose(_position(best_by_stamp[stamp_ns(c.msg)].pose.pose), top1['position'],
+                                       atol=1e-6)
+    print(f'\n{mode} replay at 10 Hz: {answered}/{len(frames)} answered, {len(confident)} confident enough for '
+          f'best_pose (min_confidence {gate:.3f}), {dropped} dropped (newer frame took '
           f'over); latency p50 {values["latency p50 (ms)"]} ms, p95 {values["latency p95 (ms)"]} ms, '
           f'total per frame {values["total mean (ms)"]} ms')
 

@@ -59,7 +59,9 @@ def test_replay_equals_localize(kitti_dir, sample):
     # Same candidates as the Localizer on the PNG pair with the KITTI calibration, every frame ...
     loc = Localizer.from_paths(kitti_map, top_k=5)
     for rec, f in zip(report['frames'], frames):
-        want = loc.localize_stereo(*seq.read_pair(f), seq.calib.camera).candidates
+        result = loc.localize_stereo(*seq.read_pair(f), seq.calib.camera)
+        want = result.candidates
+        assert rec['confidence'] == pytest.approx(result.confidence, abs=1e-6) and rec['best_pose']
         got = rec['candidates']
         assert [c['index'] for c in got] == [c.index for c in want]
         assert [c['frame'] for c in got] == [c.frame for c in want]
@@ -69,7 +71,9 @@ def test_replay_equals_localize(kitti_dir, sample):
         lj = root / f'localize_{i}.json'
         assert cli_main(['localize', '--map', str(kitti_map), '--kitti-root', str(kitti_dir), '--frame',
                          str(frames[i].index), '--top-k', '5', '--json', str(lj)]) == 0
-        ref = json.loads(lj.read_text())['candidates']
+        ref_json = json.loads(lj.read_text())
+        ref = ref_json['candidates']
+        assert ref_json['confidence'] == pytest.approx(report['frames'][i]['confidence'], abs=1e-6)
         got = report['frames'][i]['candidates']
         assert [c['index'] for c in got] == [c['index'] for c in ref]
         assert np.allclose([c['position'] for c in got], [c['position'] for c in ref], atol=1e-12)
@@ -96,6 +100,22 @@ def test_replay_equals_localize(kitti_dir, sample):
     assert m['recall@1'] >= m['random_recall@1']
     # the ground-truth headings reach the report: the sample drives one way, so every query is in 0-30 degrees
     assert m['recall@1_by_heading']['0-30']['queries'] == m['queries'] - m['queries_without_positive']
+    assert set(m['confidence']) == {'auc', 'average_precision', 'recall_at_precision'}
+
+    # --min-confidence: /best_pose only for the answers at least that confident; candidates for every frame.
+    conf = sorted(f['confidence'] for f in report['frames'])
+    gate = (conf[5] + conf[6]) / 2  # between two measured values: 5 frames pass
+    out2, js2 = root / 'results_gated', root / 'results_gated.json'
+    assert cli_main(['replay', '--bag', str(bag), '--map', str(kitti_map), '--out', str(out2), '--json', str(js2),
+                     '--top-k', '5', '--no-progress', '--depth-backend', 'sgbm', '--min-confidence', str(gate)]) == 0
+    gated = json.loads(js2.read_text())['frames']
+    passed = [f['confidence'] >= gate for f in report['frames']]
+    assert sum(passed) == 5 and [f['best_pose'] for f in gated] == passed
+    msgs2, _ = read_bag(out2)
+    assert len(msgs2[T.CANDIDATES_TOPIC]) == len(frames)
+    assert [r for r, _ in msgs2[T.BEST_POSE_TOPIC]] == [st for st, ok in zip(stamps, passed) if ok]
+    assert cli_main(['replay', '--bag', str(bag), '--map', str(kitti_map), '--out', str(root / 'bad'),
+                     '--min-confidence', '1.5', '--no-progress']) == 2
 
 
 def test_map_from_bag_equals_map_from_kitti(sample):

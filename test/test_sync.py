@@ -176,9 +176,13 @@ def test_node_stats_snapshot_levels_and_values():
     snap = stats.snapshot(dropped=0, unmatched=0)
     assert snap.level == 2 and 'mono16' in snap.message
     stats.frame_in()
-    stats.frame_out(120.0, 0.5, 1.5, {'depth': 90.0, 'total': 110.0})
-    stats.frame_out(80.0, 1.0, 3.0, {'depth': 70.0, 'total': 75.0})
+    snap = stats.snapshot(dropped=0, unmatched=0)
+    assert snap.value('confidence p50') == snap.value('confidence last') == 'n/a'
+    stats.frame_out(120.0, 0.5, 1.5, {'depth': 90.0, 'total': 110.0}, confidence=0.3)
+    stats.frame_out(80.0, 1.0, 3.0, {'depth': 70.0, 'total': 75.0}, confidence=0.1, withheld=True)
     snap = stats.snapshot(dropped=3, unmatched=1, pending=1)
+    assert snap.value('confidence p50') == '0.200' and snap.value('confidence last') == '0.100'
+    assert snap.value('best_pose withheld (low confidence)') == '1'
     assert snap.level == 1  # the error is recent
     assert snap.value('frames dropped') == '3' and snap.value('frames unmatched') == '1'
     assert snap.value('frames answered') == '2' and snap.value('frames skipped') == '1'

@@ -55,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='positive radius of the recall metrics, metres (default: %(default)s)')
     p.add_argument('--bev', action='store_true', help='also write the query BEV images on /bev')
     p.add_argument('--no-best-pose', action='store_true', help='do not write /best_pose')
+    p.add_argument('--min-confidence', type=float, default=0.0,
+                   help="write /best_pose only for answers at least this confident, 0..1 (place_node's "
+                        'min_confidence; docs/place_node.md "Confidence"); default: %(default)s = every answer')
     p.add_argument('--left-topic', default='/kitti/camera_left/image_rect', help='left (mono: the) image topic')
     p.add_argument('--left-info-topic', default='/kitti/camera_left/camera_info', help='left CameraInfo topic')
     p.add_argument('--right-topic', default='/kitti/camera_right/image_rect', help='right image topic')
@@ -77,6 +80,9 @@ def run(args: argparse.Namespace) -> int:
     if args.top_k < 1:
         msg = f'--top-k must be >= 1, got {args.top_k}'
         raise ConfigError(msg)
+    if not 0.0 <= args.min_confidence <= 1.0:
+        msg = f'--min-confidence must be in [0, 1], got {args.min_confidence}'
+        raise ConfigError(msg)
     topics = ReplayTopics(left_image=args.left_topic, left_info=args.left_info_topic, right_image=args.right_topic,
                           right_info=args.right_info_topic, ground_truth=args.gt_topic, cloud=args.cloud_topic)
     progress = not args.no_progress
@@ -98,7 +104,8 @@ def run(args: argparse.Namespace) -> int:
         localizer = Localizer.from_paths(args.map, args.model, mono_depth=depth, top_k=args.top_k, verify=check)
     res = replay_bag(args.bag, localizer, args.out, mode=args.mode, top_k=args.top_k, topics=topics,
                      sync_slop_s=args.sync_slop, threshold_m=args.threshold, storage=args.storage,
-                     publish_best_pose=not args.no_best_pose, publish_bev=args.bev, progress=progress)
+                     publish_best_pose=not args.no_best_pose, publish_bev=args.bev, progress=progress,
+                     min_confidence=args.min_confidence)
     print(f'replayed {args.bag}: {len(res.frames)} frames localized on a {len(localizer.database)}-scan map, '
           f'{res.messages_written} messages -> {res.out} ({res.seconds:.1f} s)')
     for reason, n in res.skipped.items():
