@@ -258,19 +258,20 @@ class Localizer:
             where = {int(i): j for j, i in enumerate(idx)}
             dist = dist[[where[int(i)] for i in new[0]]]
             idx, check = new[0], check[0]
-        confidence = None
+        t6 = self.clock()
+        confidence = None  # tens of microseconds: counted in 'total' only
         if len(idx):
             if idx[0] not in conf_rows:  # a check deeper than CONFIDENCE_ROWS moved the answer up
                 conf_rows, conf_dist = np.append(conf_rows, idx[0]), np.append(conf_dist, dist[0])
             confidence = place_confidence(int(idx[0]), conf_rows, conf_dist, db.positions)
         idx, dist, check = idx[:k], dist[:k], check[:k]
-        t6 = self.clock()
         candidates = [
             Candidate(rank=r + 1, index=int(i), frame=int(db.frame_ids[i]), distance=float(d),
                       pose=db.poses[i].copy(), position=db.positions[i].copy(), orientation=db.orientations[i].copy(),
                       check=None if np.isnan(c) else float(c))
             for r, (i, d, c) in enumerate(zip(idx, dist, check))
         ]
+        t7 = self.clock()
         timing = {**timing, 'descriptor': (t4 - t3) * 1000, 'search': (t5 - t4) * 1000, 'check': (t6 - t5) * 1000,
-                  'total': (t6 - t0) * 1000}
+                  'total': (t7 - t0) * 1000}
         return LocalizeResult(candidates, timing, bev, confidence)
