@@ -30,8 +30,9 @@ a place seen again only from another direction shares little of the camera's vie
 confidence {auc, average_precision, recall_at_precision {0.95, 0.99: recall, min_confidence}}:
 how well the answer's confidence (1 - its descriptor distance / the best other place's, 20 m away
 or more) tells right from wrong answers, and which min_confidence (place_node) keeps that precision,
-timing_ms (mean per stage), queries_per_s, counts. --plot: Top-N curve, recall@1 vs threshold, trajectory coloured by
-correct / wrong top-1. Without --model the describer the map was built with is used.
+timing_ms (mean per stage), queries_per_s, counts. --plot: Top-N curve, recall@1 vs threshold,
+trajectory coloured by correct / wrong top-1. Without --model the describer the map was built with
+is used.
 
 The BEV check (--check-k, default on when the map stores BEVs) re-ranks each query's first
 candidates after the protocol's exclusions, as the node does; the JSON's "check" says whether
@@ -168,8 +169,11 @@ def run(args: argparse.Namespace) -> int:
         save_evaluation_plot(ev, args.plot, title=f'{loc.describer.kind}, {args.depth} depth, {args.protocol}, '
                                                   f'seq {seq.sequence}, {args.threshold:g} m')
     exact = f", exact@1 {report['exact@1']:.3f}" if 'exact@1' in report else ''
+    p99 = report['confidence']['recall_at_precision']['0.99']
+    gate = (f"; at 99 % precision {p99['recall']:.3f} kept (min_confidence {p99['min_confidence']:.3f})"
+            if p99['min_confidence'] is not None else '')
     print(f"recall@1 {report['recall@1']:.3f} (random {report['random_recall@1']:.3f}), "
-          f"recall@1% {report['recall@1%']:.3f}, recall@1 at 3 m {report['recall@1_at_3m']:.3f}{exact}; "
+          f"recall@1% {report['recall@1%']:.3f}, recall@1 at 3 m {report['recall@1_at_3m']:.3f}{exact}{gate}; "
           f"{len(frames)} queries, {report['queries_per_s']:.1f} queries/s",
           file=sys.stderr if args.json == '-' else sys.stdout, flush=True)
     return 0
