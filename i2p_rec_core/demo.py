@@ -176,6 +176,7 @@ def run_demo(out: Path, kitti_root: Path | None, synthetic: bool, frames: int | 
         'recall@1%_n': m['recall@1%_n'],
         'threshold_m': m['threshold_m'],
         'exact@1': m.get('exact@1'),
+        'confidence': _confidence_summary([f.confidence for f in res.frames], correct),
         'random_recall@1': m['random_recall@1'],
         'top1_error_m': m['top1_error_m'],
         'frames_localized': len(res.frames),
@@ -187,6 +188,17 @@ def run_demo(out: Path, kitti_root: Path | None, synthetic: bool, frames: int | 
     }
     write_json(summary, out / 'demo.json')
     return summary
+
+
+def _confidence_summary(confidence: list, correct: np.ndarray) -> dict:
+    """Median confidence of the right and of the wrong top-1 answers (None where there are none)."""
+    conf = np.array([np.nan if c is None else c for c in confidence], dtype=np.float64)
+
+    def median(sel: np.ndarray) -> float | None:
+        v = conf[sel & np.isfinite(conf)]
+        return float(np.median(v)) if v.size else None
+
+    return {'right_median': median(correct), 'wrong_median': median(~correct)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -217,6 +229,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f'   recall@1%  {s["recall@1%"]:.3f}  (top-{s["recall@1%_n"]})')
     if s['exact@1'] is not None:
         print(f'   exact@1    {s["exact@1"]:.3f}  (top-1 is the query\'s own frame)')
+    c = s['confidence']
+    if c['right_median'] is not None:
+        wrong = (f', wrong ones {c["wrong_median"]:.3f}' if c['wrong_median'] is not None
+                 else ' (no wrong answer to compare)')
+        print(f'   confidence {c["right_median"]:.3f}  (median of the right answers{wrong}; place_node\'s '
+              f'min_confidence gates best_pose on it)')
     print('   per frame  ' + ', '.join(f'{k} {v:.1f} ms' for k, v in ms.items()))
     print('   stages     ' + ', '.join(f'{k} {v:.1f} s' for k, v in s['stage_seconds'].items()))
     if s['skipped']:
