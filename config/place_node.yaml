@@ -10,6 +10,7 @@
     top_k: 10                  # ranked candidates per frame
     check_k: 10                # BEV check: re-rank the first check_k candidates (maps with BEVs); 0 = off
     check_radius: 5.0          # [m] the check only moves the answer to a scan this close to the top-1
+    sequence_length: 1         # sequence matching over the last N frames (in order); 1 = off
     frame_id: map              # frame of the published poses
     qos: sensor_data           # input QoS: sensor_data (best effort) | reliable
     sync_slop: 0.01            # [s] largest left/right stamp difference of one stereo pair

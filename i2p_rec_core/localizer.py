@@ -24,6 +24,7 @@ from .depth.base import DepthEstimator, check_depth
 from .errors import ConfigError, DepthError
 from .model.base import Describer
 from .search import SearchIndex
+from .sequence import SequenceConfig, SequenceMatcher
 from .verify import VerifyConfig, verify_ranking
 
 __all__ = ['Candidate', 'LocalizeResult', 'Localizer', 'make_depth']
@@ -99,6 +100,9 @@ class Localizer:
         index: None for exact numpy search, or a FAISS :class:`SearchIndex` kind/object over the map.
         verify: the BEV check of the first candidates (default ``VerifyConfig()``: top 10 within 5 m);
             it runs when the map stores BEVs and ``verify.k > 1``.
+        sequence: sequence matching over the last queries (:mod:`i2p_rec_core.sequence`; default off).
+            When on, the Localizer keeps the stream's history: give each query its ``stamp``, one
+            Localizer per stream, in stamp order (``reset_sequence`` starts a new stream).
     """
 
     #: the timer behind ``timing_ms`` (wall clock; a benchmark may set ``time.thread_time`` for CPU time)
@@ -115,6 +119,7 @@ class Localizer:
         index: SearchIndex | str | None = None,
         torch_threads: int | None = 1,
         verify: VerifyConfig | None = None,
+        sequence: SequenceConfig | None = None,
     ) -> None:
         database.check_describer(describer)
         if torch_threads is not None and 'torch' in sys.modules:
@@ -136,6 +141,9 @@ class Localizer:
         self.top_k = int(top_k)
         self.index = database.build_index(index) if isinstance(index, str) else index
         self.verify = verify or VerifyConfig()
+        self.sequence = sequence or SequenceConfig()
+        self._matcher = SequenceMatcher(self.sequence)
+        self._db_sq: np.ndarray | None = None
 
     @property
     def checks(self) -> bool:
@@ -157,6 +165,7 @@ class Localizer:
         index: str | None = None,
         torch_threads: int | None = 1,
         verify: VerifyConfig | None = None,
+        sequence: SequenceConfig | None = None,
     ) -> Localizer:
         """Load a map and its describer.
 
@@ -169,25 +178,31 @@ class Localizer:
             mono_depth: a mono back-end name (``mono``, ``mono:PATH``, ...) or estimator for ``localize_mono``.
             torch_threads: torch intra-op threads for the query networks (None leaves torch's setting).
             verify: the BEV check (see the class).
+            sequence: sequence matching (see the class).
         """
         from .model.checkpoint import describer_for_map
 
         database = MapDatabase.load(map_dir)
         describer = describer_for_map(database.describer_identity, model_path)
         return cls(database, describer, make_depth(depth), make_depth(mono_depth, 'mono'), top_k, index=index,
-                   torch_threads=torch_threads, verify=verify)
+                   torch_threads=torch_threads, verify=verify, sequence=sequence)
 
     # The stages -------------------------------------------------------------------------------------------
 
     def localize_stereo(
         self, left: np.ndarray, right: np.ndarray, camera: CameraModel, top_k: int | None = None,
+        stamp: float | None = None,
     ) -> LocalizeResult:
-        """Rectified uint8 left/right images ([H, W] or [H, W, 3]) of ``camera`` -> ranked map poses."""
+        """Rectified uint8 left/right images ([H, W] or [H, W, 3]) of ``camera`` -> ranked map poses.
+
+        ``stamp`` (seconds): the image time, used by sequence matching (every ``localize_*`` takes it).
+        """
         t0 = self.clock()
         depth = self.depth.estimate(left, right, camera)
-        return self._from_depth(depth, camera, top_k, t0, self.clock())
+        return self._from_depth(depth, camera, top_k, t0, self.clock(), stamp)
 
-    def localize_mono(self, image: np.ndarray, camera: CameraModel, top_k: int | None = None) -> LocalizeResult:
+    def localize_mono(self, image: np.ndarray, camera: CameraModel, top_k: int | None = None,
+                      stamp: float | None = None) -> LocalizeResult:
         """One uint8 image -> ranked map poses, through the mono depth backend."""
         if self.mono_depth is None:
             msg = ('no mono depth backend configured: localize_mono needs a monocular depth estimator '
@@ -195,15 +210,17 @@ class Localizer:
             raise DepthError(msg)
         t0 = self.clock()
         depth = self.mono_depth.estimate(image, None, camera)
-        return self._from_depth(depth, camera, top_k, t0, self.clock())
+        return self._from_depth(depth, camera, top_k, t0, self.clock(), stamp)
 
-    def localize_depth(self, depth: np.ndarray, camera: CameraModel, top_k: int | None = None) -> LocalizeResult:
+    def localize_depth(self, depth: np.ndarray, camera: CameraModel, top_k: int | None = None,
+                       stamp: float | None = None) -> LocalizeResult:
         """Any float [H, W] metric depth map of ``camera`` (0 = none), e.g. the LiDAR oracle -> ranked map poses."""
         t0 = self.clock()
         depth = check_depth(depth, (camera.height, camera.width), 'localize_depth')
-        return self._from_depth(depth, camera, top_k, t0, t0)
+        return self._from_depth(depth, camera, top_k, t0, t0, stamp)
 
-    def localize_cloud(self, points_bev: np.ndarray, top_k: int | None = None) -> LocalizeResult:
+    def localize_cloud(self, points_bev: np.ndarray, top_k: int | None = None,
+                       stamp: float | None = None) -> LocalizeResult:
         """float [N, >=3] points already in the BEV frame (x right, y forward, z up) -> ranked map poses."""
         t0 = self.clock()
         pts = np.asarray(points_bev)
@@ -214,38 +231,61 @@ class Localizer:
             msg = 'points hold NaN or inf'
             raise ConfigError(msg)
         pts = crop_window(pts[:, :3], self.bev_config)
-        return self._from_points(pts, top_k, {'depth': 0.0}, t0, self.clock())
+        return self._from_points(pts, top_k, {'depth': 0.0}, t0, self.clock(), stamp)
 
-    def localize_bev(self, bev: np.ndarray, top_k: int | None = None) -> LocalizeResult:
+    def localize_bev(self, bev: np.ndarray, top_k: int | None = None, stamp: float | None = None) -> LocalizeResult:
         """A ready float32 [rows, cols] BEV image -> ranked map poses (describe + search only)."""
         t0 = self.clock()
         bev = np.asarray(bev, dtype=np.float32)
-        return self._describe_and_search(bev, top_k, {'depth': 0.0, 'cloud': 0.0, 'bev': 0.0}, t0)
+        return self._describe_and_search(bev, top_k, {'depth': 0.0, 'cloud': 0.0, 'bev': 0.0}, t0, stamp)
 
-    def _from_depth(self, depth: np.ndarray, camera: CameraModel, top_k, t0: float, t1: float) -> LocalizeResult:
+    def _from_depth(self, depth: np.ndarray, camera: CameraModel, top_k, t0: float, t1: float,
+                    stamp: float | None) -> LocalizeResult:
         # pipeline.depth_bev, stage by stage
         x, y = depth_window_xy(depth, camera, self.bev_config)
         t2 = self.clock()
         bev = bev_from_xy(x, y, self.bev_config)
         t3 = self.clock()
         timing = {'depth': (t1 - t0) * 1000, 'cloud': (t2 - t1) * 1000, 'bev': (t3 - t2) * 1000}
-        return self._describe_and_search(bev, top_k, timing, t0)
+        return self._describe_and_search(bev, top_k, timing, t0, stamp)
 
-    def _from_points(self, pts: np.ndarray, top_k, timing: dict, t0: float, t1: float) -> LocalizeResult:
+    def _from_points(self, pts: np.ndarray, top_k, timing: dict, t0: float, t1: float,
+                     stamp: float | None) -> LocalizeResult:
         t2 = self.clock()
         bev = bev_image(pts, self.bev_config)
         t3 = self.clock()
         timing = {**timing, 'cloud': (t2 - t1) * 1000, 'bev': (t3 - t2) * 1000}
-        return self._describe_and_search(bev, top_k, timing, t0)
+        return self._describe_and_search(bev, top_k, timing, t0, stamp)
 
-    def _describe_and_search(self, bev: np.ndarray, top_k, timing: dict, t0: float) -> LocalizeResult:
+    def reset_sequence(self) -> None:
+        """Forget the query history of sequence matching (a new stream starts)."""
+        self._matcher.reset()
+
+    def _search(self, query: np.ndarray, n: int, stamp: float | None) -> tuple[np.ndarray, np.ndarray]:
+        """The first ``n`` map rows and their distances: the index's, or with sequence matching the
+        sequence distances of an exact search over every row."""
+        db = self.database
+        if not self.sequence.enabled:
+            return db.search(query, n, self.index)
+        if self._db_sq is None:
+            self._db_sq = np.einsum('ij,ij->i', db.descriptors, db.descriptors)
+        q = query[0]
+        single = np.sqrt(np.maximum(q @ q + self._db_sq - 2.0 * (db.descriptors @ q), 0.0))  # as the exact search
+        seq = self._matcher.push(single, stamp)
+        n = min(n, len(seq))
+        order = np.argpartition(seq, n - 1)[:n] if n < len(seq) else np.arange(len(seq))
+        order = order[np.argsort(seq[order], kind='stable')]
+        return order[None], seq[order][None].astype(np.float32)
+
+    def _describe_and_search(self, bev: np.ndarray, top_k, timing: dict, t0: float,
+                             stamp: float | None = None) -> LocalizeResult:
         t3 = self.clock()
         query = self.database.project_queries(self.describer.describe(bev[None]))
         t4 = self.clock()
         k = self.top_k if top_k is None else int(top_k)
         db = self.database
         # The confidence's best other place is looked for among the first CONFIDENCE_ROWS rows.
-        idx, dist = db.search(query, max(k, self.verify.k if self.checks else 1, CONFIDENCE_ROWS), self.index)
+        idx, dist = self._search(query, max(k, self.verify.k if self.checks else 1, CONFIDENCE_ROWS), stamp)
         t5 = self.clock()
         keep = idx[0] >= 0
         idx, dist = idx[0][keep], dist[0][keep]

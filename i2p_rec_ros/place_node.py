@@ -68,6 +68,10 @@ PARAMETERS: dict[str, tuple[Any, int, str, dict]] = {
                 {'integer_range': [IntegerRange(from_value=0, to_value=1000, step=1)]}),
     'check_radius': (5.0, _D, 'BEV check radius [m]: how far the check may move the answer.',
                      {'floating_point_range': [FloatingPointRange(from_value=0.0, to_value=1000.0, step=0.0)]}),
+    'sequence_length': (1, _I, 'Sequence matching: score map scans along a line through the last sequence_length '
+                        'processed frames and the map drive order (SeqSLAM-style; frames must arrive in order, at '
+                        'up to twice the map spacing); 1 = off, each frame alone.',
+                        {'integer_range': [IntegerRange(from_value=1, to_value=100, step=1)]}),
     'frame_id': ('map', _S, 'frame_id of the published poses (the map frame).', {}),
     'qos': ('sensor_data', _S, "QoS of the input subscriptions: 'sensor_data' (best effort) or 'reliable'.",
             {'additional_constraints': "one of 'sensor_data', 'reliable'"}),
@@ -103,6 +107,7 @@ class NodeParams:
     top_k: int
     check_k: int
     check_radius: float
+    sequence_length: int
     frame_id: str
     qos: str
     sync_slop: float
@@ -210,9 +215,11 @@ class PlaceNode(Node):
     def _build_localizer(self, p: NodeParams):
         from i2p_rec_core.depth.factory import build_depth, default_backend
         from i2p_rec_core.localizer import Localizer
+        from i2p_rec_core.sequence import SequenceConfig
         from i2p_rec_core.verify import VerifyConfig
 
         check = VerifyConfig(p.check_k, p.check_radius)
+        sequence = SequenceConfig(length=p.sequence_length)
         spec = p.depth_backend or default_backend(p.mode)
         try:
             depth = build_depth(spec, require=p.mode)
@@ -220,9 +227,10 @@ class PlaceNode(Node):
             msg = f'mode {p.mode}, depth_backend {spec!r}: {err}'
             raise type(err)(msg) from None
         if p.mode == 'stereo':
-            return Localizer.from_paths(p.map_dir, p.model_path or None, depth=depth, top_k=p.top_k, verify=check)
+            return Localizer.from_paths(p.map_dir, p.model_path or None, depth=depth, top_k=p.top_k, verify=check,
+                                        sequence=sequence)
         return Localizer.from_paths(p.map_dir, p.model_path or None, mono_depth=depth, top_k=p.top_k,
-                                    verify=check)
+                                    verify=check, sequence=sequence)
 
     def _map_size(self) -> int:
         db = getattr(self.localizer, 'database', None)
@@ -266,9 +274,11 @@ class PlaceNode(Node):
                 right = camera_image_to_numpy(frame.right)
             t1, c1 = time.perf_counter(), time.thread_time()
             if stereo:
-                result = self.localizer.localize_stereo(left, right, camera, top_k=self.params.top_k)
+                result = self.localizer.localize_stereo(left, right, camera, top_k=self.params.top_k,
+                                                        stamp=frame.stamp_ns * 1e-9)
             else:
-                result = self.localizer.localize_mono(left, camera, top_k=self.params.top_k)
+                result = self.localizer.localize_mono(left, camera, top_k=self.params.top_k,
+                                                      stamp=frame.stamp_ns * 1e-9)
         except I2PRecError as err:
             self._skip(frame.stamp_ns, str(err))
             return

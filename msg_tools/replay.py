@@ -388,9 +388,9 @@ def replay_bag(
             left = camera_image_to_numpy(p.left)
             if stereo:
                 right = camera_image_to_numpy(p.right)
-                result = localizer.localize_stereo(left, right, camera, top_k=eval_k)
+                result = localizer.localize_stereo(left, right, camera, top_k=eval_k, stamp=p.stamp_ns * 1e-9)
             else:
-                result = localizer.localize_mono(left, camera, top_k=eval_k)
+                result = localizer.localize_mono(left, camera, top_k=eval_k, stamp=p.stamp_ns * 1e-9)
         except I2PRecError as err:
             skipped[f'{type(err).__name__}: {err}'] += 1
             return

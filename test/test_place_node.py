@@ -301,6 +301,26 @@ def test_replayed_bag_gives_offline_replay_top1(session_factory, kitti_bag, kitt
           f'total per frame {values["total mean (ms)"]} ms')
 
 
+def test_sequence_matching_in_the_node_equals_offline_replay(session_factory, kitti_bag, kitti_map, tmp_path):
+    # sequence_length 5: the node must hand the Localizer each image's stamp, in order. At 3 Hz no frame is
+    # dropped, so the node's stream is the bag's, and its answers are offline replay's with the same option.
+    ref_dir = tmp_path / 'offline_seq'
+    run_cli(['replay', '--bag', kitti_bag, '--map', kitti_map, '--top-k', TOP_K, '--sequence-length', 5,
+             '--out', ref_dir / 'results', '--json', ref_dir / 'replay.json', '--no-progress'])
+    reference = {int(f['stamp_ns']): f for f in json.loads((ref_dir / 'replay.json').read_text())['frames']}
+    frames = bag_frames(kitti_bag)
+    s = session_factory(89, map_dir=kitti_map, top_k=TOP_K, diagnostics_period=0.25, sequence_length=5)
+    cands, scores, _, diags = _replay(s, frames, 3.0, MODE_KEYS['stereo'])
+    values = _settled(s.client, diags, len(frames), 60)
+    s.client.wait_for(lambda: len(scores) >= len(frames), 10)
+    assert s.close() == 0, s.node.log()
+    assert values['frames answered'] == str(len(frames)) and values['frames dropped'] == '0', values
+    for c, sc in zip(cands, scores, strict=True):
+        ref = reference[stamp_ns(c.msg)]['candidates']
+        np.testing.assert_allclose(_position(c.msg.poses[0]), ref[0]['position'], atol=1e-6)
+        np.testing.assert_allclose(np.asarray(sc.msg.data), [r['distance'] for r in ref], atol=1e-5)
+
+
 # -- bad input ------------------------------------------------------------------------------------------
 
 

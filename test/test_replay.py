@@ -12,6 +12,7 @@ from i2p_rec_core.cli import main as cli_main
 from i2p_rec_core.database import MapDatabase
 from i2p_rec_core.datasets.kitti import KittiOdometry
 from i2p_rec_core.localizer import Localizer
+from i2p_rec_core.sequence import SequenceConfig
 from msg_tools import RosbagsTypes, pose_array_to_matrices, pose_to_matrix, scores_to_numpy, stamp_to_ns
 from msg_tools import topics as T
 from msg_tools.bag import BagWriter, open_reader, read_messages
@@ -116,6 +117,25 @@ def test_replay_equals_localize(kitti_dir, sample):
     assert [r for r, _ in msgs2[T.BEST_POSE_TOPIC]] == [st for st, ok in zip(stamps, passed) if ok]
     assert cli_main(['replay', '--bag', str(bag), '--map', str(kitti_map), '--out', str(root / 'bad'),
                      '--min-confidence', '1.5', '--no-progress']) == 2
+
+
+def test_replay_with_sequence_matching_equals_the_localizer(kitti_dir, sample):
+    root, bag, kitti_map = sample
+    out, js = root / 'results_seq', root / 'results_seq.json'
+    assert cli_main(['replay', '--bag', str(bag), '--map', str(kitti_map), '--out', str(out), '--json', str(js),
+                     '--top-k', '5', '--no-progress', '--depth-backend', 'sgbm', '--sequence-length', '5']) == 0
+    report = json.loads(js.read_text())
+    seq = KittiOdometry(kitti_dir, '04')
+    # The same stream, in order, with the bag's image stamps (the sample's frames are 0.5 s apart here).
+    loc = Localizer.from_paths(kitti_map, top_k=5, sequence=SequenceConfig(length=5))
+    for rec, f in zip(report['frames'], seq.select(FRAMES), strict=True):
+        want = loc.localize_stereo(*seq.read_pair(f), seq.calib.camera, stamp=rec['stamp_ns'] * 1e-9)
+        assert [c['index'] for c in rec['candidates']] == [c.index for c in want.candidates]
+        assert np.allclose([c['distance'] for c in rec['candidates']], [c.distance for c in want.candidates],
+                           atol=1e-5)
+    assert report['metrics']['recall@1'] == 1.0
+    assert cli_main(['replay', '--bag', str(bag), '--map', str(kitti_map), '--out', str(root / 'bad_seq'),
+                     '--sequence-length', '0', '--no-progress']) == 2
 
 
 def test_map_from_bag_equals_map_from_kitti(sample):

@@ -56,6 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='revisit on the map\'s own sequence: ignore map rows this close in time (default: %(default)s)')
     p.add_argument('--json', default='-', help='output JSON path, or - for stdout (default: %(default)s)')
     p.add_argument('--plot', type=Path, default=None, help='output PNG with the curves and the trajectory')
+    p.add_argument('--sequence-length', type=int, default=1,
+                   help='sequence matching over the last N queries of the frame range, in order (1 = off; '
+                        'i2p_rec_core/sequence.py; default: %(default)s)')
     add_check_arguments(p)
 
 
@@ -83,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
     from ..evaluate import evaluate_retrieval, exclude_by_time, rank_with_mask, save_evaluation_plot
     from ..geometry import yaw
     from ..localizer import Localizer
+    from ..sequence import SequenceConfig
     from ..verify import VerifyConfig, verify_ranking
     from .common import check_config, write_json
 
@@ -95,7 +99,8 @@ def run(args: argparse.Namespace) -> int:
     estimator = None if args.depth == 'oracle' else build_depth(args.depth)
     mono = estimator is not None and not estimator.needs_right
     loc = Localizer.from_paths(args.map, args.model, depth=None if mono else estimator,
-                               mono_depth=estimator if mono else None, verify=VerifyConfig(k=0))
+                               mono_depth=estimator if mono else None, verify=VerifyConfig(k=0),
+                               sequence=SequenceConfig(length=args.sequence_length))
     db = loc.database
     checks = check.enabled and db.bevs is not None
     calib = seq.calib
@@ -116,12 +121,13 @@ def run(args: argparse.Namespace) -> int:
     for i, frame in enumerate(tqdm(frames, desc='evaluate', unit='query', disable=None)):
         left, right = (frame.read_left(), None) if mono else seq.read_pair(frame)
         if mono:
-            res = loc.localize_mono(left, camera, k_search)
+            res = loc.localize_mono(left, camera, k_search, stamp=frame.time)
         elif args.depth == 'oracle':
             points_cam = transform(calib.T_cam_velo, frame.read_scan()[:, :3].astype(np.float64))
-            res = loc.localize_depth(OracleDepth(points_cam).estimate(left, None, camera), camera, k_search)
+            res = loc.localize_depth(OracleDepth(points_cam).estimate(left, None, camera), camera, k_search,
+                                     stamp=frame.time)
         else:
-            res = loc.localize_stereo(left, right, camera, k_search)
+            res = loc.localize_stereo(left, right, camera, k_search, stamp=frame.time)
         idx = [c.index for c in res.candidates]
         order[i, : len(idx)] = idx
         distance[i, : len(idx)] = [c.distance for c in res.candidates]
@@ -160,6 +166,7 @@ def run(args: argparse.Namespace) -> int:
         'describer': loc.describer.kind, 'sequence': seq.sequence, 'frames': args.frames or ':',
         'exclude_seconds': args.exclude_seconds if candidates is not None else None,
         'check': {'applied': checks, 'k': check.k, 'radius_m': check.radius_m},
+        'sequence_length': args.sequence_length,
         **ev.report,
         'timing_ms': {key: float(np.mean([t[key] for t in timings])) for key in timings[0]},
         'queries_per_s': len(frames) / elapsed,

@@ -55,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='positive radius of the recall metrics, metres (default: %(default)s)')
     p.add_argument('--bev', action='store_true', help='also write the query BEV images on /bev')
     p.add_argument('--no-best-pose', action='store_true', help='do not write /best_pose')
+    p.add_argument('--sequence-length', type=int, default=1,
+                   help="sequence matching over the last N frames (place_node's sequence_length; 1 = off; "
+                        'default: %(default)s)')
     p.add_argument('--min-confidence', type=float, default=0.0,
                    help="write /best_pose only for answers at least this confident, 0..1 (place_node's "
                         'min_confidence; docs/place_node.md "Confidence"); default: %(default)s = every answer')
@@ -75,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
     from ..errors import ConfigError
     from ..localizer import Localizer
     from ..model.checkpoint import load_describer
+    from ..sequence import SequenceConfig
     from .common import check_config, write_json
 
     if args.top_k < 1:
@@ -83,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
     if not 0.0 <= args.min_confidence <= 1.0:
         msg = f'--min-confidence must be in [0, 1], got {args.min_confidence}'
         raise ConfigError(msg)
+    sequence = SequenceConfig(length=args.sequence_length)  # a bad length fails before any work
     topics = ReplayTopics(left_image=args.left_topic, left_info=args.left_info_topic, right_image=args.right_topic,
                           right_info=args.right_info_topic, ground_truth=args.gt_topic, cloud=args.cloud_topic)
     progress = not args.no_progress
@@ -99,9 +104,11 @@ def run(args: argparse.Namespace) -> int:
     depth = build_depth(spec, require=args.mode)
     check = check_config(args)
     if args.mode == 'stereo':
-        localizer = Localizer.from_paths(args.map, args.model, depth=depth, top_k=args.top_k, verify=check)
+        localizer = Localizer.from_paths(args.map, args.model, depth=depth, top_k=args.top_k, verify=check,
+                                         sequence=sequence)
     else:
-        localizer = Localizer.from_paths(args.map, args.model, mono_depth=depth, top_k=args.top_k, verify=check)
+        localizer = Localizer.from_paths(args.map, args.model, mono_depth=depth, top_k=args.top_k, verify=check,
+                                         sequence=sequence)
     res = replay_bag(args.bag, localizer, args.out, mode=args.mode, top_k=args.top_k, topics=topics,
                      sync_slop_s=args.sync_slop, threshold_m=args.threshold, storage=args.storage,
                      publish_best_pose=not args.no_best_pose, publish_bev=args.bev, progress=progress,
