@@ -20,6 +20,7 @@ when complete, so an interrupted build never leaves a directory that loads.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import io
 import json
@@ -37,7 +38,7 @@ from .cloud import CropMode
 from .errors import ConfigError, DatabaseError
 from .geometry import pose_from_position_quaternion, pose_to_position_quaternion
 from .model.base import Describer, identity_mismatch
-from .search import PcaWhitening, SearchIndex, build_index, fit_pca, search
+from .search import PcaWhitening, SearchIndex, build_index, fit_pca, search, squared_norms
 
 __all__ = [
     'MAP_FORMAT',
@@ -146,9 +147,16 @@ class MapDatabase:
         """A FAISS index over the map's descriptors (see :func:`i2p_rec_core.search.build_index`)."""
         return build_index(self.descriptors, kind, **options)
 
+    @functools.cached_property
+    def squared_norms(self) -> np.ndarray:
+        """float32 [N] squared descriptor norms, computed once (the exact search's and sequence matching's)."""
+        return squared_norms(self.descriptors)
+
     def search(self, queries: np.ndarray, k: int, index: SearchIndex | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``search(queries, self.descriptors, k, index)``; queries already in the map's space."""
-        return search(queries, self.descriptors, k, index)
+        if index is not None:
+            return search(queries, self.descriptors, k, index)
+        return search(queries, self.descriptors, k, database_sq=self.squared_norms)
 
     @classmethod
     def load(cls, path: str | Path, verify: bool = True) -> MapDatabase:

@@ -143,7 +143,6 @@ class Localizer:
         self.verify = verify or VerifyConfig()
         self.sequence = sequence or SequenceConfig()
         self._matcher = SequenceMatcher(self.sequence)
-        self._db_sq: np.ndarray | None = None
 
     @property
     def checks(self) -> bool:
@@ -267,10 +266,8 @@ class Localizer:
         db = self.database
         if not self.sequence.enabled:
             return db.search(query, n, self.index)
-        if self._db_sq is None:
-            self._db_sq = np.einsum('ij,ij->i', db.descriptors, db.descriptors)
         q = query[0]
-        single = np.sqrt(np.maximum(q @ q + self._db_sq - 2.0 * (db.descriptors @ q), 0.0))  # as the exact search
+        single = np.sqrt(np.maximum(q @ q + db.squared_norms - 2.0 * (db.descriptors @ q), 0.0))  # as the exact search
         seq = self._matcher.push(single, stamp)
         n = min(n, len(seq))
         order = np.argpartition(seq, n - 1)[:n] if n < len(seq) else np.arange(len(seq))

@@ -15,7 +15,7 @@ import numpy as np
 
 from .errors import ConfigError, DatabaseError
 
-__all__ = ['INDEX_KINDS', 'PcaWhitening', 'SearchIndex', 'build_index', 'fit_pca', 'search']
+__all__ = ['INDEX_KINDS', 'PcaWhitening', 'SearchIndex', 'build_index', 'fit_pca', 'search', 'squared_norms']
 
 IndexKind = Literal['flat', 'ivf', 'hnsw']
 INDEX_KINDS: tuple[str, ...] = ('flat', 'ivf', 'hnsw')
@@ -56,9 +56,17 @@ def _sort_rows(indices: np.ndarray, d2: np.ndarray) -> tuple[np.ndarray, np.ndar
     return np.take_along_axis(indices, order, 1), np.take_along_axis(d2, order, 1)
 
 
-def _exact(queries: np.ndarray, database: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def squared_norms(database: np.ndarray) -> np.ndarray:
+    """float32 [N] squared row norms of a database, as the exact search uses them (compute once per map:
+    for a 5000 x 9216 map they cost more than the search itself)."""
+    return np.einsum('ij,ij->i', database, database)
+
+
+def _exact(queries: np.ndarray, database: np.ndarray, k: int,
+           db_sq: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     n = len(database)
-    db_sq = np.einsum('ij,ij->i', database, database)
+    if db_sq is None:
+        db_sq = squared_norms(database)
     out_i = np.empty((len(queries), k), dtype=np.int64)
     out_d = np.empty((len(queries), k), dtype=np.float32)
     block = max(1, _BLOCK_ELEMENTS // max(n, 1))
@@ -157,6 +165,7 @@ def build_index(
 
 def search(
     queries: np.ndarray, database: np.ndarray | None, k: int, index: SearchIndex | None = None,
+    database_sq: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` nearest database rows of each query: (int64 [Q, k'], float32 [Q, k']), ``k' = min(k, N)``.
 
@@ -164,6 +173,7 @@ def search(
         queries: float [Q, D] (or one [D] vector).
         database: float [N, D]; may be None when ``index`` is given.
         index: a :class:`SearchIndex` built over ``database``; None = exact numpy search.
+        database_sq: :func:`squared_norms` of ``database``, when the caller keeps them (exact search only).
 
     FAISS IVF/HNSW may find fewer than ``k``: those slots hold index -1 and distance inf.
     """
@@ -174,7 +184,10 @@ def search(
         raise ConfigError(msg)
     db = _check_matrix(database, 'database')
     q = _check_matrix(queries, 'queries', db.shape[1])
-    return _exact(q, db, _check_k(k, len(db)))
+    if database_sq is not None and np.shape(database_sq) != (len(db),):
+        msg = f'database_sq must be [{len(db)}], got shape {np.shape(database_sq)}'
+        raise ConfigError(msg)
+    return _exact(q, db, _check_k(k, len(db)), database_sq)
 
 
 @dataclass(frozen=True)

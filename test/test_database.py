@@ -13,7 +13,7 @@ from i2p_rec_core.database import MAP_VERSION, MapDatabase, MapScan, build_map, 
 from i2p_rec_core.errors import ConfigError, DatabaseError
 from i2p_rec_core.geometry import quaternion_to_matrix
 from i2p_rec_core.model import TrainingFreeConfig, TrainingFreeDescriptor
-from i2p_rec_core.search import build_index, fit_pca, search
+from i2p_rec_core.search import build_index, fit_pca, search, squared_norms
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -235,6 +235,13 @@ def test_search_hand_computed():
         search(db, db, 0)
     with pytest.raises(ConfigError, match=r'queries must be \[n, 2\]'):
         search(np.ones((1, 3), np.float32), db, 1)
+    # Norms kept by the caller give the same answer; wrong-sized ones are refused.
+    q = np.array([[0.3, 0.9], [1.0, 0.0]], np.float32)
+    kept = search(q, db, 4, database_sq=squared_norms(db))
+    assert np.array_equal(kept[0], search(q, db, 4)[0]) and np.array_equal(kept[1], search(q, db, 4)[1])
+    assert squared_norms(db).tolist() == pytest.approx([1, 1, 1, 1])
+    with pytest.raises(ConfigError, match='database_sq'):
+        search(q, db, 1, database_sq=np.ones(3, np.float32))
 
 
 @pytest.mark.parametrize('kind', ['flat', 'ivf', 'hnsw'])
