@@ -57,7 +57,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--json', default='-', help='output JSON path, or - for stdout (default: %(default)s)')
     p.add_argument('--plot', type=Path, default=None, help='output PNG with the curves and the trajectory')
     p.add_argument('--sequence-length', type=int, default=1,
-                   help='sequence matching over the last N queries of the frame range, in order (1 = off; '
+                   help='sequence matching over the last N queries of the frame range, in order; it restarts '
+                        'where two queries are more than 2 s apart, so use a dense frame range (1 = off; '
                         'i2p_rec_core/sequence.py; default: %(default)s)')
     add_check_arguments(p)
 
