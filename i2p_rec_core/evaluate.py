@@ -49,6 +49,7 @@ __all__ = [
     'heading_recall',
     'one_percent_n',
     'positives_mask',
+    'precision_curve',
     'random_recall_at_1',
     'rank_with_mask',
     'recall_at_n',
@@ -191,13 +192,10 @@ def confidence_metrics(
         right, wrong = c[y], c[~y]
         auc = float((right[:, None] > wrong[None, :]).mean() + 0.5 * (right[:, None] == wrong[None, :]).mean())
     order = np.argsort(-c, kind='stable')
-    cs, ys = c[order], y[order]
+    ys = y[order]
     kept_right = np.cumsum(ys)
-    kept = np.arange(1, n + 1)
-    # A threshold keeps whole groups of equal confidence: only the last index of each group is a choice.
-    ends = np.flatnonzero(np.r_[cs[1:] != cs[:-1], True]) if n else np.array([], dtype=np.int64)
-    precision, recall = kept_right[ends] / kept[ends], kept_right[ends] / max(n, 1)
-    ap = float((kept_right / kept)[ys].sum() / n_right) if n_right else 0.0
+    ap = float((kept_right / np.arange(1, n + 1))[ys].sum() / n_right) if n_right else 0.0
+    thresholds, precision, recall = precision_curve(c, y)
     at: dict[str, dict] = {}
     for p in precisions:
         ok = np.flatnonzero(precision >= p)
@@ -205,8 +203,22 @@ def confidence_metrics(
             at[f'{p:g}'] = {'recall': 0.0, 'min_confidence': None}
             continue
         best = ok[np.argmax(recall[ok])]
-        at[f'{p:g}'] = {'recall': float(recall[best]), 'min_confidence': float(cs[ends[best]])}
+        at[f'{p:g}'] = {'recall': float(recall[best]), 'min_confidence': float(thresholds[best])}
     return {'auc': auc, 'average_precision': ap, 'recall_at_precision': at}
+
+
+def precision_curve(confidence: np.ndarray, correct: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(thresholds, precision, recall) float64 [T]: keeping the answers with confidence >= each distinct
+    threshold (highest first), the share of kept answers that are right, and right kept / all answers."""
+    c = np.nan_to_num(np.asarray(confidence, dtype=np.float64), nan=0.0)
+    y = np.asarray(correct, dtype=bool)
+    n = len(y)
+    order = np.argsort(-c, kind='stable')
+    cs, ys = c[order], y[order]
+    kept_right = np.cumsum(ys)
+    # A threshold keeps whole groups of equal confidence: only the last index of each group is a choice.
+    ends = np.flatnonzero(np.r_[cs[1:] != cs[:-1], True]) if n else np.array([], dtype=np.int64)
+    return cs[ends], kept_right[ends] / (ends + 1), kept_right[ends] / max(n, 1)
 
 
 def heading_recall(
@@ -294,6 +306,7 @@ class Evaluation:
     map_xyz: np.ndarray  # float64 [N, 3]
     correct: np.ndarray  # bool [Q] top-1 within the threshold
     answerable: np.ndarray  # bool [Q] some positive exists
+    confidence: np.ndarray | None = None  # float [Q] each answer's confidence, when it was given
 
 
 def evaluate_retrieval(
@@ -365,12 +378,14 @@ def evaluate_retrieval(
             hit = (top1 >= 0) & (mf[np.clip(top1, 0, None)] == qf)
             report['exact@1'] = float(hit[own].mean())
     return Evaluation(report=report, predictions=pred, query_xyz=np.asarray(query_xyz, dtype=np.float64),
-                      map_xyz=np.asarray(map_xyz, dtype=np.float64), correct=correct, answerable=pos.any(1))
+                      map_xyz=np.asarray(map_xyz, dtype=np.float64), correct=correct, answerable=pos.any(1),
+                      confidence=None if confidence is None else np.asarray(confidence, dtype=np.float64))
 
 
 def save_evaluation_plot(ev: Evaluation, path: str | Path, title: str = '') -> None:
     """PNG with the Top-N recall curve, recall@1 vs threshold, and the trajectory coloured by
-    correct (green) / wrong (red) top-1; grey = map, hollow = query without a positive."""
+    correct (green) / wrong (red) top-1; grey = map, hollow = query without a positive. With the answers'
+    confidence, a fourth panel: precision against the share of answers kept, as min_confidence rises."""
     import matplotlib
 
     matplotlib.use('Agg')
@@ -379,7 +394,8 @@ def save_evaluation_plot(ev: Evaluation, path: str | Path, title: str = '') -> N
     from .viz import save_figure
 
     r = ev.report
-    fig, axes = plt.subplots(1, 3, figsize=(16, 4.8))
+    panels = 3 if ev.confidence is None else 4
+    fig, axes = plt.subplots(1, panels, figsize=(16 if panels == 3 else 21, 4.8))
     ns = [int(n) for n in r['recall_at_n']]
     axes[0].plot(ns, [r['recall_at_n'][str(n)] for n in ns], 'o-', ms=3)
     axes[0].set_xlabel('N (top-N candidates)')
@@ -408,6 +424,21 @@ def save_evaluation_plot(ev: Evaluation, path: str | Path, title: str = '') -> N
     ax.set_ylabel('map y [m]')
     ax.set_title('trajectory, queries by top-1')
     ax.legend(fontsize=7, loc='best')
+    if ev.confidence is not None:
+        ax = axes[3]
+        ans = ev.answerable
+        _, precision, recall = precision_curve(ev.confidence[ans], ev.correct[ans])
+        ax.plot(recall, precision, '-', color='tab:purple')
+        for key, point in r.get('confidence', {}).get('recall_at_precision', {}).items():
+            if point['min_confidence'] is not None:
+                ax.plot(point['recall'], float(key), 'o', color='k', ms=4)
+                ax.annotate(f'min_confidence {point["min_confidence"]:.3f}', (point['recall'], float(key)),
+                            textcoords='offset points', xytext=(-10, -12), ha='right', fontsize=7)
+        ax.set_xlabel('right answers kept (share of all)')
+        ax.set_ylabel('precision of the kept answers')
+        ax.set_title('gating by confidence')
+        ax.set_xlim(0, 1.02)
+        ax.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
     save_figure(fig, path)

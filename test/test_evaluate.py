@@ -18,6 +18,7 @@ from i2p_rec_core.evaluate import (
     heading_recall,
     one_percent_n,
     positives_mask,
+    precision_curve,
     random_recall_at_1,
     rank_with_mask,
     recall_at_n,
@@ -187,3 +188,24 @@ def test_confidence_gate():
     assert confident_enough(None, 0.0) and confident_enough(0.0, 0.0)  # a zero gate passes everything
     assert confident_enough(0.3, 0.3) and not confident_enough(0.29, 0.3)
     assert not confident_enough(None, 0.1)  # a confidence that cannot be told passes no real gate
+
+
+def test_precision_curve_and_the_gating_panel(tmp_path):
+    conf = np.array([0.6, 0.9, 0.5, 0.7, 0.8])
+    right = np.array([True, True, False, False, True])
+    t, precision, recall = precision_curve(conf, right)
+    assert t.tolist() == [0.9, 0.8, 0.7, 0.6, 0.5]
+    assert precision.tolist() == pytest.approx([1, 1, 2 / 3, 3 / 4, 3 / 5])
+    assert recall.tolist() == pytest.approx([0.2, 0.4, 0.4, 0.6, 0.6])
+    # The plot gets a fourth panel when the answers' confidence is known.
+    pred = np.array([[0, 1, 2], [2, 1, 0], [4, 3, 2], [0, 1, 2]])
+    plain, gated = tmp_path / 'plain.png', tmp_path / 'gated.png'
+    save_evaluation_plot(evaluate_retrieval(pred, QUERIES, MAP, 10.0), plain)
+    ev = evaluate_retrieval(pred, QUERIES, MAP, 10.0, confidence=np.array([0.3, 0.2, 0.1, 0.5]))
+    assert np.array_equal(ev.confidence, [0.3, 0.2, 0.1, 0.5])
+    save_evaluation_plot(ev, gated)
+
+    def width(png):  # the PNG header's IHDR width
+        return int.from_bytes(png.read_bytes()[16:20], 'big')
+
+    assert width(gated) > width(plain)

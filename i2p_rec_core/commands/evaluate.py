@@ -31,8 +31,8 @@ confidence {auc, average_precision, recall_at_precision {0.95, 0.99: recall, min
 how well the answer's confidence (1 - its descriptor distance / the best other place's, 20 m away
 or more) tells right from wrong answers, and which min_confidence (place_node) keeps that precision,
 timing_ms (mean per stage), queries_per_s, counts. --plot: Top-N curve, recall@1 vs threshold,
-trajectory coloured by correct / wrong top-1. Without --model the describer the map was built with
-is used.
+trajectory coloured by correct / wrong top-1, and precision vs answers kept as min_confidence rises.
+Without --model the describer the map was built with is used.
 
 The BEV check (--check-k, default on when the map stores BEVs) re-ranks each query's first
 candidates after the protocol's exclusions, as the node does; the JSON's "check" says whether
