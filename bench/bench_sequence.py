@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from i2p_rec_core.search import search, squared_norms
+from i2p_rec_core.search import search, squared_distances, squared_norms
 from i2p_rec_core.sequence import SequenceConfig, SequenceMatcher
 
 
@@ -41,7 +41,7 @@ def main() -> None:
                 t0 = time.perf_counter()
                 search(q, db, 64, database_sq=db_sq)
                 t1 = time.perf_counter()
-                single = np.sqrt(np.maximum(q[0] @ q[0] + db_sq - 2.0 * (db @ q[0]), 0.0))  # the Localizer's
+                single = np.sqrt(squared_distances(q, db, db_sq)[0])  # the Localizer's
                 t2 = time.perf_counter()
                 matcher.push(single, float(r) * 0.1)
                 t3 = time.perf_counter()

@@ -191,11 +191,10 @@ def confidence_metrics(
     if 0 < n_right < n:
         right, wrong = c[y], c[~y]
         auc = float((right[:, None] > wrong[None, :]).mean() + 0.5 * (right[:, None] == wrong[None, :]).mean())
-    order = np.argsort(-c, kind='stable')
-    ys = y[order]
-    kept_right = np.cumsum(ys)
+    ranked = _by_confidence(c, y)
+    _, ys, kept_right = ranked
     ap = float((kept_right / np.arange(1, n + 1))[ys].sum() / n_right) if n_right else 0.0
-    thresholds, precision, recall = precision_curve(c, y)
+    thresholds, precision, recall = _curve(*ranked)
     at: dict[str, dict] = {}
     for p in precisions:
         ok = np.flatnonzero(precision >= p)
@@ -211,12 +210,19 @@ def precision_curve(confidence: np.ndarray, correct: np.ndarray) -> tuple[np.nda
     """(thresholds, precision, recall) float64 [T]: keeping the answers with confidence >= each distinct
     threshold (highest first), the share of kept answers that are right, and right kept / all answers."""
     c = np.nan_to_num(np.asarray(confidence, dtype=np.float64), nan=0.0)
-    y = np.asarray(correct, dtype=bool)
-    n = len(y)
+    return _curve(*_by_confidence(c, np.asarray(correct, dtype=bool)))
+
+
+def _by_confidence(c: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The answers sorted by confidence, highest first: (confidences, right or not, right ones so far)."""
     order = np.argsort(-c, kind='stable')
-    cs, ys = c[order], y[order]
-    kept_right = np.cumsum(ys)
+    ys = y[order]
+    return c[order], ys, np.cumsum(ys)
+
+
+def _curve(cs: np.ndarray, ys: np.ndarray, kept_right: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     # A threshold keeps whole groups of equal confidence: only the last index of each group is a choice.
+    n = len(ys)
     ends = np.flatnonzero(np.r_[cs[1:] != cs[:-1], True]) if n else np.array([], dtype=np.int64)
     return cs[ends], kept_right[ends] / (ends + 1), kept_right[ends] / max(n, 1)
 

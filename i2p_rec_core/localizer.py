@@ -23,7 +23,7 @@ from .database import MapDatabase
 from .depth.base import DepthEstimator, check_depth
 from .errors import ConfigError, DepthError
 from .model.base import Describer
-from .search import SearchIndex
+from .search import SearchIndex, squared_distances
 from .sequence import SequenceConfig, SequenceMatcher
 from .verify import VerifyConfig, verify_ranking
 
@@ -266,8 +266,7 @@ class Localizer:
         db = self.database
         if not self.sequence.enabled:
             return db.search(query, n, self.index)
-        q = query[0]
-        single = np.sqrt(np.maximum(q @ q + db.squared_norms - 2.0 * (db.descriptors @ q), 0.0))  # as the exact search
+        single = np.sqrt(squared_distances(query, db.descriptors, db.squared_norms)[0])
         seq = self._matcher.push(single, stamp)
         n = min(n, len(seq))
         order = np.argpartition(seq, n - 1)[:n] if n < len(seq) else np.arange(len(seq))
@@ -281,7 +280,6 @@ class Localizer:
         t4 = self.clock()
         k = self.top_k if top_k is None else int(top_k)
         db = self.database
-        # The confidence's best other place is looked for among the first CONFIDENCE_ROWS rows.
         idx, dist = self._search(query, max(k, self.verify.k if self.checks else 1, CONFIDENCE_ROWS), stamp)
         t5 = self.clock()
         keep = idx[0] >= 0

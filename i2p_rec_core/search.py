@@ -15,7 +15,10 @@ import numpy as np
 
 from .errors import ConfigError, DatabaseError
 
-__all__ = ['INDEX_KINDS', 'PcaWhitening', 'SearchIndex', 'build_index', 'fit_pca', 'search', 'squared_norms']
+__all__ = [
+    'INDEX_KINDS', 'PcaWhitening', 'SearchIndex', 'build_index', 'fit_pca', 'search', 'squared_distances',
+    'squared_norms',
+]
 
 IndexKind = Literal['flat', 'ivf', 'hnsw']
 INDEX_KINDS: tuple[str, ...] = ('flat', 'ivf', 'hnsw')
@@ -62,6 +65,13 @@ def squared_norms(database: np.ndarray) -> np.ndarray:
     return np.einsum('ij,ij->i', database, database)
 
 
+def squared_distances(queries: np.ndarray, database: np.ndarray, database_sq: np.ndarray) -> np.ndarray:
+    """float32 [Q, N] squared Euclidean distances of float32 [Q, D] queries to every database row (one GEMM;
+    ``database_sq`` = :func:`squared_norms` of the database), clipped at 0 against rounding."""
+    d2 = np.einsum('ij,ij->i', queries, queries)[:, None] + database_sq[None, :] - 2.0 * (queries @ database.T)
+    return np.maximum(d2, 0.0, out=d2)
+
+
 def _exact(queries: np.ndarray, database: np.ndarray, k: int,
            db_sq: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     n = len(database)
@@ -72,8 +82,7 @@ def _exact(queries: np.ndarray, database: np.ndarray, k: int,
     block = max(1, _BLOCK_ELEMENTS // max(n, 1))
     for s in range(0, len(queries), block):
         q = queries[s:s + block]
-        d2 = np.einsum('ij,ij->i', q, q)[:, None] + db_sq[None, :] - 2.0 * (q @ database.T)
-        np.maximum(d2, 0.0, out=d2)
+        d2 = squared_distances(q, database, db_sq)
         for r in range(len(q)):
             row = d2[r]
             if k < n:

@@ -302,8 +302,9 @@ def test_replayed_bag_gives_offline_replay_top1(session_factory, kitti_bag, kitt
 
 
 def test_sequence_matching_in_the_node_equals_offline_replay(session_factory, kitti_bag, kitti_map, tmp_path):
-    # sequence_length 5: the node must hand the Localizer each image's stamp, in order. At 3 Hz no frame is
-    # dropped, so the node's stream is the bag's, and its answers are offline replay's with the same option.
+    # sequence_length 5 reaches the node's Localizer: its scores are then sequence distances, which a node
+    # scoring each frame alone would not match. At 3 Hz no frame is dropped, so the node's stream is the bag's,
+    # and its answers must be offline replay's with the same option.
     ref_dir = tmp_path / 'offline_seq'
     run_cli(['replay', '--bag', kitti_bag, '--map', kitti_map, '--top-k', TOP_K, '--sequence-length', 5,
              '--out', ref_dir / 'results', '--json', ref_dir / 'replay.json', '--no-progress'])
