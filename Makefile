@@ -23,10 +23,11 @@ $(STAMP): setup.py
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m i2p_rec_core.demo --out demo_out
+	$(PY) -m i2p_rec_core.jobs.demo --out demo_out
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
+	$(VENV)/bin/lint-imports --no-logo
 
 test: lint
 	$(PY) -m pytest -q test
@@ -35,4 +36,4 @@ bench: $(STAMP)
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
 
 clean:
-	rm -rf demo_out build install log .pytest_cache .ruff_cache
+	rm -rf demo_out build install log .pytest_cache .ruff_cache .import_linter_cache

@@ -36,6 +36,7 @@ setup(
         'test': [
             'pytest>=8',
             'ruff>=0.6',
+            'import-linter>=2.1,<3',
             'colcon-core>=0.17',
             'colcon-ros>=0.5',
             'colcon-python-setup-py>=0.2',
@@ -51,7 +52,7 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'i2p-rec = i2p_rec_core.cli:main',
+            'i2p-rec = i2p_rec_core.jobs.cli:main',
             'place_node = i2p_rec_ros.place_node:main',
         ],
     },

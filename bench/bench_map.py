@@ -29,8 +29,8 @@ import numpy as np
 import torch
 
 from i2p_rec_core.bev import BevConfig
-from i2p_rec_core.database import build_map, kitti_map_scans
 from i2p_rec_core.datasets.kitti import KittiOdometry
+from i2p_rec_core.mapping import build_map, kitti_map_scans
 from i2p_rec_core.model import DescriptorNet, TrainingFreeDescriptor
 
 

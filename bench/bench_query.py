@@ -29,9 +29,9 @@ import cv2
 import numpy as np
 import torch
 
-from i2p_rec_core.database import build_map, kitti_map_scans
 from i2p_rec_core.datasets.kitti import KittiOdometry
-from i2p_rec_core.localizer import Localizer
+from i2p_rec_core.localizer import Localizer, Query
+from i2p_rec_core.mapping import build_map, kitti_map_scans
 from i2p_rec_core.model import DescriptorNet, TrainingFreeDescriptor, save_checkpoint
 
 STAGES = ('depth', 'cloud', 'bev', 'descriptor', 'search', 'check', 'total')
@@ -65,11 +65,11 @@ def main() -> int:
                                        ('network', net, ckpt)):
             build_map(scans, describer, tmp / name)
             loc = Localizer.from_paths(tmp / name, model, top_k=10)
-            loc.localize_stereo(*pairs[0], cam)  # warm-up
+            loc.localize(Query.stereo(*pairs[0], cam))  # warm-up
             times = {k: [] for k in STAGES}
             for _ in range(args.repeats):
                 for left, right in pairs:
-                    t = loc.localize_stereo(left, right, cam).timing_ms
+                    t = loc.localize(Query.stereo(left, right, cam)).timing_ms
                     for k in STAGES:
                         times[k].append(t[k])
             rows[name] = {k: float(np.median(v)) for k, v in times.items()}

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from i2p_rec_core.search import build_index, search
+from i2p_rec_core.retrieval.search import build_index, search
 
 
 def synthetic(n: int, dim: int, queries: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

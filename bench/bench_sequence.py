@@ -15,8 +15,8 @@ import time
 
 import numpy as np
 
-from i2p_rec_core.search import search, squared_distances, squared_norms
-from i2p_rec_core.sequence import SequenceConfig, SequenceMatcher
+from i2p_rec_core.retrieval.search import search, squared_distances, squared_norms
+from i2p_rec_core.retrieval.sequence import SequenceConfig, SequenceMatcher
 
 
 def main() -> None:

@@ -24,13 +24,13 @@ from pathlib import Path
 import numpy as np
 
 from i2p_rec_core.calib import CameraModel
-from i2p_rec_core.datasets.synth import generate_sequence, make_world, render_frame
-from i2p_rec_core.datasets.synth.drive import T_CAM0_VELO
-from i2p_rec_core.datasets.synth.generate import camera_pose
-from i2p_rec_core.datasets.synth.lidar import scan
-from i2p_rec_core.datasets.synth.render import PinholeGrid, render_camera
-from i2p_rec_core.datasets.synth.writer import CAMERA_X
 from i2p_rec_core.depth import SgbmDepth
+from i2p_rec_core.jobs.synth import generate_sequence, make_world, render_frame
+from i2p_rec_core.jobs.synth.drive import T_CAM0_VELO
+from i2p_rec_core.jobs.synth.generate import camera_pose
+from i2p_rec_core.jobs.synth.lidar import scan
+from i2p_rec_core.jobs.synth.render import PinholeGrid, render_camera
+from i2p_rec_core.jobs.synth.writer import CAMERA_X
 
 
 def _timed(fn):

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from i2p_rec_core.train import DataSpec, TrainConfig, load_frame_set, train
+from i2p_rec_core.jobs.train import DataSpec, TrainConfig, load_frame_set, train
 
 
 def main() -> int:

@@ -53,11 +53,22 @@ def transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return out
 
 
+def _directions(u: np.ndarray, v: np.ndarray, camera: CameraModel) -> np.ndarray:
+    """float64 [..., 3] BEV-frame direction ``R K^-1 [u, v, 1]`` of pixels (u, v): the point at unit depth,
+    less the camera centre. The one place eq. 2's ``K^-1`` and ``R`` are applied."""
+    cam = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones(np.shape(u))], axis=-1)
+    return cam @ camera.T_bev_cam[:3, :3].T
+
+
 def backproject(u: np.ndarray, v: np.ndarray, depth: np.ndarray, camera: CameraModel) -> np.ndarray:
-    """float64 [N, 3] BEV-frame points of pixels (u, v) at depths d: eq. 2, K^-1 [u d, v d, d]."""
-    z = np.asarray(depth, dtype=np.float64)
-    x_cam = np.stack([(u - camera.cx) * z / camera.fx, (v - camera.cy) * z / camera.fy, z], axis=1)
-    return transform(camera.T_bev_cam, x_cam)
+    """float64 [N, 3] BEV-frame points of pixels (u, v) at depths d (paper eq. 2): ``R K^-1 [u d, v d, d] + t``.
+
+    For any pixel coordinates; :func:`depth_to_points` and :func:`depth_window_xy` are the same formula
+    over a whole depth map, through per-pixel rays cached per camera.
+    """
+    z = np.asarray(depth, dtype=np.float64)[:, None]
+    return _directions(np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64), camera) * z \
+        + camera.T_bev_cam[:3, 3]
 
 
 def project(points_bev: np.ndarray, camera: CameraModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -66,25 +77,17 @@ def project(points_bev: np.ndarray, camera: CameraModel) -> tuple[np.ndarray, np
     return camera.fx * p[:, 0] / p[:, 2] + camera.cx, camera.fy * p[:, 1] / p[:, 2] + camera.cy, p[:, 2]
 
 
-def _pixel_rays(camera: CameraModel, stride: int) -> np.ndarray:
-    """float32 [H', W', 3] BEV-frame direction of each (strided) pixel at unit depth, cached per camera."""
-    def make() -> np.ndarray:
-        v, u = np.mgrid[0:camera.height:stride, 0:camera.width:stride]
-        cam = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones(u.shape)], axis=-1)
-        return (cam @ camera.T_bev_cam[:3, :3].T).astype(np.float32)
-
-    return _cached_rays(('interleaved', stride), camera, make)
-
-
 _RAY_CACHE: dict[tuple, np.ndarray] = {}
 
 
-def _cached_rays(kind: tuple, camera: CameraModel, make) -> np.ndarray:
-    """``make()`` once per (kind, camera), kept in a small cache (the oldest of 8 entries goes first)."""
-    key = (*kind, camera.K.tobytes(), camera.width, camera.height, camera.T_bev_cam.tobytes())
+def _pixel_rays(camera: CameraModel) -> np.ndarray:
+    """float32 [3, H, W]: :func:`_directions` of every pixel, each component contiguous; cached per camera
+    (the oldest of 8 entries goes first), because every query frame needs them."""
+    key = (camera.K.tobytes(), camera.width, camera.height, camera.T_bev_cam.tobytes())
     rays = _RAY_CACHE.get(key)
     if rays is None:
-        rays = make()
+        v, u = np.mgrid[0:camera.height, 0:camera.width]
+        rays = np.ascontiguousarray(np.moveaxis(_directions(u, v, camera).astype(np.float32), -1, 0))
         if len(_RAY_CACHE) >= 8:
             _RAY_CACHE.pop(next(iter(_RAY_CACHE)))
         _RAY_CACHE[key] = rays
@@ -94,13 +97,12 @@ def _cached_rays(kind: tuple, camera: CameraModel, make) -> np.ndarray:
 def depth_to_points(depth: np.ndarray, camera: CameraModel, stride: int = 1) -> np.ndarray:
     """float32 [N, 3] BEV-frame points of every valid (> 0) depth pixel (every ``stride``-th), row-major order.
 
-    The same points as :func:`backproject` of the valid pixels (to float32 precision), computed as
-    ``ray(u, v) * d + t`` with per-pixel rays cached per camera, because this runs on every query
-    frame (~450k pixels).
+    :func:`backproject` of the valid pixels (to float32 precision), computed as ``ray(u, v) * d + t``.
     """
     d = np.ascontiguousarray(depth[::stride, ::stride]).ravel()
     idx = np.flatnonzero(d > 0)
-    pts = _pixel_rays(camera, stride).reshape(-1, 3)[idx]
+    rays = _pixel_rays(camera)[:, ::stride, ::stride].reshape(3, -1)
+    pts = np.ascontiguousarray(rays[:, idx].T)
     pts *= d[idx, None]
     pts += camera.T_bev_cam[:3, 3].astype(np.float32)
     return pts
@@ -114,7 +116,7 @@ def depth_window_xy(depth: np.ndarray, camera: CameraModel, config: BevConfig) -
     ~6x faster on a 1226x370 frame, and this runs on every query.
     """
     d = np.asarray(depth, dtype=np.float32)
-    rays = _planar_rays(camera)
+    rays = _pixel_rays(camera)
     t = camera.T_bev_cam[:3, 3].astype(np.float32)
     x = rays[0] * d
     x += t[0]
@@ -130,11 +132,6 @@ def depth_window_xy(depth: np.ndarray, camera: CameraModel, config: BevConfig) -
     keep &= z >= config.z_min
     keep &= z < config.z_max
     return x[keep], y[keep]
-
-
-def _planar_rays(camera: CameraModel) -> np.ndarray:
-    """float32 [3, H, W]: :func:`_pixel_rays` (stride 1) with each component contiguous, cached per camera."""
-    return _cached_rays(('planar',), camera, lambda: np.ascontiguousarray(np.moveaxis(_pixel_rays(camera, 1), -1, 0)))
 
 
 def points_to_camera(points_bev: np.ndarray, camera: CameraModel) -> np.ndarray:

@@ -6,6 +6,9 @@ turning an I/O or parse failure into a domain error.
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Callable
+
 __all__ = [
     'CalibrationError',
     'ConfigError',
@@ -14,6 +17,7 @@ __all__ = [
     'DepthError',
     'I2PRecError',
     'ModelError',
+    'run_command',
 ]
 
 
@@ -43,3 +47,16 @@ class DatabaseError(I2PRecError):
 
 class ConfigError(I2PRecError):
     """A parameter or option has a bad value."""
+
+
+def run_command(prog: str, run: Callable[[], int | None]) -> int:
+    """The command line's exit code of ``run()``: its own, or 2 with one line ``PROG: error: ...`` on stderr
+    for an :class:`I2PRecError` (bad input never ends in a traceback), 130 on Ctrl-C."""
+    try:
+        return int(run() or 0)
+    except I2PRecError as err:
+        print(f'{prog}: error: {err}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f'{prog}: interrupted', file=sys.stderr)
+        return 130

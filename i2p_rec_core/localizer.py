@@ -1,9 +1,9 @@
-"""The one object the CLI, the offline replay and the ROS node call: image(s) in, ranked map poses out.
+"""The one object the CLI, the offline replay, the evaluation and the ROS node call: a frame in, ranked map poses out.
 
-Built once from a map + describer + depth estimator; each call walks the data path
-``depth -> cloud -> BEV -> descriptor -> search`` and reports the time of every stage.
-The stages are the functions of :mod:`i2p_rec_core.pipeline` called one by one, so the BEV a
-query gets is exactly ``pipeline.depth_bev``'s.
+Built once from a map + describer + depth estimator; :meth:`Localizer.localize` walks the data path
+``depth -> cloud -> BEV -> descriptor -> search -> BEV check -> confidence`` for one :class:`Query` and
+reports the time of every stage. The geometric stages are those of :mod:`i2p_rec_core.pipeline` called one
+by one, so the BEV a query gets is exactly ``pipeline.depth_bev``'s.
 """
 
 from __future__ import annotations
@@ -12,22 +12,72 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
 from .bev import BevConfig, bev_from_xy, bev_image
 from .calib import CameraModel
 from .cloud import crop_window, depth_window_xy
-from .confidence import CONFIDENCE_ROWS, place_confidence
-from .database import MapDatabase
 from .depth.base import DepthEstimator, check_depth
 from .errors import ConfigError, DepthError
+from .map import MapDatabase
 from .model.base import Describer
-from .search import SearchIndex, squared_distances
-from .sequence import SequenceConfig, SequenceMatcher
-from .verify import VerifyConfig, verify_ranking
+from .retrieval.check import VerifyConfig, verify_ranking
+from .retrieval.confidence import CONFIDENCE_ROWS, place_confidence
+from .retrieval.search import SearchIndex, squared_distances
+from .retrieval.sequence import SequenceConfig, SequenceMatcher
 
-__all__ = ['Candidate', 'LocalizeResult', 'Localizer', 'make_depth']
+__all__ = ['Candidate', 'LocalizeResult', 'Localizer', 'Query', 'QueryKind', 'make_depth']
+
+QueryKind = Literal['stereo', 'mono', 'depth', 'cloud', 'bev']
+
+
+@dataclass(frozen=True)
+class Query:
+    """One frame to localize; make it with a constructor, which says what the frame gives:
+
+    * :meth:`stereo` - rectified uint8 left/right images ([H, W] or [H, W, 3]) of ``camera``;
+    * :meth:`mono` - one uint8 image (through the mono depth back-end);
+    * :meth:`from_depth` - a float [H, W] metric depth map of ``camera`` (0 = none), e.g. the LiDAR oracle;
+    * :meth:`from_cloud` - float [N, >=3] points already in the BEV frame (x right, y forward, z up);
+    * :meth:`from_bev` - a ready float32 [rows, cols] BEV image (describe + search only).
+    """
+
+    kind: QueryKind
+    camera: CameraModel | None = None
+    left: np.ndarray | None = None
+    right: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    points: np.ndarray | None = None
+    bev: np.ndarray | None = None
+
+    @classmethod
+    def stereo(cls, left: np.ndarray, right: np.ndarray, camera: CameraModel) -> Query:
+        return cls('stereo', camera, left=left, right=right)
+
+    @classmethod
+    def mono(cls, image: np.ndarray, camera: CameraModel) -> Query:
+        return cls('mono', camera, left=image)
+
+    @classmethod
+    def from_depth(cls, depth: np.ndarray, camera: CameraModel) -> Query:
+        return cls('depth', camera, depth=depth)
+
+    @classmethod
+    def from_cloud(cls, points_bev: np.ndarray) -> Query:
+        pts = np.asarray(points_bev)
+        if pts.ndim != 2 or pts.shape[1] < 3:
+            msg = f'points must be [N, >=3] in the BEV frame, got shape {pts.shape}'
+            raise ConfigError(msg)
+        if not np.all(np.isfinite(pts[:, :3])):
+            msg = 'points hold NaN or inf'
+            raise ConfigError(msg)
+        return cls('cloud', points=pts)
+
+    @classmethod
+    def from_bev(cls, bev: np.ndarray) -> Query:
+        return cls('bev', bev=np.asarray(bev, dtype=np.float32))
 
 
 @dataclass(frozen=True)
@@ -41,7 +91,7 @@ class Candidate:
         distance: L2 distance between the (normalised) descriptors.
         pose: float64 [4, 4] base_link -> map.
         position: float64 [3]; orientation: float64 [4] (qx, qy, qz, qw).
-        check: the BEV check's cosine (:mod:`i2p_rec_core.verify`), None where the scan was not checked.
+        check: the BEV check's cosine (:mod:`i2p_rec_core.retrieval.check`), None where the scan was not checked.
     """
 
     rank: int
@@ -64,7 +114,7 @@ class LocalizeResult:
     """Ranked candidates (best first), per-stage times in ms and the query BEV (float32 [rows, cols]).
 
     ``confidence``: how distinct the top-1's place is from the best other place in the map, in [0, 1]
-    (:mod:`i2p_rec_core.confidence`); None when the map holds no other row.
+    (:mod:`i2p_rec_core.retrieval.confidence`); None when the map holds no other (allowed) row.
     """
 
     candidates: list[Candidate]
@@ -88,19 +138,20 @@ def make_depth(spec: str | DepthEstimator | None, require: str | None = 'stereo'
 
 
 class Localizer:
-    """Map + describer + depth -> ``localize_*`` calls returning :class:`LocalizeResult`.
+    """Map + describer + depth -> :meth:`localize` of one :class:`Query` -> :class:`LocalizeResult`.
 
     Args:
         database: the loaded map; it must have been built by ``describer`` (checked).
         describer: BEV -> descriptor (training-free or a DescriptorNet).
-        depth: stereo depth estimator (default SGBM) for ``localize_stereo``.
-        mono_depth: monocular depth estimator for ``localize_mono`` (none until Step 7).
+        depth: stereo depth estimator (default SGBM) for stereo queries.
+        mono_depth: monocular depth estimator for mono queries (None: mono queries are refused).
         top_k: candidates returned by default.
         bev_config: the query BEV; default (and it must equal) the describer's.
         index: None for exact numpy search, or a FAISS :class:`SearchIndex` kind/object over the map.
         verify: the BEV check of the first candidates (default ``VerifyConfig()``: top 10 within 5 m);
             it runs when the map stores BEVs and ``verify.k > 1``.
-        sequence: sequence matching over the last queries (:mod:`i2p_rec_core.sequence`; default off).
+        sequence: sequence matching over the last queries (:mod:`i2p_rec_core.retrieval.sequence`; default
+            off).
             When on, the Localizer keeps the stream's history: give each query its ``stamp``, one
             Localizer per stream, in stamp order (``reset_sequence`` starts a new stream).
     """
@@ -174,7 +225,7 @@ class Localizer:
                 model or an explicit path whose weights hash matches the map's).
             depth: a back-end name (``sgbm``, ...; see :mod:`i2p_rec_core.depth.factory`) or an estimator;
                 None means SGBM too.
-            mono_depth: a mono back-end name (``mono``, ``mono:PATH``, ...) or estimator for ``localize_mono``.
+            mono_depth: a mono back-end name (``mono``, ``mono:PATH``, ...) or estimator for mono queries.
             torch_threads: torch intra-op threads for the query networks (None leaves torch's setting).
             verify: the BEV check (see the class).
             sequence: sequence matching (see the class).
@@ -186,114 +237,114 @@ class Localizer:
         return cls(database, describer, make_depth(depth), make_depth(mono_depth, 'mono'), top_k, index=index,
                    torch_threads=torch_threads, verify=verify, sequence=sequence)
 
-    # The stages -------------------------------------------------------------------------------------------
+    # The one entry point -----------------------------------------------------------------------------
 
-    def localize_stereo(
-        self, left: np.ndarray, right: np.ndarray, camera: CameraModel, top_k: int | None = None,
-        stamp: float | None = None,
-    ) -> LocalizeResult:
-        """Rectified uint8 left/right images ([H, W] or [H, W, 3]) of ``camera`` -> ranked map poses.
+    def localize(self, query: Query, top_k: int | None = None, stamp: float | None = None,
+                 allowed: np.ndarray | None = None) -> LocalizeResult:
+        """One frame -> ranked map poses: ``depth -> cloud -> BEV -> descriptor -> search -> check``.
 
-        ``stamp`` (seconds): the image time, used by sequence matching (every ``localize_*`` takes it).
+        Args:
+            query: what the frame gives (:class:`Query`: a stereo pair, a mono image, or a depth map,
+                cloud or BEV computed elsewhere); the stages it already holds are skipped (timed as 0).
+            top_k: candidates returned (default: the Localizer's).
+            stamp: the frame's time in seconds, for sequence matching (one Localizer per stream, in order).
+            allowed: bool [N], the map rows this query may be answered by (an evaluation protocol's
+                exclusions, e.g. the query's own pass in a revisit test); None = every row. The ranking,
+                the BEV check and the confidence all see the allowed rows only.
         """
         t0 = self.clock()
-        depth = self.depth.estimate(left, right, camera)
-        return self._from_depth(depth, camera, top_k, t0, self.clock(), stamp)
-
-    def localize_mono(self, image: np.ndarray, camera: CameraModel, top_k: int | None = None,
-                      stamp: float | None = None) -> LocalizeResult:
-        """One uint8 image -> ranked map poses, through the mono depth backend."""
-        if self.mono_depth is None:
-            msg = ('no mono depth backend configured: localize_mono needs a monocular depth estimator '
-                   '(pass mono_depth=...); use localize_stereo with a stereo pair meanwhile')
-            raise DepthError(msg)
-        t0 = self.clock()
-        depth = self.mono_depth.estimate(image, None, camera)
-        return self._from_depth(depth, camera, top_k, t0, self.clock(), stamp)
-
-    def localize_depth(self, depth: np.ndarray, camera: CameraModel, top_k: int | None = None,
-                       stamp: float | None = None) -> LocalizeResult:
-        """Any float [H, W] metric depth map of ``camera`` (0 = none), e.g. the LiDAR oracle -> ranked map poses."""
-        t0 = self.clock()
-        depth = check_depth(depth, (camera.height, camera.width), 'localize_depth')
-        return self._from_depth(depth, camera, top_k, t0, t0, stamp)
-
-    def localize_cloud(self, points_bev: np.ndarray, top_k: int | None = None,
-                       stamp: float | None = None) -> LocalizeResult:
-        """float [N, >=3] points already in the BEV frame (x right, y forward, z up) -> ranked map poses."""
-        t0 = self.clock()
-        pts = np.asarray(points_bev)
-        if pts.ndim != 2 or pts.shape[1] < 3:
-            msg = f'points must be [N, >=3] in the BEV frame, got shape {pts.shape}'
-            raise ConfigError(msg)
-        if not np.all(np.isfinite(pts[:, :3])):
-            msg = 'points hold NaN or inf'
-            raise ConfigError(msg)
-        pts = crop_window(pts[:, :3], self.bev_config)
-        return self._from_points(pts, top_k, {'depth': 0.0}, t0, self.clock(), stamp)
-
-    def localize_bev(self, bev: np.ndarray, top_k: int | None = None, stamp: float | None = None) -> LocalizeResult:
-        """A ready float32 [rows, cols] BEV image -> ranked map poses (describe + search only)."""
-        t0 = self.clock()
-        bev = np.asarray(bev, dtype=np.float32)
-        return self._describe_and_search(bev, top_k, {'depth': 0.0, 'cloud': 0.0, 'bev': 0.0}, t0, stamp)
-
-    def _from_depth(self, depth: np.ndarray, camera: CameraModel, top_k, t0: float, t1: float,
-                    stamp: float | None) -> LocalizeResult:
+        allowed = self._check_allowed(allowed)
+        kind = query.kind
+        if kind == 'bev':
+            bev = np.asarray(query.bev, dtype=np.float32)
+            return self._describe_and_search(bev, top_k, {'depth': 0.0, 'cloud': 0.0, 'bev': 0.0}, t0, stamp,
+                                             allowed)
+        if kind == 'cloud':
+            pts = crop_window(query.points[:, :3], self.bev_config)
+            t2 = self.clock()
+            bev = bev_image(pts, self.bev_config)
+            t3 = self.clock()
+            timing = {'depth': 0.0, 'cloud': (t2 - t0) * 1000, 'bev': (t3 - t2) * 1000}
+            return self._describe_and_search(bev, top_k, timing, t0, stamp, allowed)
+        camera = query.camera
+        if kind == 'depth':
+            depth = check_depth(query.depth, (camera.height, camera.width), 'localize')
+            t1 = t0
+        else:
+            estimator = self.depth if kind == 'stereo' else self.mono_depth
+            if estimator is None:
+                msg = ('no mono depth backend configured: a mono query needs a monocular depth estimator '
+                       '(pass mono_depth=...); localize a stereo pair meanwhile')
+                raise DepthError(msg)
+            depth = estimator.estimate(query.left, query.right, camera)
+            t1 = self.clock()
         # pipeline.depth_bev, stage by stage
         x, y = depth_window_xy(depth, camera, self.bev_config)
         t2 = self.clock()
         bev = bev_from_xy(x, y, self.bev_config)
         t3 = self.clock()
         timing = {'depth': (t1 - t0) * 1000, 'cloud': (t2 - t1) * 1000, 'bev': (t3 - t2) * 1000}
-        return self._describe_and_search(bev, top_k, timing, t0, stamp)
+        return self._describe_and_search(bev, top_k, timing, t0, stamp, allowed)
 
-    def _from_points(self, pts: np.ndarray, top_k, timing: dict, t0: float, t1: float,
-                     stamp: float | None) -> LocalizeResult:
-        t2 = self.clock()
-        bev = bev_image(pts, self.bev_config)
-        t3 = self.clock()
-        timing = {**timing, 'cloud': (t2 - t1) * 1000, 'bev': (t3 - t2) * 1000}
-        return self._describe_and_search(bev, top_k, timing, t0, stamp)
+    def _check_allowed(self, allowed: np.ndarray | None) -> np.ndarray | None:
+        if allowed is None:
+            return None
+        a = np.asarray(allowed)
+        if a.shape != (len(self.database),) or a.dtype != bool:
+            msg = f'allowed must be bool [{len(self.database)}] (one flag per map row), got {a.dtype} {list(a.shape)}'
+            raise ConfigError(msg)
+        return a
 
     def reset_sequence(self) -> None:
         """Forget the query history of sequence matching (a new stream starts)."""
         self._matcher.reset()
 
-    def _search(self, query: np.ndarray, n: int, stamp: float | None) -> tuple[np.ndarray, np.ndarray]:
-        """The first ``n`` map rows and their distances: the index's, or with sequence matching the
-        sequence distances of an exact search over every row."""
+    def _search(self, query: np.ndarray, n: int, stamp: float | None,
+                allowed: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The first ``n`` allowed map rows and their distances (int64 [n'], float32 [n'], best first): the
+        index's, or with sequence matching the sequence distances of an exact search over every row."""
         db = self.database
-        if not self.sequence.enabled:
-            return db.search(query, n, self.index)
-        single = np.sqrt(squared_distances(query, db.descriptors, db.squared_norms)[0])
-        seq = self._matcher.push(single, stamp)
-        n = min(n, len(seq))
-        order = np.argpartition(seq, n - 1)[:n] if n < len(seq) else np.arange(len(seq))
-        order = order[np.argsort(seq[order], kind='stable')]
-        return order[None], seq[order][None].astype(np.float32)
+        if self.sequence.enabled:
+            single = np.sqrt(squared_distances(query, db.descriptors, db.squared_norms)[0])
+            seq = self._matcher.push(single, stamp)  # the history holds every row; the mask only picks answers
+            if allowed is not None:
+                seq = np.where(allowed, seq, np.inf)
+            n = min(n, len(seq) if allowed is None else int(allowed.sum()))
+            if n <= 0:
+                return np.zeros(0, np.int64), np.zeros(0, np.float32)
+            order = np.argpartition(seq, n - 1)[:n] if n < len(seq) else np.arange(len(seq))
+            order = order[np.argsort(seq[order], kind='stable')]
+            return order, seq[order].astype(np.float32)
+        # Enough rows that the first n allowed ones are among them (exact search).
+        excluded = 0 if allowed is None else len(allowed) - int(allowed.sum())
+        idx, dist = db.search(query, min(len(db), n + excluded), self.index)
+        idx, dist = idx[0], dist[0]
+        keep = idx >= 0
+        if allowed is not None:
+            keep &= allowed[np.clip(idx, 0, None)]
+        return idx[keep][:n], dist[keep][:n]
 
-    def _describe_and_search(self, bev: np.ndarray, top_k, timing: dict, t0: float,
-                             stamp: float | None = None) -> LocalizeResult:
+    def _describe_and_search(self, bev: np.ndarray, top_k, timing: dict, t0: float, stamp: float | None,
+                             allowed: np.ndarray | None) -> LocalizeResult:
         t3 = self.clock()
         query = self.database.project_queries(self.describer.describe(bev[None]))
         t4 = self.clock()
         k = self.top_k if top_k is None else int(top_k)
         db = self.database
-        idx, dist = self._search(query, max(k, self.verify.k if self.checks else 1, CONFIDENCE_ROWS), stamp)
+        n = max(k, self.verify.k if self.checks else 1, CONFIDENCE_ROWS)
+        idx, dist = self._search(query, n, stamp, allowed)
         t5 = self.clock()
-        keep = idx[0] >= 0
-        idx, dist = idx[0][keep], dist[0][keep]
         check = np.full(len(idx), np.nan, dtype=np.float32)
-        # The confidence looks at the first CONFIDENCE_ROWS rows of the descriptor ranking, however deep
-        # the caller asked, so the node and an offline replay (which asks deeper) agree.
+        # The confidence looks at the first CONFIDENCE_ROWS (allowed) rows of the descriptor ranking, however
+        # deep the caller asked, so the node and an offline replay (which asks deeper) agree.
         conf_rows, conf_dist = idx[:CONFIDENCE_ROWS], dist[:CONFIDENCE_ROWS]
+        t6 = t5  # a check that does not run takes no time
         if self.checks:
             new, check = verify_ranking(idx[None], bev[None], db.bevs, db.positions, self.verify)
             where = {int(i): j for j, i in enumerate(idx)}
             dist = dist[[where[int(i)] for i in new[0]]]
             idx, check = new[0], check[0]
-        t6 = self.clock()
+            t6 = self.clock()
         confidence = None  # tens of microseconds: counted in 'total' only
         if len(idx):
             if idx[0] not in conf_rows:  # a check deeper than CONFIDENCE_ROWS moved the answer up

@@ -1,9 +1,9 @@
 """i2p_rec_ros: the rclpy adapter around the core's Localizer (``place_node``).
 
-Importing the package does not import rclpy; ``i2p_rec_ros.place_node`` does.
+Importing the package does not import rclpy; ``i2p_rec_ros.place_node`` does. The frame path the node
+shares with the offline replay (messages -> Localizer -> messages, stereo pairing) is in :mod:`msg_tools`.
 """
 
-from .sync import Drop, StereoPair, StereoSynchronizer
 from .worker import LatestFrameWorker
 
-__all__ = ['Drop', 'LatestFrameWorker', 'StereoPair', 'StereoSynchronizer']
+__all__ = ['LatestFrameWorker']

@@ -1,10 +1,11 @@
 """place_node: camera images in, ranked map poses out (a thin rclpy adapter around the core's Localizer).
 
 Parameters -> one :class:`~i2p_rec_core.localizer.Localizer` built at start. Image callbacks pair
-stereo images by stamp (:class:`~i2p_rec_ros.sync.StereoSynchronizer`) and hand the newest frame
+stereo images by stamp (:class:`~msg_tools.sync.StereoSynchronizer`) and hand the newest frame
 to a worker thread (:class:`~i2p_rec_ros.worker.LatestFrameWorker`), which does
-msg -> numpy -> Localizer -> msg. Frames that arrive while one is processed replace each other
-(counted as dropped), so the node never builds a backlog.
+msg -> numpy -> Localizer -> msg through :func:`msg_tools.frame.answer_frame`, the function the offline
+replay uses too. Frames that arrive while one is processed replace each other (counted as dropped), so
+the node never builds a backlog.
 
 Subscriptions (relative, remappable): stereo ``left/image_rect``, ``left/camera_info``,
 ``right/image_rect``, ``right/camera_info``; mono ``image``, ``camera_info``.
@@ -30,118 +31,40 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
-from i2p_rec_core.confidence import confident_enough
 from i2p_rec_core.errors import ConfigError, I2PRecError
-from msg_tools import (
-    RclpyTypes,
-    camera_image_to_numpy,
-    camera_info_to_camera,
-    candidates_to_pose_array,
-    candidates_to_pose_with_covariance,
-    candidates_to_scores,
-    numpy_to_image,
-    stamp_to_ns,
-)
+from msg_tools import RclpyTypes, StereoSynchronizer, stamp_to_ns
+from msg_tools.frame import FrameInput, OutputConfig, answer_frame
 
 from .diagnostics import NodeStats, diagnostic_array
-from .sync import StereoSynchronizer
+from .params import PARAMETERS, NodeParams, Param, usage
 from .worker import LatestFrameWorker
 
-__all__ = ['PARAMETERS', 'NodeParams', 'PlaceNode', 'main']
+__all__ = ['PARAMETERS', 'NodeParams', 'PlaceNode', 'declare_parameters', 'main', 'usage']
 
-_S, _I, _D, _B = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGER,
-                  ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_BOOL)
-
-#: name -> (default, type, description, constraints); config/place_node.yaml holds the same defaults.
-PARAMETERS: dict[str, tuple[Any, int, str, dict]] = {
-    'map_dir': ('', _S, 'Map directory written by `i2p-rec build-map` (required).', {}),
-    'model_path': ('', _S, "Descriptor model file; '' = the model the map was built with.", {}),
-    'mode': ('stereo', _S, "'stereo' (left/right image_rect + camera_info) or 'mono' (image + camera_info).",
-             {'additional_constraints': "one of 'stereo', 'mono'"}),
-    'depth_backend': ('', _S, "Depth back-end: sgbm, sgbm-fast, mono, mono:PATH, torchscript:PATH or onnx:PATH; "
-                      "'' = sgbm-fast (half-resolution SGBM) in mode stereo, mono (the shipped network) in "
-                      "mode mono.", {}),
-    'top_k': (10, _I, 'Number of ranked candidates published per frame.',
-              {'integer_range': [IntegerRange(from_value=1, to_value=1000, step=1)]}),
-    'check_k': (10, _I, 'BEV check: re-rank the first check_k retrieved scans within check_radius of the top-1 '
-                'by full-resolution BEV similarity (maps built with BEVs); 0 = off.',
-                {'integer_range': [IntegerRange(from_value=0, to_value=1000, step=1)]}),
-    'check_radius': (5.0, _D, 'BEV check radius [m]: how far the check may move the answer.',
-                     {'floating_point_range': [FloatingPointRange(from_value=0.0, to_value=1000.0, step=0.0)]}),
-    'sequence_length': (1, _I, 'Sequence matching: score map scans along a line through the last sequence_length '
-                        'processed frames and the map drive order (SeqSLAM-style; frames must arrive in order, at '
-                        'up to twice the map spacing); 1 = off, each frame alone.',
-                        {'integer_range': [IntegerRange(from_value=1, to_value=100, step=1)]}),
-    'frame_id': ('map', _S, 'frame_id of the published poses (the map frame).', {}),
-    'qos': ('sensor_data', _S, "QoS of the input subscriptions: 'sensor_data' (best effort) or 'reliable'.",
-            {'additional_constraints': "one of 'sensor_data', 'reliable'"}),
-    'sync_slop': (0.01, _D, 'Largest left/right stamp difference [s] accepted as one stereo pair.',
-                  {'floating_point_range': [FloatingPointRange(from_value=0.0, to_value=1.0, step=0.0)]}),
-    'sync_queue_size': (5, _I, 'Unpaired stereo images kept per side while waiting for a partner.',
-                        {'integer_range': [IntegerRange(from_value=1, to_value=100, step=1)]}),
-    'max_rate': (0.0, _D, 'Most frames processed per second; 0 = as many as the Localizer manages.',
-                 {'floating_point_range': [FloatingPointRange(from_value=0.0, to_value=1000.0, step=0.0)]}),
-    'publish_best_pose': (True, _B, 'Publish best_pose (PoseWithCovarianceStamped; remap to /initialpose).', {}),
-    'min_confidence': (0.0, _D, "Publish best_pose only for answers whose confidence (1 - the answer's descriptor "
-                       "distance / the best other place's, 20 m or more away) is at least this; candidates are "
-                       "always published. 0 = every answer. `i2p-rec evaluate` reports the value that keeps a "
-                       "given precision.",
-                       {'floating_point_range': [FloatingPointRange(from_value=0.0, to_value=1.0, step=0.0)]}),
-    'publish_bev': (False, _B, 'Publish the query BEV as a mono8 debug image on bev.', {}),
-    'diagnostics_period': (1.0, _D, 'Seconds between /diagnostics messages.',
-                           {'floating_point_range': [FloatingPointRange(from_value=0.05, to_value=3600.0,
-                                                                        step=0.0)]}),
-    'warn_period': (5.0, _D, 'Seconds between two warnings about the same input problem.',
-                    {'floating_point_range': [FloatingPointRange(from_value=0.0, to_value=3600.0, step=0.0)]}),
-}
+_TYPE = {'string': ParameterType.PARAMETER_STRING, 'integer': ParameterType.PARAMETER_INTEGER,
+         'double': ParameterType.PARAMETER_DOUBLE, 'bool': ParameterType.PARAMETER_BOOL}
 
 
-@dataclass(frozen=True)
-class NodeParams:
-    """The node's parameters, read once at start (see :data:`PARAMETERS`)."""
-
-    map_dir: str
-    model_path: str
-    mode: str
-    depth_backend: str
-    top_k: int
-    check_k: int
-    check_radius: float
-    sequence_length: int
-    frame_id: str
-    qos: str
-    sync_slop: float
-    sync_queue_size: int
-    max_rate: float
-    publish_best_pose: bool
-    min_confidence: float
-    publish_bev: bool
-    diagnostics_period: float
-    warn_period: float
-
-    def __post_init__(self) -> None:
-        if not self.map_dir:
-            msg = 'parameter map_dir is not set (give -p map_dir:=MAP_DIR, a map from `i2p-rec build-map`)'
-            raise ConfigError(msg)
-        if self.mode not in ('stereo', 'mono'):
-            msg = f"parameter mode must be 'stereo' or 'mono', got {self.mode!r}"
-            raise ConfigError(msg)
-        if self.qos not in ('sensor_data', 'reliable'):
-            msg = f"parameter qos must be 'sensor_data' or 'reliable', got {self.qos!r}"
-            raise ConfigError(msg)
-        if not self.frame_id:
-            msg = 'parameter frame_id must not be empty'
-            raise ConfigError(msg)
+def _descriptor(name: str, p: Param) -> ParameterDescriptor:
+    """The rclpy declaration of one :data:`~i2p_rec_ros.params.PARAMETERS` entry: typed, described, read-only,
+    with its range (rcl refuses a value outside it) or its choices (stated; NodeParams checks them)."""
+    limits = {}
+    if p.range is not None and p.type == 'integer':
+        limits['integer_range'] = [IntegerRange(from_value=int(p.range[0]), to_value=int(p.range[1]), step=1)]
+    elif p.range is not None:
+        limits['floating_point_range'] = [FloatingPointRange(from_value=float(p.range[0]),
+                                                             to_value=float(p.range[1]), step=0.0)]
+    elif p.choices is not None:
+        limits['additional_constraints'] = 'one of ' + ', '.join(repr(c) for c in p.choices)
+    return ParameterDescriptor(name=name, type=_TYPE[p.type], description=p.description, read_only=True, **limits)
 
 
 def declare_parameters(node: Node) -> NodeParams:
     """Declare every parameter (typed, described, read-only) and read them; bad values -> ConfigError."""
     values = {}
-    for name, (default, ptype, description, constraints) in PARAMETERS.items():
-        descriptor = ParameterDescriptor(name=name, type=ptype, description=description, read_only=True,
-                                         **constraints)
+    for name, p in PARAMETERS.items():
         try:
-            values[name] = node.declare_parameter(name, default, descriptor).value
+            values[name] = node.declare_parameter(name, p.default, _descriptor(name, p)).value
         except ParameterException as err:
             msg = f'parameter {name}: {err}'
             raise ConfigError(msg) from None
@@ -152,12 +75,7 @@ def declare_parameters(node: Node) -> NodeParams:
 class _Frame:
     """One complete input frame as it waits for the worker (messages still unconverted)."""
 
-    stamp_ns: int
-    header: Any
-    left: Any
-    right: Any | None
-    left_info: Any
-    right_info: Any | None
+    input: FrameInput
     received: float  # time.perf_counter() when the frame was complete
 
 
@@ -177,12 +95,17 @@ class PlaceNode(Node):
         from sensor_msgs.msg import CameraInfo, Image
         from std_msgs.msg import Float32MultiArray
 
+        self.output = OutputConfig(frame_id=p.frame_id, top_k=p.top_k, best_pose=p.publish_best_pose,
+                                   min_confidence=p.min_confidence, bev=p.publish_bev)
         out_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.pub_candidates = self.create_publisher(PoseArray, 'candidates', out_qos)
         self.pub_scores = self.create_publisher(Float32MultiArray, 'candidate_scores', out_qos)
         self.pub_best = self.create_publisher(PoseWithCovarianceStamped, 'best_pose', out_qos) \
             if p.publish_best_pose else None
         self.pub_bev = self.create_publisher(Image, 'bev', QoSProfile(depth=1)) if p.publish_bev else None
+        #: msg_tools.frame output name -> its publisher (an output that is off has none and is never built)
+        self.publishers_by_output = {'candidates': self.pub_candidates, 'candidate_scores': self.pub_scores,
+                                     'best_pose': self.pub_best, 'bev': self.pub_bev}
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', QoSProfile(depth=10))
 
         in_qos = qos_profile_sensor_data if p.qos == 'sensor_data' else QoSProfile(
@@ -215,8 +138,8 @@ class PlaceNode(Node):
     def _build_localizer(self, p: NodeParams):
         from i2p_rec_core.depth.factory import build_depth, default_backend
         from i2p_rec_core.localizer import Localizer
-        from i2p_rec_core.sequence import SequenceConfig
-        from i2p_rec_core.verify import VerifyConfig
+        from i2p_rec_core.retrieval.check import VerifyConfig
+        from i2p_rec_core.retrieval.sequence import SequenceConfig
 
         check = VerifyConfig(p.check_k, p.check_radius)
         sequence = SequenceConfig(length=p.sequence_length)
@@ -258,46 +181,26 @@ class PlaceNode(Node):
             names = ', '.join(self.resolve_topic_name(t) for t in missing)
             self._skip(stamp_ns, f'no CameraInfo received yet on {names}')
             return
-        self.worker.submit(_Frame(stamp_ns, left.header, left, right, self._infos['left'],
-                                  self._infos.get('right'), received))
+        self.worker.submit(_Frame(FrameInput(stamp_ns, left, self._infos['left'], right, self._infos.get('right')),
+                                  received))
 
-    # -- worker thread: msg -> numpy -> Localizer -> msg ------------------------------------------
+    # -- worker thread: msg -> numpy -> Localizer -> msg (msg_tools.frame, shared with the replay) ----------
 
     def _process(self, frame: _Frame) -> None:
-        # Wall clock for latency; the thread's CPU time too, as the node's own cost on a loaded machine.
-        t0, c0 = time.perf_counter(), time.thread_time()
-        stereo = frame.right is not None
         try:
-            camera = camera_info_to_camera(frame.left_info, frame.right_info)
-            left = camera_image_to_numpy(frame.left)
-            if stereo:
-                right = camera_image_to_numpy(frame.right)
-            t1, c1 = time.perf_counter(), time.thread_time()
-            if stereo:
-                result = self.localizer.localize_stereo(left, right, camera, top_k=self.params.top_k,
-                                                        stamp=frame.stamp_ns * 1e-9)
-            else:
-                result = self.localizer.localize_mono(left, camera, top_k=self.params.top_k,
-                                                      stamp=frame.stamp_ns * 1e-9)
+            answer = answer_frame(self.localizer, frame.input, self.output, self.types)
         except I2PRecError as err:
-            self._skip(frame.stamp_ns, str(err))
+            self._skip(frame.input.stamp_ns, str(err))
             return
-        t2, c2 = time.perf_counter(), time.thread_time()
         if not self.context.ok():  # shutting down: the publishers are going
             return
-        stamp = frame.header.stamp
-        cands = result.candidates
-        self.pub_candidates.publish(candidates_to_pose_array(cands, stamp, self.params.frame_id, self.types))
-        self.pub_scores.publish(candidates_to_scores(cands, self.types))
-        withheld = not confident_enough(result.confidence, self.params.min_confidence)
-        if self.pub_best is not None and cands and not withheld:
-            self.pub_best.publish(candidates_to_pose_with_covariance(cands, stamp, self.params.frame_id, self.types))
-        if self.pub_bev is not None:
-            bev = (result.bev.clip(0.0, 1.0) * 255.0 + 0.5).astype('uint8')
-            self.pub_bev.publish(numpy_to_image(bev, 'mono8', stamp, frame.header.frame_id, self.types))
-        t3, c3 = time.perf_counter(), time.thread_time()
-        self.stats.frame_out((t3 - frame.received) * 1e3, (t1 - t0) * 1e3, (t3 - t2) * 1e3, result.timing_ms,
-                             ((c1 - c0) + (c3 - c2)) * 1e3, result.confidence, withheld and self.pub_best is not None)
+        t0, c0 = time.perf_counter(), time.thread_time()
+        for name, msg in answer.messages.items():
+            self.publishers_by_output[name].publish(msg)
+        t1, c1 = time.perf_counter(), time.thread_time()
+        self.stats.frame_out((t1 - frame.received) * 1e3, answer.convert_ms, answer.messages_ms + (t1 - t0) * 1e3,
+                             answer.result.timing_ms, answer.cpu_ms + (c1 - c0) * 1e3, answer.result.confidence,
+                             answer.withheld)
 
     def _on_worker_error(self, err: BaseException) -> None:
         # Not an I2PRecError: a bug or an unexpected input; keep serving and say what it was.
@@ -336,33 +239,6 @@ class PlaceNode(Node):
         # The worker publishes: stop it before the publishers go.
         self.worker.stop()
         super().destroy_node()
-
-
-_USAGE = """\
-place_node: where am I on the LiDAR map? Camera images + CameraInfo in, the top-K map poses out.
-
-usage: place_node [--help] --ros-args -p map_dir:=MAP [--params-file place_node.yaml]
-                  [-p NAME:=VALUE ...] [-r FROM:=TO ...]
-       (or: ros2 run i2p_rec_ros place_node --ros-args ...)
-
-subscribes (relative names, remap with -r): stereo mode  left/image_rect, left/camera_info,
-    right/image_rect, right/camera_info (pairs matched by stamp); mono mode  image, camera_info
-publishes: candidates (geometry_msgs/PoseArray in frame_id, best first, image stamp),
-    candidate_scores (std_msgs/Float32MultiArray, descriptor distances aligned with candidates),
-    best_pose (geometry_msgs/PoseWithCovarianceStamped; remap to /initialpose for AMCL-style localizers),
-    bev (sensor_msgs/Image mono8, when publish_bev), /diagnostics (rates, latency, drops, last error)
-Only the newest frame is processed; frames that arrive meanwhile are dropped (counted), so there is no backlog.
-
-parameters (name (default): meaning):
-"""
-
-
-def usage() -> str:
-    """The ``--help`` text: what the node does, how to run it, its topics and parameters (with defaults)."""
-    lines = [f'  {name} ({default!r}): {description}' for name, (default, _, description, _) in PARAMETERS.items()]
-    return (_USAGE + '\n'.join(lines) + '\n\nA bad map, model or parameter stops the node at start with one line '
-            '(exit code 2); a bad frame is\nskipped with a throttled warning and counted in /diagnostics. '
-            'See docs/place_node.md.')
 
 
 def main(args: list[str] | None = None) -> int:

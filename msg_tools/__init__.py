@@ -3,8 +3,13 @@
 * Conversions between ROS messages and numpy / the core's records. Builders take a *types*
   object (:class:`RosbagsTypes` for bags, :class:`RclpyTypes` for the live node); readers
   accept either family's objects.
+* :class:`StereoSynchronizer`: left/right images paired by stamp (the node's and the replay's).
+* ``frame``: the one frame path of place_node and replay, messages -> Localizer -> messages.
 * ``kitti2bag``: KITTI odometry / raw -> rosbag2 (MCAP or sqlite3).
 * ``replay``: the Localizer over a bag's images -> a results bag with the node's topics.
+
+Nothing here imports rclpy or the node package (an import-linter contract); ``frame`` and ``replay``
+import the core's Localizer, so they are imported by name, not by this package.
 """
 
 from __future__ import annotations
@@ -32,16 +37,20 @@ from .poses import (
     position_quaternion_to_pose,
     transform_to_matrix,
 )
+from .sync import Drop, StereoPair, StereoSynchronizer
 from .types import MESSAGE_TYPES, MessageTypes, RclpyTypes, RosbagsTypes, msgtype_of
 
 __all__ = [
     'IMAGE_ENCODINGS',
     'MESSAGE_TYPES',
     'BagError',
+    'Drop',
     'MessageError',
     'MessageTypes',
     'RclpyTypes',
     'RosbagsTypes',
+    'StereoPair',
+    'StereoSynchronizer',
     'camera_image_to_numpy',
     'camera_info_to_camera',
     'camera_to_camera_info',

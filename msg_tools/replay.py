@@ -1,8 +1,9 @@
 """Offline replay: a bag's camera topics through the Localizer -> a results bag with the node's topics.
 
 For every stereo pair (paired by header stamp with the node's own
-:class:`~i2p_rec_ros.sync.StereoSynchronizer`, so offline and live pair the same way) or mono
-image, the results bag gets exactly what ``place_node`` publishes:
+:class:`~msg_tools.sync.StereoSynchronizer`, so offline and live pair the same way) or mono
+image, :func:`msg_tools.frame.answer_frame` (the node's frame path) gives the messages, and the
+results bag gets exactly what ``place_node`` publishes:
 
 * ``/candidates`` geometry_msgs/PoseArray, top-K map poses best first, frame ``map``,
   stamp = the left image's stamp;
@@ -13,8 +14,8 @@ image, the results bag gets exactly what ``place_node`` publishes:
 
 The node's ``/diagnostics`` describe a live input stream (rates, latency) and are not replayed.
 Receive times in the results bag are the image stamps. When the input bag carries ground-truth
-poses, recall metrics (:func:`i2p_rec_core.evaluate.evaluate_retrieval`) are computed against
-the map's poses.
+poses, each frame's pose is returned with the result (``ReplayResult.ground_truth``) for an offline
+job to score (``i2p-rec replay`` prints recall against the map's poses).
 
 Robustness: a missing input topic is an error before anything is written; a truncated bag is
 read up to the cut (:func:`msg_tools.bag.read_messages`) and reported; unpairable stereo images,
@@ -44,10 +45,8 @@ from i2p_rec_core.errors import DataError, I2PRecError
 from . import topics as T
 from .bag import BagWriter, ReadStats, custom_data, open_reader, read_messages
 from .camera_info import camera_info_to_camera
-from .candidates import candidates_to_pose_array, candidates_to_pose_with_covariance, candidates_to_scores
 from .errors import BagError
 from .header import stamp_to_ns
-from .image import camera_image_to_numpy, numpy_to_image
 from .pointcloud import pointcloud2_to_numpy
 from .poses import pose_to_matrix, transform_to_matrix
 from .types import RosbagsTypes
@@ -107,18 +106,27 @@ class FrameResult:
 
 @dataclass(frozen=True)
 class ReplayResult:
-    """What a replay did: frames, skips, metrics, timing, the results bag."""
+    """What a replay did: frames, skips, the bag's ground truth per frame, timing, the results bag.
+
+    ``ground_truth``: float64 [Q, 4, 4], each localized frame's ground-truth pose from the bag (NaN where
+    none lies within ``gt_slop_s``), None when the bag has no ground-truth topic. The recall figures against
+    it are an offline job's (:func:`i2p_rec_core.jobs.evaluate.replay_metrics`, what ``i2p-rec replay`` prints).
+    """
 
     out: Path
     frames: list[FrameResult]
     skipped: dict[str, int]
     truncated: str
-    metrics: dict | None
-    gt_positions: np.ndarray | None  # float64 [Q, 3] per frame (NaN where no GT), when the bag has GT
+    ground_truth: np.ndarray | None
     timing_ms: dict[str, float]
     messages_written: int
     seconds: float
     extra: dict = field(default_factory=dict)
+
+    @property
+    def gt_positions(self) -> np.ndarray | None:
+        """float64 [Q, 3] ground-truth positions per frame (NaN where none), or None."""
+        return None if self.ground_truth is None else self.ground_truth[:, :3, 3]
 
     def to_dict(self) -> dict:
         """JSON-ready summary plus one record per frame."""
@@ -127,7 +135,6 @@ class ReplayResult:
             'frames_localized': len(self.frames),
             'skipped': self.skipped,
             'truncated': self.truncated,
-            'metrics': self.metrics,
             'timing_ms_mean': {k: round(v, 3) for k, v in self.timing_ms.items()},
             'messages_written': self.messages_written,
             'seconds': round(self.seconds, 3),
@@ -243,7 +250,7 @@ def build_map_from_bag(
 
     from i2p_rec_core.bev import bev_image
     from i2p_rec_core.cloud import lidar_points
-    from i2p_rec_core.database import MapScan, build_map
+    from i2p_rec_core.mapping import MapScan, build_map
 
     bag = Path(bag)
     reader = open_reader(bag)
@@ -317,7 +324,7 @@ class _Pending:
 def replay_bag(
     bag: str | Path, localizer: Any, out: str | Path, *, mode: str = 'stereo', top_k: int | None = None,
     topics: ReplayTopics = ReplayTopics(), sync_slop_s: float = 0.01, sync_queue_size: int = 5,
-    gt_slop_s: float = 0.05, threshold_m: float = 10.0, storage: str = 'mcap', frame_id: str = T.MAP_FRAME,
+    gt_slop_s: float = 0.05, storage: str = 'mcap', frame_id: str = T.MAP_FRAME,
     publish_best_pose: bool = True, publish_bev: bool = False, keep_bevs: bool = False, progress: bool = True,
     min_confidence: float = 0.0,
 ) -> ReplayResult:
@@ -329,13 +336,12 @@ def replay_bag(
         top_k: candidates published per frame (default: the Localizer's).
         sync_slop_s, sync_queue_size: the stereo pairing, as the node's parameters.
         gt_slop_s: a ground-truth pose counts for a frame within this many seconds of its stamp.
-        threshold_m: positive radius of the recall metrics.
         min_confidence: write ``/best_pose`` only for answers at least this confident (place_node's parameter).
     """
     from tqdm import tqdm
 
-    from i2p_rec_core.confidence import confident_enough
-    from i2p_rec_ros.sync import StereoSynchronizer
+    from .frame import OUTPUT_TYPES, OUTPUTS, FrameInput, OutputConfig, answer_frame
+    from .sync import StereoSynchronizer
 
     if mode not in ('stereo', 'mono'):
         msg = f'replay mode must be stereo or mono, got {mode!r}'
@@ -349,7 +355,8 @@ def replay_bag(
     bag, out = Path(bag), Path(out)
     k = int(top_k or localizer.top_k)
     map_size = len(localizer.database)
-    eval_k = min(max(k, EVAL_DEPTH), map_size)
+    output = OutputConfig(frame_id=frame_id, top_k=k, depth=min(max(k, EVAL_DEPTH), map_size),
+                          best_pose=publish_best_pose, min_confidence=min_confidence, bev=publish_bev)
     stereo = mode == 'stereo'
     needed = {topics.left_image: 'left image', topics.left_info: 'left CameraInfo'}
     if stereo:
@@ -383,40 +390,25 @@ def replay_bag(
         if missing:
             skipped[f'no CameraInfo yet on {", ".join(getattr(topics, s + "_info") for s in missing)}'] += 1
             return
+        frame = FrameInput(p.stamp_ns, p.left, infos['left'], p.right, infos.get('right') if stereo else None)
         try:
-            camera = camera_info_to_camera(infos['left'], infos.get('right') if stereo else None)
-            left = camera_image_to_numpy(p.left)
-            if stereo:
-                right = camera_image_to_numpy(p.right)
-                result = localizer.localize_stereo(left, right, camera, top_k=eval_k, stamp=p.stamp_ns * 1e-9)
-            else:
-                result = localizer.localize_mono(left, camera, top_k=eval_k, stamp=p.stamp_ns * 1e-9)
+            answer = answer_frame(localizer, frame, output, types)
         except I2PRecError as err:
             skipped[f'{type(err).__name__}: {err}'] += 1
             return
-        cands = result.candidates[:k]
-        stamp = p.left.header.stamp
-        writer.write(T.CANDIDATES_TOPIC, candidates_to_pose_array(cands, stamp, frame_id, types), p.stamp_ns)
-        writer.write(T.SCORES_TOPIC, candidates_to_scores(cands, types), p.stamp_ns)
-        best = publish_best_pose and bool(cands) and confident_enough(result.confidence, min_confidence)
-        if best:
-            writer.write(T.BEST_POSE_TOPIC, candidates_to_pose_with_covariance(cands, stamp, frame_id, types),
-                         p.stamp_ns)
-        if publish_bev:
-            bev8 = (result.bev.clip(0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-            writer.write('/bev', numpy_to_image(bev8, 'mono8', stamp, p.left.header.frame_id, types), p.stamp_ns)
+        for name, message in answer.messages.items():
+            writer.write(T.OUTPUT_TOPICS[name], message, p.stamp_ns)
+        result = answer.result
         ranking = np.array([c.index for c in result.candidates], dtype=np.int64)
-        frames.append(FrameResult(p.stamp_ns, p.frame, cands, ranking, result.timing_ms,
-                                  result.bev if keep_bevs else None, result.confidence, best))
+        frames.append(FrameResult(p.stamp_ns, p.frame, answer.candidates, ranking, result.timing_ms,
+                                  result.bev if keep_bevs else None, result.confidence,
+                                  'best_pose' in answer.messages))
 
     with BagWriter(out, storage, types) as writer:
-        for name, msgtype in ((T.CANDIDATES_TOPIC, 'geometry_msgs/msg/PoseArray'),
-                              (T.SCORES_TOPIC, 'std_msgs/msg/Float32MultiArray')):
-            writer.add_topic(name, msgtype)
-        if publish_best_pose:
-            writer.add_topic(T.BEST_POSE_TOPIC, 'geometry_msgs/msg/PoseWithCovarianceStamped')
-        if publish_bev:
-            writer.add_topic('/bev', 'sensor_msgs/msg/Image')
+        off = {'best_pose': not publish_best_pose, 'bev': not publish_bev}
+        for name in OUTPUTS:
+            if not off.get(name, False):
+                writer.add_topic(T.OUTPUT_TOPICS[name], OUTPUT_TYPES[name])
         bar = tqdm(total=n_left, desc=f'replay {bag.name}', unit='frame', disable=not progress, file=sys.stderr)
         try:
             for topic, msgtype, recv, raw in read_messages(reader, wanted, stats):
@@ -465,43 +457,17 @@ def replay_bag(
         messages_written = writer.message_count
     seconds = time.perf_counter() - t_start
 
-    metrics, gt_xyz = None, None
+    ground_truth = None
     if has_gt and frames:
-        metrics, gt_xyz = _metrics(frames, gt_msgs, localizer.database, round(gt_slop_s * 1e9), threshold_m)
+        stamps, poses = _gt_table(gt_msgs)
+        ground_truth = np.full((len(frames), 4, 4), np.nan)
+        for i, f in enumerate(frames):
+            pose = _nearest(stamps, poses, f.stamp_ns, round(gt_slop_s * 1e9))
+            if pose is not None:
+                ground_truth[i] = pose
     timing: dict[str, float] = {}
     if frames:
         for key in frames[0].timing_ms:
             timing[key] = float(np.mean([f.timing_ms.get(key, 0.0) for f in frames]))
-    return ReplayResult(out, frames, dict(skipped), stats.truncated, metrics, gt_xyz, timing, messages_written,
+    return ReplayResult(out, frames, dict(skipped), stats.truncated, ground_truth, timing, messages_written,
                         seconds, {'mode': mode, 'top_k': k, 'map_size': map_size, 'bag': str(bag)})
-
-
-def _metrics(frames: list[FrameResult], gt_msgs: list[Any], database: Any, slop_ns: int,
-             threshold_m: float) -> tuple[dict | None, np.ndarray]:
-    from i2p_rec_core.evaluate import evaluate_retrieval
-    from i2p_rec_core.geometry import yaw
-
-    stamps, poses = _gt_table(gt_msgs)
-    xyz = np.full((len(frames), 3), np.nan)
-    heading = np.zeros(len(frames))
-    for i, f in enumerate(frames):
-        pose = _nearest(stamps, poses, f.stamp_ns, slop_ns)
-        if pose is not None:
-            xyz[i] = pose[:3, 3]
-            heading[i] = yaw(pose)
-    ok = np.all(np.isfinite(xyz), axis=1)
-    if not ok.any():
-        return None, xyz
-    depth = max(len(f.ranking) for f in frames)
-    pred = np.full((len(frames), depth), -1, dtype=np.int64)
-    for i, f in enumerate(frames):
-        pred[i, :len(f.ranking)] = f.ranking
-    qf = np.array([f.frame for f in frames], dtype=np.int64)
-    conf = np.array([np.nan if f.confidence is None else f.confidence for f in frames])
-    ev = evaluate_retrieval(pred[ok], xyz[ok], database.positions, threshold=threshold_m,
-                            query_frames=qf[ok], map_frames=database.frame_ids,
-                            query_yaw=heading[ok], map_yaw=yaw(database.poses), confidence=conf[ok])
-    report = dict(ev.report)
-    report['frames_with_ground_truth'] = int(ok.sum())
-    report['correct_top1'] = [bool(c) for c in ev.correct]
-    return report, xyz

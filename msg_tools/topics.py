@@ -18,6 +18,7 @@ from __future__ import annotations
 __all__ = [
     'BASE_FRAME',
     'BEST_POSE_TOPIC',
+    'BEV_TOPIC',
     'CANDIDATES_TOPIC',
     'GROUND_TRUTH_TOPIC',
     'LEFT_FRAME',
@@ -25,6 +26,7 @@ __all__ = [
     'LEFT_INFO_TOPIC',
     'MAP_FRAME',
     'ODOMETRY_EPOCH_NS',
+    'OUTPUT_TOPICS',
     'RIGHT_FRAME',
     'RIGHT_IMAGE_TOPIC',
     'RIGHT_INFO_TOPIC',
@@ -53,6 +55,10 @@ TF_STATIC_TOPIC = '/tf_static'
 CANDIDATES_TOPIC = '/candidates'
 SCORES_TOPIC = '/candidate_scores'
 BEST_POSE_TOPIC = '/best_pose'
+BEV_TOPIC = '/bev'
+#: msg_tools.frame's output name -> its topic in a results bag
+OUTPUT_TOPICS = {'candidates': CANDIDATES_TOPIC, 'candidate_scores': SCORES_TOPIC, 'best_pose': BEST_POSE_TOPIC,
+                 'bev': BEV_TOPIC}
 
 #: KITTI odometry times.txt holds seconds since the drive's start; stamps add this fixed epoch
 #: (2011-09-26T01:20:00Z, near when KITTI was recorded) so no stamp is 0 ("unset" in ROS).

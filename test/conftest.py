@@ -46,7 +46,7 @@ def tiny_town(tmp_path_factory) -> Path:
 
     No revisit in so short a drive; deterministic; made once per test session.
     """
-    from i2p_rec_core.datasets.synth import generate_sequence
+    from i2p_rec_core.jobs.synth import generate_sequence
 
     return generate_sequence(tmp_path_factory.mktemp('tiny_town'), '00', town_seed=0, drive_seed=0, frames=30,
                              image_size=(416, 128), blocks=(3, 3), progress=False)

@@ -313,7 +313,7 @@ def diagnostic_values(received: list[Received], name_contains: str = 'place_node
 
 def run_cli(args: list[str], timeout: float = 300.0) -> subprocess.CompletedProcess:
     """``i2p-rec ARGS`` with the venv's python; fails the caller with its stderr when it fails."""
-    proc = subprocess.run([sys.executable, '-m', 'i2p_rec_core.cli', *map(str, args)], cwd=REPO,
+    proc = subprocess.run([sys.executable, '-m', 'i2p_rec_core.jobs.cli', *map(str, args)], cwd=REPO,
                           capture_output=True, text=True, timeout=timeout, check=False)
     if proc.returncode != 0:
         msg = f'i2p-rec {" ".join(map(str, args))} failed ({proc.returncode}):\n{proc.stderr[-3000:]}'

@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 
 from i2p_rec_core.bev import BevConfig
-from i2p_rec_core.database import MAP_VERSION, MapDatabase, MapScan, build_map, kitti_map_scans, write_map
 from i2p_rec_core.errors import ConfigError, DatabaseError
 from i2p_rec_core.geometry import quaternion_to_matrix
+from i2p_rec_core.map import MAP_VERSION, MapDatabase, write_map
+from i2p_rec_core.mapping import MapScan, build_map, kitti_map_scans
 from i2p_rec_core.model import TrainingFreeConfig, TrainingFreeDescriptor
-from i2p_rec_core.search import build_index, fit_pca, search, squared_norms
+from i2p_rec_core.retrieval.search import build_index, fit_pca, search, squared_norms
 
 
 def _unit(x: np.ndarray) -> np.ndarray:

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from i2p_rec_core.demo import _confidence_summary, main, run_demo
+from i2p_rec_core.jobs.demo import _confidence_summary, main, run_demo
 
 
 def _check_outputs(s: dict, out) -> None:

@@ -7,9 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from i2p_rec_core.confidence import confident_enough, place_confidence
 from i2p_rec_core.errors import ConfigError
-from i2p_rec_core.evaluate import (
+from i2p_rec_core.jobs.evaluate import (
     confidence_metrics,
     distance_matrix,
     error_stats,
@@ -26,6 +25,7 @@ from i2p_rec_core.evaluate import (
     threshold_sweep,
     top1_errors,
 )
+from i2p_rec_core.retrieval.confidence import confident_enough, place_confidence
 
 # Map: 5 places on a line, 10 m apart. Queries sit near places 0, 2 and 4, and one far away.
 MAP = np.array([[0.0, 0, 0], [10, 0, 0], [20, 0, 0], [30, 0, 0], [40, 0, 0]])

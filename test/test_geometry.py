@@ -19,8 +19,8 @@ from i2p_rec_core.cloud import (
 )
 from i2p_rec_core.depth import SgbmConfig, SgbmDepth, build_depth, depth_fingerprint, project_points
 from i2p_rec_core.depth.factory import default_backend
-from i2p_rec_core.depth_eval import depth_errors, summarise
 from i2p_rec_core.errors import ConfigError, DepthError
+from i2p_rec_core.jobs.depth_eval import depth_errors, summarise
 from i2p_rec_core.pipeline import depth_bev, lidar_bev, stereo_bev
 
 CAM = CameraModel(np.array([[700.0, 0, 600], [0, 700, 180], [0, 0, 1]]), 1200, 360, 0.54)
@@ -192,7 +192,7 @@ def test_lidar_points_frustum_inside_image(kitti_seq):
 
 
 def test_cli_depth_eval_and_bev(tmp_path, kitti_dir):
-    from i2p_rec_core.cli import main
+    from i2p_rec_core.jobs.cli import main
 
     out = tmp_path / 'd.json'
     assert main(['depth-eval', '--kitti-root', str(kitti_dir), '--frames', '0:51:25', '--json', str(out)]) == 0

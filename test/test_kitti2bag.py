@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from i2p_rec_core.cli import main as cli_main
 from i2p_rec_core.datasets.kitti import OPTICAL_TO_FLU
+from i2p_rec_core.jobs.cli import main as cli_main
 from msg_tools import (
     RosbagsTypes,
     camera_info_to_camera,

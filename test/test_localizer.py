@@ -8,9 +8,7 @@ import numpy as np
 import pytest
 
 from i2p_rec_core.bev import BevConfig
-from i2p_rec_core.cli import main as cli_main
 from i2p_rec_core.cloud import lidar_points, transform
-from i2p_rec_core.database import MapDatabase, build_map, kitti_map_scans
 from i2p_rec_core.depth import OracleDepth, SgbmDepth
 from i2p_rec_core.errors import ConfigError, DatabaseError, DepthError, ModelError
 from i2p_rec_core.geometry import (
@@ -21,9 +19,13 @@ from i2p_rec_core.geometry import (
     rotation_angle,
     yaw,
 )
-from i2p_rec_core.localizer import Candidate, Localizer, LocalizeResult
+from i2p_rec_core.jobs.cli import main as cli_main
+from i2p_rec_core.localizer import Candidate, Localizer, LocalizeResult, Query
+from i2p_rec_core.map import MapDatabase, write_map
+from i2p_rec_core.mapping import build_map, kitti_map_scans
 from i2p_rec_core.model import TrainingFreeConfig, TrainingFreeDescriptor
 from i2p_rec_core.pipeline import depth_bev, stereo_bev
+from i2p_rec_core.retrieval.sequence import SequenceConfig
 
 # Geometry ------------------------------------------------------------------------------------------------
 
@@ -92,7 +94,7 @@ def localizer(kitti_map):
 def stereo_results(kitti_seq, localizer) -> list[LocalizeResult]:
     """Every frame's stereo pair localized once (the SGBM-heavy part, shared by the tests below)."""
     cam = kitti_seq.calib.camera
-    return [localizer.localize_stereo(*kitti_seq.read_pair(f), cam) for f in kitti_seq.frames]
+    return [localizer.localize(Query.stereo(*kitti_seq.read_pair(f), cam)) for f in kitti_seq.frames]
 
 
 def test_kitti_recall_training_free(kitti_seq, stereo_results):
@@ -137,7 +139,7 @@ def test_confidence_is_low_off_the_map(kitti_seq, stereo_results, tmp_path):
     # A map of the first 25 scans (0-33 m of the drive); queries 40-50 (55-69 m) have no place in it.
     half = Localizer.from_paths(build_map(kitti_map_scans(kitti_seq, frames=range(25)), TrainingFreeDescriptor(),
                                           tmp_path / 'half'), top_k=5)
-    conf = np.array([half.localize_bev(r.bev).confidence for r in stereo_results])
+    conf = np.array([half.localize(Query.from_bev(r.bev)).confidence for r in stereo_results])
     on, off = conf[:25], conf[40:]
     print(f'\nconfidence on the map: median {np.median(on):.3f}, min {on.min():.3f}; '
           f'off it: median {np.median(off):.3f}, max {off.max():.3f}')
@@ -153,23 +155,55 @@ def test_localize_depth_and_cloud(kitti_seq, localizer):
     oracle = OracleDepth(transform(calib.T_cam_velo, scan[:, :3].astype(np.float64)))
     left = frame.read_left()
     depth = oracle.estimate(left, None, calib.camera)
-    r = localizer.localize_depth(depth, calib.camera, top_k=3)
+    r = localizer.localize(Query.from_depth(depth, calib.camera), top_k=3)
     assert r.candidates[0].frame == 20 and len(r.candidates) == 3
     assert np.array_equal(r.bev, depth_bev(depth, calib.camera, localizer.bev_config))
     # A LiDAR cloud in the BEV frame (frustum-cropped, like the map) finds its own scan at distance ~0.
     pts = lidar_points(scan, calib.T_bev_velo, localizer.bev_config, calib.camera)
-    r = localizer.localize_cloud(pts)
+    r = localizer.localize(Query.from_cloud(pts))
     assert r.candidates[0].frame == 20 and r.candidates[0].distance < 1e-3
     assert r.timing_ms['depth'] == 0.0
     with pytest.raises(ConfigError, match=r'points must be \[N, >=3\]'):
-        localizer.localize_cloud(np.zeros((10, 2)))
+        localizer.localize(Query.from_cloud(np.zeros((10, 2))))
     with pytest.raises(DepthError, match='depth has shape'):
-        localizer.localize_depth(np.zeros((10, 10), np.float32), calib.camera)
+        localizer.localize(Query.from_depth(np.zeros((10, 10), np.float32), calib.camera))
+
+
+def test_allowed_rows_answer_as_a_map_of_only_those_rows(kitti_map, stereo_results, tmp_path):
+    """An evaluation protocol's exclusions (``allowed``) give exactly what a map holding only the allowed
+    rows gives: the same ranking, BEV check and confidence (evaluate relies on this)."""
+    db = MapDatabase.load(kitti_map)
+    allowed = np.random.default_rng(0).random(len(db)) < 0.6
+    rows = np.flatnonzero(allowed)
+    sub = write_map(tmp_path / 'sub', db.descriptors[rows], db.poses[rows], db.stamps[rows], db.frame_ids[rows],
+                    db.describer_identity, crop=db.schema['crop'], bevs=np.asarray(db.bevs)[rows])
+    full, part = Localizer.from_paths(kitti_map, top_k=8), Localizer.from_paths(sub, top_k=8)
+    checked = 0
+    for r in stereo_results[::4]:
+        a = full.localize(Query.from_bev(r.bev), allowed=allowed)
+        b = part.localize(Query.from_bev(r.bev))
+        assert [c.index for c in a.candidates] == [int(rows[c.index]) for c in b.candidates]
+        assert all(allowed[c.index] for c in a.candidates)
+        assert np.allclose([c.distance for c in a.candidates], [c.distance for c in b.candidates], atol=1e-5)
+        assert [c.check is None for c in a.candidates] == [c.check is None for c in b.candidates]
+        checked += sum(c.check is not None for c in a.candidates)
+        assert np.isclose(a.confidence, b.confidence, atol=1e-5)
+    assert checked > 0  # the BEV check ran on the allowed rows
+    # A protocol that allows nothing answers nothing; a mask of another map is refused.
+    none = full.localize(Query.from_bev(stereo_results[0].bev), allowed=np.zeros(len(db), bool))
+    assert none.candidates == [] and none.confidence is None
+    with pytest.raises(ConfigError, match=f'allowed must be bool \\[{len(db)}\\]'):
+        full.localize(Query.from_bev(stereo_results[0].bev), allowed=allowed[:-1])
+    # Sequence matching answers from the allowed rows too.
+    seq = Localizer.from_paths(kitti_map, top_k=8, sequence=SequenceConfig(length=3))
+    for i, r in enumerate(stereo_results[:6]):
+        got = seq.localize(Query.from_bev(r.bev), stamp=0.1 * i, allowed=allowed)
+        assert got.candidates and all(allowed[c.index] for c in got.candidates)
 
 
 def test_mono_without_backend(kitti_seq, localizer):
     with pytest.raises(DepthError, match='no mono depth backend configured'):
-        localizer.localize_mono(kitti_seq.frames[0].read_left(), kitti_seq.calib.camera)
+        localizer.localize(Query.mono(kitti_seq.frames[0].read_left(), kitti_seq.calib.camera))
 
 
 def test_mono_backend_used(kitti_seq, kitti_map):
@@ -178,7 +212,7 @@ def test_mono_backend_used(kitti_seq, kitti_map):
     frame = kitti_seq.frames[30]
     oracle = OracleDepth(transform(calib.T_cam_velo, frame.read_scan()[:, :3].astype(np.float64)))
     loc = Localizer.from_paths(kitti_map, mono_depth=oracle)
-    r = loc.localize_mono(frame.read_left(), calib.camera)
+    r = loc.localize(Query.mono(frame.read_left(), calib.camera))
     assert r.candidates[0].frame == 30 and len(r.candidates) == 10
 
 
@@ -188,7 +222,7 @@ def test_from_paths_refuses_other_describer(kitti_map):
         Localizer(db, TrainingFreeDescriptor(TrainingFreeConfig(size=16)))
     with pytest.raises(ConfigError, match='unknown depth back-end'):
         Localizer.from_paths(kitti_map, depth='psmnet')
-    with pytest.raises(ModelError, match='no such model file'):
+    with pytest.raises(ModelError, match='no such descriptor model file'):
         Localizer.from_paths(kitti_map, model_path=kitti_map / 'nope.pt')
     with pytest.raises(ConfigError, match='differs from the describer'):
         Localizer(db, TrainingFreeDescriptor(), bev_config=BevConfig(cell=0.5))
@@ -197,8 +231,8 @@ def test_from_paths_refuses_other_describer(kitti_map):
 def test_faiss_index_in_localizer(kitti_map, localizer, kitti_seq):
     calib = kitti_seq.calib
     pts = lidar_points(kitti_seq.frames[11].read_scan(), calib.T_bev_velo, localizer.bev_config, calib.camera)
-    exact = localizer.localize_cloud(pts)
-    flat = Localizer.from_paths(kitti_map, top_k=5, index='flat').localize_cloud(pts)
+    exact = localizer.localize(Query.from_cloud(pts))
+    flat = Localizer.from_paths(kitti_map, top_k=5, index='flat').localize(Query.from_cloud(pts))
     assert [c.index for c in flat.candidates] == [c.index for c in exact.candidates]
     # float32 |q|^2 + |x|^2 - 2 q.x cancels near 0: sqrt turns a 1e-7 residue into ~5e-4 (either backend).
     assert np.allclose([c.distance for c in flat.candidates], [c.distance for c in exact.candidates], atol=1e-3)
@@ -251,13 +285,13 @@ def test_cli_build_map_and_localize(kitti_dir, tmp_path, capsys):
 
 def test_bev_check_on_kitti(kitti_seq, kitti_map, stereo_results):
     """The check only re-orders scans near the descriptor's top-1; with k = 0 the ranking is the descriptor's."""
-    from i2p_rec_core.verify import VerifyConfig
+    from i2p_rec_core.retrieval.check import VerifyConfig
 
     plain = Localizer.from_paths(kitti_map, top_k=5, verify=VerifyConfig(k=0))
     assert not plain.checks and plain.database.bevs is not None
     exact = {'descriptor': 0, 'checked': 0}
     for i, r in enumerate(stereo_results):
-        p = plain.localize_bev(r.bev)
+        p = plain.localize(Query.from_bev(r.bev))
         assert all(c.check is None for c in p.candidates) and p.timing_ms['check'] >= 0
         assert [c.distance for c in p.candidates] == sorted(c.distance for c in p.candidates)
         moved = np.linalg.norm(r.candidates[0].position - p.candidates[0].position)

@@ -9,9 +9,10 @@ import pytest
 import torch
 
 from i2p_rec_core.bev import BevConfig
-from i2p_rec_core.database import MapDatabase, build_map, write_map
 from i2p_rec_core.errors import ConfigError, DatabaseError, ModelError
-from i2p_rec_core.localizer import Localizer
+from i2p_rec_core.localizer import Localizer, Query
+from i2p_rec_core.map import MapDatabase, write_map
+from i2p_rec_core.mapping import build_map
 from i2p_rec_core.model import (
     CHECKPOINT_VERSION,
     DescriptorNet,
@@ -303,15 +304,15 @@ def test_checkpoint_mismatches(net, tmp_path):
     with pytest.raises(ModelError, match=r'BEV config BevConfig\(.*cell=0.4.*\) does not match .*cell=0.5'):
         load_checkpoint(path, expect_bev=BevConfig(cell=0.5))
     p = _payload(path)
-    p['arch']['truncate'] = 'layer3'  # weights of layer2, architecture of layer3
+    p['config']['truncate'] = 'layer3'  # weights of layer2, architecture of layer3
     _resave(p, tmp_path / 'a.pt')
     with pytest.raises(ModelError, match='weights do not fit architecture'):
         load_checkpoint(tmp_path / 'a.pt')
     (tmp_path / 't.pt').write_bytes(path.read_bytes()[:5000])
-    with pytest.raises(ModelError, match='t.pt: not a readable checkpoint'):
+    with pytest.raises(ModelError, match='t.pt: not a readable descriptor checkpoint'):
         load_checkpoint(tmp_path / 't.pt')
     _resave({'state_dict': {}}, tmp_path / 'f.pt')
-    with pytest.raises(ModelError, match='not an i2p_rec_descriptor checkpoint'):
+    with pytest.raises(ModelError, match='not an i2p_rec descriptor checkpoint'):
         load_checkpoint(tmp_path / 'f.pt')
     p = _payload(path)
     p['state_dict']['netvlad.centroids'][0, 0] = float('nan')
@@ -321,7 +322,7 @@ def test_checkpoint_mismatches(net, tmp_path):
 
 
 def test_map_of_a_network_and_its_refusals(net, bevs, tmp_path):
-    from i2p_rec_core.database import MapScan
+    from i2p_rec_core.mapping import MapScan
 
     ckpt = save_checkpoint(tmp_path / 'm.pt', net)
     scans = [MapScan(b, np.eye(4), float(i), i) for i, b in enumerate(bevs)]
@@ -329,7 +330,7 @@ def test_map_of_a_network_and_its_refusals(net, bevs, tmp_path):
     db = MapDatabase.load(out)
     assert db.kind == 'netvlad' and db.dim == 8192
     loc = Localizer.from_paths(out, ckpt, top_k=3)
-    r = loc.localize_bev(bevs[4])
+    r = loc.localize(Query.from_bev(bevs[4]))
     assert r.candidates[0].index == 4 and r.candidates[0].distance < 1e-3
     # Another network (other weights) is refused, naming the two hashes.
     torch.manual_seed(1)

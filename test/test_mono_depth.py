@@ -10,7 +10,6 @@ import pytest
 import torch
 
 from i2p_rec_core.calib import CameraModel
-from i2p_rec_core.cli import main
 from i2p_rec_core.depth import build_depth
 from i2p_rec_core.depth.learned import (
     DEFAULT_DEPTH_MODEL,
@@ -25,8 +24,9 @@ from i2p_rec_core.depth.learned import (
     working_size,
 )
 from i2p_rec_core.errors import ConfigError, DepthError, ModelError
-from i2p_rec_core.train import DataSpec
-from i2p_rec_core.train_depth import DepthTrainConfig, load_depth_frames, silog_loss, train_depth
+from i2p_rec_core.jobs.cli import main
+from i2p_rec_core.jobs.train import DataSpec
+from i2p_rec_core.jobs.train_depth import DepthTrainConfig, load_depth_frames, silog_loss, train_depth
 
 pytestmark = pytest.mark.usefixtures('one_torch_thread')
 
@@ -108,19 +108,19 @@ def test_checkpoint_roundtrip_and_bad_files(tmp_path):
     with pytest.raises(ModelError, match='not a readable mono depth checkpoint'):
         load_mono_depth(tmp_path / 'trunc.pt')
     torch.save({'format': 'something else'}, tmp_path / 'other.pt')
-    with pytest.raises(ModelError, match='not a mono depth checkpoint'):
+    with pytest.raises(ModelError, match='not an i2p_rec mono depth checkpoint'):
         load_mono_depth(tmp_path / 'other.pt')
     blob = torch.load(path, weights_only=True)
     blob['state_dict']['conv1.weight'][0, 0, 0, 0] = float('nan')
     torch.save(blob, tmp_path / 'nan.pt')
-    with pytest.raises(ModelError, match='conv1.weight is not a finite tensor'):
+    with pytest.raises(ModelError, match='conv1.weight holds NaN'):
         load_mono_depth(tmp_path / 'nan.pt')
     blob = torch.load(path, weights_only=True)
     blob['config']['width'] = 16
     torch.save(blob, tmp_path / 'shape.pt')
     with pytest.raises(ModelError, match='has shape'):
         load_mono_depth(tmp_path / 'shape.pt')
-    with pytest.raises(ModelError, match='mono depth model not found'):
+    with pytest.raises(ModelError, match='no such mono depth model file'):
         build_depth(f'mono:{tmp_path / "missing.pt"}')
 
 
@@ -158,7 +158,7 @@ def test_tiny_town_frames_dense_and_lidar(tiny_town, tiny_frames, tmp_path):
 
 
 def test_a_few_steps_fit_a_batch(tiny_frames):
-    from i2p_rec_core.train_depth import _batch, _loss, _sample
+    from i2p_rec_core.jobs.train_depth import _batch, _loss, _sample
 
     dense, mc = tiny_frames
     cfg = DepthTrainConfig(crop_width=96, model=SMALL)
@@ -264,7 +264,7 @@ def _texture(h=48, w=96, seed=0):
 
 
 def test_ssim_of_identical_images_is_one_and_their_error_zero():
-    from i2p_rec_core.depth.photometric import photometric_error, ssim
+    from i2p_rec_core.jobs.photometric import photometric_error, ssim
 
     x = _texture()
     flat = torch.full((1, 3, 16, 16), 0.3)
@@ -279,7 +279,7 @@ def test_ssim_of_identical_images_is_one_and_their_error_zero():
 def test_warp_with_the_right_depth_reconstructs_the_left_image(flip):
     """Right image = left shifted by a known disparity d = fx B / depth: the true depth gives ~0 loss on
     the scored pixels, a 20 % wrong depth a clearly larger one; the mirrored pair (direction -1) too."""
-    from i2p_rec_core.depth.photometric import stereo_photometric_loss, warp_right_to_left
+    from i2p_rec_core.jobs.photometric import stereo_photometric_loss, warp_right_to_left
 
     fx, baseline, depth_m = 200.0, 0.5, 25.0
     d = round(fx * baseline / depth_m)  # 4 px
@@ -332,8 +332,8 @@ def test_training_samples_keep_the_stereo_geometry(tiny_stereo):
     """On the tiny town's rendered pair, through the training pipeline (random zoom crops, flips): the
     rendered depth as the prediction reconstructs the left crop better than a 20 % wrong depth does, for
     every sample, flipped or not (so fx, the crop, the resize and the warp direction agree)."""
-    from i2p_rec_core.depth.photometric import stereo_photometric_loss
-    from i2p_rec_core.train_depth import _batch, _sample
+    from i2p_rec_core.jobs.photometric import stereo_photometric_loss
+    from i2p_rec_core.jobs.train_depth import _batch, _sample
 
     fr, mc = tiny_stereo
     assert fr.right is not None and fr.right.shape == fr.images.shape and fr.baseline == pytest.approx(0.54)
@@ -370,7 +370,7 @@ def test_training_samples_keep_the_stereo_geometry(tiny_stereo):
 
 
 def test_gradient_reaches_the_network_from_the_photometric_term_alone(tiny_stereo):
-    from i2p_rec_core.train_depth import _batch, _photometric, _sample
+    from i2p_rec_core.jobs.train_depth import _batch, _photometric, _sample
 
     fr, mc = tiny_stereo
     # Whole-width crops: an untrained network's depth (~1 m canonical) is a disparity of ~130 px here, so
@@ -423,7 +423,7 @@ def test_photometric_training_records_its_settings_and_resumes_exactly(tiny_ster
 
 def test_runs_from_before_the_photometric_settings_still_resume(tiny_frames, tmp_path):
     """A resume state written before the photometric settings existed (its config lacks them) resumes."""
-    from i2p_rec_core.model.checkpoint import save_torch_state
+    from i2p_rec_core.io import write_torch
 
     dense, _ = tiny_frames
     cfg = DepthTrainConfig(epochs=2, batch_size=2, crop_width=96, samples_per_epoch=2, val_frames=1, model=SMALL)
@@ -432,7 +432,7 @@ def test_runs_from_before_the_photometric_settings_still_resume(tiny_frames, tmp
     state = torch.load(tmp_path / 'train_state.pt', weights_only=True)
     for k in ('photometric_weight', 'smoothness_weight', 'photometric_automask'):
         del state['config'][k]
-    save_torch_state(tmp_path / 'train_state.pt', state)
+    write_torch(tmp_path / 'train_state.pt', state)
     train_depth([dense], [], tmp_path, cfg, resume=True, **quiet)
     assert len((tmp_path / 'metrics.jsonl').read_text().splitlines()) == 2
 

@@ -8,11 +8,11 @@ import shutil
 import numpy as np
 import pytest
 
-from i2p_rec_core.cli import main as cli_main
-from i2p_rec_core.database import MapDatabase
 from i2p_rec_core.datasets.kitti import KittiOdometry
-from i2p_rec_core.localizer import Localizer
-from i2p_rec_core.sequence import SequenceConfig
+from i2p_rec_core.jobs.cli import main as cli_main
+from i2p_rec_core.localizer import Localizer, Query
+from i2p_rec_core.map import MapDatabase
+from i2p_rec_core.retrieval.sequence import SequenceConfig
 from msg_tools import RosbagsTypes, pose_array_to_matrices, pose_to_matrix, scores_to_numpy, stamp_to_ns
 from msg_tools import topics as T
 from msg_tools.bag import BagWriter, open_reader, read_messages
@@ -60,7 +60,7 @@ def test_replay_equals_localize(kitti_dir, sample):
     # Same candidates as the Localizer on the PNG pair with the KITTI calibration, every frame ...
     loc = Localizer.from_paths(kitti_map, top_k=5)
     for rec, f in zip(report['frames'], frames):
-        result = loc.localize_stereo(*seq.read_pair(f), seq.calib.camera)
+        result = loc.localize(Query.stereo(*seq.read_pair(f), seq.calib.camera))
         want = result.candidates
         assert rec['confidence'] == pytest.approx(result.confidence, abs=1e-6) and rec['best_pose']
         got = rec['candidates']
@@ -129,7 +129,7 @@ def test_replay_with_sequence_matching_equals_the_localizer(kitti_dir, sample):
     # The same stream, in order, with the bag's image stamps (the sample's frames are 0.5 s apart here).
     loc = Localizer.from_paths(kitti_map, top_k=5, sequence=SequenceConfig(length=5))
     for rec, f in zip(report['frames'], seq.select(FRAMES), strict=True):
-        want = loc.localize_stereo(*seq.read_pair(f), seq.calib.camera, stamp=rec['stamp_ns'] * 1e-9)
+        want = loc.localize(Query.stereo(*seq.read_pair(f), seq.calib.camera), stamp=rec['stamp_ns'] * 1e-9)
         assert [c['index'] for c in rec['candidates']] == [c.index for c in want.candidates]
         assert np.allclose([c['distance'] for c in rec['candidates']], [c.distance for c in want.candidates],
                            atol=1e-5)

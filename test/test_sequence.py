@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from i2p_rec_core.database import build_map, kitti_map_scans
 from i2p_rec_core.depth import SgbmDepth
 from i2p_rec_core.errors import ConfigError
-from i2p_rec_core.localizer import Localizer
+from i2p_rec_core.localizer import Localizer, Query
+from i2p_rec_core.mapping import build_map, kitti_map_scans
 from i2p_rec_core.model import TrainingFreeDescriptor
 from i2p_rec_core.pipeline import stereo_bev
-from i2p_rec_core.sequence import SequenceConfig, SequenceMatcher, sequence_distances
+from i2p_rec_core.retrieval.sequence import SequenceConfig, SequenceMatcher, sequence_distances
 
 
 def test_line_scores_by_hand():
@@ -73,16 +73,16 @@ def test_a_glitch_in_the_stream_is_outvoted(kitti_seq, kitti_loc_setup):
     # Frames 0..10 in order, but frame 10's image is replaced by frame 40's (55 m further on).
     stream = [*range(10), 40]
     for i in stream[:-1]:
-        got = seq.localize_bev(bevs[i], stamp=float(times[i])).candidates[0]
+        got = seq.localize(Query.from_bev(bevs[i]), stamp=float(times[i])).candidates[0]
         assert np.linalg.norm(gt[got.frame] - gt[i]) < 5, i
     glitch = float(times[10])
-    alone = single.localize_bev(bevs[40]).candidates[0]
-    voted = seq.localize_bev(bevs[40], stamp=glitch).candidates[0]
+    alone = single.localize(Query.from_bev(bevs[40])).candidates[0]
+    voted = seq.localize(Query.from_bev(bevs[40]), stamp=glitch).candidates[0]
     assert np.linalg.norm(gt[alone.frame] - gt[10]) > 40  # one frame alone follows the wrong image
     assert np.linalg.norm(gt[voted.frame] - gt[10]) < 10  # the stream keeps the right place
     # After a gap longer than max_gap_s the history restarts: the same image alone decides again.
-    again = seq.localize_bev(bevs[40], stamp=glitch + 10.0).candidates[0]
+    again = seq.localize(Query.from_bev(bevs[40]), stamp=glitch + 10.0).candidates[0]
     assert again.frame == alone.frame
     seq.reset_sequence()
-    assert seq.localize_bev(bevs[11], stamp=float(times[11])).candidates[0].frame == \
-        single.localize_bev(bevs[11]).candidates[0].frame
+    assert seq.localize(Query.from_bev(bevs[11]), stamp=float(times[11])).candidates[0].frame == \
+        single.localize(Query.from_bev(bevs[11])).candidates[0].frame

@@ -101,7 +101,7 @@ DEPTH = DEFAULT_MODEL_PATH.parent / 'default_depth.pt'
 
 
 @pytest.mark.skipif(not DEPTH.is_file(), reason=f'{DEPTH} is not shipped in this checkout')
-def test_shipped_depth_model_is_the_session_4_fine_tune():
+def test_shipped_depth_model_is_the_v2_fine_tune():
     """The mono depth network DEPTH_MODEL_CARD.md describes: v2 (weights 555a410a9bb9...), the first shipped
     network (efd0adfc50fc...) fine-tuned 36 epochs on 18 synthetic depth towns, none a descriptor or test town."""
     from i2p_rec_core.depth.learned import load_mono_depth, mono_weights_hash
@@ -133,7 +133,7 @@ def test_the_default_model_meets_issue_6_kitti_targets(kitti_dir, tmp_path):
     same-time recall@1 at 3 m >= 0.98 and exact same-time scan >= 0.9 (the BEV check on, as by default)."""
     import json
 
-    from i2p_rec_core.cli import main
+    from i2p_rec_core.jobs.cli import main
 
     assert main(['build-map', '--kitti-root', str(kitti_dir), '--sequence', '04', '--out', str(tmp_path / 'map')]) == 0
     assert main(['evaluate', '--map', str(tmp_path / 'map'), '--kitti-root', str(kitti_dir), '--sequence', '04',

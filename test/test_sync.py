@@ -9,8 +9,8 @@ import pytest
 
 from i2p_rec_core.errors import ConfigError
 from i2p_rec_ros.diagnostics import NodeStats, RateMeter
-from i2p_rec_ros.sync import StereoSynchronizer
 from i2p_rec_ros.worker import LatestFrameWorker
+from msg_tools.sync import StereoSynchronizer
 
 MS = 1_000_000  # ns
 

@@ -10,10 +10,12 @@ import pytest
 
 from i2p_rec_core.bev import BevConfig
 from i2p_rec_core.calib import CameraModel
-from i2p_rec_core.cli import main as cli_main
 from i2p_rec_core.cloud import transform
 from i2p_rec_core.datasets.kitti import KittiOdometry, read_depth_png
-from i2p_rec_core.datasets.synth import (
+from i2p_rec_core.depth import SgbmDepth
+from i2p_rec_core.errors import DataError
+from i2p_rec_core.jobs.cli import main as cli_main
+from i2p_rec_core.jobs.synth import (
     CAMERA_HEIGHT,
     DEFAULT_FRAMES,
     generate_sequence,
@@ -24,9 +26,7 @@ from i2p_rec_core.datasets.synth import (
     plan_drive,
     render_frame,
 )
-from i2p_rec_core.datasets.synth.scene import Ground
-from i2p_rec_core.depth import SgbmDepth
-from i2p_rec_core.errors import DataError
+from i2p_rec_core.jobs.synth.scene import Ground
 from i2p_rec_core.pipeline import depth_bev, lidar_bev
 
 
@@ -235,7 +235,7 @@ def test_ground_intersection_is_exact():
 
 
 def _random_scene(rng: np.random.Generator):
-    from i2p_rec_core.datasets.synth.scene import Scene
+    from i2p_rec_core.jobs.synth.scene import Scene
 
     ground = Ground(0.0, (0.01, 0.0), (2e-5, 0.0, -2e-5))
     n = 60
@@ -251,9 +251,9 @@ def _random_scene(rng: np.random.Generator):
 
 def test_culled_casting_equals_brute_force(monkeypatch):
     """Rectangles, wrap-around and occlusion culling drop no hit: same result as every ray against every primitive."""
-    from i2p_rec_core.datasets.synth import scene as sc
-    from i2p_rec_core.datasets.synth.lidar import SphericalGrid
-    from i2p_rec_core.datasets.synth.render import PinholeGrid
+    from i2p_rec_core.jobs.synth import scene as sc
+    from i2p_rec_core.jobs.synth.lidar import SphericalGrid
+    from i2p_rec_core.jobs.synth.render import PinholeGrid
 
     rng = np.random.default_rng(7)
     scene = _random_scene(rng)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from i2p_rec_core.errors import ConfigError, DataError, ModelError
-from i2p_rec_core.train import (
+from i2p_rec_core.jobs.train import (
     DataSpec,
     TrainConfig,
     lazy_triplet_loss,
@@ -166,7 +166,7 @@ def test_points_baseline_trains_and_roundtrips(tiny_sets, tmp_path):
 
 
 def test_train_and_evaluate_cli(tiny_town, tmp_path, capsys):
-    from i2p_rec_core.cli import main
+    from i2p_rec_core.jobs.cli import main
 
     out = tmp_path / 'run'
     args = ['train', '--train', f'{tiny_town}:00', '--out', str(out), '--epochs', '1', '--batch-size', '4',
@@ -207,7 +207,7 @@ def test_train_and_evaluate_cli(tiny_town, tmp_path, capsys):
 
 def test_paper_table_check_rows(tiny_town, tmp_path):
     """paper-table: each method with and without the BEV check; --check-k 0 leaves the check rows out."""
-    from i2p_rec_core.cli import main
+    from i2p_rec_core.jobs.cli import main
     from i2p_rec_core.model.checkpoint import save_checkpoint
     from i2p_rec_core.model.descriptor import DescriptorNet
 
@@ -230,8 +230,8 @@ def test_paper_table_check_rows(tiny_town, tmp_path):
 
 def test_train_cli_fuses_the_grid_and_the_map_uses_it(tiny_town, tmp_path):
     """`train --grid --init`: a fused model fine-tuned from a plain one, through build-map and evaluate."""
-    from i2p_rec_core.cli import main
-    from i2p_rec_core.database import MapDatabase
+    from i2p_rec_core.jobs.cli import main
+    from i2p_rec_core.map import MapDatabase
     from i2p_rec_core.model.checkpoint import load_checkpoint, save_checkpoint
     from i2p_rec_core.model.descriptor import DescriptorNet, ModelConfig, weights_hash
 
@@ -259,7 +259,7 @@ def test_train_cli_fuses_the_grid_and_the_map_uses_it(tiny_town, tmp_path):
 
 
 def test_fuse_grid_choice_rule():
-    from i2p_rec_core.commands.fuse_grid import choose
+    from i2p_rec_core.jobs.commands.fuse_grid import choose
 
     def s(w, score, exact):
         return {'grid_weight': w, 'score': score, 'exact@1': exact}
@@ -273,8 +273,8 @@ def test_fuse_grid_choice_rule():
 
 
 def test_fuse_grid_cli_chooses_the_weight_on_validation(tiny_town, tmp_path, capsys):
-    from i2p_rec_core.cli import main
-    from i2p_rec_core.commands import fuse_grid
+    from i2p_rec_core.jobs.cli import main
+    from i2p_rec_core.jobs.commands import fuse_grid
     from i2p_rec_core.model.checkpoint import load_checkpoint, save_checkpoint
     from i2p_rec_core.model.descriptor import DescriptorNet, weights_hash
 

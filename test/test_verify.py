@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from i2p_rec_core.database import MapDatabase, build_map, write_map
 from i2p_rec_core.errors import ConfigError, DatabaseError
+from i2p_rec_core.map import MapDatabase, quantize_bevs, write_map
+from i2p_rec_core.mapping import build_map
 from i2p_rec_core.model import TrainingFreeDescriptor
-from i2p_rec_core.verify import VerifyConfig, bev_features, quantize_bevs, verify_ranking
+from i2p_rec_core.retrieval.check import VerifyConfig, bev_features, verify_ranking
 
 
 def _bevs(n: int, seed: int = 0) -> np.ndarray:
@@ -60,7 +61,7 @@ def test_check_rejects_misfits():
 
 
 def test_map_stores_bevs(tmp_path):
-    from i2p_rec_core.database import MapScan
+    from i2p_rec_core.mapping import MapScan
 
     bevs = _bevs(4)
     poses = np.repeat(np.eye(4)[None], 4, axis=0)
@@ -79,7 +80,7 @@ def test_map_stores_bevs(tmp_path):
 def test_bad_bevs_file_is_named(tmp_path):
     import json
 
-    from i2p_rec_core.database import MapScan
+    from i2p_rec_core.mapping import MapScan
 
     bevs = _bevs(2)
     scans = [MapScan(b, np.eye(4), float(i), i) for i, b in enumerate(bevs)]

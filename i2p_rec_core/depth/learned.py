@@ -20,15 +20,14 @@ The working resolution is ``height`` rows (default 128) and the image's aspect r
 of 32 columns: 416 x 128 for a KITTI 1242 x 375 image. Depth is computed there and resized (nearest) to the
 image, so a foreground edge never invents depths between the object and what lies behind it.
 
-Checkpoints (:func:`save_mono_depth` / :func:`load_mono_depth`) hold the format tag and version, the
-:class:`MonoDepthConfig`, the weights and free-form training facts; they load with
-``torch.load(weights_only=True)`` and are validated before use.
+Checkpoints (:func:`save_mono_depth` / :func:`load_mono_depth`) are the project's checkpoint envelope
+(:mod:`i2p_rec_core.io`, kind ``mono_depth``): the :class:`MonoDepthConfig`, the weights and free-form
+training facts; they load with ``torch.load(weights_only=True)`` and are validated before use.
 """
 
 from __future__ import annotations
 
 import hashlib
-import io
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -40,12 +39,12 @@ from torch.nn import functional as F
 
 from ..calib import CameraModel
 from ..errors import DepthError, ModelError
+from ..io import Checkpoint, read_checkpoint, write_checkpoint
 from ..model.resnet import BasicBlock
 from .base import check_depth, check_pair
 
 __all__ = [
     'DEFAULT_DEPTH_MODEL',
-    'FORMAT',
     'LearnedMonoDepth',
     'MonoDepthConfig',
     'MonoDepthNet',
@@ -59,8 +58,6 @@ __all__ = [
 
 #: the shipped default, trained on synthetic towns only (see DEPTH_MODEL_CARD.md)
 DEFAULT_DEPTH_MODEL = Path(__file__).resolve().parent.parent / 'data' / 'default_depth.pt'
-FORMAT = 'i2p_rec.mono_depth'
-VERSION = 1
 
 # ImageNet statistics: a neutral normalisation for RGB in [0, 1] (no pretrained weights are used).
 _MEAN = (0.485, 0.456, 0.406)
@@ -243,16 +240,10 @@ class MonoDepthNet(nn.Module):
 
 
 def save_mono_depth(path: str | Path, model: MonoDepthNet, extra: dict | None = None, half: bool = False) -> None:
-    """Write a checkpoint atomically: format, version, config, weights (float16 when ``half``), ``extra``."""
-    from ..commands.common import atomic_write_bytes
-
-    state = {k: (v.half() if half and v.is_floating_point() else v).detach().cpu().clone()
-             for k, v in model.state_dict().items()}
-    blob = {'format': FORMAT, 'version': VERSION, 'config': model.config.to_dict(), 'state_dict': state,
-            'extra': extra or {}}
-    buf = io.BytesIO()
-    torch.save(blob, buf)
-    atomic_write_bytes(path, buf.getvalue())
+    """Write a checkpoint atomically in the envelope (kind ``mono_depth``): config, weights (float16 when
+    ``half``), ``extra``."""
+    state = {k: (v.half() if half and v.is_floating_point() else v) for k, v in model.state_dict().items()}
+    write_checkpoint(path, Checkpoint('mono_depth', model.config.to_dict(), state, None, dict(extra or {})))
 
 
 def mono_weights_hash(model: MonoDepthNet) -> str:
@@ -268,37 +259,15 @@ def mono_weights_hash(model: MonoDepthNet) -> str:
 def load_mono_depth(path: str | Path) -> tuple[MonoDepthNet, dict]:
     """(model in eval mode, extra) of a checkpoint; ModelError naming the file for anything wrong."""
     path = Path(path)
-    if not path.is_file():
-        msg = f'{path}: mono depth model not found'
-        raise ModelError(msg)
-    try:
-        blob = torch.load(path, map_location='cpu', weights_only=True)
-    except Exception as err:  # truncated/garbled files raise pickle, zip and runtime errors alike
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        msg = f'{path}: not a readable mono depth checkpoint ({first[:200]})'
-        raise ModelError(msg) from None
-    if not isinstance(blob, dict) or blob.get('format') != FORMAT:
-        got = blob.get('format') if isinstance(blob, dict) else type(blob).__name__
-        msg = f'{path}: not a mono depth checkpoint (format {got!r}, expected {FORMAT!r})'
-        raise ModelError(msg)
-    if blob.get('version') != VERSION:
-        msg = f'{path}: mono depth checkpoint version {blob.get("version")!r}, this code reads {VERSION}'
-        raise ModelError(msg)
-    config = MonoDepthConfig.from_dict(blob.get('config') or {}, str(path))
-    state = blob.get('state_dict')
-    if not isinstance(state, dict):
-        msg = f'{path}: checkpoint holds no state_dict'
-        raise ModelError(msg)
+    ck = read_checkpoint(path, 'mono_depth')
+    config = MonoDepthConfig.from_dict(ck.config, str(path))
     model = MonoDepthNet(config)
     own = model.state_dict()
-    for k, v in state.items():
-        if not isinstance(v, torch.Tensor) or (v.is_floating_point() and not torch.isfinite(v).all()):
-            msg = f'{path}: weight {k} is not a finite tensor'
-            raise ModelError(msg)
+    for k, v in ck.state_dict.items():
         if k in own and v.shape != own[k].shape:
             msg = f'{path}: weight {k} has shape {list(v.shape)}, the config {config} needs {list(own[k].shape)}'
             raise ModelError(msg)
-    state = {k: v.to(own[k].dtype) if k in own else v for k, v in state.items()}
+    state = {k: v.to(own[k].dtype) if k in own else v for k, v in ck.state_dict.items()}
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as err:
@@ -306,8 +275,7 @@ def load_mono_depth(path: str | Path) -> tuple[MonoDepthNet, dict]:
         msg = f'{path}: weights do not fit the architecture: {lines[-1][:300] if lines else err}'
         raise ModelError(msg) from None
     model.eval()
-    extra = blob.get('extra') or {}
-    return model, extra if isinstance(extra, dict) else {}
+    return model, dict(ck.extra)
 
 
 class LearnedMonoDepth:

@@ -1,21 +1,18 @@
-"""Descriptor checkpoints: one file with the weights, the architecture, the BEV config and a format version.
+"""Descriptor checkpoints: a DescriptorNet in the project's checkpoint envelope (:mod:`i2p_rec_core.io`), and
+the describer a map or a name asks for.
 
-A checkpoint is a plain dict saved with ``torch.save`` and read back with
-``torch.load(weights_only=True)`` (tensors and JSON-like values only, nothing executed)::
-
-    {'format': 'i2p_rec_descriptor', 'version': 1, 'arch': ModelConfig dict, 'bev': BevConfig dict,
-     'state_dict': {name: tensor}, 'extra': {...}}
-
-torch is imported on first use, so naming the training-free describer never loads it.
+A descriptor checkpoint is the envelope of kind ``descriptor``: ``config`` is the ModelConfig, ``bev`` the
+BevConfig, ``state_dict`` the weights, ``extra`` what training recorded. torch is imported on first use,
+so naming the training-free describer never loads it.
 """
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 from ..bev import BevConfig
 from ..errors import ConfigError, I2PRecError, ModelError
+from ..io import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, Checkpoint, read_checkpoint, write_checkpoint
 from .training_free import TrainingFreeDescriptor
 
 __all__ = [
@@ -30,10 +27,8 @@ __all__ = [
     'save_checkpoint',
 ]
 
-CHECKPOINT_FORMAT = 'i2p_rec_descriptor'
-CHECKPOINT_VERSION = 1
-#: the default describer (Step 5, session 6): the fused v4 network, see MODEL_CARD.md; were the file
-#: missing (a stripped install), the default would fall back to the training-free describer
+#: the default describer: the fused v4 network (MODEL_CARD.md); were the file missing (a stripped
+#: install), the default would fall back to the training-free describer
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent.parent / 'data' / 'i2p_fused_bev.pt'
 TRAINING_FREE = 'training-free'
 
@@ -45,28 +40,8 @@ def default_describer_name() -> str:
 
 def save_checkpoint(path: str | Path, model, extra: dict | None = None) -> Path:
     """Write ``model`` (a DescriptorNet) and ``extra`` (JSON-like: str/int/float/bool/list/dict) atomically."""
-    import torch
-
-    from ..commands.common import atomic_write_bytes
-
-    payload = {
-        'format': CHECKPOINT_FORMAT,
-        'version': CHECKPOINT_VERSION,
-        'arch': model.config.to_dict(),
-        'bev': model.bev_config.to_dict(),
-        'state_dict': {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
-        'extra': dict(extra or {}),
-    }
-    buf = io.BytesIO()
-    torch.save(payload, buf)
-    # Round-trip through the safe loader now: an ``extra`` it would refuse fails here, not at load time.
-    try:
-        torch.load(io.BytesIO(buf.getvalue()), map_location='cpu', weights_only=True)
-    except Exception as err:  # any refusal of the safe unpickler means a bad ``extra``
-        msg = f'{path}: checkpoint extra must hold plain values only ({type(err).__name__}: {err})'
-        raise ModelError(msg) from None
-    atomic_write_bytes(path, buf.getvalue())
-    return Path(path)
+    return write_checkpoint(path, Checkpoint('descriptor', model.config.to_dict(), model.state_dict(),
+                                             model.bev_config.to_dict(), dict(extra or {})))
 
 
 def load_checkpoint(path: str | Path, expect_arch=None, expect_bev: BevConfig | None = None):
@@ -76,32 +51,13 @@ def load_checkpoint(path: str | Path, expect_arch=None, expect_bev: BevConfig | 
         expect_arch, expect_bev: when given, the checkpoint must have been saved with these
             (a mismatch is a ModelError naming both).
     """
-    import torch
-
     from .descriptor import DescriptorNet, ModelConfig
 
     path = Path(path)
+    ck = read_checkpoint(path, 'descriptor')
     try:
-        payload = torch.load(path, map_location='cpu', weights_only=True)
-    except FileNotFoundError:
-        msg = f'{path}: no such model file'
-        raise ModelError(msg) from None
-    except Exception as err:  # torch raises many types for truncated/foreign files
-        msg = f'{path}: not a readable checkpoint ({type(err).__name__}: {str(err).splitlines()[0][:200]})'
-        raise ModelError(msg) from None
-    if not isinstance(payload, dict) or payload.get('format') != CHECKPOINT_FORMAT:
-        msg = f'{path}: not an {CHECKPOINT_FORMAT} checkpoint'
-        raise ModelError(msg)
-    if payload.get('version') != CHECKPOINT_VERSION:
-        msg = f'{path}: checkpoint format version {payload.get("version")!r}, this code reads {CHECKPOINT_VERSION}'
-        raise ModelError(msg)
-    for key, kind in (('arch', dict), ('bev', dict), ('state_dict', dict), ('extra', dict)):
-        if not isinstance(payload.get(key), kind):
-            msg = f'{path}: checkpoint field {key!r} missing or not a {kind.__name__}'
-            raise ModelError(msg)
-    try:
-        arch = ModelConfig.from_dict(payload['arch'])
-        bev = BevConfig.from_dict(payload['bev'])
+        arch = ModelConfig.from_dict(ck.config)
+        bev = BevConfig.from_dict(ck.bev)
     except (ConfigError, ModelError) as err:
         msg = f'{path}: {err}'
         raise ModelError(msg) from None
@@ -112,22 +68,14 @@ def load_checkpoint(path: str | Path, expect_arch=None, expect_bev: BevConfig | 
         msg = f'{path}: BEV config {bev} does not match the expected {expect_bev}'
         raise ModelError(msg)
     model = DescriptorNet(arch, bev)
-    sd = payload['state_dict']
-    if not all(isinstance(v, torch.Tensor) for v in sd.values()):
-        msg = f'{path}: state_dict holds non-tensor values'
-        raise ModelError(msg)
     try:
-        model.load_state_dict(sd, strict=True)
+        model.load_state_dict(ck.state_dict, strict=True)
     except RuntimeError as err:
         lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
         msg = f'{path}: weights do not fit architecture {arch}: {" ".join(lines[1:3])[:300]}'
         raise ModelError(msg) from None
-    for name, t in sd.items():
-        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
-            msg = f'{path}: weight {name} holds NaN or inf'
-            raise ModelError(msg)
     model.eval()
-    return model, payload['extra']
+    return model, ck.extra
 
 
 def load_describer(path_or_name: str | Path | None = None, bev_config: BevConfig | None = None):
@@ -178,25 +126,3 @@ def _shipped_model_with_hash(model_hash: str | None):
     msg = (f'the map was built with a NetVLAD model (weights {str(model_hash)[:12]}) that is not one of the '
            f'shipped models in {DEFAULT_MODEL_PATH.parent}: pass its checkpoint with --model')
     raise ModelError(msg)
-
-
-def save_torch_state(path: str | Path, state: dict) -> None:
-    """Write a torch-serialisable dict (a training job's resume state) atomically."""
-    import torch
-
-    from ..commands.common import atomic_write_bytes
-
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    atomic_write_bytes(path, buf.getvalue())
-
-
-def load_torch_state(path: str | Path, what: str) -> object:
-    """Read a file written by :func:`save_torch_state` (``weights_only=True``); ``what`` names it in errors."""
-    import torch
-
-    try:
-        return torch.load(path, map_location='cpu', weights_only=True)
-    except Exception as err:  # torch raises many types for a bad file
-        msg = f'{path}: not a readable {what} ({type(err).__name__}: {str(err)[:200]})'
-        raise ModelError(msg) from None

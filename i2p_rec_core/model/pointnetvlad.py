@@ -14,7 +14,6 @@ dimension (64 clusters x 128 = 8192) and both are searched alike.
 
 from __future__ import annotations
 
-import io
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -24,11 +23,11 @@ from torch import nn
 
 from ..bev import BevConfig
 from ..errors import ModelError
+from ..io import Checkpoint, read_checkpoint, write_checkpoint
 from .netvlad import NetVLAD
 
 __all__ = ['PointNetVLAD', 'PointNetVLADConfig', 'load_pointnetvlad', 'save_pointnetvlad']
 
-_FORMAT = 1
 _KIND = 'pointnetvlad'
 
 
@@ -107,39 +106,21 @@ class PointNetVLAD(nn.Module):
 
 
 def save_pointnetvlad(path: str | Path, model: PointNetVLAD, extra: dict | None = None) -> None:
-    """One file: format, kind, model and BEV config, weights, ``extra`` (written atomically)."""
-    from ..commands.common import atomic_write_bytes
-
-    buf = io.BytesIO()
-    torch.save({'format': _FORMAT, 'kind': _KIND, 'config': asdict(model.config),
-                'bev': model.bev_config.to_dict(), 'state_dict': model.state_dict(), 'extra': extra or {}}, buf)
-    atomic_write_bytes(path, buf.getvalue())
+    """One file in the checkpoint envelope (kind ``pointnetvlad``): model and BEV config, weights, ``extra``."""
+    write_checkpoint(path, Checkpoint(_KIND, asdict(model.config), model.state_dict(), model.bev_config.to_dict(),
+                                      dict(extra or {})))
 
 
 def load_pointnetvlad(path: str | Path) -> tuple[PointNetVLAD, dict]:
     """(model in eval mode, extra) from a file of :func:`save_pointnetvlad`; every field checked."""
     path = Path(path)
+    ck = read_checkpoint(path, _KIND)
     try:
-        ck = torch.load(path, map_location='cpu', weights_only=True)
-    except FileNotFoundError:
-        msg = f'{path}: no such model file'
-        raise ModelError(msg) from None
-    except Exception as err:  # torch raises many types for a corrupt file
-        msg = f'{path}: not a readable model file ({type(err).__name__}: {str(err)[:200]})'
-        raise ModelError(msg) from None
-    if not isinstance(ck, dict) or ck.get('kind') != _KIND:
-        got = ck.get('kind') if isinstance(ck, dict) else type(ck).__name__
-        msg = f'{path}: model kind {got!r}, expected {_KIND!r}'
-        raise ModelError(msg)
-    if ck.get('format') != _FORMAT:
-        msg = f'{path}: PointNetVLAD file format {ck.get("format")}, this code reads format {_FORMAT}'
-        raise ModelError(msg)
-    try:
-        config = PointNetVLADConfig(**ck['config'])
-        model = PointNetVLAD(config, BevConfig.from_dict(ck['bev']))
-        model.load_state_dict(ck['state_dict'], strict=True)
+        config = PointNetVLADConfig(**ck.config)
+        model = PointNetVLAD(config, BevConfig.from_dict(ck.bev))
+        model.load_state_dict(ck.state_dict, strict=True)
     except (KeyError, TypeError, RuntimeError) as err:
         msg = f'{path}: PointNetVLAD weights do not fit the stored config ({str(err)[:200]})'
         raise ModelError(msg) from None
     model.eval()
-    return model, dict(ck.get('extra') or {})
+    return model, dict(ck.extra)

@@ -1,0 +1,80 @@
+"""i2p-rec build-map: a LiDAR map (descriptor + pose per scan) from a KITTI-format sequence."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .common import add_kitti_arguments
+
+HELP = 'build a map directory (one descriptor + pose per LiDAR scan) from a KITTI odometry sequence'
+DESCRIPTION = """\
+Reads the Velodyne scans and ground-truth poses of a KITTI-format sequence, turns each scan
+into its BEV image (window + camera-frustum crop by default, like the camera queries), describes
+the BEVs in batches and writes a map directory:
+
+  OUT/schema.json      format version, count, dim, dtype, metric, describer identity
+                       (kind, config, model hash, BEV config), crop, PCA, source, file checksums
+  OUT/descriptors.npy  float32 [N, D] (float16 with --float16)
+  OUT/poses.npy        float64 [N, 7]: x y z qx qy qz qw of base_link in map (REP-103)
+  OUT/stamps.npy, OUT/frame_ids.npy
+  OUT/bevs.npy         uint8 [N, 125, 125] the scans' BEVs, for the BEV check of queries
+                       (about 15 kB a scan; --no-bevs leaves them out)
+
+The directory is written beside OUT under a hidden name and renamed into place when complete:
+an interrupted build leaves no map. Descriptor: --model PATH (a checkpoint), or --descriptor
+training-free | default (default: the shipped model i2p_rec_core/data/i2p_fused_bev.pt when it is
+installed, else training-free). Prints scans/s at the end.
+"""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_kitti_arguments(p)
+    which = p.add_mutually_exclusive_group()
+    which.add_argument('--model', type=Path, help='descriptor checkpoint (.pt)')
+    which.add_argument('--descriptor', default='default', choices=['default', 'training-free'],
+                       help='named describer when --model is not given (default: %(default)s)')
+    p.add_argument('--out', required=True, type=Path, help='map directory to write')
+    p.add_argument('--crop', default='frustum', choices=['frustum', 'window'],
+                   help='LiDAR crop (default: %(default)s; queries are camera clouds, so frustum matches them)')
+    p.add_argument('--batch-size', type=int, default=32, help='BEVs described per batch (default: %(default)s)')
+    p.add_argument('--workers', type=int, default=2,
+                   help='threads computing scan BEVs ahead of the describer (default: %(default)s)')
+    p.add_argument('--pca-dim', type=int, default=None,
+                   help='fit PCA-whitening on the map descriptors down to this dimension (default: none)')
+    p.add_argument('--no-whiten', action='store_true', help='with --pca-dim: plain PCA, no whitening')
+    p.add_argument('--float16', action='store_true', help='store descriptors as float16 (half the size)')
+    p.add_argument('--overwrite', action='store_true', help='replace an existing map at --out')
+    p.add_argument('--no-bevs', action='store_true',
+                   help='do not store the scans\' BEVs (smaller map; queries then get no BEV check)')
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    from tqdm import tqdm
+
+    from ...datasets.kitti import KittiOdometry, parse_frames
+    from ...errors import DatabaseError
+    from ...mapping import build_map, kitti_map_scans
+    from ...model.checkpoint import load_describer
+
+    if args.out.exists() and not args.overwrite:
+        msg = f'{args.out}: already exists (pass --overwrite to replace it)'
+        raise DatabaseError(msg)
+    seq = KittiOdometry(args.kitti_root, args.sequence)
+    frames = parse_frames(args.frames, len(seq))
+    describer = load_describer(args.model if args.model is not None else args.descriptor)
+    scans = kitti_map_scans(seq, frames, describer.bev_config, args.crop, workers=args.workers)
+    source = {'dataset': 'kitti_odometry', 'root': str(args.kitti_root), 'sequence': seq.sequence,
+              'frames': args.frames or ':'}
+    t0 = time.perf_counter()
+    out = build_map(tqdm(scans, total=len(frames), desc='build-map', unit='scan', disable=None), describer,
+                    args.out, batch_size=args.batch_size, pca_dim=args.pca_dim, whiten=not args.no_whiten,
+                    dtype='float16' if args.float16 else 'float32', crop=args.crop, source=source,
+                    overwrite=args.overwrite, store_bevs=not args.no_bevs)
+    dt = time.perf_counter() - t0
+    dim = args.pca_dim or describer.dim
+    print(f'built {out}: {len(frames)} scans, {describer.kind} descriptor, dim {dim}, '
+          f'{dt:.2f} s, {len(frames) / dt:.1f} scans/s')
+    return 0

@@ -1,0 +1,48 @@
+"""Argument helpers and output writers shared by the subcommands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ...io import atomic_write_bytes
+
+__all__ = ['add_check_arguments', 'add_kitti_arguments', 'check_config', 'write_json']
+
+
+def add_kitti_arguments(parser: argparse.ArgumentParser, frames_default: str | None = None) -> None:
+    parser.add_argument('--kitti-root', required=True, type=Path,
+                        help='KITTI odometry root (holds sequences/ and poses/)')
+    parser.add_argument('--sequence', default='04', help='sequence number (default: %(default)s)')
+    parser.add_argument('--frames', default=frames_default,
+                        help='frame range a:b[:s] (Python slice; default: %(default)s = all)')
+
+
+def add_check_arguments(parser: argparse.ArgumentParser) -> None:
+    """--check-k / --check-radius: the BEV check of the first candidates (i2p_rec_core.retrieval.check)."""
+    parser.add_argument('--check-k', type=int, default=10,
+                        help='BEV check: re-rank the first K retrieved scans lying within --check-radius of the '
+                             'top-1 by full-resolution BEV similarity (needs a map that stores BEVs; '
+                             '0 = off; default: %(default)s)')
+    parser.add_argument('--check-radius', type=float, default=5.0,
+                        help='BEV check radius in metres: how far the check may move the answer '
+                             '(default: %(default)s)')
+
+
+def check_config(args: argparse.Namespace):
+    """The VerifyConfig of --check-k / --check-radius."""
+    from ...retrieval.check import VerifyConfig
+
+    return VerifyConfig(int(args.check_k), float(args.check_radius))
+
+
+def write_json(obj: object, path: str | Path) -> None:
+    """JSON to ``path`` (atomically) or to stdout when ``path`` is ``-``."""
+    text = json.dumps(obj, indent=2) + '\n'
+    if str(path) == '-':
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    else:
+        atomic_write_bytes(path, text.encode())

@@ -1,0 +1,164 @@
+"""i2p-rec evaluate: recall of image queries against a LiDAR map, the paper's metrics and plots."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .common import add_check_arguments, add_kitti_arguments
+
+HELP = 'evaluate place recognition: image queries of a sequence against a map (recall@N, plots)'
+DESCRIPTION = """\
+Runs the images of a KITTI-format sequence (a frame range) through the full query path
+(depth -> cloud -> BEV -> descriptor -> search, the Localizer the node uses) against a map
+built with `i2p-rec build-map`, and scores the ranked map scans by ground-truth distance.
+
+Protocols:
+  same-time  the paper's: the map holds the LiDAR scans of the same sequence; a query's own
+             scan is in the map (exact@1 = share of queries whose top-1 is that scan).
+  revisit    a place seen again later: the map comes from another drive/pass of the same town
+             (then every map row is a candidate), or from the same sequence, when map rows within
+             --exclude-seconds of the query are removed from its ranking.
+A map row is a positive when it lies within --threshold m of the query (default 10 m).
+Queries with no positive in the map are left out of the recalls (counted in the JSON).
+
+Output (--json): recall@1, recall@1% (N = round(1 % of the map), >= 1), recall_at_n {1..25},
+threshold_sweep {5..50 m: recall@1}, random_recall@1 (exact expectation of a uniform pick),
+top1_error_m {median, p90}, recall@1_at_3m, exact@1 (same-time), recall@1_by_heading (the
+queries split by how far their best-aligned positive is turned: 0-30/30-60/60-90/90-180 degrees;
+a place seen again only from another direction shares little of the camera's view),
+confidence {auc, average_precision, recall_at_precision {0.95, 0.99: recall, min_confidence}}:
+how well the answer's confidence (1 - its descriptor distance / the best other place's, 20 m away
+or more) tells right from wrong answers, and which min_confidence (place_node) keeps that precision,
+timing_ms (mean per stage), queries_per_s, counts. --plot: Top-N curve, recall@1 vs threshold,
+trajectory coloured by correct / wrong top-1, and precision vs answers kept as min_confidence rises.
+Without --model the describer the map was built with is used.
+
+The BEV check (--check-k, default on when the map stores BEVs) re-ranks each query's first
+candidates after the protocol's exclusions, as the node does; the JSON's "check" says whether
+it ran. --check-k 0 scores the descriptor ranking alone.
+"""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--map', required=True, type=Path, help='map directory (from build-map)')
+    add_kitti_arguments(p)
+    p.add_argument('--model', default=None,
+                   help="describer: checkpoint path or 'training-free' (default: the map's own)")
+    p.add_argument('--depth', default='sgbm',
+                   help='query depth: sgbm (stereo), oracle (the LiDAR projected into the image), mono (the '
+                        'shipped monocular network: queries use the left image only), mono:PATH, '
+                        'torchscript:PATH or onnx:PATH (docs/depth_backends.md); default: %(default)s')
+    p.add_argument('--protocol', default='same-time', choices=['same-time', 'revisit'],
+                   help='evaluation protocol (default: %(default)s)')
+    p.add_argument('--threshold', type=float, default=10.0, help='positive radius in metres (default: %(default)s)')
+    p.add_argument('--exclude-seconds', type=float, default=30.0,
+                   help='revisit on the map\'s own sequence: ignore map rows this close in time (default: %(default)s)')
+    p.add_argument('--json', default='-', help='output JSON path, or - for stdout (default: %(default)s)')
+    p.add_argument('--plot', type=Path, default=None, help='output PNG with the curves and the trajectory')
+    p.add_argument('--sequence-length', type=int, default=1,
+                   help='sequence matching over the last N queries of the frame range, in order; it restarts '
+                        'where two queries are more than 2 s apart, so use a dense frame range (1 = off; '
+                        'i2p_rec_core/sequence.py; default: %(default)s)')
+    add_check_arguments(p)
+
+
+def _same_sequence(schema: dict, root: Path, sequence: str) -> bool:
+    src = schema.get('source') or {}
+    try:
+        same_root = Path(src.get('root', '')).resolve() == root.resolve()
+    except OSError:
+        same_root = False
+    return same_root and str(src.get('sequence')) == sequence
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+    import time
+
+    import numpy as np
+    from tqdm import tqdm
+
+    from ...cloud import transform
+    from ...datasets.kitti import KittiOdometry
+    from ...depth import OracleDepth, build_depth
+    from ...errors import DataError
+    from ...geometry import yaw
+    from ...localizer import Localizer, Query
+    from ...retrieval.sequence import SequenceConfig
+    from ..evaluate import TOP_N, evaluate_retrieval, exclude_by_time, save_evaluation_plot
+    from .common import check_config, write_json
+
+    seq = KittiOdometry(args.kitti_root, args.sequence)
+    if seq.poses is None:
+        msg = f'{args.kitti_root}/poses/{seq.sequence}.txt: evaluation needs ground-truth poses'
+        raise DataError(msg)
+    frames = seq.select(args.frames)
+    check = check_config(args)
+    estimator = None if args.depth == 'oracle' else build_depth(args.depth)
+    mono = estimator is not None and not estimator.needs_right
+    loc = Localizer.from_paths(args.map, args.model, depth=None if mono else estimator,
+                               mono_depth=estimator if mono else None, verify=check,
+                               sequence=SequenceConfig(length=args.sequence_length))
+    db = loc.database
+    calib = seq.calib
+    camera = calib.camera
+    query_times = np.array([f.time for f in frames])
+    candidates = None
+    same_seq = _same_sequence(db.schema, args.kitti_root, seq.sequence)
+    if args.protocol == 'revisit' and same_seq:
+        candidates = exclude_by_time(query_times, db.stamps, args.exclude_seconds)
+    k = max(TOP_N)
+    ranked = np.full((len(frames), k), -1, dtype=np.int64)
+    confidence = np.full(len(frames), np.nan)
+    timings: list[dict] = []
+    t0 = time.perf_counter()
+    for i, frame in enumerate(tqdm(frames, desc='evaluate', unit='query', disable=None)):
+        if mono:
+            query = Query.mono(frame.read_left(), camera)
+        elif args.depth == 'oracle':
+            left = frame.read_left()
+            points_cam = transform(calib.T_cam_velo, frame.read_scan()[:, :3].astype(np.float64))
+            query = Query.from_depth(OracleDepth(points_cam).estimate(left, None, camera), camera)
+        else:
+            query = Query.stereo(*seq.read_pair(frame), camera)
+        # The protocol's exclusions go in as the allowed rows, so the Localizer's BEV check and confidence
+        # see exactly the map rows this query may be answered by, as the node would on such a map.
+        res = loc.localize(query, k, stamp=frame.time, allowed=None if candidates is None else candidates[i])
+        idx = [c.index for c in res.candidates]
+        ranked[i, : len(idx)] = idx
+        confidence[i] = np.nan if res.confidence is None else res.confidence
+        timings.append(res.timing_ms)
+    elapsed = time.perf_counter() - t0
+    same_time = same_seq and args.protocol == 'same-time'
+    query_xyz = np.stack([f.pose[:3, 3] for f in frames])
+    ev = evaluate_retrieval(
+        ranked, query_xyz, db.positions, args.threshold, candidates=candidates,
+        # exact@1 only where the query's own scan can be retrieved: same-time on the map's own sequence
+        query_frames=np.array([f.index for f in frames]) if same_time else None,
+        map_frames=db.frame_ids if same_time else None, extra_thresholds=(3.0,),
+        query_yaw=yaw(np.stack([f.pose for f in frames])), map_yaw=yaw(db.poses), confidence=confidence,
+    )
+    report = {
+        'protocol': args.protocol, 'depth': args.depth, 'map': str(args.map),
+        'describer': loc.describer.kind, 'sequence': seq.sequence, 'frames': args.frames or ':',
+        'exclude_seconds': args.exclude_seconds if candidates is not None else None,
+        'check': {'applied': loc.checks, 'k': check.k, 'radius_m': check.radius_m},
+        'sequence_length': args.sequence_length,
+        **ev.report,
+        'timing_ms': {key: float(np.mean([t[key] for t in timings])) for key in timings[0]},
+        'queries_per_s': len(frames) / elapsed,
+    }
+    write_json(report, args.json)
+    if args.plot is not None:
+        save_evaluation_plot(ev, args.plot, title=f'{loc.describer.kind}, {args.depth} depth, {args.protocol}, '
+                                                  f'seq {seq.sequence}, {args.threshold:g} m')
+    exact = f", exact@1 {report['exact@1']:.3f}" if 'exact@1' in report else ''
+    p99 = report['confidence']['recall_at_precision']['0.99']
+    gate = (f"; at 99 % precision {p99['recall']:.3f} kept (min_confidence {p99['min_confidence']:.3f})"
+            if p99['min_confidence'] is not None else '')
+    print(f"recall@1 {report['recall@1']:.3f} (random {report['random_recall@1']:.3f}), "
+          f"recall@1% {report['recall@1%']:.3f}, recall@1 at 3 m {report['recall@1_at_3m']:.3f}{exact}{gate}; "
+          f"{len(frames)} queries, {report['queries_per_s']:.1f} queries/s",
+          file=sys.stderr if args.json == '-' else sys.stdout, flush=True)
+    return 0

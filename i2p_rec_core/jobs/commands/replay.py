@@ -1,0 +1,132 @@
+"""i2p-rec replay: a bag's camera topics through the Localizer -> a results bag (thin wrapper of msg_tools.replay)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .common import add_check_arguments
+
+HELP = 'localize every frame of a rosbag2 offline and write the node\'s output topics to a results bag'
+DESCRIPTION = """\
+Reads the image + CameraInfo topics of a rosbag2 (default: the topics `i2p-rec kitti2bag` writes),
+pairs left/right images by stamp (as place_node does, --sync-slop), runs the Localizer on each
+frame and writes a results bag with the topics and types place_node publishes:
+  /candidates        geometry_msgs/PoseArray: top-K map poses, best first, frame map, stamp = image stamp
+  /candidate_scores  std_msgs/Float32MultiArray: descriptor distances aligned with /candidates
+  /best_pose         geometry_msgs/PoseWithCovarianceStamped: top-1, covariance from the top-5 spread
+  /bev               sensor_msgs/Image mono8 query BEV (only with --bev)
+If the input bag has ground-truth poses (/kitti/ground_truth/pose), recall@1, recall@1 %, the
+recall@N curve and top-1 errors against the map's poses are printed and written to --json.
+
+--build-map-from-bag [BAG] first builds the map directory --map (which must not exist, unless
+--overwrite-map) from BAG's (default: --bag's) PointCloud2 + ground-truth pose topics, with the
+Velodyne -> camera transform from /tf_static, using --model (default: the shipped model, else
+the training-free descriptor).
+
+Problems never hang the replay: a missing topic is an error before anything is written; a
+truncated bag is read up to the cut; unpairable stereo, frames before any CameraInfo and bad
+images are skipped and counted. The results bag must not exist; it is written under a
+temporary name and renamed when complete.
+"""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--bag', required=True, type=Path, help='input rosbag2 directory (or .mcap / .db3 file)')
+    p.add_argument('--map', required=True, type=Path, help='map directory (built here with --build-map-from-bag)')
+    p.add_argument('--model', type=Path, default=None,
+                   help="descriptor checkpoint (default: the describer the map's schema names)")
+    p.add_argument('--mode', default='stereo', choices=['stereo', 'mono'], help='input images (default: %(default)s)')
+    p.add_argument('--depth-backend', default='',
+                   help="depth back-end: '' = the node's default, sgbm-fast (stereo) / mono (mono); or sgbm | "
+                        'sgbm-fast | mono[:PATH] | torchscript:PATH | onnx:PATH')
+    p.add_argument('--top-k', type=int, default=10, help='candidates per frame (default: %(default)s)')
+    p.add_argument('--out', required=True, type=Path, help='results bag directory to write (must not exist)')
+    p.add_argument('--json', default=None, help='also write the summary + per-frame candidates as JSON (- = stdout)')
+    p.add_argument('--storage', default='mcap', choices=['mcap', 'sqlite3'], help='results bag storage (default: mcap)')
+    p.add_argument('--build-map-from-bag', nargs='?', const='', default=None, metavar='BAG',
+                   help='build --map from this bag\'s LiDAR + pose topics first (no value: --bag)')
+    p.add_argument('--overwrite-map', action='store_true', help='with --build-map-from-bag: replace an existing --map')
+    p.add_argument('--crop', default='frustum', choices=['frustum', 'window'],
+                   help='LiDAR crop when building the map (default: %(default)s)')
+    p.add_argument('--sync-slop', type=float, default=0.01,
+                   help='largest left/right stamp difference of a stereo pair, seconds (default: %(default)s)')
+    p.add_argument('--threshold', type=float, default=10.0,
+                   help='positive radius of the recall metrics, metres (default: %(default)s)')
+    p.add_argument('--bev', action='store_true', help='also write the query BEV images on /bev')
+    p.add_argument('--no-best-pose', action='store_true', help='do not write /best_pose')
+    p.add_argument('--sequence-length', type=int, default=1,
+                   help="sequence matching over the last N frames (place_node's sequence_length; 1 = off; "
+                        'default: %(default)s)')
+    p.add_argument('--min-confidence', type=float, default=0.0,
+                   help="write /best_pose only for answers at least this confident, 0..1 (place_node's "
+                        'min_confidence; docs/place_node.md "Confidence"); default: %(default)s = every answer')
+    p.add_argument('--left-topic', default='/kitti/camera_left/image_rect', help='left (mono: the) image topic')
+    p.add_argument('--left-info-topic', default='/kitti/camera_left/camera_info', help='left CameraInfo topic')
+    p.add_argument('--right-topic', default='/kitti/camera_right/image_rect', help='right image topic')
+    p.add_argument('--right-info-topic', default='/kitti/camera_right/camera_info', help='right CameraInfo topic')
+    p.add_argument('--gt-topic', default='/kitti/ground_truth/pose', help='ground-truth PoseStamped topic')
+    p.add_argument('--cloud-topic', default='/kitti/velodyne/points', help='LiDAR PointCloud2 topic (map building)')
+    p.add_argument('--no-progress', action='store_true', help='no progress bars')
+    add_check_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    from msg_tools.replay import ReplayTopics, build_map_from_bag, replay_bag
+
+    from ...depth.factory import build_depth, default_backend
+    from ...errors import ConfigError
+    from ...localizer import Localizer
+    from ...model.checkpoint import load_describer
+    from ...retrieval.sequence import SequenceConfig
+    from ..evaluate import replay_metrics
+    from .common import check_config, write_json
+
+    if args.top_k < 1:
+        msg = f'--top-k must be >= 1, got {args.top_k}'
+        raise ConfigError(msg)
+    if not 0.0 <= args.min_confidence <= 1.0:
+        msg = f'--min-confidence must be in [0, 1], got {args.min_confidence}'
+        raise ConfigError(msg)
+    sequence = SequenceConfig(length=args.sequence_length)  # a bad length fails before any work
+    topics = ReplayTopics(left_image=args.left_topic, left_info=args.left_info_topic, right_image=args.right_topic,
+                          right_info=args.right_info_topic, ground_truth=args.gt_topic, cloud=args.cloud_topic)
+    progress = not args.no_progress
+    if args.build_map_from_bag is not None:
+        source = Path(args.build_map_from_bag) if args.build_map_from_bag else args.bag
+        describer = load_describer(args.model if args.model is not None else 'default')
+        _, report = build_map_from_bag(source, args.map, describer, topics=topics, crop=args.crop,
+                                       overwrite=args.overwrite_map, progress=progress)
+        skipped = sum(report['skipped'].values())
+        print(f'built map {args.map} from {source}: {report["scans_in_bag"] - skipped} scans '
+              f'({describer.kind} descriptor), {report["seconds"]:.1f} s'
+              + (f'; skipped {report["skipped"]}' if skipped else ''))
+    spec = args.depth_backend or default_backend(args.mode)
+    depth = build_depth(spec, require=args.mode)
+    check = check_config(args)
+    if args.mode == 'stereo':
+        localizer = Localizer.from_paths(args.map, args.model, depth=depth, top_k=args.top_k, verify=check,
+                                         sequence=sequence)
+    else:
+        localizer = Localizer.from_paths(args.map, args.model, mono_depth=depth, top_k=args.top_k, verify=check,
+                                         sequence=sequence)
+    res = replay_bag(args.bag, localizer, args.out, mode=args.mode, top_k=args.top_k, topics=topics,
+                     sync_slop_s=args.sync_slop, storage=args.storage,
+                     publish_best_pose=not args.no_best_pose, publish_bev=args.bev, progress=progress,
+                     min_confidence=args.min_confidence)
+    print(f'replayed {args.bag}: {len(res.frames)} frames localized on a {len(localizer.database)}-scan map, '
+          f'{res.messages_written} messages -> {res.out} ({res.seconds:.1f} s)')
+    for reason, n in res.skipped.items():
+        print(f'  skipped {n}: {reason}')
+    if res.truncated:
+        print(f'  input truncated: {res.truncated}')
+    metrics = replay_metrics(res, localizer.database, args.threshold)
+    if metrics is not None:
+        m = metrics
+        print(f'  recall@1 {m["recall@1"]:.3f}, recall@1% (N={m["recall@1%_n"]}) {m["recall@1%"]:.3f} '
+              f'at {m["threshold_m"]:g} m over {m["queries"]} queries')
+    if res.timing_ms:
+        print('  mean ms per frame: ' + ', '.join(f'{k} {v:.1f}' for k, v in res.timing_ms.items()))
+    if args.json is not None:
+        write_json({**res.to_dict(), 'metrics': metrics}, args.json)
+    return 0

@@ -1,0 +1,421 @@
+"""The LiDAR map: one descriptor per map scan with its pose, on disk as a small versioned directory.
+
+Layout of a map directory (format version 1)::
+
+    schema.json        format, version, count, dim, dtype, metric, describer identity (kind, config,
+                       model hash, BEV config), crop mode, PCA, source dataset, sha256 + size of every file
+    descriptors.npy    float32 [N, D] (or float16 with --float16), L2-normalised
+    poses.npy          float64 [N, 7]: position x y z, quaternion qx qy qz qw of base_link in map (REP-103)
+    stamps.npy         float64 [N] seconds
+    frame_ids.npy      int64 [N] source frame numbers
+    pca_mean.npy       float32 [D_in]     } only with PCA-whitening: descriptors are stored after it,
+    pca_projection.npy float32 [D_in, D]  } queries are mapped through it before the search
+    bevs.npy           uint8 [N, rows, cols] the scans' BEVs (1/255 steps), for the BEV check
+                       (:mod:`i2p_rec_core.retrieval.check`); optional (schema ``bevs``), about 15 kB a scan
+
+This module reads and writes that directory and nothing else; :mod:`i2p_rec_core.mapping` makes a map
+from LiDAR scans. A map is written into a hidden temporary directory beside the target and renamed into
+place when complete, so an interrupted build never leaves a directory that loads.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import hashlib
+import io
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .bev import BevConfig
+from .cloud import CropMode
+from .errors import ConfigError, DatabaseError
+from .geometry import pose_from_position_quaternion, pose_to_position_quaternion
+from .model.base import Describer, identity_mismatch
+from .retrieval.search import PcaWhitening, SearchIndex, build_index, search, squared_norms
+
+__all__ = [
+    'MAP_FORMAT',
+    'MAP_VERSION',
+    'MapDatabase',
+    'quantize_bevs',
+    'write_map',
+]
+
+MAP_FORMAT = 'i2p_rec_map'
+MAP_VERSION = 1
+_SCHEMA = 'schema.json'
+_ARRAYS = ('descriptors', 'poses', 'stamps', 'frame_ids')
+_PCA_ARRAYS = ('pca_mean', 'pca_projection')
+_BEVS = 'bevs.npy'
+
+
+@dataclass(frozen=True)
+class MapDatabase:
+    """A loaded map (see the module docstring for the files).
+
+    Attributes:
+        descriptors: float32 [N, D], L2-normalised (after PCA when the map has one).
+        poses: float64 [N, 4, 4] base_link -> map.
+        stamps: float64 [N].
+        frame_ids: int64 [N].
+        schema: the parsed ``schema.json``.
+        pca: the map's PCA-whitening (queries go through it), or None.
+        bevs: uint8 [N, rows, cols] the scans' BEVs (memory-mapped), or None for a map built without them.
+        path: the directory it was loaded from (None when built in memory).
+        positions: float64 [N, 3], orientations: float64 [N, 4] (qx, qy, qz, qw); derived from ``poses``
+            when not given.
+    """
+
+    descriptors: np.ndarray
+    poses: np.ndarray
+    stamps: np.ndarray
+    frame_ids: np.ndarray
+    schema: dict
+    pca: PcaWhitening | None = None
+    path: Path | None = None
+    positions: np.ndarray | None = field(default=None, repr=False)
+    orientations: np.ndarray | None = field(default=None, repr=False)
+    bevs: np.ndarray | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.positions is None or self.orientations is None:
+            p, q = pose_to_position_quaternion(self.poses)
+            object.__setattr__(self, 'positions', p)
+            object.__setattr__(self, 'orientations', q)
+
+    def __len__(self) -> int:
+        return len(self.descriptors)
+
+    def __repr__(self) -> str:
+        return f'MapDatabase(count={len(self)}, dim={self.dim}, kind={self.kind!r}, path={self.path})'
+
+    @property
+    def dim(self) -> int:
+        return int(self.descriptors.shape[1])
+
+    @property
+    def kind(self) -> str:
+        return str(self.schema['descriptor']['kind'])
+
+    @property
+    def describer_identity(self) -> dict:
+        return dict(self.schema['descriptor'])
+
+    @property
+    def bev_config(self) -> BevConfig:
+        return BevConfig.from_dict(self.schema['bev'])
+
+    def check_describer(self, describer: Describer) -> None:
+        """Raise DatabaseError unless ``describer`` computes the descriptors this map holds."""
+        diff = identity_mismatch(self.describer_identity, describer.identity())
+        if diff is not None:
+            msg = f'{self.path or "map"}: built with another describer than the query model ({diff}; map vs query)'
+            raise DatabaseError(msg)
+
+    def project_queries(self, descriptors: np.ndarray) -> np.ndarray:
+        """float32 [Q, dim] query descriptors in the map's space (through its PCA, when it has one)."""
+        return descriptors if self.pca is None else self.pca.apply(descriptors)
+
+    def build_index(self, kind: str = 'flat', **options) -> SearchIndex:
+        """A FAISS index over the map's descriptors (see :func:`i2p_rec_core.search.build_index`)."""
+        return build_index(self.descriptors, kind, **options)
+
+    @functools.cached_property
+    def squared_norms(self) -> np.ndarray:
+        """float32 [N] squared descriptor norms, computed once (the exact search's and sequence matching's)."""
+        return squared_norms(self.descriptors)
+
+    def search(self, queries: np.ndarray, k: int, index: SearchIndex | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``search(queries, self.descriptors, k, index)``; queries already in the map's space."""
+        if index is not None:
+            return search(queries, self.descriptors, k, index)
+        return search(queries, self.descriptors, k, database_sq=self.squared_norms)
+
+    @classmethod
+    def load(cls, path: str | Path, verify: bool = True) -> MapDatabase:
+        """Load and validate a map directory.
+
+        Args:
+            verify: check every file's sha256 against the schema (catches corrupted files; costs a read).
+
+        Raises:
+            DatabaseError: missing/unreadable files, another format version, truncated or corrupted
+                arrays, wrong shapes/dtypes, NaN/inf, non-unit quaternions.
+        """
+        path = Path(path)
+        schema = _read_schema(path)
+        files = schema['files']
+        for name, meta in files.items():
+            _check_file(path / name, meta, verify)
+        arrays = {name: _load_array(path / f'{name}.npy') for name in _ARRAYS}
+        n, dim = int(schema['count']), int(schema['dim'])
+        want = {
+            'descriptors': ((n, dim), (np.float16, np.float32)),
+            'poses': ((n, 7), (np.float64,)),
+            'stamps': ((n,), (np.float64,)),
+            'frame_ids': ((n,), (np.int64,)),
+        }
+        for name, (shape, dtypes) in want.items():
+            a = arrays[name]
+            if a.shape != shape or a.dtype not in dtypes:
+                msg = (f'{path / name}.npy: expected {"|".join(np.dtype(t).name for t in dtypes)} {list(shape)}, '
+                       f'got {a.dtype} {list(a.shape)}')
+                raise DatabaseError(msg)
+            if a.dtype.kind == 'f' and not np.all(np.isfinite(a)):
+                bad = int(np.count_nonzero(~np.isfinite(a).reshape(len(a), -1).all(axis=1)))
+                msg = f'{path / name}.npy: {bad} of {n} rows hold NaN or inf'
+                raise DatabaseError(msg)
+        if arrays['descriptors'].dtype.name != schema['dtype']:
+            msg = f'{path}/descriptors.npy is {arrays["descriptors"].dtype}, schema says {schema["dtype"]}'
+            raise DatabaseError(msg)
+        desc = arrays['descriptors'].astype(np.float32)
+        norms = np.linalg.norm(desc, axis=1)
+        tol = 1e-2 if schema['dtype'] == 'float16' else 1e-4
+        if np.any(np.abs(norms - 1.0) > tol):
+            bad = int(np.count_nonzero(np.abs(norms - 1.0) > tol))
+            msg = f'{path}/descriptors.npy: {bad} of {n} descriptors are not L2-normalised'
+            raise DatabaseError(msg)
+        xyzq = arrays['poses']
+        if np.any(np.abs(np.linalg.norm(xyzq[:, 3:], axis=1) - 1.0) > 1e-6):
+            msg = f'{path}/poses.npy: quaternions (columns 3..6) are not unit length'
+            raise DatabaseError(msg)
+        pca = _load_pca(path, schema)
+        bevs = _load_bevs(path, schema)
+        # Positions and quaternions are handed out exactly as stored; the 4x4 poses are rebuilt from them.
+        return cls(desc, pose_from_position_quaternion(xyzq[:, :3], xyzq[:, 3:]), arrays['stamps'],
+                   arrays['frame_ids'], schema, pca, path, xyzq[:, :3].copy(), xyzq[:, 3:].copy(), bevs)
+
+
+def _read_schema(path: Path) -> dict:
+    file = path / _SCHEMA
+    if not path.is_dir():
+        msg = f'{path}: no such map directory'
+        raise DatabaseError(msg)
+    try:
+        schema = json.loads(file.read_text())
+    except FileNotFoundError:
+        msg = f'{file}: missing (not a map directory, or an unfinished build)'
+        raise DatabaseError(msg) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        msg = f'{file}: cannot read the map schema ({err})'
+        raise DatabaseError(msg) from None
+    if not isinstance(schema, dict) or schema.get('format') != MAP_FORMAT:
+        msg = f'{file}: not an {MAP_FORMAT} schema'
+        raise DatabaseError(msg)
+    if schema.get('version') != MAP_VERSION:
+        msg = f'{file}: map format version {schema.get("version")!r}, this code reads version {MAP_VERSION}'
+        raise DatabaseError(msg)
+    required = ('count', 'dim', 'dtype', 'metric', 'descriptor', 'bev', 'crop', 'files', 'pca')
+    missing = [k for k in required if k not in schema]
+    if missing:
+        msg = f'{file}: schema lacks {", ".join(missing)}'
+        raise DatabaseError(msg)
+    if schema['metric'] != 'l2' or schema['dtype'] not in ('float32', 'float16'):
+        msg = f'{file}: unsupported metric {schema["metric"]!r} or dtype {schema["dtype"]!r}'
+        raise DatabaseError(msg)
+    names = {f'{a}.npy' for a in _ARRAYS} | ({f'{a}.npy' for a in _PCA_ARRAYS} if schema['pca'] else set())
+    if schema.get('bevs'):
+        names.add(_BEVS)
+    if not isinstance(schema['files'], dict) or set(schema['files']) != names:
+        msg = f'{file}: file list {sorted(schema["files"])} is not the expected {sorted(names)}'
+        raise DatabaseError(msg)
+    return schema
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open('rb') as f:
+        for chunk in iter(lambda: f.read(1 << 22), b''):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _check_file(file: Path, meta: dict, verify: bool) -> None:
+    try:
+        size = file.stat().st_size
+    except OSError:
+        msg = f'{file}: missing'
+        raise DatabaseError(msg) from None
+    if size != meta.get('bytes'):
+        msg = f'{file}: {size} bytes, the schema says {meta.get("bytes")} (truncated or replaced)'
+        raise DatabaseError(msg)
+    if verify and _sha256(file) != meta.get('sha256'):
+        msg = f'{file}: sha256 does not match the schema (corrupted)'
+        raise DatabaseError(msg)
+
+
+def _load_array(file: Path) -> np.ndarray:
+    try:
+        return np.load(file, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as err:
+        msg = f'{file}: not a readable .npy array ({err})'
+        raise DatabaseError(msg) from None
+
+
+def _load_pca(path: Path, schema: dict) -> PcaWhitening | None:
+    meta = schema['pca']
+    if not meta:
+        return None
+    try:
+        pca = PcaWhitening(_load_array(path / 'pca_mean.npy'), _load_array(path / 'pca_projection.npy'),
+                           bool(meta['whiten']))
+    except (ConfigError, KeyError, TypeError) as err:
+        msg = f'{path}: bad PCA files ({err})'
+        raise DatabaseError(msg) from None
+    if pca.dim_out != int(schema['dim']) or pca.dim_in != int(meta.get('dim_in', -1)):
+        msg = f'{path}: PCA maps {pca.dim_in} -> {pca.dim_out}, schema says {meta.get("dim_in")} -> {schema["dim"]}'
+        raise DatabaseError(msg)
+    return pca
+
+
+def _load_bevs(path: Path, schema: dict) -> np.ndarray | None:
+    if not schema.get('bevs'):
+        return None
+    file = path / _BEVS
+    try:
+        bevs = np.load(file, mmap_mode='r', allow_pickle=False)
+    except (OSError, ValueError, EOFError) as err:
+        msg = f'{file}: not a readable .npy array ({err})'
+        raise DatabaseError(msg) from None
+    want = (int(schema['count']), *BevConfig.from_dict(schema['bev']).shape)
+    if bevs.dtype != np.uint8 or bevs.shape != want:
+        msg = f'{file}: expected uint8 {list(want)}, got {bevs.dtype} {list(bevs.shape)}'
+        raise DatabaseError(msg)
+    return bevs
+
+
+def quantize_bevs(bevs: np.ndarray) -> np.ndarray:
+    """uint8 [N, rows, cols] of float BEVs in [0, 1] (how a map stores them: 1/255 steps)."""
+    b = np.asarray(bevs, dtype=np.float32)
+    return np.rint(np.clip(b, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def _npy_bytes(a: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
+    return buf.getvalue()
+
+
+def write_map(
+    out_dir: str | Path,
+    descriptors: np.ndarray,
+    poses: np.ndarray,
+    stamps: np.ndarray,
+    frame_ids: np.ndarray,
+    identity: dict,
+    *,
+    crop: CropMode | str = CropMode.FRUSTUM,
+    source: dict | None = None,
+    pca: PcaWhitening | None = None,
+    dtype: str = 'float32',
+    overwrite: bool = False,
+    bevs: np.ndarray | None = None,
+) -> Path:
+    """Write a map directory atomically; returns its path.
+
+    Args:
+        descriptors: float [N, D], L2-normalised (already through ``pca`` when given).
+        poses: float [N, 4, 4] base_link -> map.
+        stamps: float [N] seconds; frame_ids: int [N].
+        identity: the describer's ``identity()``.
+        crop: how the LiDAR scans were cropped (recorded).
+        source: what the scans came from (dataset, root, sequence, frames), recorded as given.
+        dtype: ``float32`` or ``float16`` for the stored descriptors.
+        overwrite: replace an existing map at ``out_dir`` (otherwise that is an error).
+        bevs: [N, rows, cols] the scans' BEVs (float in [0, 1], or uint8 already), stored for the BEV check.
+    """
+    out = Path(out_dir)
+    if dtype not in ('float32', 'float16'):
+        msg = f'descriptor dtype must be float32 or float16, got {dtype!r}'
+        raise ConfigError(msg)
+    desc = np.asarray(descriptors, dtype=np.float32)
+    n = len(desc)
+    poses = np.asarray(poses, dtype=np.float64)
+    if desc.ndim != 2 or n == 0 or poses.shape != (n, 4, 4) or np.shape(stamps) != (n,) or np.shape(frame_ids) != (n,):
+        msg = (f'map arrays do not fit: descriptors {desc.shape}, poses {poses.shape}, stamps {np.shape(stamps)}, '
+               f'frame_ids {np.shape(frame_ids)} (want [N, D], [N, 4, 4], [N], [N], N > 0)')
+        raise DatabaseError(msg)
+    if not (np.all(np.isfinite(desc)) and np.all(np.isfinite(poses)) and np.all(np.isfinite(stamps))):
+        msg = 'map arrays hold NaN or inf (descriptors, poses or stamps)'
+        raise DatabaseError(msg)
+    if pca is not None and pca.dim_out != desc.shape[1]:
+        msg = f'descriptors have {desc.shape[1]} dimensions but the PCA gives {pca.dim_out}'
+        raise DatabaseError(msg)
+    if out.exists() and not overwrite:
+        msg = f'{out}: already exists (pass overwrite to replace it)'
+        raise DatabaseError(msg)
+    position, quaternion = pose_to_position_quaternion(poses)
+    arrays = {
+        'descriptors': desc.astype(dtype),
+        'poses': np.concatenate([position, quaternion], axis=1),
+        'stamps': np.asarray(stamps, dtype=np.float64),
+        'frame_ids': np.asarray(frame_ids, dtype=np.int64),
+    }
+    if pca is not None:
+        arrays |= {'pca_mean': pca.mean, 'pca_projection': pca.projection}
+    if bevs is not None:
+        shape = tuple(BevConfig.from_dict(identity.get('bev') or {}).shape)
+        if np.shape(bevs) != (n, *shape):
+            msg = f'map BEVs are {list(np.shape(bevs))}, want [{n}, {shape[0]}, {shape[1]}] (one per scan)'
+            raise DatabaseError(msg)
+        arrays['bevs'] = bevs if np.asarray(bevs).dtype == np.uint8 else quantize_bevs(bevs)
+    schema = {
+        'format': MAP_FORMAT,
+        'version': MAP_VERSION,
+        'count': n,
+        'dim': int(desc.shape[1]),
+        'dtype': dtype,
+        'metric': 'l2',
+        'descriptor': identity,
+        'bev': identity.get('bev'),
+        'crop': str(CropMode(crop)),
+        'pca': None if pca is None else {'dim_in': pca.dim_in, 'dim_out': pca.dim_out, 'whiten': pca.whiten},
+        'source': source or {},
+        'bevs': bevs is not None,
+        'files': {},
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f'.{out.name}.tmp-', dir=out.parent))
+    try:
+        for name, a in arrays.items():
+            data = _npy_bytes(a)
+            (tmp / f'{name}.npy').write_bytes(data)
+            schema['files'][f'{name}.npy'] = {'bytes': len(data), 'sha256': hashlib.sha256(data).hexdigest()}
+        # The schema goes last: a directory without it never loads.
+        (tmp / _SCHEMA).write_text(json.dumps(schema, indent=2) + '\n')
+        for f in tmp.iterdir():
+            with f.open('rb') as fh:
+                os.fsync(fh.fileno())
+        _replace_dir(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def _replace_dir(tmp: Path, out: Path) -> None:
+    """Rename the finished ``tmp`` to ``out``; an old ``out`` is moved aside first and removed after."""
+    old = None
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f'.{out.name}.old-', dir=out.parent))
+        old.rmdir()
+        os.replace(out, old)
+    try:
+        os.replace(tmp, out)
+    except BaseException:
+        if old is not None:
+            os.replace(old, out)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    with contextlib.suppress(OSError):
+        fd = os.open(out.parent, os.O_RDONLY)
+        os.fsync(fd)
+        os.close(fd)

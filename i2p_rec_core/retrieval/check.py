@@ -1,0 +1,101 @@
+"""The BEV check: re-rank the retrieved scans around the top-1 by full-resolution BEV similarity.
+
+The global descriptors find the *place*; among map scans a metre apart they often pick a neighbour
+of the right one, because nothing in them is finer than a few cells. The check compares the query
+BEV with each candidate's stored LiDAR BEV at full resolution (0.4 m cells): both images
+mean-removed and L2-normalised, score = their cosine. Only candidates among the first ``k`` that lie
+within ``radius_m`` of the top-1's map position are re-ordered, so the answer moves by at most
+``radius_m``: the check refines the place the retrieval found, it does not pick another one.
+
+Chosen on dense validation only (synthetic towns 79 and 77, every frame, about 1.1 m between map
+scans; see MODEL_CARD.md): with the shipped fused model, same-time exact-scan recall@1 went from
+0.756 to 0.870 (town 79) and 0.887 to 0.947 (town 77), revisit recall@1 from 0.949 to 0.948.
+Blurred, masked, shifted, binary and square-root variants all did worse.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..model.training_free import center_and_normalize
+
+__all__ = ['VerifyConfig', 'bev_features', 'verify_ranking']
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """``k``: how many of the retrieved scans are checked (0 or 1 = no check); ``radius_m``: only those
+    within this distance of the top-1's map position can take its place."""
+
+    k: int = 10
+    radius_m: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.k, int) or isinstance(self.k, bool) or self.k < 0:
+            msg = f'BEV check k must be an integer >= 0, got {self.k!r}'
+            raise ConfigError(msg)
+        if not np.isfinite(self.radius_m) or self.radius_m < 0:
+            msg = f'BEV check radius must be a finite number of metres >= 0, got {self.radius_m!r}'
+            raise ConfigError(msg)
+
+    @property
+    def enabled(self) -> bool:
+        return self.k > 1
+
+
+def bev_features(bevs: np.ndarray) -> np.ndarray:
+    """float32 [N, rows*cols]: each BEV flattened, mean-removed, L2-normalised (an empty one stays zero).
+
+    Scale-free, so float BEVs in [0, 1] and their uint8 copies give the same cosines up to rounding.
+    """
+    b = np.asarray(bevs)
+    return center_and_normalize(b.reshape(len(b), -1).astype(np.float32))
+
+
+def verify_ranking(
+    ranked: np.ndarray,
+    query_bevs: np.ndarray,
+    map_bevs: np.ndarray,
+    map_xyz: np.ndarray,
+    config: VerifyConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Re-order each query's first candidates by the BEV check.
+
+    Args:
+        ranked: int [Q, K] map rows best first (-1 pads at the end, as :func:`rank_with_mask` gives).
+        query_bevs: [Q, rows, cols] query BEVs.  map_bevs: [N, rows, cols] map BEVs (uint8 or float).
+        map_xyz: float [N, 3] map positions.
+    Returns:
+        (int64 [Q, K] the new ranking, float32 [Q, K] the check's cosine of each row, NaN where not checked).
+    """
+    config = config or VerifyConfig()
+    out = np.array(ranked, dtype=np.int64, copy=True)
+    if out.ndim != 2 or len(out) != len(query_bevs):
+        msg = f'ranking {out.shape} does not fit {len(query_bevs)} query BEVs'
+        raise ConfigError(msg)
+    if np.shape(query_bevs)[1:] != np.shape(map_bevs)[1:]:
+        msg = f'query BEVs {np.shape(query_bevs)[1:]} and map BEVs {np.shape(map_bevs)[1:]} differ in shape'
+        raise ConfigError(msg)
+    scores = np.full(out.shape, np.nan, dtype=np.float32)
+    if not config.enabled or out.shape[1] < 2:
+        return out, scores
+    xyz = np.asarray(map_xyz, dtype=np.float64)
+    k = min(config.k, out.shape[1])
+    q = bev_features(query_bevs)
+    for i in range(len(out)):
+        top = out[i, :k]
+        top = top[top >= 0]
+        if len(top) == 0:
+            continue
+        near = np.linalg.norm(xyz[top] - xyz[top[0]], axis=1) <= config.radius_m
+        cand = top[near]
+        s = bev_features(map_bevs[cand]) @ q[i]
+        order = np.argsort(-s, kind='stable')
+        # Candidates outside the radius keep their places; the checked ones fill the others, best first.
+        slots = np.flatnonzero(near)
+        out[i, slots] = cand[order]
+        scores[i, slots] = s[order]
+    return out, scores

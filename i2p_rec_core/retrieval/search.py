@@ -1,0 +1,266 @@
+"""Top-K retrieval as one array function, exact (numpy GEMM) or FAISS behind it, and PCA-whitening.
+
+``search(queries [Q, D], database [N, D], k) -> (indices int64 [Q, k], distances float32 [Q, k])``,
+best first, distances are Euclidean (not squared; computed as float32 ``|q|^2 + |x|^2 - 2 q.x``, so a
+distance near 0 may read up to ~1e-3). Ties are broken by the lower database index,
+so a search is reproducible whatever the backend's internal order. ``k > N`` gives ``N`` columns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from ..errors import ConfigError, DatabaseError
+
+__all__ = [
+    'INDEX_KINDS', 'PcaWhitening', 'SearchIndex', 'build_index', 'fit_pca', 'search', 'squared_distances',
+    'squared_norms',
+]
+
+IndexKind = Literal['flat', 'ivf', 'hnsw']
+INDEX_KINDS: tuple[str, ...] = ('flat', 'ivf', 'hnsw')
+
+# Queries per GEMM block in the exact search: bounds the [block, N] distance matrix to ~256 MB at N = 1M.
+_BLOCK_ELEMENTS = 64_000_000
+
+
+def _check_matrix(x: np.ndarray, what: str, dim: int | None = None) -> np.ndarray:
+    x = np.asarray(x)
+    if x.ndim == 1:
+        x = x[None]
+    if x.ndim != 2 or (dim is not None and x.shape[1] != dim):
+        want = f'[n, {dim}]' if dim is not None else '[n, D]'
+        msg = f'{what} must be {want}, got shape {x.shape}'
+        raise ConfigError(msg)
+    if not np.issubdtype(x.dtype, np.floating):
+        msg = f'{what} must be floating point, got {x.dtype}'
+        raise ConfigError(msg)
+    return np.ascontiguousarray(x, dtype=np.float32)
+
+
+def _check_k(k: int, n: int) -> int:
+    if int(k) < 1:
+        msg = f'k must be >= 1, got {k}'
+        raise ConfigError(msg)
+    if n == 0:
+        msg = 'cannot search an empty database'
+        raise DatabaseError(msg)
+    return min(int(k), n)
+
+
+def _sort_rows(indices: np.ndarray, d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each row ordered by (distance, index); -1 padding (FAISS: fewer than k found) goes last."""
+    key_d = np.where(indices < 0, np.inf, d2)
+    key_i = np.where(indices < 0, np.iinfo(np.int64).max, indices)
+    order = np.lexsort((key_i, key_d), axis=1)
+    return np.take_along_axis(indices, order, 1), np.take_along_axis(d2, order, 1)
+
+
+def squared_norms(database: np.ndarray) -> np.ndarray:
+    """float32 [N] squared row norms of a database, as the exact search uses them (compute once per map:
+    for a 5000 x 9216 map they cost more than the search itself)."""
+    return np.einsum('ij,ij->i', database, database)
+
+
+def squared_distances(queries: np.ndarray, database: np.ndarray, database_sq: np.ndarray) -> np.ndarray:
+    """float32 [Q, N] squared Euclidean distances of float32 [Q, D] queries to every database row (one GEMM;
+    ``database_sq`` = :func:`squared_norms` of the database), clipped at 0 against rounding."""
+    d2 = np.einsum('ij,ij->i', queries, queries)[:, None] + database_sq[None, :] - 2.0 * (queries @ database.T)
+    return np.maximum(d2, 0.0, out=d2)
+
+
+def _exact(queries: np.ndarray, database: np.ndarray, k: int,
+           db_sq: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    n = len(database)
+    if db_sq is None:
+        db_sq = squared_norms(database)
+    out_i = np.empty((len(queries), k), dtype=np.int64)
+    out_d = np.empty((len(queries), k), dtype=np.float32)
+    block = max(1, _BLOCK_ELEMENTS // max(n, 1))
+    for s in range(0, len(queries), block):
+        q = queries[s:s + block]
+        d2 = squared_distances(q, database, db_sq)
+        for r in range(len(q)):
+            row = d2[r]
+            if k < n:
+                kth = row[np.argpartition(row, k - 1)[k - 1]]
+                # Everything tied with the k-th value competes, so the index tie-break is exact.
+                cand = np.flatnonzero(row <= kth)
+            else:
+                cand = np.arange(n)
+            order = np.lexsort((cand, row[cand]))[:k]
+            out_i[s + r] = cand[order]
+            out_d[s + r] = row[cand[order]]
+    return out_i, np.sqrt(out_d)
+
+
+class SearchIndex:
+    """A FAISS index over a fixed database (``flat`` exact, ``ivf`` inverted lists, ``hnsw`` graph)."""
+
+    def __init__(self, kind: str, index, dim: int, count: int) -> None:
+        self.kind = kind
+        self.index = index
+        self.dim = dim
+        self.count = count
+
+    def __repr__(self) -> str:
+        return f'SearchIndex(kind={self.kind!r}, count={self.count}, dim={self.dim})'
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        q = _check_matrix(queries, 'queries', self.dim)
+        k = _check_k(k, self.count)
+        d2, idx = self.index.search(q, k)
+        idx, d2 = _sort_rows(idx.astype(np.int64), d2)
+        dist = np.sqrt(np.maximum(d2, 0.0)).astype(np.float32)
+        dist[idx < 0] = np.inf
+        return idx, dist
+
+    def memory_bytes(self) -> int:
+        """Bytes of the serialised index (what it holds in memory, give or take bookkeeping)."""
+        import faiss
+
+        return int(faiss.serialize_index(self.index).nbytes)
+
+
+def build_index(
+    database: np.ndarray,
+    kind: IndexKind | str = 'flat',
+    *,
+    nlist: int | None = None,
+    nprobe: int = 16,
+    hnsw_m: int = 32,
+    ef_search: int = 64,
+    train_size: int | None = None,
+    seed: int = 0,
+) -> SearchIndex:
+    """A FAISS L2 index over float [N, D] descriptors.
+
+    Args:
+        kind: ``flat`` (exact), ``ivf`` (IVF-Flat: k-means cells, ``nprobe`` visited per query) or
+            ``hnsw`` (graph with ``hnsw_m`` links per node, ``ef_search`` candidates per query).
+        nlist: IVF cells; default ``sqrt(N)`` rounded, at most ``N // 39`` (FAISS wants 39 training points a cell).
+        train_size: vectors the IVF k-means is trained on (a seeded sample); default ``64 * nlist``.
+    """
+    import faiss
+
+    x = _check_matrix(database, 'database')
+    n, dim = x.shape
+    if n == 0:
+        msg = 'cannot index an empty database'
+        raise DatabaseError(msg)
+    if kind == 'flat':
+        index = faiss.IndexFlatL2(dim)
+    elif kind == 'ivf':
+        nlist = nlist or max(1, min(round(np.sqrt(n)), n // 39))
+        quantizer = faiss.IndexFlatL2(dim)
+        index = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss.METRIC_L2)
+        index.cp.seed = seed
+        take = min(n, train_size or 64 * nlist)
+        sample = x if take == n else x[np.sort(np.random.default_rng(seed).choice(n, take, replace=False))]
+        index.train(sample)
+        index.nprobe = min(nprobe, nlist)
+    elif kind == 'hnsw':
+        index = faiss.IndexHNSWFlat(dim, hnsw_m, faiss.METRIC_L2)
+        index.hnsw.efSearch = ef_search
+    else:
+        msg = f'unknown index kind {kind!r}: expected one of {INDEX_KINDS}'
+        raise ConfigError(msg)
+    index.add(x)
+    return SearchIndex(kind, index, dim, n)
+
+
+def search(
+    queries: np.ndarray, database: np.ndarray | None, k: int, index: SearchIndex | None = None,
+    database_sq: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` nearest database rows of each query: (int64 [Q, k'], float32 [Q, k']), ``k' = min(k, N)``.
+
+    Args:
+        queries: float [Q, D] (or one [D] vector).
+        database: float [N, D]; may be None when ``index`` is given.
+        index: a :class:`SearchIndex` built over ``database``; None = exact numpy search.
+        database_sq: :func:`squared_norms` of ``database``, when the caller keeps them (exact search only).
+
+    FAISS IVF/HNSW may find fewer than ``k``: those slots hold index -1 and distance inf.
+    """
+    if index is not None:
+        return index.search(queries, k)
+    if database is None:
+        msg = 'search needs the database array or an index'
+        raise ConfigError(msg)
+    db = _check_matrix(database, 'database')
+    q = _check_matrix(queries, 'queries', db.shape[1])
+    if database_sq is not None and np.shape(database_sq) != (len(db),):
+        msg = f'database_sq must be [{len(db)}], got shape {np.shape(database_sq)}'
+        raise ConfigError(msg)
+    return _exact(q, db, _check_k(k, len(db)), database_sq)
+
+
+@dataclass(frozen=True)
+class PcaWhitening:
+    """Descriptor -> smaller descriptor: ``normalize((x - mean) @ projection)``.
+
+    Attributes:
+        mean: float32 [D] of the descriptors it was fitted on.
+        projection: float32 [D, d], principal axes (scaled by 1/sqrt(eigenvalue) when whitening).
+        whiten: whether the axes were scaled.
+    """
+
+    mean: np.ndarray
+    projection: np.ndarray
+    whiten: bool = True
+
+    def __post_init__(self) -> None:
+        m = np.asarray(self.mean, dtype=np.float32)
+        p = np.asarray(self.projection, dtype=np.float32)
+        if m.ndim != 1 or p.ndim != 2 or p.shape[0] != m.shape[0] or p.shape[1] < 1:
+            msg = f'PCA mean {m.shape} and projection {p.shape} do not fit ([D] and [D, d])'
+            raise ConfigError(msg)
+        if not (np.all(np.isfinite(m)) and np.all(np.isfinite(p))):
+            msg = 'PCA mean/projection hold NaN or inf'
+            raise ConfigError(msg)
+        object.__setattr__(self, 'mean', m)
+        object.__setattr__(self, 'projection', p)
+
+    @property
+    def dim_in(self) -> int:
+        return int(self.projection.shape[0])
+
+    @property
+    def dim_out(self) -> int:
+        return int(self.projection.shape[1])
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        """float32 [B, d] L2-normalised of float [B, D]."""
+        y = (_check_matrix(x, 'descriptors', self.dim_in) - self.mean) @ self.projection
+        norm = np.linalg.norm(y, axis=1, keepdims=True)
+        np.divide(y, norm, out=y, where=norm > 0)
+        return y
+
+
+def fit_pca(descriptors: np.ndarray, dim: int, whiten: bool = True, eps: float = 1e-6) -> PcaWhitening:
+    """PCA(-whitening) to ``dim`` dimensions fitted on float [N, D] descriptors (N > dim needed)."""
+    x = _check_matrix(descriptors, 'descriptors').astype(np.float64)
+    n, d = x.shape
+    if not 1 <= dim <= min(d, n - 1):
+        msg = f'PCA to {dim} dimensions needs 1 <= dim <= min(D={d}, N-1={n - 1})'
+        raise ConfigError(msg)
+    mean = x.mean(axis=0)
+    xc = x - mean
+    if n > d:
+        # Many descriptors: eigen-decompose the D x D covariance (cost independent of N beyond one GEMM).
+        var_all, vecs = np.linalg.eigh(xc.T @ xc / (n - 1))
+        var, axes = var_all[::-1][:dim], vecs[:, ::-1][:, :dim]
+    else:
+        # Few descriptors: SVD of the centred data; right singular vectors are the axes, s^2/(n-1) the variances.
+        _, s, vt = np.linalg.svd(xc, full_matrices=False)
+        var, axes = s[:dim] ** 2 / (n - 1), vt[:dim].T
+    # Fix each axis's sign (largest component positive) so a refit on the same data gives the same map.
+    signs = np.sign(axes[np.argmax(np.abs(axes), axis=0), np.arange(dim)])
+    axes = axes * np.where(signs == 0, 1.0, signs)
+    if whiten:
+        axes = axes / np.sqrt(np.maximum(var, 0.0) + eps)
+    return PcaWhitening(mean.astype(np.float32), axes.astype(np.float32), whiten)

@@ -1,0 +1,109 @@
+"""Sequence matching: score each map scan by the last few queries along a line through the map's drive order.
+
+A camera gives a stream, and the map's scans are in drive order. Instead of the latest query's descriptor
+distances alone, map row ``j`` gets the mean distance along a straight line through the last ``length``
+queries: ``mean_t D[n-1-t, j - round(v t)]`` for query ``t`` frames back, at the best of a few velocities ``v``
+(map rows passed per query frame; 1 = the query stream and the map were recorded at the same spacing).
+This is the idea of SeqSLAM (Milford and Wyeth, 2012) on our global descriptors. Lines that run off the
+start of the map average the terms that exist. The history restarts after a gap of more than
+``max_gap_s`` between stamps, or when a stamp goes backwards.
+
+It needs the distances to every map row, so it uses the exact search whatever index the map has.
+Chosen on validation only (synthetic town 79, the shipped fused model with the BEV check; MODEL_CARD.md,
+session 7): through ``i2p-rec evaluate``, revisit recall@1 0.948 -> 0.971 (every frame) and 0.943 -> 0.996
+(every 3rd frame) with length 10; 3 and 5 gained less. On the test towns, measured once afterwards, it was
+mixed (town 09 0.914 -> 0.904, town 91 0.789 -> 0.817), and the answers kept at 99 % precision rose on both.
+Off by default (length 1): it assumes frames arrive in order, at roughly the map's spacing or up to twice
+it, from a drive along mapped roads.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ConfigError
+
+__all__ = ['SequenceConfig', 'SequenceMatcher', 'sequence_distances']
+
+
+@dataclass(frozen=True)
+class SequenceConfig:
+    """``length``: queries per line (1 = off); ``velocities``: map rows per query frame tried;
+    ``max_gap_s``: a larger gap between two stamps restarts the history."""
+
+    length: int = 1
+    velocities: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
+    max_gap_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if int(self.length) < 1:
+            msg = f'sequence length must be >= 1, got {self.length}'
+            raise ConfigError(msg)
+        if not self.velocities or any(not np.isfinite(v) or v < 0 for v in self.velocities):
+            msg = f'sequence velocities must be finite and >= 0, got {self.velocities}'
+            raise ConfigError(msg)
+        if not self.max_gap_s > 0:
+            msg = f'sequence max_gap_s must be > 0, got {self.max_gap_s}'
+            raise ConfigError(msg)
+
+    @property
+    def enabled(self) -> bool:
+        return int(self.length) > 1
+
+
+def sequence_distances(history: np.ndarray, velocities: tuple[float, ...]) -> np.ndarray:
+    """float64 [M]: for each map row, the smallest mean distance along a line ending there.
+
+    Args:
+        history: float [n, M] descriptor distances of the last n queries to every map row, oldest first.
+        velocities: map rows per query frame to try.
+    """
+    h = np.asarray(history, dtype=np.float64)
+    if h.ndim != 2 or len(h) == 0:
+        msg = f'history must be [n >= 1, M], got shape {h.shape}'
+        raise ConfigError(msg)
+    n, m = h.shape
+    rows = np.arange(m)
+    best = np.full(m, np.inf)
+    for v in velocities:
+        total = np.zeros(m)
+        count = np.zeros(m)
+        for t in range(n):  # t frames back from the newest
+            j = rows - int(np.round(v * t))
+            ok = j >= 0
+            total[ok] += h[n - 1 - t, j[ok]]
+            count[ok] += 1
+        best = np.minimum(best, total / count)  # count >= 1: the newest query always has its term
+    return best
+
+
+class SequenceMatcher:
+    """The history of one query stream; :meth:`push` adds the newest query and scores the map."""
+
+    def __init__(self, config: SequenceConfig) -> None:
+        self.config = config
+        self._history: deque[np.ndarray] = deque(maxlen=int(config.length))
+        self._last_stamp: float | None = None
+
+    def __len__(self) -> int:
+        return len(self._history)
+
+    def reset(self) -> None:
+        self._history.clear()
+        self._last_stamp = None
+
+    def push(self, distances: np.ndarray, stamp: float | None) -> np.ndarray:
+        """Add the newest query's distances to every map row (float [M]) at ``stamp`` (seconds; None = a
+        stream without stamps, never restarted by time); returns :func:`sequence_distances` of the history."""
+        d = np.asarray(distances, dtype=np.float64)
+        if self._history and len(self._history[-1]) != len(d):
+            self.reset()  # another map
+        if stamp is not None and self._last_stamp is not None and not (
+                0.0 < stamp - self._last_stamp <= self.config.max_gap_s):
+            self.reset()
+        self._last_stamp = stamp
+        self._history.append(d)
+        return sequence_distances(np.stack(self._history), self.config.velocities)

@@ -1,0 +1,228 @@
+"""place_node's parameters, declared once: the node's declarations, ``--help``, the YAML and the docs table.
+
+:data:`PARAMETERS` is the single declaration (name -> :class:`Param`). From it come the typed, described,
+range-checked rclpy declarations (:func:`i2p_rec_ros.place_node.declare_parameters`), the ``--help`` text
+(:func:`usage`), ``config/place_node.yaml`` (:func:`parameters_yaml`) and the table of docs/place_node.md
+(:func:`parameters_table`); tests keep the two files equal to what this module generates. To change a
+parameter, edit it here and regenerate both files::
+
+    python -m i2p_rec_ros.params --yaml > config/place_node.yaml
+    python -m i2p_rec_ros.params --markdown     # paste over the table in docs/place_node.md
+
+Pure Python: no rclpy, so ``--help`` starts no ROS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass, fields
+from typing import NamedTuple
+
+from i2p_rec_core.errors import ConfigError
+
+__all__ = ['PARAMETERS', 'NodeParams', 'Param', 'declaration_errors', 'parameters_table', 'parameters_yaml', 'usage']
+
+_TYPES = {'string': str, 'integer': int, 'double': float, 'bool': bool}
+
+
+class Param(NamedTuple):
+    """One parameter: its default, ROS type name, description and limits.
+
+    ``limits``: (low, high) for an integer or double range, a tuple of the allowed strings for a choice,
+    or None. The description's first sentence (up to the first '. ') is the YAML comment.
+    """
+
+    default: str | int | float | bool
+    type: str
+    description: str
+    limits: tuple | None = None
+
+    @property
+    def choices(self) -> tuple[str, ...] | None:
+        return self.limits if self.type == 'string' and self.limits else None
+
+    @property
+    def range(self) -> tuple[float, float] | None:
+        return self.limits if self.type in ('integer', 'double') and self.limits else None
+
+
+#: name -> Param, in display order
+PARAMETERS: dict[str, Param] = {
+    'map_dir': Param('', 'string', 'Map directory written by `i2p-rec build-map` (required).'),
+    'model_path': Param('', 'string', "Descriptor model file; '' = the model the map was built with."),
+    'mode': Param('stereo', 'string', "'stereo' (left/right image_rect + camera_info) or 'mono' (image + "
+                  "camera_info).", ('stereo', 'mono')),
+    'depth_backend': Param('', 'string', "Depth back-end; '' = sgbm-fast in mode stereo, mono in mode mono. One of "
+                           "sgbm, sgbm-fast (SGBM at half resolution, fast enough for a 10 Hz camera on 2 cores), "
+                           "mono (the shipped network), mono:PATH, torchscript:PATH or onnx:PATH "
+                           "(docs/depth_backends.md); `i2p-rec replay` has the same default."),
+    'top_k': Param(10, 'integer', 'Number of ranked candidates published per frame.', (1, 1000)),
+    'check_k': Param(10, 'integer', 'BEV check of the first check_k retrieved scans; 0 = off. Those within '
+                     'check_radius of the top-1 are re-ranked by full-resolution BEV similarity (maps built with '
+                     'BEVs, the default of `build-map`).', (0, 1000)),
+    'check_radius': Param(5.0, 'double', 'BEV check radius [m]: how far the check may move the answer.',
+                          (0.0, 1000.0)),
+    'sequence_length': Param(1, 'integer', 'Sequence matching over the last sequence_length frames; 1 = off. Map '
+                             'scans are scored along a line through those frames and the map drive order '
+                             '(SeqSLAM-style; frames must arrive in order, at up to twice the map spacing; see '
+                             '"Sequence matching").', (1, 100)),
+    'frame_id': Param('map', 'string', 'frame_id of the published poses (the map frame).'),
+    'qos': Param('sensor_data', 'string', "Input QoS: 'sensor_data' (best effort) or 'reliable'. Both keep the "
+                 "last 5 messages.", ('sensor_data', 'reliable')),
+    'sync_slop': Param(0.01, 'double', 'Largest left/right stamp difference [s] accepted as one stereo pair.',
+                       (0.0, 1.0)),
+    'sync_queue_size': Param(5, 'integer', 'Unpaired stereo images kept per side while waiting for a partner.',
+                             (1, 100)),
+    'max_rate': Param(0.0, 'double', 'Most frames processed per second [Hz]; 0 = no limit. Without one the node '
+                      'processes as many as the Localizer manages.', (0.0, 1000.0)),
+    'publish_best_pose': Param(True, 'bool', 'Publish best_pose (PoseWithCovarianceStamped). Remap it to '
+                               '/initialpose for AMCL-style localizers.'),
+    'min_confidence': Param(0.0, 'double', "Publish best_pose only for answers at least this confident (0..1). The "
+                            "confidence is 1 - the answer's descriptor distance / the best other place's, 20 m or "
+                            "more away (see \"Confidence\"); candidates are always published. 0 = every answer. "
+                            "`i2p-rec evaluate` reports the value that keeps a given precision.", (0.0, 1.0)),
+    'publish_bev': Param(False, 'bool', 'Publish the query BEV as a mono8 debug image on bev.'),
+    'diagnostics_period': Param(1.0, 'double', 'Seconds between /diagnostics messages.', (0.05, 3600.0)),
+    'warn_period': Param(5.0, 'double', 'Seconds between two warnings about the same input problem.',
+                         (0.0, 3600.0)),
+}
+
+
+@dataclass(frozen=True)
+class NodeParams:
+    """The node's parameters as read at start (the fields are :data:`PARAMETERS`, in order; a test checks)."""
+
+    map_dir: str
+    model_path: str
+    mode: str
+    depth_backend: str
+    top_k: int
+    check_k: int
+    check_radius: float
+    sequence_length: int
+    frame_id: str
+    qos: str
+    sync_slop: float
+    sync_queue_size: int
+    max_rate: float
+    publish_best_pose: bool
+    min_confidence: float
+    publish_bev: bool
+    diagnostics_period: float
+    warn_period: float
+
+    def __post_init__(self) -> None:
+        if not self.map_dir:
+            msg = 'parameter map_dir is not set (give -p map_dir:=MAP_DIR, a map from `i2p-rec build-map`)'
+            raise ConfigError(msg)
+        if self.mode not in ('stereo', 'mono'):
+            msg = f"parameter mode must be 'stereo' or 'mono', got {self.mode!r}"
+            raise ConfigError(msg)
+        if self.qos not in ('sensor_data', 'reliable'):
+            msg = f"parameter qos must be 'sensor_data' or 'reliable', got {self.qos!r}"
+            raise ConfigError(msg)
+        if not self.frame_id:
+            msg = 'parameter frame_id must not be empty'
+            raise ConfigError(msg)
+
+
+def declaration_errors() -> list[str]:
+    """What is inconsistent in the declarations (NodeParams fields vs PARAMETERS, defaults vs types); a
+    test keeps this empty."""
+    errors = []
+    names = [f.name for f in fields(NodeParams)]
+    if names != list(PARAMETERS):
+        errors.append(f'NodeParams fields {names} are not the declared parameters {list(PARAMETERS)}')
+    for name, p in PARAMETERS.items():
+        if p.type not in _TYPES or type(p.default) is not _TYPES[p.type]:
+            errors.append(f'parameter {name}: default {p.default!r} is not of type {p.type}')
+        if p.limits is not None and p.range is None and p.choices is None:
+            errors.append(f'parameter {name}: limits {p.limits} do not fit type {p.type}')
+    return errors
+
+
+def _yaml_value(value: str | int | float | bool) -> str:
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, str):
+        return repr(value) if value == '' or not value.replace('_', '').isalnum() else value
+    return repr(value)
+
+
+def _first_sentence(text: str) -> str:
+    head, sep, _ = text.partition('. ')
+    return head + ('.' if sep else '')
+
+
+def parameters_yaml() -> str:
+    """The text of config/place_node.yaml: every parameter's default, its description's first sentence."""
+    lines = ['# place_node parameters (defaults). Generated from i2p_rec_ros/params.py (python -m i2p_rec_ros.params'
+             ' --yaml);',
+             '# edit the declarations there, not this file. Use:',
+             '#   ros2 run i2p_rec_ros place_node --ros-args --params-file place_node.yaml -p map_dir:=/path/to/map',
+             '# Every parameter is read once at start (read-only); see docs/place_node.md.',
+             '/**:', '  ros__parameters:']
+    for name, p in PARAMETERS.items():
+        entry = f'    {name}: {_yaml_value(p.default)}'
+        lines.append(f'{entry:<40}# {_first_sentence(p.description)}')
+    return '\n'.join(lines) + '\n'
+
+
+def _limits_text(p: Param) -> str:
+    if p.choices:
+        return 'one of ' + ', '.join(f'`{c}`' for c in p.choices)
+    if p.range:
+        return f'{p.range[0]:g}..{p.range[1]:g}'
+    return ''
+
+
+def parameters_table() -> str:
+    """The Markdown table of docs/place_node.md "Parameters": name, type, default, range, meaning."""
+    rows = ['| name | type | default | range | meaning |', '|---|---|---|---|---|']
+    for name, p in PARAMETERS.items():
+        default = f"`{p.default!r}`" if isinstance(p.default, str) else f'`{_yaml_value(p.default)}`'
+        rows.append(f'| `{name}` | {p.type} | {default} | {_limits_text(p)} | {p.description} |')
+    return '\n'.join(rows) + '\n'
+
+
+_USAGE = """\
+place_node: where am I on the LiDAR map? Camera images + CameraInfo in, the top-K map poses out.
+
+usage: place_node [--help] --ros-args -p map_dir:=MAP [--params-file place_node.yaml]
+                  [-p NAME:=VALUE ...] [-r FROM:=TO ...]
+       (or: ros2 run i2p_rec_ros place_node --ros-args ...)
+
+subscribes (relative names, remap with -r): stereo mode  left/image_rect, left/camera_info,
+    right/image_rect, right/camera_info (pairs matched by stamp); mono mode  image, camera_info
+publishes: candidates (geometry_msgs/PoseArray in frame_id, best first, image stamp),
+    candidate_scores (std_msgs/Float32MultiArray, descriptor distances aligned with candidates),
+    best_pose (geometry_msgs/PoseWithCovarianceStamped; remap to /initialpose for AMCL-style localizers),
+    bev (sensor_msgs/Image mono8, when publish_bev), /diagnostics (rates, latency, drops, last error)
+Only the newest frame is processed; frames that arrive meanwhile are dropped (counted), so there is no backlog.
+
+parameters (name (default): meaning):
+"""
+
+
+def usage() -> str:
+    """The ``--help`` text: what the node does, how to run it, its topics and parameters (with defaults)."""
+    lines = [f'  {name} ({p.default!r}): {p.description}' for name, p in PARAMETERS.items()]
+    return (_USAGE + '\n'.join(lines) + '\n\nA bad map, model or parameter stops the node at start with one line '
+            '(exit code 2); a bad frame is\nskipped with a throttled warning and counted in /diagnostics. '
+            'See docs/place_node.md.')
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog='python -m i2p_rec_ros.params',
+                                     description='Print what the parameter declarations generate.')
+    what = parser.add_mutually_exclusive_group(required=True)
+    what.add_argument('--yaml', action='store_true', help='config/place_node.yaml')
+    what.add_argument('--markdown', action='store_true', help='the parameter table of docs/place_node.md')
+    args = parser.parse_args(argv)
+    sys.stdout.write(parameters_yaml() if args.yaml else parameters_table())
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,151 @@
+"""The one frame path of place_node and the offline replay: input messages -> numpy -> Localizer -> output messages.
+
+:func:`answer_frame` takes one complete input frame (the (left) image, the right image in stereo, their
+CameraInfos), localizes it and builds the messages place_node publishes:
+
+* ``candidates`` - geometry_msgs/PoseArray of the top-K map poses, best first, frame ``frame_id``,
+  stamped with the (left) image's stamp;
+* ``candidate_scores`` - std_msgs/Float32MultiArray of their descriptor distances (:mod:`msg_tools.candidates`);
+* ``best_pose`` - geometry_msgs/PoseWithCovarianceStamped of the top-1, unless ``best_pose`` is off or the
+  answer's confidence is under ``min_confidence`` (then ``withheld``);
+* ``bev`` - sensor_msgs/Image mono8 of the query BEV, with ``bev``.
+
+The node publishes them (keeping its threads, QoS and diagnostics), the replay writes them to a bag
+(keeping its bag I/O): both turn a frame into answers here, so live and offline answers cannot drift apart.
+Messages are built with the given *types* (:class:`~msg_tools.types.RclpyTypes` live,
+:class:`~msg_tools.types.RosbagsTypes` for bags); the inputs may be of either family.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from i2p_rec_core.errors import ConfigError
+from i2p_rec_core.localizer import Localizer, LocalizeResult, Query
+from i2p_rec_core.retrieval.confidence import confident_enough
+
+from .camera_info import camera_info_to_camera
+from .candidates import candidates_to_pose_array, candidates_to_pose_with_covariance, candidates_to_scores
+from .image import camera_image_to_numpy, numpy_to_image
+from .types import MessageTypes
+
+__all__ = ['OUTPUTS', 'OUTPUT_TYPES', 'FrameAnswer', 'FrameInput', 'OutputConfig', 'answer_frame']
+
+#: the output names, in publication order (candidate_scores right after candidates)
+OUTPUTS: tuple[str, ...] = ('candidates', 'candidate_scores', 'best_pose', 'bev')
+#: output name -> its message type
+OUTPUT_TYPES: dict[str, str] = {'candidates': 'geometry_msgs/msg/PoseArray',
+                                'candidate_scores': 'std_msgs/msg/Float32MultiArray',
+                                'best_pose': 'geometry_msgs/msg/PoseWithCovarianceStamped',
+                                'bev': 'sensor_msgs/msg/Image'}
+
+
+@dataclass(frozen=True)
+class FrameInput:
+    """One complete input frame, messages still unconverted (either message family).
+
+    Attributes:
+        stamp_ns: the frame's stamp (the left image's), nanoseconds.
+        left, left_info: the (left, or mono) sensor_msgs/Image and its CameraInfo.
+        right, right_info: the right Image and CameraInfo of a stereo frame; None for mono.
+    """
+
+    stamp_ns: int
+    left: Any
+    left_info: Any
+    right: Any | None = None
+    right_info: Any | None = None
+
+    @property
+    def stereo(self) -> bool:
+        return self.right is not None
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """What a frame's answer publishes (place_node's parameters of the same names).
+
+    Attributes:
+        frame_id: frame of the published poses (the map frame).
+        top_k: candidates published (None = the Localizer's top_k).
+        depth: rows of the ranking kept in :attr:`FrameAnswer.result` (>= top_k; the replay keeps more
+            for its recall@N curve; the published messages hold top_k).
+        best_pose: publish ``best_pose`` at all.
+        min_confidence: publish ``best_pose`` only for answers at least this confident (0 = every answer).
+        bev: publish the query BEV as a mono8 image.
+    """
+
+    frame_id: str = 'map'
+    top_k: int | None = None
+    depth: int | None = None
+    best_pose: bool = True
+    min_confidence: float = 0.0
+    bev: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.frame_id:
+            msg = 'frame_id must not be empty'
+            raise ConfigError(msg)
+        if self.top_k is not None and int(self.top_k) < 1:
+            msg = f'top_k must be >= 1, got {self.top_k}'
+            raise ConfigError(msg)
+        if not 0.0 <= self.min_confidence <= 1.0:
+            msg = f'min_confidence must be in [0, 1], got {self.min_confidence}'
+            raise ConfigError(msg)
+
+
+@dataclass(frozen=True)
+class FrameAnswer:
+    """A frame's answer and the messages that say it.
+
+    Attributes:
+        result: the Localizer's result (its candidates ``depth`` deep).
+        candidates: the published top-K candidates.
+        messages: output name (:data:`OUTPUTS`) -> message, for the outputs this frame publishes, in order.
+        withheld: ``best_pose`` was held back by ``min_confidence``.
+        convert_ms, messages_ms: wall time of msg -> numpy and of building the output messages.
+        cpu_ms: this thread's CPU time for those two (the node's own cost beside the Localizer's).
+    """
+
+    result: LocalizeResult
+    candidates: list
+    messages: dict[str, Any]
+    withheld: bool
+    convert_ms: float
+    messages_ms: float
+    cpu_ms: float
+
+
+def answer_frame(localizer: Localizer, frame: FrameInput, config: OutputConfig, types: MessageTypes) -> FrameAnswer:
+    """Localize one frame and build its output messages (see the module docstring).
+
+    Raises:
+        I2PRecError: the frame cannot be localized (bad CameraInfo, undecodable image, sizes that do not fit,
+            no mono depth back-end, ...); the caller skips the frame and says why.
+    """
+    t0, c0 = time.perf_counter(), time.thread_time()
+    camera = camera_info_to_camera(frame.left_info, frame.right_info if frame.stereo else None)
+    left = camera_image_to_numpy(frame.left)
+    query = (Query.stereo(left, camera_image_to_numpy(frame.right), camera) if frame.stereo
+             else Query.mono(left, camera))
+    t1, c1 = time.perf_counter(), time.thread_time()
+    k = int(config.top_k or localizer.top_k)
+    result = localizer.localize(query, top_k=max(k, int(config.depth or k)), stamp=frame.stamp_ns * 1e-9)
+    t2, c2 = time.perf_counter(), time.thread_time()
+    stamp = frame.left.header.stamp
+    cands = result.candidates[:k]
+    messages = {'candidates': candidates_to_pose_array(cands, stamp, config.frame_id, types),
+                'candidate_scores': candidates_to_scores(cands, types)}
+    withheld = config.best_pose and bool(cands) and not confident_enough(result.confidence, config.min_confidence)
+    if config.best_pose and cands and not withheld:
+        messages['best_pose'] = candidates_to_pose_with_covariance(cands, stamp, config.frame_id, types)
+    if config.bev:
+        bev8 = (result.bev.clip(0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+        messages['bev'] = numpy_to_image(bev8, 'mono8', stamp, frame.left.header.frame_id, types)
+    t3, c3 = time.perf_counter(), time.thread_time()
+    return FrameAnswer(result, cands, messages, withheld, (t1 - t0) * 1e3, (t3 - t2) * 1e3,
+                       ((c1 - c0) + (c3 - c2)) * 1e3)

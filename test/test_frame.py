@@ -1,0 +1,126 @@
+"""The one frame path (msg_tools.frame): messages -> numpy -> Localizer -> messages, for the node and the replay.
+
+Real KITTI frames as real messages of both families (rosbags for bags, rclpy for the live node).
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from i2p_rec_core.errors import DepthError, I2PRecError
+from i2p_rec_core.localizer import Localizer, Query
+from i2p_rec_core.mapping import build_map, kitti_map_scans
+from i2p_rec_core.model import TrainingFreeDescriptor
+from msg_tools import (
+    RclpyTypes,
+    RosbagsTypes,
+    camera_to_camera_info,
+    image_to_numpy,
+    numpy_to_image,
+    pose_array_to_matrices,
+    scores_to_numpy,
+)
+from msg_tools.frame import OUTPUT_TYPES, OUTPUTS, FrameInput, OutputConfig, answer_frame
+
+REPO = Path(__file__).resolve().parent.parent
+STAMP = 1_317_000_000_123_456_789
+
+
+@pytest.fixture(scope='module')
+def localizer(kitti_seq, tmp_path_factory):
+    out = tmp_path_factory.mktemp('frame') / 'map'
+    build_map(kitti_map_scans(kitti_seq, frames=range(0, 51, 2)), TrainingFreeDescriptor(), out)
+    return Localizer.from_paths(out, top_k=5)
+
+
+def frame_input(kitti_seq, index: int, types, stereo: bool = True) -> FrameInput:
+    f = kitti_seq.frames[index]
+    left, right = kitti_seq.read_pair(f)
+    cam = kitti_seq.calib.camera
+    return FrameInput(STAMP, numpy_to_image(left, 'rgb8', STAMP, 'cam_left', types),
+                      camera_to_camera_info(cam, STAMP, 'cam_left', types),
+                      numpy_to_image(right, 'rgb8', STAMP, 'cam_right', types) if stereo else None,
+                      camera_to_camera_info(cam, STAMP, 'cam_right', types, right=True) if stereo else None)
+
+
+@pytest.mark.parametrize('types', [RosbagsTypes(), RclpyTypes()], ids=['rosbags', 'rclpy'])
+def test_answer_is_the_localizers_and_the_messages_say_it(kitti_seq, localizer, types):
+    frame = frame_input(kitti_seq, 20, types)
+    answer = answer_frame(localizer, frame, OutputConfig(top_k=3, depth=8, bev=True), types)
+    want = localizer.localize(Query.stereo(*kitti_seq.read_pair(kitti_seq.frames[20]), kitti_seq.calib.camera), 8,
+                              stamp=STAMP * 1e-9)
+    assert [c.index for c in answer.result.candidates] == [c.index for c in want.candidates]
+    assert answer.result.confidence == want.confidence and len(answer.result.candidates) == 8
+    assert [c.index for c in answer.candidates] == [c.index for c in want.candidates[:3]]
+    assert list(answer.messages) == ['candidates', 'candidate_scores', 'best_pose', 'bev']
+    assert not answer.withheld
+    poses = answer.messages['candidates']
+    assert poses.header.frame_id == 'map' and (poses.header.stamp.sec, poses.header.stamp.nanosec) == \
+        divmod(STAMP, 1_000_000_000)
+    assert np.allclose(pose_array_to_matrices(poses), np.stack([c.pose for c in want.candidates[:3]]), atol=1e-9)
+    assert np.allclose(scores_to_numpy(answer.messages['candidate_scores']),
+                       [c.distance for c in want.candidates[:3]], atol=1e-6)
+    best = answer.messages['best_pose']
+    assert best.header.frame_id == 'map' and np.isclose(best.pose.pose.position.x, want.candidates[0].position[0])
+    bev = image_to_numpy(answer.messages['bev'])
+    assert bev.shape == (125, 125) and bev.dtype == np.uint8 and answer.messages['bev'].header.frame_id == 'cam_left'
+    assert np.array_equal(bev, (want.bev.clip(0, 1) * 255 + 0.5).astype(np.uint8))
+    assert answer.convert_ms > 0 and answer.messages_ms > 0 and answer.cpu_ms > 0
+
+
+def test_best_pose_gate_and_switches(kitti_seq, localizer):
+    types = RosbagsTypes()
+    frame = frame_input(kitti_seq, 10, types)
+    gated = answer_frame(localizer, frame, OutputConfig(min_confidence=1.0), types)
+    assert gated.withheld and 'best_pose' not in gated.messages and 'candidates' in gated.messages
+    off = answer_frame(localizer, frame, OutputConfig(best_pose=False, min_confidence=1.0), types)
+    assert not off.withheld and list(off.messages) == ['candidates', 'candidate_scores']
+    default = answer_frame(localizer, frame, OutputConfig(), types)
+    assert len(default.candidates) == localizer.top_k and 'bev' not in default.messages
+    assert set(OUTPUT_TYPES) == set(OUTPUTS)
+    with pytest.raises(I2PRecError, match='min_confidence must be in'):
+        OutputConfig(min_confidence=1.5)
+
+
+def test_frames_that_cannot_be_answered_raise_project_errors(kitti_seq, localizer):
+    types = RosbagsTypes()
+    with pytest.raises(DepthError, match='no mono depth backend configured'):
+        answer_frame(localizer, frame_input(kitti_seq, 0, types, stereo=False), OutputConfig(), types)
+    good = frame_input(kitti_seq, 0, types)
+    small = numpy_to_image(np.zeros((100, 200, 3), np.uint8), 'rgb8', STAMP, 'cam_left', types)
+    with pytest.raises(I2PRecError):
+        answer_frame(localizer, FrameInput(STAMP, small, good.left_info, good.right, good.right_info), OutputConfig(),
+                     types)
+
+
+def _calls(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call):
+            f = node.func
+            names.add(f.attr if isinstance(f, ast.Attribute) else getattr(f, 'id', ''))
+    return names
+
+
+def test_one_implementation_of_the_frame_path():
+    """The node and the replay turn frames into answers through answer_frame, and nothing else in the adapters
+    builds the answer messages or calls the Localizer."""
+    builders = {'candidates_to_pose_array', 'candidates_to_scores', 'candidates_to_pose_with_covariance',
+                'localize', 'camera_info_to_camera'}
+    users = {}
+    for pkg in ('msg_tools', 'i2p_rec_ros'):
+        for path in (REPO / pkg).glob('*.py'):
+            for name in _calls(path) & builders:
+                users.setdefault(name, set()).add(f'{pkg}/{path.name}')
+    assert users['localize'] == {'msg_tools/frame.py'}
+    for name in ('candidates_to_pose_array', 'candidates_to_scores', 'candidates_to_pose_with_covariance'):
+        assert users[name] == {'msg_tools/frame.py'}, name
+    # the map builder of the replay reads a CameraInfo too (for the LiDAR crop); frames only through answer_frame
+    assert users['camera_info_to_camera'] == {'msg_tools/frame.py', 'msg_tools/replay.py'}
+    assert 'answer_frame' in _calls(REPO / 'i2p_rec_ros' / 'place_node.py')
+    assert 'answer_frame' in _calls(REPO / 'msg_tools' / 'replay.py')
