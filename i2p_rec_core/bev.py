@@ -6,7 +6,9 @@ is x = x_min: the image reads like a map with the camera at the bottom centre, l
 Normalisation (identical for camera and LiDAR clouds): counts per cell are log-compressed,
 ``log(1 + n)``, then divided by the image's maximum. The log tames the orders-of-magnitude
 density gap between a dense stereo cloud near the camera and a sparse far LiDAR ring; the
-per-image maximum makes the image independent of the total number of points.
+per-image maximum makes the image independent of the total number of points. It is the only
+normalisation: ``BevConfig.norm`` stays in every map schema and checkpoint as the record of it (the
+plain-count and binary variants it was chosen against are in docs/design.md).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from .errors import ConfigError
 
 __all__ = ['BevConfig', 'bev_from_xy', 'bev_image']
 
-_NORMS = ('log', 'max', 'binary')
+_NORMS = ('log',)
 
 
 @dataclass(frozen=True)
@@ -82,9 +84,7 @@ def bev_from_xy(x: np.ndarray, y: np.ndarray, config: BevConfig | None = None) -
     np.clip(col, 0, cols - 1, out=col)
     np.clip(row, 0, rows - 1, out=row)
     counts = np.bincount(row * cols + col, minlength=rows * cols).reshape(rows, cols).astype(np.float32)
-    if config.norm == 'binary':
-        return (counts > 0).astype(np.float32)
-    img = np.log1p(counts) if config.norm == 'log' else counts
+    img = np.log1p(counts)
     peak = img.max()
     if peak > 0:
         img /= peak

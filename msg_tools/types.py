@@ -120,10 +120,6 @@ class RosbagsTypes(_TypesBase):
             return np.frombuffer(values, dtype=dtype)
         return np.ascontiguousarray(values, dtype=dtype).reshape(-1)
 
-    def serialize(self, msg: object) -> bytes:
-        """CDR bytes of a message (what a rosbag2 stores)."""
-        return bytes(self.typestore.serialize_cdr(msg, msgtype_of(msg)))
-
     def deserialize(self, raw: bytes | memoryview, msgtype: str) -> Any:
         return self.typestore.deserialize_cdr(raw, msgtype)
 

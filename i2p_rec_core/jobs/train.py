@@ -33,7 +33,7 @@ import json
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -655,12 +655,3 @@ def train(
         raise
     return out_dir / 'model.pt'
 
-
-def config_from_dict(d: dict) -> TrainConfig:
-    """TrainConfig from a (saved) dict; unknown keys are an error."""
-    names = {f.name for f in fields(TrainConfig)}
-    unknown = set(d) - names
-    if unknown:
-        msg = f'unknown training settings {sorted(unknown)}'
-        raise ConfigError(msg)
-    return TrainConfig(**d)

@@ -51,7 +51,7 @@ import json
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -709,12 +709,3 @@ def train_depth(
         log(json.dumps(record))
     return out_dir / 'model.pt'
 
-
-def config_from_dict(d: dict) -> DepthTrainConfig:
-    """DepthTrainConfig from a (saved) dict; unknown keys are an error."""
-    names = {f.name for f in fields(DepthTrainConfig)}
-    unknown = set(d) - names
-    if unknown:
-        msg = f'unknown depth training settings {sorted(unknown)}'
-        raise ConfigError(msg)
-    return DepthTrainConfig(**d)
