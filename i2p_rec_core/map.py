@@ -124,7 +124,7 @@ class MapDatabase:
         return descriptors if self.pca is None else self.pca.apply(descriptors)
 
     def build_index(self, kind: str = 'flat', **options) -> SearchIndex:
-        """A FAISS index over the map's descriptors (see :func:`i2p_rec_core.search.build_index`)."""
+        """A FAISS index over the map's descriptors (see :func:`i2p_rec_core.retrieval.search.build_index`)."""
         return build_index(self.descriptors, kind, **options)
 
     @functools.cached_property

@@ -90,7 +90,7 @@ class FrameResult:
         ranking: int64 [K'] map rows of the deeper ranking kept for the metrics (K' >= top-K).
         timing_ms: the Localizer's per-stage times.
         bev: float32 [rows, cols] query BEV, when ``keep_bevs``.
-        confidence: the answer's confidence (:mod:`i2p_rec_core.confidence`), None when it cannot be told.
+        confidence: the answer's confidence (:mod:`i2p_rec_core.retrieval.confidence`), None when it cannot be told.
         best_pose: whether ``/best_pose`` was written for it (not when under ``min_confidence``).
     """
 

@@ -1,4 +1,4 @@
-"""The BEV check (i2p_rec_core.verify) on hand-made BEVs and maps."""
+"""The BEV check (i2p_rec_core.retrieval.check) on hand-made BEVs and maps."""
 
 from __future__ import annotations
 

@@ -208,7 +208,7 @@ def _confidence_summary(confidence: list, correct: np.ndarray) -> dict:
 def main(argv: list[str] | None = None) -> int:
     from ..errors import I2PRecError
 
-    parser = argparse.ArgumentParser(prog='python -m i2p_rec_core.demo', description=__doc__,
+    parser = argparse.ArgumentParser(prog='python -m i2p_rec_core.jobs.demo', description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--out', type=Path, default=Path('demo_out'), help='output directory (default: demo_out)')
     parser.add_argument('--kitti-root', type=Path, default=None,

@@ -11,7 +11,7 @@ Conventions (the paper's, and the usual visual-place-recognition ones):
 * **recall@1 %** uses N = round(1 % of the map size), at least 1.
 * **random-guess recall@1** is exact, not sampled: a uniform pick among a query's candidate rows
   is right with probability ``#positives / #candidates``; its mean over the answerable queries.
-* **confidence metrics**: how well a per-query confidence (:mod:`i2p_rec_core.confidence`) tells a
+* **confidence metrics**: how well a per-query confidence (:mod:`i2p_rec_core.retrieval.confidence`) tells a
   right top-1 from a wrong one, over the answerable queries: the AUC (the chance that a right answer
   scores above a wrong one), the average precision of the answers sorted by confidence, and for a
   precision p the largest recall (right answers kept / answerable queries) when only answers with

@@ -12,7 +12,7 @@ beyond the radius, the last one's distance is used. That is a lower bound of ``d
 is then understated, never overstated.
 
 Chosen on validation only (synthetic town 79, revisit protocol, the shipped fused model with the BEV
-check; see MODEL_CARD.md, session 7): as a predictor of a correct top-1 the ratio reached an AUC of
+check, v4 of 2026-12-13; docs/experiments.md): as a predictor of a correct top-1 the ratio reached an AUC of
 0.951 (every frame, 689 queries) and 0.864 (every 3rd frame, 230 queries) at 20 m, against 0.708 /
 0.689 for ``d1`` alone and 0.862 / 0.589 for the spread of the top 5 positions.
 """

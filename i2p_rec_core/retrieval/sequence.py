@@ -9,8 +9,8 @@ start of the map average the terms that exist. The history restarts after a gap 
 ``max_gap_s`` between stamps, or when a stamp goes backwards.
 
 It needs the distances to every map row, so it uses the exact search whatever index the map has.
-Chosen on validation only (synthetic town 79, the shipped fused model with the BEV check; MODEL_CARD.md,
-session 7): through ``i2p-rec evaluate``, revisit recall@1 0.948 -> 0.971 (every frame) and 0.943 -> 0.996
+Chosen on validation only (synthetic town 79, the shipped fused model v4 with the BEV check, 2026-12-13;
+docs/experiments.md): through ``i2p-rec evaluate``, revisit recall@1 0.948 -> 0.971 (every frame) and 0.943 -> 0.996
 (every 3rd frame) with length 10; 3 and 5 gained less. On the test towns, measured once afterwards, it was
 mixed (town 09 0.914 -> 0.904, town 91 0.789 -> 0.817), and the answers kept at 99 % precision rose on both.
 Off by default (length 1): it assumes frames arrive in order, at roughly the map's spacing or up to twice

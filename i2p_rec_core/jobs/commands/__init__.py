@@ -1,1 +1,1 @@
-"""Subcommands of ``i2p-rec`` (see :mod:`i2p_rec_core.cli`)."""
+"""Subcommands of ``i2p-rec`` (see :mod:`i2p_rec_core.jobs.cli`)."""

@@ -59,7 +59,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--sequence-length', type=int, default=1,
                    help='sequence matching over the last N queries of the frame range, in order; it restarts '
                         'where two queries are more than 2 s apart, so use a dense frame range (1 = off; '
-                        'i2p_rec_core/sequence.py; default: %(default)s)')
+                        'i2p_rec_core/retrieval/sequence.py; default: %(default)s)')
     add_check_arguments(p)
 
 
