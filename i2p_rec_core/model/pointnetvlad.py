@@ -3,7 +3,8 @@
 Same job as :class:`~i2p_rec_core.model.descriptor.DescriptorNet`, but on point sets instead of BEV
 images: float32 [B, P, 3] BEV-frame points (x right, y forward, z up; metres) -> [B, D] L2-normalised.
 Both modalities give it the same kind of input (a recovered camera cloud or a LiDAR scan, window- and
-frustum-cropped, thinned on a 0.4 m voxel grid and sampled to P points, see :func:`i2p_rec_core.jobs.train.sample_points`).
+frustum-cropped, thinned on a 0.4 m voxel grid and sampled to P points, see
+:func:`i2p_rec_core.jobs.train.sample_points`).
 
 Layout after Uy & Lee (PointNetVLAD, CVPR 2018): a shared per-point MLP (1x1 convolutions with
 batch norm and ReLU) gives local features, the project's NetVLAD layer pools them. Differences, for a
