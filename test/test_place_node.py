@@ -245,7 +245,7 @@ def _replay(session: Session, frames, rate_hz: float, keys: tuple[str, ...]):
 @pytest.mark.parametrize(('mode', 'domain'), [
     ('stereo', 83),
     pytest.param('mono', 88, marks=pytest.mark.skipif(
-        not MONO_MODEL.exists(), reason=f'no shipped mono depth model yet ({MONO_MODEL.name}, Step 7)')),
+        not MONO_MODEL.exists(), reason=f'no shipped mono depth model ({MONO_MODEL.name}) in this checkout')),
 ])
 def test_replayed_bag_gives_offline_replay_top1(session_factory, kitti_bag, kitti_map, offline, mode, domain):
     frames = bag_frames(kitti_bag)

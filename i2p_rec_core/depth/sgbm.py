@@ -1,6 +1,6 @@
 """Stereo depth with OpenCV's semi-global block matching (StereoSGBM).
 
-Parameters were chosen by measurement on the shared KITTI sample (see README, "Stereo depth"):
+Parameters were chosen by measurement on the shared KITTI sample (see docs/design.md, "Stereo depth"):
 96 disparities and a 5x5 block match KITTI's 0.54 m baseline down to ~4 m, P1/P2 follow
 OpenCV's recommended 8/32 * channels * block^2, and the uniqueness / speckle filters mask the
 ambiguous pixels instead of guessing. Disparity is sub-pixel (OpenCV's fixed point, 1/16 px).
@@ -8,7 +8,7 @@ ambiguous pixels instead of guessing. Disparity is sub-pixel (OpenCV's fixed poi
 ``SgbmConfig.fast()`` (back-end ``sgbm-fast``) matches the pair at half resolution (area-averaged),
 48 disparities there (the same 4 m minimum depth), and brings the disparity back to full
 resolution by nearest-neighbour upsampling, so every later stage sees a full-size depth map.
-About 5x faster; its accuracy and recall cost are measured in README.md, "Stereo depth".
+About 5x faster; its accuracy and recall cost are measured in docs/design.md, "Stereo depth".
 """
 
 from __future__ import annotations
