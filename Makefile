@@ -15,11 +15,12 @@ export PYTHONDONTWRITEBYTECODE := 1
 
 setup: $(STAMP)
 
-# torch first, pinned, so nothing later resolves a multi-GB CUDA build.
+# torch first, pinned, so nothing later resolves a multi-GB CUDA build; rclpy and the ROS messages from PyPI
+# (the ros-pip extra), since this venv has no ROS install.
 $(STAMP): setup.py
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --disable-pip-version-check torch==2.13.0
-	$(PIP) install -q --disable-pip-version-check -e '.[test]'
+	$(PIP) install -q --disable-pip-version-check -e '.[test,ros-pip]'
 	touch $(STAMP)
 
 demo: $(STAMP)

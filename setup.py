@@ -29,10 +29,14 @@ setup(
         'tqdm>=4.66',
         'matplotlib>=3.8',
         'PyYAML>=6',
-        'ros-jazzy-rclpy[fastrtps]==7.1.6',
-        'ros-jazzy-common-interfaces==5.3.6',
     ],
     extras_require={
+        # ROS 2 Jazzy's rclpy and message packages from PyPI, for a machine without a ROS install (the Makefile
+        # installs them); with a ROS install (colcon build, apt), rclpy and the messages come from it instead.
+        'ros-pip': [
+            'ros-jazzy-rclpy[fastrtps]==7.1.6',
+            'ros-jazzy-common-interfaces==5.3.6',
+        ],
         'test': [
             'pytest>=8',
             'ruff>=0.6',

@@ -13,12 +13,20 @@
     check_radius: 5.0                   # BEV check radius [m]: how far the check may move the answer.
     sequence_length: 1                  # Sequence matching over the last sequence_length frames; 1 = off.
     frame_id: map                       # frame_id of the published poses (the map frame).
-    qos: sensor_data                    # Input QoS: 'sensor_data' (best effort) or 'reliable'.
+    camera_mount: ''                    # Where the camera sits on the robot; '' = as the mapping camera did (level at base_link: the poses published are the map scans').
+    base_frame: base_link               # The robot frame of camera_mount 'tf' (and of the published poses).
+    qos: auto                           # Input QoS: 'auto', 'sensor_data' (best effort) or 'reliable'.
+    image_transport: raw                # Image topics: 'raw' (sensor_msgs/Image on the image topics) or 'compressed' (sensor_msgs/CompressedImage, JPEG or PNG, on <image topic>/compressed, as image_transport publishes it).
     sync_slop: 0.01                     # Largest left/right stamp difference [s] accepted as one stereo pair.
     sync_queue_size: 5                  # Unpaired stereo images kept per side while waiting for a partner.
+    frame_backlog: 4                    # Most complete frames waiting while one is processed; a frame arriving when that many wait pushes out the oldest (counted as dropped).
     max_rate: 0.0                       # Most frames processed per second [Hz]; 0 = no limit.
-    publish_best_pose: true             # Publish best_pose (PoseWithCovarianceStamped).
-    min_confidence: 0.0                 # Publish best_pose only for answers at least this confident (0..1).
+    publish_best_pose: true             # Publish best_pose (PoseWithCovarianceStamped) for every answered frame.
+    initialpose_policy: once            # When an answer goes out on initialpose: 'once' (hand off once, then stay silent until the relocalize service re-arms), 'always' (every frame that passes the gate) or 'never'.
+    min_confidence: 0.09                # Least confidence of an answer that counts towards a hand-off (0..1).
+    consistency_frames: 3               # Consecutive confident answers that must agree before a hand-off.
+    consistency_radius: 20.0            # Largest distance [m] between the answers of one hand-off run.
+    min_bev_cells: 400                  # Least number of occupied cells of a query BEV (of 125 x 125).
     publish_bev: false                  # Publish the query BEV as a mono8 debug image on bev.
     diagnostics_period: 1.0             # Seconds between /diagnostics messages.
     warn_period: 5.0                    # Seconds between two warnings about the same input problem.

@@ -4,7 +4,10 @@ Frames used throughout the project:
 
 * camera optical frame (REP-103 ``*_optical``): x right, y down, z forward.
 * BEV frame: x right, y forward, z up, origin at the camera centre; the x-y plane is the
-  ground plane (the camera is assumed level, as KITTI's are to within a degree).
+  ground plane. Without a mount the camera is assumed level, as KITTI's are to within a degree;
+  with a :class:`CameraMount` (the camera's pose on its robot) the BEV frame is the camera's
+  *level* frame: its heading, the robot's up, so a pitched or rolled camera still gives a
+  gravity-aligned BEV.
 * Velodyne frame: x forward, y left, z up.
 
 ``CameraModel.T_bev_cam`` maps camera optical coordinates into the BEV frame; it is the
@@ -21,18 +24,125 @@ import numpy as np
 from .errors import CalibrationError
 
 __all__ = [
+    'FLU_TO_BEV',
     'OPTICAL_TO_BEV',
+    'OPTICAL_TO_FLU',
     'CameraModel',
+    'CameraMount',
     'StereoCalib',
     'camera_from_camera_info',
     'read_kitti_odometry_calib',
     'read_kitti_raw_calib',
+    'read_kitti_rig_mount',
 ]
 
 # Optical (x right, y down, z forward) -> BEV (x right, y forward, z up).
 OPTICAL_TO_BEV = np.array(
     [[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
 )
+# Optical -> the camera's body frame (REP-103: x forward, y left, z up).
+OPTICAL_TO_FLU = np.array(
+    [[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
+)
+# FLU (x forward, y left, z up) -> BEV (x right, y forward, z up).
+FLU_TO_BEV = np.array(
+    [[0.0, -1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
+)
+
+
+def _rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """float64 [3, 3] R = Rz(yaw) Ry(pitch) Rx(roll) (REP-103 / URDF roll-pitch-yaw)."""
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+@dataclass(frozen=True)
+class CameraMount:
+    """Where a camera sits on its robot: ``T_base_cam``, float64 [4, 4], camera optical frame -> base_link.
+
+    base_link is REP-103 (x forward, y left, z up; the robot's up is gravity's on level ground). From the
+    mount come the camera's **level frame** (origin at the camera centre, x along the optical axis projected
+    onto the base's x-y plane, z the base's up) and the BEV rotation that removes the camera's pitch and
+    roll. Make one from a pose (:meth:`from_xyz_rpy`, :meth:`parse`) or a transform (a rig's tf).
+    """
+
+    T_base_cam: np.ndarray
+
+    def __post_init__(self) -> None:
+        T = np.asarray(self.T_base_cam, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1]):
+            msg = f'a camera mount must be a finite 4x4 rigid transform, got {T.tolist()}'
+            raise CalibrationError(msg)
+        R = T[:3, :3]
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            msg = 'the camera mount\'s rotation is not a rotation (orthonormal, determinant +1)'
+            raise CalibrationError(msg)
+        if np.linalg.norm(R[:2, 2]) < 1e-3:
+            msg = 'the camera looks straight up or down: its heading on the ground is not defined'
+            raise CalibrationError(msg)
+        object.__setattr__(self, 'T_base_cam', T)
+
+    @classmethod
+    def from_xyz_rpy(cls, xyz, rpy) -> CameraMount:
+        """The camera's body frame (x forward, y left, z up; the optical frame turned the REP-103 way) at
+        ``xyz`` metres and ``rpy`` (roll, pitch, yaw) radians in base_link. Zeros: level at the origin."""
+        xyz = np.asarray(xyz, dtype=np.float64).reshape(-1)
+        rpy = np.asarray(rpy, dtype=np.float64).reshape(-1)
+        if xyz.shape != (3,) or rpy.shape != (3,) or not (np.all(np.isfinite(xyz)) and np.all(np.isfinite(rpy))):
+            msg = f'a camera mount needs finite x y z and roll pitch yaw, got {xyz.tolist()} and {rpy.tolist()}'
+            raise CalibrationError(msg)
+        T_base_body = np.eye(4)
+        T_base_body[:3, :3] = _rpy_matrix(*rpy)
+        T_base_body[:3, 3] = xyz
+        return cls(T_base_body @ OPTICAL_TO_FLU)
+
+    @classmethod
+    def parse(cls, text: str) -> CameraMount:
+        """``'x y z roll pitch yaw'`` (metres, radians), as :meth:`from_xyz_rpy`."""
+        try:
+            values = [float(v) for v in str(text).replace(',', ' ').split()]
+        except ValueError:
+            values = []
+        if len(values) != 6:
+            msg = f'camera mount {text!r}: expected six numbers "x y z roll pitch yaw" (metres, radians)'
+            raise CalibrationError(msg)
+        return cls.from_xyz_rpy(values[:3], values[3:])
+
+    @property
+    def T_base_level(self) -> np.ndarray:
+        """float64 [4, 4], the camera's level frame (FLU: heading, left, up) -> base_link."""
+        R = self.T_base_cam[:3, :3]
+        forward = R[:, 2].copy()  # the optical axis in base coordinates
+        forward[2] = 0.0
+        forward /= np.linalg.norm(forward)
+        up = np.array([0.0, 0.0, 1.0])
+        T = np.eye(4)
+        T[:3, :3] = np.stack([forward, np.cross(up, forward), up], axis=1)
+        T[:3, 3] = self.T_base_cam[:3, 3]
+        return T
+
+    @property
+    def T_bev_cam(self) -> np.ndarray:
+        """float64 [4, 4], camera optical frame -> the gravity-aligned BEV frame at the camera (rotation only)."""
+        T_level_cam = np.linalg.inv(self.T_base_level) @ self.T_base_cam
+        T = FLU_TO_BEV @ T_level_cam
+        T[:3, 3] = 0.0
+        return T
+
+    def to_dict(self) -> dict:
+        return {'T_base_cam': self.T_base_cam[:3].reshape(-1).tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = 'camera mount') -> CameraMount:
+        try:
+            T = np.eye(4)
+            T[:3] = np.asarray(d['T_base_cam'], dtype=np.float64).reshape(3, 4)
+        except (KeyError, TypeError, ValueError):
+            msg = f'{source}: expected {{"T_base_cam": 12 numbers}}, got {d!r}'
+            raise CalibrationError(msg) from None
+        return cls(T)
 
 
 @dataclass(frozen=True)
@@ -98,6 +208,11 @@ class CameraModel:
         """The same camera for an image of another size (K unchanged; images are cropped, not scaled)."""
         return CameraModel(self.K, width, height, self.baseline, self.T_bev_cam)
 
+    def with_mount(self, mount: CameraMount | None) -> CameraModel:
+        """The same camera with its BEV gravity-aligned by ``mount`` (None: level, the default)."""
+        T = OPTICAL_TO_BEV if mount is None else mount.T_bev_cam
+        return CameraModel(self.K, self.width, self.height, self.baseline, T.copy())
+
 
 @dataclass(frozen=True)
 class StereoCalib:
@@ -120,6 +235,10 @@ class StereoCalib:
     def T_bev_velo(self) -> np.ndarray:
         """float64 [4, 4], Velodyne -> BEV frame of the left camera."""
         return self.camera.T_bev_cam @ self.T_cam_velo
+
+    def with_mount(self, mount: CameraMount | None) -> StereoCalib:
+        """The same rig with the left camera's BEV gravity-aligned by ``mount`` (the left camera's)."""
+        return StereoCalib(self.camera.with_mount(mount), self.T_cam_velo, self.T_cam0_cam, self.P2, self.P3)
 
 
 def _camera_offset(P: np.ndarray) -> np.ndarray:
@@ -151,6 +270,9 @@ def _read_key_values(path: Path) -> dict[str, np.ndarray]:
         text = Path(path).read_text()
     except OSError as err:
         msg = f'{path}: cannot read calibration file ({err.strerror or err})'
+        raise CalibrationError(msg) from None
+    except UnicodeDecodeError:
+        msg = f'{path}: not a text calibration file (it holds binary data)'
         raise CalibrationError(msg) from None
     values: dict[str, np.ndarray] = {}
     for lineno, line in enumerate(text.splitlines(), 1):
@@ -193,6 +315,22 @@ def read_kitti_odometry_calib(path: str | Path, image_size: tuple[int, int]) -> 
     Tr = np.eye(4)
     Tr[:3] = _matrix(values, 'Tr', (3, 4), path)
     return _stereo_from_projections(P2, P3, Tr, image_size[0], image_size[1], str(path))
+
+
+def read_kitti_rig_mount(path: str | Path) -> np.ndarray | None:
+    """float64 [4, 4] cam0 optical -> base_link of a calib.txt's ``T_base_cam0`` line, None without one."""
+    path = Path(path)
+    values = _read_key_values(path)
+    if 'T_base_cam0' not in values:
+        return None
+    T = np.eye(4)
+    T[:3] = _matrix(values, 'T_base_cam0', (3, 4), path)
+    try:
+        CameraMount(T)  # a rigid transform that gives a heading
+    except CalibrationError as err:
+        msg = f'{path}: T_base_cam0: {err}'
+        raise CalibrationError(msg) from None
+    return T
 
 
 def read_kitti_raw_calib(cam_to_cam: str | Path, velo_to_cam: str | Path) -> StereoCalib:

@@ -15,6 +15,7 @@ __all__ = [
     'DataError',
     'DatabaseError',
     'DepthError',
+    'FrameRefused',
     'I2PRecError',
     'ModelError',
     'run_command',
@@ -49,13 +50,30 @@ class ConfigError(I2PRecError):
     """A parameter or option has a bad value."""
 
 
+class FrameRefused(DataError):
+    """A query frame carries no place to look up (too small, featureless, an empty BEV) and is not answered.
+
+    ``reason`` is a short key for counting (``image too small``, ``featureless image``, ``empty BEV``); the
+    message says what was measured against which limit.
+    """
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f'frame refused ({reason}): {detail}')
+        self.reason = reason
+
+
 def run_command(prog: str, run: Callable[[], int | None]) -> int:
     """The command line's exit code of ``run()``: its own, or 2 with one line ``PROG: error: ...`` on stderr
-    for an :class:`I2PRecError` (bad input never ends in a traceback), 130 on Ctrl-C."""
+    for an :class:`I2PRecError` (bad input never ends in a traceback) or an OSError (a read-only or full
+    output: the path and the reason), 130 on Ctrl-C."""
     try:
         return int(run() or 0)
     except I2PRecError as err:
         print(f'{prog}: error: {err}', file=sys.stderr)
+        return 2
+    except OSError as err:  # a read-only or full output, a missing directory: the path and the reason
+        where = f'{err.filename}: ' if err.filename else ''
+        print(f'{prog}: error: {where}{err.strerror or err}', file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f'{prog}: interrupted', file=sys.stderr)

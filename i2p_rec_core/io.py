@@ -1,4 +1,5 @@
-"""Files the runtime writes and reads: atomic writes, and the one checkpoint envelope of every model file.
+"""Files the runtime writes and reads: atomic writes (and the partial directories of outputs being written),
+and the one checkpoint envelope of every model file.
 
 Every model file of the project (descriptor networks, the mono depth network, the PointNetVLAD baseline) is
 one ``torch.save`` dict of plain values and tensors, read back with ``torch.load(weights_only=True)``
@@ -20,8 +21,10 @@ torch is imported on first use, so a process that never touches a network never 
 
 from __future__ import annotations
 
+import glob
 import io
 import os
+import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +38,7 @@ __all__ = [
     'CHECKPOINT_VERSION',
     'Checkpoint',
     'atomic_write_bytes',
+    'partial_dir',
     'read_checkpoint',
     'read_torch',
     'write_checkpoint',
@@ -63,6 +67,36 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def partial_dir(out: str | Path, kind: str) -> Path:
+    """A new hidden directory beside ``out`` for an output being written (``.NAME.KIND-PID-XXXX``), renamed into
+    place when complete.
+
+    A run that was killed leaves its partial directory behind; such directories of ``out`` (this kind, this
+    naming, the pid of a process that no longer runs) are removed first, so the next run on an ``out`` cleans
+    up after the last. Nothing else is touched: another name, or a live process's run, stays.
+    """
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    prefix = f'.{out.name}.{kind}-'
+    for old in out.parent.glob(f'{glob.escape(prefix)}*'):
+        pid = old.name[len(prefix):].split('-', 1)[0]
+        if old.is_dir() and not old.is_symlink() and pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(old, ignore_errors=True)
+    return Path(tempfile.mkdtemp(prefix=f'{prefix}{os.getpid()}-', dir=out.parent))
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
 
 
 def write_torch(path: str | Path, obj: Any) -> None:

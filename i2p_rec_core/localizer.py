@@ -17,10 +17,11 @@ from typing import Literal
 import numpy as np
 
 from .bev import BevConfig, bev_from_xy, bev_image
-from .calib import CameraModel
+from .calib import CameraModel, CameraMount
 from .cloud import crop_window, depth_window_xy
 from .depth.base import DepthEstimator, check_depth
-from .errors import ConfigError, DepthError
+from .errors import ConfigError, DepthError, FrameRefused
+from .geometry import pose_to_position_quaternion
 from .map import MapDatabase
 from .model.base import Describer
 from .retrieval.check import VerifyConfig, verify_ranking
@@ -28,9 +29,13 @@ from .retrieval.confidence import CONFIDENCE_ROWS, place_confidence
 from .retrieval.search import SearchIndex, squared_distances
 from .retrieval.sequence import SequenceConfig, SequenceMatcher
 
-__all__ = ['Candidate', 'LocalizeResult', 'Localizer', 'Query', 'QueryKind', 'make_depth']
+__all__ = ['DEFAULT_MIN_BEV_CELLS', 'Candidate', 'FrameGate', 'LocalizeResult', 'Localizer', 'Query', 'QueryKind',
+           'make_depth']
 
 QueryKind = Literal['stereo', 'mono', 'depth', 'cloud', 'bev']
+
+#: FrameGate.min_bev_cells: chosen on validation town 79 (docs/place_node.md, "Frames that carry no place")
+DEFAULT_MIN_BEV_CELLS = 400
 
 
 @dataclass(frozen=True)
@@ -81,6 +86,59 @@ class Query:
 
 
 @dataclass(frozen=True)
+class FrameGate:
+    """When a frame is refused (:class:`~i2p_rec_core.errors.FrameRefused`) instead of answered: it carries no
+    place to look up, and an answer would only be a guess with a pose attached.
+
+    Attributes:
+        min_width, min_height: smallest image [px] (a depth back-end needs room for its disparities and its
+            windows; an 8 x 8 image is a broken driver, not a view).
+        min_image_std: least standard deviation of the grey levels (sampled every 4th pixel): a lens cap, a
+            night, a dead or saturated camera give blank frames.
+        min_bev_cells: least number of occupied cells of the query BEV (out of 125 x 125): depth found almost
+            no surface in the window (noise, fog, a wall in front of the lens). Chosen on validation
+            (docs/place_node.md, "Frames that carry no place").
+    """
+
+    min_width: int = 64
+    min_height: int = 32
+    min_image_std: float = 1.0
+    min_bev_cells: int = DEFAULT_MIN_BEV_CELLS
+
+    def __post_init__(self) -> None:
+        for name in ('min_width', 'min_height', 'min_bev_cells'):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                msg = f'frame gate {name} must be an integer >= 0, got {value!r}'
+                raise ConfigError(msg)
+        if not np.isfinite(self.min_image_std) or self.min_image_std < 0:
+            msg = f'frame gate min_image_std must be a finite number >= 0, got {self.min_image_std!r}'
+            raise ConfigError(msg)
+
+    def check_images(self, *images: np.ndarray | None) -> None:
+        """Refuse images too small or featureless (cheap: before any depth is computed)."""
+        for img in images:
+            if img is None:
+                continue
+            a = np.asarray(img)
+            if a.ndim < 2 or a.shape[1] < self.min_width or a.shape[0] < self.min_height:
+                shape = 'x'.join(str(n) for n in a.shape[1::-1]) if a.ndim >= 2 else str(a.shape)
+                detail = f'{shape} image, the least is {self.min_width}x{self.min_height}'
+                raise FrameRefused('image too small', detail)
+            std = float(a[::4, ::4].std())
+            if std < self.min_image_std:
+                detail = f'grey-level spread {std:.2f} < {self.min_image_std:g} (a blank, dark or saturated image)'
+                raise FrameRefused('featureless image', detail)
+
+    def check_bev(self, bev: np.ndarray) -> None:
+        """Refuse a (nearly) empty BEV."""
+        cells = int(np.count_nonzero(bev))
+        if cells < self.min_bev_cells:
+            detail = f'{cells} occupied BEV cells < {self.min_bev_cells} (depth found almost no surface in the window)'
+            raise FrameRefused('empty BEV', detail)
+
+
+@dataclass(frozen=True)
 class Candidate:
     """One retrieved map scan.
 
@@ -89,7 +147,7 @@ class Candidate:
         index: row in the map.
         frame: source frame id of that map scan.
         distance: L2 distance between the (normalised) descriptors.
-        pose: float64 [4, 4] base_link -> map.
+        pose: float64 [4, 4] base_link -> map: the map scan's, or with a camera mount the query robot's.
         position: float64 [3]; orientation: float64 [4] (qx, qy, qz, qw).
         check: the BEV check's cosine (:mod:`i2p_rec_core.retrieval.check`), None where the scan was not checked.
     """
@@ -154,6 +212,11 @@ class Localizer:
             off).
             When on, the Localizer keeps the stream's history: give each query its ``stamp``, one
             Localizer per stream, in stamp order (``reset_sequence`` starts a new stream).
+        gate: which frames are refused instead of answered (:class:`FrameGate`; default ``FrameGate()``).
+        mount: where the query camera sits on its robot (:class:`~i2p_rec_core.calib.CameraMount`): its BEVs are
+            then gravity-aligned, and the candidates' poses are this robot's base_link (the map's rig mount is
+            in its schema). None: the camera is taken to sit as the mapping camera did (level at base_link),
+            and the poses are the map scans'.
     """
 
     #: the timer behind ``timing_ms`` (wall clock; a benchmark may set ``time.thread_time`` for CPU time)
@@ -171,6 +234,8 @@ class Localizer:
         torch_threads: int | None = 1,
         verify: VerifyConfig | None = None,
         sequence: SequenceConfig | None = None,
+        gate: FrameGate | None = None,
+        mount: CameraMount | None = None,
     ) -> None:
         database.check_describer(describer)
         if torch_threads is not None and 'torch' in sys.modules:
@@ -194,6 +259,8 @@ class Localizer:
         self.verify = verify or VerifyConfig()
         self.sequence = sequence or SequenceConfig()
         self._matcher = SequenceMatcher(self.sequence)
+        self.gate = gate or FrameGate()
+        self.set_mount(mount)
 
     @property
     def checks(self) -> bool:
@@ -216,6 +283,8 @@ class Localizer:
         torch_threads: int | None = 1,
         verify: VerifyConfig | None = None,
         sequence: SequenceConfig | None = None,
+        gate: FrameGate | None = None,
+        mount: CameraMount | None = None,
     ) -> Localizer:
         """Load a map and its describer.
 
@@ -229,13 +298,15 @@ class Localizer:
             torch_threads: torch intra-op threads for the query networks (None leaves torch's setting).
             verify: the BEV check (see the class).
             sequence: sequence matching (see the class).
+            gate: the refusal of frames that carry no place (see the class).
+            mount: the query camera's mount on its robot (see the class).
         """
         from .model.checkpoint import describer_for_map
 
         database = MapDatabase.load(map_dir)
         describer = describer_for_map(database.describer_identity, model_path)
         return cls(database, describer, make_depth(depth), make_depth(mono_depth, 'mono'), top_k, index=index,
-                   torch_threads=torch_threads, verify=verify, sequence=sequence)
+                   torch_threads=torch_threads, verify=verify, sequence=sequence, gate=gate, mount=mount)
 
     # The one entry point -----------------------------------------------------------------------------
 
@@ -251,26 +322,32 @@ class Localizer:
             allowed: bool [N], the map rows this query may be answered by (an evaluation protocol's
                 exclusions, e.g. the query's own pass in a revisit test); None = every row. The ranking,
                 the BEV check and the confidence all see the allowed rows only.
+
+        Raises:
+            FrameRefused: the frame carries no place (:class:`FrameGate`): nothing is answered.
         """
         t0 = self.clock()
         allowed = self._check_allowed(allowed)
         kind = query.kind
         if kind == 'bev':
             bev = np.asarray(query.bev, dtype=np.float32)
+            self.gate.check_bev(bev)
             return self._describe_and_search(bev, top_k, {'depth': 0.0, 'cloud': 0.0, 'bev': 0.0}, t0, stamp,
                                              allowed)
         if kind == 'cloud':
             pts = crop_window(query.points[:, :3], self.bev_config)
             t2 = self.clock()
             bev = bev_image(pts, self.bev_config)
+            self.gate.check_bev(bev)
             t3 = self.clock()
             timing = {'depth': 0.0, 'cloud': (t2 - t0) * 1000, 'bev': (t3 - t2) * 1000}
             return self._describe_and_search(bev, top_k, timing, t0, stamp, allowed)
-        camera = query.camera
+        camera = query.camera if self.mount is None else query.camera.with_mount(self.mount)
         if kind == 'depth':
             depth = check_depth(query.depth, (camera.height, camera.width), 'localize')
             t1 = t0
         else:
+            self.gate.check_images(query.left, query.right)
             estimator = self.depth if kind == 'stereo' else self.mono_depth
             if estimator is None:
                 msg = ('no mono depth backend configured: a mono query needs a monocular depth estimator '
@@ -282,6 +359,7 @@ class Localizer:
         x, y = depth_window_xy(depth, camera, self.bev_config)
         t2 = self.clock()
         bev = bev_from_xy(x, y, self.bev_config)
+        self.gate.check_bev(bev)
         t3 = self.clock()
         timing = {'depth': (t1 - t0) * 1000, 'cloud': (t2 - t1) * 1000, 'bev': (t3 - t2) * 1000}
         return self._describe_and_search(bev, top_k, timing, t0, stamp, allowed)
@@ -294,6 +372,30 @@ class Localizer:
             msg = f'allowed must be bool [{len(self.database)}] (one flag per map row), got {a.dtype} {list(a.shape)}'
             raise ConfigError(msg)
         return a
+
+    def set_mount(self, mount: CameraMount | None) -> None:
+        """The query camera's mount (see the class); a node that learns it from /tf_static sets it late."""
+        # With a mount an answer (a map scan's base_link) becomes this robot's base_link:
+        # T_map_base = T_map_scan @ T_scan_level @ T_level_base, the two rigs' level frames (the same view) brought
+        # together in what a BEV tells: x, y and heading. Its height is the map scan's base (a BEV is a ground
+        # plan: it cannot tell how high a camera is). Without a mount, the answer is the map scan's pose.
+        fix = None
+        if mount is not None:
+            mapping = self.database.camera_mount
+            fix = (mapping.T_base_level if mapping is not None else np.eye(4)) @ np.linalg.inv(mount.T_base_level)
+            fix[2, 3] = 0.0  # level frames differ by a heading only: the fix is planar
+        self.mount, self._pose_fix = mount, fix
+
+    def _candidate(self, r: int, i: int, distance: float, check: float) -> Candidate:
+        db = self.database
+        if self._pose_fix is None:
+            pose, position, orientation = db.poses[i].copy(), db.positions[i].copy(), db.orientations[i].copy()
+        else:
+            pose = db.poses[i] @ self._pose_fix
+            position, orientation = pose_to_position_quaternion(pose[None])
+            position, orientation = position[0], orientation[0]
+        return Candidate(rank=r + 1, index=i, frame=int(db.frame_ids[i]), distance=distance, pose=pose,
+                         position=position, orientation=orientation, check=None if np.isnan(check) else float(check))
 
     def reset_sequence(self) -> None:
         """Forget the query history of sequence matching (a new stream starts)."""
@@ -351,12 +453,7 @@ class Localizer:
                 conf_rows, conf_dist = np.append(conf_rows, idx[0]), np.append(conf_dist, dist[0])
             confidence = place_confidence(int(idx[0]), conf_rows, conf_dist, db.positions)
         idx, dist, check = idx[:k], dist[:k], check[:k]
-        candidates = [
-            Candidate(rank=r + 1, index=int(i), frame=int(db.frame_ids[i]), distance=float(d),
-                      pose=db.poses[i].copy(), position=db.positions[i].copy(), orientation=db.orientations[i].copy(),
-                      check=None if np.isnan(c) else float(c))
-            for r, (i, d, c) in enumerate(zip(idx, dist, check))
-        ]
+        candidates = [self._candidate(r, int(i), float(d), c) for r, (i, d, c) in enumerate(zip(idx, dist, check))]
         t7 = self.clock()
         timing = {**timing, 'descriptor': (t4 - t3) * 1000, 'search': (t5 - t4) * 1000, 'check': (t6 - t5) * 1000,
                   'total': (t7 - t0) * 1000}

@@ -10,6 +10,8 @@ Layout of a map directory (format version 1)::
     frame_ids.npy      int64 [N] source frame numbers
     pca_mean.npy       float32 [D_in]     } only with PCA-whitening: descriptors are stored after it,
     pca_projection.npy float32 [D_in, D]  } queries are mapped through it before the search
+    schema camera_mount  the mapping camera's mount on its base_link (``CameraMount.to_dict()``), when the rig
+                       declared one (its BEVs are then gravity-aligned by it); absent or null: level at base_link
     bevs.npy           uint8 [N, rows, cols] the scans' BEVs (1/255 steps), for the BEV check
                        (:mod:`i2p_rec_core.retrieval.check`); optional (schema ``bevs``), about 15 kB a scan
 
@@ -27,16 +29,17 @@ import io
 import json
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .bev import BevConfig
+from .calib import CameraMount
 from .cloud import CropMode
 from .errors import ConfigError, DatabaseError
 from .geometry import pose_from_position_quaternion, pose_to_position_quaternion
+from .io import partial_dir
 from .model.base import Describer, identity_mismatch
 from .retrieval.search import PcaWhitening, SearchIndex, build_index, search, squared_norms
 
@@ -44,6 +47,7 @@ __all__ = [
     'MAP_FORMAT',
     'MAP_VERSION',
     'MapDatabase',
+    'is_map_dir',
     'quantize_bevs',
     'write_map',
 ]
@@ -111,6 +115,12 @@ class MapDatabase:
     @property
     def bev_config(self) -> BevConfig:
         return BevConfig.from_dict(self.schema['bev'])
+
+    @property
+    def camera_mount(self) -> CameraMount | None:
+        """The mapping camera's mount on its base_link (None: level at base_link, every map before mounts)."""
+        d = self.schema.get('camera_mount')
+        return None if d is None else CameraMount.from_dict(d, f'{self.path or "map"} schema camera_mount')
 
     def check_describer(self, describer: Describer) -> None:
         """Raise DatabaseError unless ``describer`` computes the descriptors this map holds."""
@@ -217,16 +227,55 @@ def _read_schema(path: Path) -> dict:
     if missing:
         msg = f'{file}: schema lacks {", ".join(missing)}'
         raise DatabaseError(msg)
+    _check_schema_types(schema, file)
     if schema['metric'] != 'l2' or schema['dtype'] not in ('float32', 'float16'):
         msg = f'{file}: unsupported metric {schema["metric"]!r} or dtype {schema["dtype"]!r}'
         raise DatabaseError(msg)
     names = {f'{a}.npy' for a in _ARRAYS} | ({f'{a}.npy' for a in _PCA_ARRAYS} if schema['pca'] else set())
     if schema.get('bevs'):
         names.add(_BEVS)
-    if not isinstance(schema['files'], dict) or set(schema['files']) != names:
+    if set(schema['files']) != names:
         msg = f'{file}: file list {sorted(schema["files"])} is not the expected {sorted(names)}'
         raise DatabaseError(msg)
     return schema
+
+
+def _is_int(v: object, low: int = 0) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= low
+
+
+def _check_schema_types(schema: dict, file: Path) -> None:
+    """Every schema value of the type it must have, so a hand-edited or foreign schema fails here, in one line
+    naming the field, not later in numpy."""
+    def bad(key: str, want: str) -> DatabaseError:
+        return DatabaseError(f'{file}: schema field {key!r} must be {want}, got {schema.get(key)!r:.80}')
+
+    for key in ('count', 'dim'):
+        if not _is_int(schema[key], 1):
+            raise bad(key, 'an integer >= 1')
+    for key in ('dtype', 'metric', 'crop'):
+        if not isinstance(schema[key], str):
+            raise bad(key, 'a string')
+    for key in ('descriptor', 'bev', 'files'):
+        if not isinstance(schema[key], dict):
+            raise bad(key, 'an object')
+    if not isinstance(schema['descriptor'].get('kind'), str):
+        msg = f'{file}: schema field \'descriptor\' must name its kind (a string), got {schema["descriptor"]!r:.80}'
+        raise DatabaseError(msg)
+    for name, meta in schema['files'].items():
+        if not (isinstance(meta, dict) and _is_int(meta.get('bytes')) and isinstance(meta.get('sha256'), str)):
+            msg = f'{file}: schema files[{name!r}] must be {{"bytes": integer, "sha256": string}}, got {meta!r:.80}'
+            raise DatabaseError(msg)
+    pca = schema['pca']
+    if pca is not None and not (isinstance(pca, dict) and _is_int(pca.get('dim_in'), 1)
+                                and isinstance(pca.get('whiten'), bool)):
+        raise bad('pca', 'null or {"dim_in": integer, "dim_out": integer, "whiten": bool}')
+    if not isinstance(schema.get('bevs', False), bool):
+        raise bad('bevs', 'true or false')
+    if not isinstance(schema.get('source', {}), dict):
+        raise bad('source', 'an object')
+    if schema.get('camera_mount') is not None and not isinstance(schema['camera_mount'], dict):
+        raise bad('camera_mount', 'null or an object')
 
 
 def _sha256(path: Path) -> str:
@@ -291,6 +340,16 @@ def _load_bevs(path: Path, schema: dict) -> np.ndarray | None:
     return bevs
 
 
+def is_map_dir(path: str | Path) -> bool:
+    """Whether ``path`` is a map directory (its schema.json names the map format), loadable or not."""
+    file = Path(path) / _SCHEMA
+    try:
+        schema = json.loads(file.read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return False
+    return Path(path).is_dir() and isinstance(schema, dict) and schema.get('format') == MAP_FORMAT
+
+
 def quantize_bevs(bevs: np.ndarray) -> np.ndarray:
     """uint8 [N, rows, cols] of float BEVs in [0, 1] (how a map stores them: 1/255 steps)."""
     b = np.asarray(bevs, dtype=np.float32)
@@ -317,6 +376,8 @@ def write_map(
     dtype: str = 'float32',
     overwrite: bool = False,
     bevs: np.ndarray | None = None,
+    camera_mount: CameraMount | None = None,
+    skipped: dict[str, int] | None = None,
 ) -> Path:
     """Write a map directory atomically; returns its path.
 
@@ -328,8 +389,11 @@ def write_map(
         crop: how the LiDAR scans were cropped (recorded).
         source: what the scans came from (dataset, root, sequence, frames), recorded as given.
         dtype: ``float32`` or ``float16`` for the stored descriptors.
-        overwrite: replace an existing map at ``out_dir`` (otherwise that is an error).
         bevs: [N, rows, cols] the scans' BEVs (float in [0, 1], or uint8 already), stored for the BEV check.
+        camera_mount: the mapping camera's mount, when its BEVs were gravity-aligned by one (recorded).
+        overwrite: replace ``out_dir`` if it is a map (a directory with a map schema); anything else there is
+            never replaced.
+        skipped: scans left out and why (``{reason: count}``), recorded as ``scans_skipped``.
     """
     out = Path(out_dir)
     if dtype not in ('float32', 'float16'):
@@ -348,8 +412,18 @@ def write_map(
     if pca is not None and pca.dim_out != desc.shape[1]:
         msg = f'descriptors have {desc.shape[1]} dimensions but the PCA gives {pca.dim_out}'
         raise DatabaseError(msg)
-    if out.exists() and not overwrite:
-        msg = f'{out}: already exists (pass overwrite to replace it)'
+    if out.exists() or out.is_symlink():
+        if not overwrite:
+            msg = f'{out}: already exists (pass overwrite to replace it)'
+            raise DatabaseError(msg)
+        if not is_map_dir(out):
+            msg = f'{out}: exists and is not a map (no {MAP_FORMAT} {_SCHEMA}): refusing to replace it'
+            raise DatabaseError(msg)
+    norms = np.linalg.norm(desc, axis=1)
+    if np.any(np.abs(norms - 1.0) > 1e-3):
+        bad = int(np.count_nonzero(np.abs(norms - 1.0) > 1e-3))
+        msg = (f'{bad} of {n} descriptors are not L2-normalised (an empty scan, or a describer fault): '
+               'a map of them would not load')
         raise DatabaseError(msg)
     position, quaternion = pose_to_position_quaternion(poses)
     arrays = {
@@ -381,8 +455,12 @@ def write_map(
         'bevs': bevs is not None,
         'files': {},
     }
+    if camera_mount is not None:
+        schema['camera_mount'] = camera_mount.to_dict()
+    if skipped:
+        schema['scans_skipped'] = {str(k): int(v) for k, v in skipped.items()}
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f'.{out.name}.tmp-', dir=out.parent))
+    tmp = partial_dir(out, 'tmp')
     try:
         for name, a in arrays.items():
             data = _npy_bytes(a)
@@ -404,7 +482,7 @@ def _replace_dir(tmp: Path, out: Path) -> None:
     """Rename the finished ``tmp`` to ``out``; an old ``out`` is moved aside first and removed after."""
     old = None
     if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f'.{out.name}.old-', dir=out.parent))
+        old = partial_dir(out, 'old')
         old.rmdir()
         os.replace(out, old)
     try:

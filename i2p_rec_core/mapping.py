@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .bev import BevConfig
+from .calib import CameraMount
 from .cloud import CropMode
 from .errors import ConfigError, DatabaseError
 from .map import quantize_bevs, write_map
@@ -68,8 +69,12 @@ def build_map(
     source: dict | None = None,
     overwrite: bool = False,
     store_bevs: bool = True,
+    camera_mount: CameraMount | None = None,
 ) -> Path:
     """Describe map scans in batches and write the map (atomically); returns its path.
+
+    A scan whose BEV is empty (no LiDAR point in the window and frustum: an empty or all-invalid scan) is
+    left out and counted in the schema's ``scans_skipped``.
 
     Args:
         scans: MapScan records (e.g. :func:`kitti_map_scans`); wrap in tqdm for progress.
@@ -77,12 +82,23 @@ def build_map(
         pca_dim: fit PCA(-whitening) on the map's descriptors down to this many dimensions.
         store_bevs: keep each scan's BEV (uint8) in the map for the BEV check
             (:mod:`i2p_rec_core.retrieval.check`).
+        camera_mount: the mapping camera's mount, when the scans' BEVs were gravity-aligned by it (recorded
+            in the schema; :func:`kitti_map_scans` uses the sequence's).
     """
     if batch_size < 1:
         msg = f'batch size must be >= 1, got {batch_size}'
         raise ConfigError(msg)
     desc, poses, stamps, frames, bevs = [], [], [], [], []
-    for batch in _batches(scans, batch_size):
+    skipped: dict[str, int] = {}
+
+    def placed(scan: MapScan) -> bool:
+        # An empty or all-invalid scan has no place to describe: it is counted, never a row that cannot load.
+        if np.any(scan.bev):
+            return True
+        skipped['empty BEV'] = skipped.get('empty BEV', 0) + 1
+        return False
+
+    for batch in _batches((s for s in scans if placed(s)), batch_size):
         stack = np.stack([s.bev for s in batch])
         desc.append(describer.describe(stack))
         if store_bevs:
@@ -91,7 +107,8 @@ def build_map(
         stamps.extend(float(s.stamp) for s in batch)
         frames.extend(int(s.frame) for s in batch)
     if not desc:
-        msg = 'no map scans to build a map from'
+        why = f' ({skipped["empty BEV"]} scans with an empty BEV were left out)' if skipped else ''
+        msg = f'no map scans to build a map from{why}'
         raise DatabaseError(msg)
     descriptors = np.concatenate(desc)
     pca = None
@@ -100,7 +117,8 @@ def build_map(
         descriptors = pca.apply(descriptors)
     return write_map(out_dir, descriptors, np.stack(poses), np.array(stamps), np.array(frames),
                      describer.identity(), crop=crop, source=source, pca=pca, dtype=dtype, overwrite=overwrite,
-                     bevs=np.concatenate(bevs) if store_bevs else None)
+                     bevs=np.concatenate(bevs) if store_bevs else None, camera_mount=camera_mount,
+                     skipped=skipped)
 
 
 def kitti_map_scans(

@@ -89,7 +89,9 @@ class NodeStats:
         self.answered = 0
         self.skipped = 0
         self.errors = 0
-        self.withheld = 0
+        self.handed_off = 0
+        self.refused: dict[str, int] = {}
+        self.stamp_jumps = 0
         self._confidence: deque[float] = deque(maxlen=window)
         self.last_error = ''
         self._last_error_t: float | None = None
@@ -102,14 +104,14 @@ class NodeStats:
 
     def frame_out(self, latency_ms: float, convert_ms: float, publish_ms: float, timing_ms: dict[str, float],
                   overhead_cpu_ms: float | None = None, confidence: float | None = None,
-                  withheld: bool = False) -> None:
+                  handed_off: bool = False) -> None:
         """A frame was answered: receive -> publish latency, the node's own work (messages -> numpy;
         building + publishing the outputs; wall clock, and the worker thread's CPU time for both) and
-        the Localizer's stage times, all in ms; the answer's confidence, and whether best_pose was
-        withheld for being under min_confidence."""
+        the Localizer's stage times, all in ms; the answer's confidence, and whether it went out as
+        initialpose (the hand-off)."""
         with self._lock:
             self.answered += 1
-            self.withheld += int(withheld)
+            self.handed_off += int(handed_off)
             if confidence is not None:
                 self._confidence.append(float(confidence))
             self._output.tick()
@@ -128,6 +130,17 @@ class NodeStats:
             self.skipped += 1
             self._set_error(reason)
 
+    def frame_refused(self, reason: str) -> None:
+        """A frame carried no place (``reason``: a FrameRefused key) and was not answered."""
+        with self._lock:
+            self.refused[reason] = self.refused.get(reason, 0) + 1
+            self._set_error(f'frame refused: {reason}')
+
+    def stamp_jump(self) -> None:
+        """The input stamps jumped (the stream started over)."""
+        with self._lock:
+            self.stamp_jumps += 1
+
     def frame_failed(self, reason: str) -> None:
         """Processing a frame raised; ``reason`` becomes the last error."""
         with self._lock:
@@ -138,8 +151,11 @@ class NodeStats:
         self.last_error = reason
         self._last_error_t = time.monotonic()
 
-    def snapshot(self, dropped: int, unmatched: int, pending: int = 0) -> DiagnosticsSnapshot:
-        """The current reading; ``dropped`` (worker), ``unmatched`` (stereo sync) come from their owners."""
+    def snapshot(self, dropped: int, unmatched: int, pending: int = 0, handoff: str = 'n/a',
+                 extra: list[tuple[str, str]] | None = None, warning: str | None = None) -> DiagnosticsSnapshot:
+        """The current reading; ``dropped`` (worker), ``unmatched`` (stereo sync), the hand-off state and
+        ``extra`` values (the inputs' publishers) come from their owners. ``warning``: an input problem that
+        turns an otherwise OK status WARN (publishers but no complete frame, and why)."""
         with self._lock:
             now = time.monotonic()
             lat = np.asarray(self._latency, dtype=np.float64)
@@ -156,7 +172,10 @@ class NodeStats:
                 ('frames skipped', str(self.skipped)),
                 ('frame errors', str(self.errors)),
                 ('frames waiting', str(pending)),
-                ('best_pose withheld (low confidence)', str(self.withheld)),
+                *[(f'frames refused ({reason})', str(n)) for reason, n in sorted(self.refused.items())],
+                ('initialpose', handoff),
+                ('initialposes published', str(self.handed_off)),
+                ('stamp jumps', str(self.stamp_jumps)),
                 ('confidence p50', _pct(np.asarray(self._confidence, dtype=np.float64), 50, 3)),
                 ('confidence last', f'{self._confidence[-1]:.3f}' if self._confidence else 'n/a'),
                 ('latency p50 (ms)', _pct(lat, 50)),
@@ -171,10 +190,14 @@ class NodeStats:
             for s in STAGES:
                 st = np.asarray(self._stages[s], dtype=np.float64)
                 values.append((f'{s} mean (ms)', f'{st.mean():.1f}' if st.size else 'n/a'))
+            values.extend(extra or [])
             values.append(('last error', self.last_error or 'none'))
             recent_error = self._last_error_t is not None and now - self._last_error_t < self.error_hold_s
-            if self.received and not self.answered and (self.errors or self.skipped):
+            refused = sum(self.refused.values())
+            if self.received and not self.answered and (self.errors or self.skipped or refused):
                 level, message = ERROR, f'no frame answered yet: {self.last_error}'
+            elif warning is not None:
+                level, message = WARN, warning
             elif recent_error:
                 level, message = WARN, self.last_error
             elif self.received == 0:

@@ -20,6 +20,8 @@ from dataclasses import dataclass, fields
 from typing import NamedTuple
 
 from i2p_rec_core.errors import ConfigError
+from i2p_rec_core.localizer import DEFAULT_MIN_BEV_CELLS
+from msg_tools.handoff import DEFAULT_CONSISTENCY_RADIUS_M, DEFAULT_MIN_CONFIDENCE
 
 __all__ = ['PARAMETERS', 'NodeParams', 'Param', 'declaration_errors', 'parameters_table', 'parameters_yaml', 'usage']
 
@@ -68,20 +70,51 @@ PARAMETERS: dict[str, Param] = {
                              '(SeqSLAM-style; frames must arrive in order, at up to twice the map spacing; see '
                              '"Sequence matching").', (1, 100)),
     'frame_id': Param('map', 'string', 'frame_id of the published poses (the map frame).'),
-    'qos': Param('sensor_data', 'string', "Input QoS: 'sensor_data' (best effort) or 'reliable'. Both keep the "
-                 "last 5 messages.", ('sensor_data', 'reliable')),
+    'camera_mount': Param('', 'string', "Where the camera sits on the robot; '' = as the mapping camera did (level "
+                          "at base_link: the poses published are the map scans'). 'x y z roll pitch yaw' (metres, "
+                          "radians; the camera's body frame, x forward, y left, z up, in base_frame) or 'tf' (read "
+                          "once from /tf_static: base_frame -> the CameraInfo's frame): the BEV is then "
+                          "gravity-aligned and the poses published are the robot's base_frame in the map."),
+    'base_frame': Param('base_link', 'string', "The robot frame of camera_mount 'tf' (and of the published poses)."),
+    'qos': Param('auto', 'string', "Input QoS: 'auto', 'sensor_data' (best effort) or 'reliable'. 'auto' matches "
+                 "the publishers' reliability as rosbag2 does (a topic is subscribed once it has publishers: reliable "
+                 "when every publisher is reliable, else best effort; re-checked twice a second); all keep the "
+                 "last 5 messages.",
+                 ('auto', 'sensor_data', 'reliable')),
+    'image_transport': Param('raw', 'string', "Image topics: 'raw' (sensor_msgs/Image on the image topics) or "
+                             "'compressed' (sensor_msgs/CompressedImage, JPEG or PNG, on <image topic>/compressed, "
+                             "as image_transport publishes it).", ('raw', 'compressed')),
     'sync_slop': Param(0.01, 'double', 'Largest left/right stamp difference [s] accepted as one stereo pair.',
                        (0.0, 1.0)),
     'sync_queue_size': Param(5, 'integer', 'Unpaired stereo images kept per side while waiting for a partner.',
                              (1, 100)),
+    'frame_backlog': Param(4, 'integer', 'Most complete frames waiting while one is processed; a frame arriving '
+                           'when that many wait pushes out the oldest (counted as dropped). A few let a burst '
+                           '(reliable DDS after a stall, a bag played fast) be answered in full; latency stays '
+                           'under backlog + 1 processing times. 1 = only the newest frame waits.', (1, 100)),
     'max_rate': Param(0.0, 'double', 'Most frames processed per second [Hz]; 0 = no limit. Without one the node '
-                      'processes as many as the Localizer manages.', (0.0, 1000.0)),
-    'publish_best_pose': Param(True, 'bool', 'Publish best_pose (PoseWithCovarianceStamped). Remap it to '
-                               '/initialpose for AMCL-style localizers.'),
-    'min_confidence': Param(0.0, 'double', "Publish best_pose only for answers at least this confident (0..1). The "
-                            "confidence is 1 - the answer's descriptor distance / the best other place's, 20 m or "
-                            "more away (see \"Confidence\"); candidates are always published. 0 = every answer. "
-                            "`i2p-rec evaluate` reports the value that keeps a given precision.", (0.0, 1.0)),
+                      'processes as many as the Localizer manages. With one, the newest waiting frame is taken '
+                      'and the older ones dropped.', (0.0, 1000.0)),
+    'publish_best_pose': Param(True, 'bool', 'Publish best_pose (PoseWithCovarianceStamped) for every answered '
+                               'frame. The answer stream, for monitoring; the localizer gets initialpose.'),
+    'initialpose_policy': Param('once', 'string', "When an answer goes out on initialpose: 'once' (hand off once, "
+                                "then stay silent until the relocalize service re-arms), 'always' (every frame that "
+                                "passes the gate) or 'never'. The gate: consistency_frames consecutive answers, "
+                                "each at least min_confidence, all within consistency_radius of each other "
+                                "(see \"Hand-off to a localizer\").", ('once', 'always', 'never')),
+    'min_confidence': Param(DEFAULT_MIN_CONFIDENCE, 'double', "Least confidence of an answer that counts towards a "
+                            "hand-off (0..1). The confidence is 1 - the answer's descriptor distance / the best other "
+                            "place's, 20 m or more away (see \"Confidence\"); the default kept 99 % precision on "
+                            "validation. Calibrate it for your map with `i2p-rec evaluate` or `i2p-rec replay`.",
+                            (0.0, 1.0)),
+    'consistency_frames': Param(3, 'integer', 'Consecutive confident answers that must agree before a hand-off.',
+                                (1, 100)),
+    'consistency_radius': Param(DEFAULT_CONSISTENCY_RADIUS_M, 'double', 'Largest distance [m] between the answers '
+                                'of one hand-off run. It allows for the robot moving over the frames; chosen on '
+                                'validation.', (0.0, 1000.0)),
+    'min_bev_cells': Param(DEFAULT_MIN_BEV_CELLS, 'integer', 'Least number of occupied cells of a query BEV (of '
+                           '125 x 125). A frame under it carries no place (a blank, dark or noise image) and is '
+                           'refused: counted in /diagnostics, nothing published; chosen on validation.', (0, 15625)),
     'publish_bev': Param(False, 'bool', 'Publish the query BEV as a mono8 debug image on bev.'),
     'diagnostics_period': Param(1.0, 'double', 'Seconds between /diagnostics messages.', (0.05, 3600.0)),
     'warn_period': Param(5.0, 'double', 'Seconds between two warnings about the same input problem.',
@@ -102,12 +135,20 @@ class NodeParams:
     check_radius: float
     sequence_length: int
     frame_id: str
+    camera_mount: str
+    base_frame: str
     qos: str
+    image_transport: str
     sync_slop: float
     sync_queue_size: int
+    frame_backlog: int
     max_rate: float
     publish_best_pose: bool
+    initialpose_policy: str
     min_confidence: float
+    consistency_frames: int
+    consistency_radius: float
+    min_bev_cells: int
     publish_bev: bool
     diagnostics_period: float
     warn_period: float
@@ -119,11 +160,25 @@ class NodeParams:
         if self.mode not in ('stereo', 'mono'):
             msg = f"parameter mode must be 'stereo' or 'mono', got {self.mode!r}"
             raise ConfigError(msg)
-        if self.qos not in ('sensor_data', 'reliable'):
-            msg = f"parameter qos must be 'sensor_data' or 'reliable', got {self.qos!r}"
-            raise ConfigError(msg)
+        for name in ('qos', 'image_transport', 'initialpose_policy'):
+            choices = PARAMETERS[name].choices
+            if getattr(self, name) not in choices:
+                msg = f'parameter {name} must be one of {", ".join(map(repr, choices))}, got {getattr(self, name)!r}'
+                raise ConfigError(msg)
         if not self.frame_id:
             msg = 'parameter frame_id must not be empty'
+            raise ConfigError(msg)
+        if self.camera_mount.strip() not in ('', 'tf'):
+            from i2p_rec_core.calib import CameraMount
+            from i2p_rec_core.errors import CalibrationError
+
+            try:
+                CameraMount.parse(self.camera_mount)
+            except CalibrationError as err:
+                msg = f'parameter camera_mount: {err}'
+                raise ConfigError(msg) from None
+        if self.camera_mount.strip() == 'tf' and not self.base_frame:
+            msg = "parameter base_frame must not be empty with camera_mount 'tf'"
             raise ConfigError(msg)
 
 
@@ -195,11 +250,17 @@ usage: place_node [--help] --ros-args -p map_dir:=MAP [--params-file place_node.
 
 subscribes (relative names, remap with -r): stereo mode  left/image_rect, left/camera_info,
     right/image_rect, right/camera_info (pairs matched by stamp); mono mode  image, camera_info
+    (image_transport compressed: sensor_msgs/CompressedImage on <image topic>/compressed)
 publishes: candidates (geometry_msgs/PoseArray in frame_id, best first, image stamp),
-    candidate_scores (std_msgs/Float32MultiArray, descriptor distances aligned with candidates),
-    best_pose (geometry_msgs/PoseWithCovarianceStamped; remap to /initialpose for AMCL-style localizers),
-    bev (sensor_msgs/Image mono8, when publish_bev), /diagnostics (rates, latency, drops, last error)
-Only the newest frame is processed; frames that arrive meanwhile are dropped (counted), so there is no backlog.
+    scored_candidates (sensor_msgs/PointCloud2: the same candidates as a stamped table of pose, descriptor
+    distance, BEV check, confidence, map row and frame), best_pose (geometry_msgs/PoseWithCovarianceStamped,
+    every answer), initialpose (the same type, only when an answer is handed off to the localizer; see
+    initialpose_policy), bev (sensor_msgs/Image mono8, when publish_bev), /diagnostics
+services: relocalize (std_srvs/Trigger): re-arm the hand-off (a kidnapped robot, an operator's request)
+Frames are processed in arrival order from a short backlog (frame_backlog); when it is full the oldest is
+dropped (counted), so latency and memory stay bounded.
+Frames that carry no place (blank, too small, an empty BEV) are refused and counted, and a jump of the image
+stamps (a bag loop, a simulation reset) clears the pairing, the waiting frame and the hand-off run.
 
 parameters (name (default): meaning):
 """

@@ -1,17 +1,29 @@
 """place_node: camera images in, ranked map poses out (a thin rclpy adapter around the core's Localizer).
 
-Parameters -> one :class:`~i2p_rec_core.localizer.Localizer` built at start. Image callbacks pair
-stereo images by stamp (:class:`~msg_tools.sync.StereoSynchronizer`) and hand the newest frame
-to a worker thread (:class:`~i2p_rec_ros.worker.LatestFrameWorker`), which does
-msg -> numpy -> Localizer -> msg through :func:`msg_tools.frame.answer_frame`, the function the offline
-replay uses too. Frames that arrive while one is processed replace each other (counted as dropped), so
-the node never builds a backlog.
+Parameters (:mod:`i2p_rec_ros.params`) -> one :class:`~i2p_rec_core.localizer.Localizer` built at start.
+Image callbacks pair stereo images by stamp (:class:`~msg_tools.sync.StereoSynchronizer`) and hand each
+frame to a worker thread (:class:`~i2p_rec_ros.worker.LatestFrameWorker`), which does msg -> numpy ->
+Localizer -> msg through :func:`msg_tools.frame.answer_frame`, the function the offline replay uses too.
+Frames that arrive while one is processed wait in a short backlog (``frame_backlog``); when it is full the
+oldest is dropped (counted), so latency stays bounded. A :class:`~msg_tools.handoff.HandOff` decides when an
+answer goes out on ``initialpose``.
 
-Subscriptions (relative, remappable): stereo ``left/image_rect``, ``left/camera_info``,
-``right/image_rect``, ``right/camera_info``; mono ``image``, ``camera_info``.
-Publications: ``candidates`` (PoseArray, best first), ``candidate_scores`` (Float32MultiArray of
-descriptor distances, aligned with ``candidates``, published right after it), ``best_pose``
-(PoseWithCovarianceStamped), ``bev`` (mono8 debug Image, optional), ``/diagnostics``.
+What the node does for the robot beyond that, all reported on ``/diagnostics``:
+
+* input QoS ``auto``: each input topic is subscribed once it has publishers, with their reliability
+  (re-checked twice a second), so a reliable driver or ``ros2 bag play`` delivers full-size images without a
+  Fast DDS profile;
+  when publishers exist but no complete frame arrives the status turns WARN and names the likely cause;
+* frames that carry no place (blank, too small, an empty BEV) are refused and counted by reason;
+* a jump of the image stamps (``--loop``, a simulation reset, a driver restart) clears the stereo pairing,
+  the waiting frame, the hand-off run and the sequence history, and is said once;
+* no exception leaves a callback or the worker: a frame error is counted and logged, the node keeps serving.
+
+Subscriptions (relative, remappable): stereo ``left/image_rect``, ``left/camera_info``, ``right/image_rect``,
+``right/camera_info``; mono ``image``, ``camera_info`` (``<image topic>/compressed`` with
+``image_transport:=compressed``). Publications: ``candidates`` (PoseArray, best first), ``scored_candidates``
+(PointCloud2 table of the same candidates), ``best_pose`` (every answer), ``initialpose`` (the hand-off),
+``bev`` (optional), ``/diagnostics``. Service: ``relocalize`` (std_srvs/Trigger) re-arms the hand-off.
 
 Run: ``ros2 run i2p_rec_ros place_node --ros-args --params-file place_node.yaml -p map_dir:=MAP``
 (or the pip console script ``place_node`` with the same arguments).
@@ -19,27 +31,41 @@ Run: ``ros2 run i2p_rec_ros place_node --ros-args --params-file place_node.yaml 
 
 from __future__ import annotations
 
+import functools
 import sys
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_policy_name_from_kind
 
-from i2p_rec_core.errors import ConfigError, I2PRecError
-from msg_tools import RclpyTypes, StereoSynchronizer, stamp_to_ns
+from i2p_rec_core.calib import CameraMount
+from i2p_rec_core.errors import ConfigError, FrameRefused, I2PRecError
+from msg_tools import RclpyTypes, StampWatch, StereoSynchronizer, stamp_to_ns, static_transform
 from msg_tools.frame import FrameInput, OutputConfig, answer_frame
+from msg_tools.handoff import HandOff, HandOffConfig
 
 from .diagnostics import NodeStats, diagnostic_array
 from .params import PARAMETERS, NodeParams, Param, usage
 from .worker import LatestFrameWorker
 
 __all__ = ['PARAMETERS', 'NodeParams', 'PlaceNode', 'declare_parameters', 'main', 'usage']
+
+#: seconds without a complete frame, while the image topics have publishers, before /diagnostics warns
+STALL_S = 5.0
+#: the hint of the input warning: how to get large images through
+_TRANSPORT_FIX = ("large images sent best effort lose their fragments unless the publisher sends them over shared "
+                  "memory: make the publisher reliable (qos:=auto, the default, follows it), or start the publisher "
+                  "with the shipped Fast DDS profile (FASTRTPS_DEFAULT_PROFILES_FILE=<share>/i2p_rec_ros/config/"
+                  "fastdds_large_messages.xml); docs/place_node.md, 'Fast DDS'")
 
 _TYPE = {'string': ParameterType.PARAMETER_STRING, 'integer': ParameterType.PARAMETER_INTEGER,
          'double': ParameterType.PARAMETER_DOUBLE, 'bool': ParameterType.PARAMETER_BOOL}
@@ -77,6 +103,38 @@ class _Frame:
 
     input: FrameInput
     received: float  # time.perf_counter() when the frame was complete
+    epoch: int  # the stream's epoch: a stamp jump or a relocalize starts a new one
+
+
+@dataclass
+class _Input:
+    """One input topic: its role, relative name, message type and callback, and what is known of it."""
+
+    role: str  # 'left' | 'right' (images), 'left_info' | 'right_info'
+    topic: str
+    msg_type: type
+    callback: Callable[[Any], None]
+    subscription: Any = None
+    reliability: ReliabilityPolicy | None = None
+    publishers: int = 0
+    matched: int = 0  # publishers DDS has matched with the subscription (0 with publishers: discovery or QoS)
+    received: int = 0
+    last_t: float | None = None  # time.monotonic() of the last message
+    lost: int = 0  # messages DDS reports lost on the way (a best-effort publisher's large images)
+    last_lost_t: float | None = None
+
+
+def _guarded(method):
+    """An executor callback that never raises: an exception is counted and logged, and the node keeps going
+    (an exception escaping a callback would end rclpy.spin and the node)."""
+    @functools.wraps(method)
+    def run(self, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except Exception as err:  # the node must survive any input
+            self._on_callback_error(method.__name__, err)
+            return None
+    return run
 
 
 class PlaceNode(Node):
@@ -88,107 +146,260 @@ class PlaceNode(Node):
         self.types = RclpyTypes()
         self.stats = NodeStats()
         self._warned: dict[str, float] = {}
+        self._warn_lock = threading.Lock()
         self.localizer = self._build_localizer(p)
+        self.handoff = HandOff(HandOffConfig(p.initialpose_policy, p.min_confidence, p.consistency_frames,
+                                             p.consistency_radius))
 
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
-        from sensor_msgs.msg import CameraInfo, Image
-        from std_msgs.msg import Float32MultiArray
+        from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+        from std_srvs.srv import Trigger
 
         self.output = OutputConfig(frame_id=p.frame_id, top_k=p.top_k, best_pose=p.publish_best_pose,
-                                   min_confidence=p.min_confidence, bev=p.publish_bev)
+                                   bev=p.publish_bev)
         out_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self.pub_candidates = self.create_publisher(PoseArray, 'candidates', out_qos)
-        self.pub_scores = self.create_publisher(Float32MultiArray, 'candidate_scores', out_qos)
-        self.pub_best = self.create_publisher(PoseWithCovarianceStamped, 'best_pose', out_qos) \
-            if p.publish_best_pose else None
-        self.pub_bev = self.create_publisher(Image, 'bev', QoSProfile(depth=1)) if p.publish_bev else None
+        # Latched (transient local) and reliable: compatible with AMCL's subscription (reliable, volatile), and a
+        # late subscriber that asks for transient local still gets the last hand-off.
+        handoff_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
         #: msg_tools.frame output name -> its publisher (an output that is off has none and is never built)
-        self.publishers_by_output = {'candidates': self.pub_candidates, 'candidate_scores': self.pub_scores,
-                                     'best_pose': self.pub_best, 'bev': self.pub_bev}
+        self.publishers_by_output = {
+            'candidates': self.create_publisher(PoseArray, 'candidates', out_qos),
+            'scored_candidates': self.create_publisher(PointCloud2, 'scored_candidates', out_qos),
+            'best_pose': (self.create_publisher(PoseWithCovarianceStamped, 'best_pose', out_qos)
+                          if p.publish_best_pose else None),
+            'initialpose': (self.create_publisher(PoseWithCovarianceStamped, 'initialpose', handoff_qos)
+                            if p.initialpose_policy != 'never' else None),
+            'bev': self.create_publisher(Image, 'bev', QoSProfile(depth=1)) if p.publish_bev else None,
+        }
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', QoSProfile(depth=10))
+        self.create_service(Trigger, 'relocalize', self._on_relocalize)
 
-        in_qos = qos_profile_sensor_data if p.qos == 'sensor_data' else QoSProfile(
-            depth=5, reliability=ReliabilityPolicy.RELIABLE)
         self.sync = StereoSynchronizer(p.sync_slop, p.sync_queue_size)
+        self.stamps = StampWatch()
+        # camera_mount 'tf': the mount is learnt from /tf_static (latched) before the first frame is answered
+        self._tf_static: list[Any] = []
+        self._mount_pending = p.camera_mount.strip() == 'tf'
+        if self._mount_pending:
+            from tf2_msgs.msg import TFMessage
+
+            latched = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            self.create_subscription(TFMessage, '/tf_static', self._on_tf_static, latched)
+        self._epoch = 0  # bumped by stamp jumps and relocalize; the worker follows it
+        self._worker_epoch = 0
         self._infos: dict[str, Any] = {}
         self._unmatched_seen = 0
+        self._last_complete: float | None = None
+        self._publishers_since: float | None = None
+        image_type = CompressedImage if p.image_transport == 'compressed' else Image
+        suffix = '/compressed' if p.image_transport == 'compressed' else ''
         if p.mode == 'stereo':
-            self.image_topics = {'left': 'left/image_rect', 'right': 'right/image_rect'}
-            self.info_topics = {'left': 'left/camera_info', 'right': 'right/camera_info'}
-            self.create_subscription(Image, 'left/image_rect', lambda m: self._on_stereo('left', m), in_qos)
-            self.create_subscription(Image, 'right/image_rect', lambda m: self._on_stereo('right', m), in_qos)
+            images = {'left': 'left/image_rect', 'right': 'right/image_rect'}
+            infos = {'left_info': 'left/camera_info', 'right_info': 'right/camera_info'}
         else:
-            self.image_topics = {'left': 'image'}
-            self.info_topics = {'left': 'camera_info'}
-            self.create_subscription(Image, 'image', self._on_mono, in_qos)
-        for side, topic in self.info_topics.items():
-            self.create_subscription(CameraInfo, topic, lambda m, s=side: self._infos.__setitem__(s, m), in_qos)
+            images = {'left': 'image'}
+            infos = {'left_info': 'camera_info'}
+        self.inputs = [_Input(role, topic + suffix, image_type, functools.partial(self._on_image, role))
+                       for role, topic in images.items()]
+        self.inputs += [_Input(role, topic, CameraInfo, functools.partial(self._on_info, role))
+                        for role, topic in infos.items()]
+        self._refresh_inputs()
+        self.create_timer(0.5, self._refresh_inputs)
 
         self.worker: LatestFrameWorker[_Frame] = LatestFrameWorker(
             self._process, on_error=self._on_worker_error,
-            min_interval_s=1.0 / p.max_rate if p.max_rate > 0 else 0.0, name='place_node_worker').start()
+            min_interval_s=1.0 / p.max_rate if p.max_rate > 0 else 0.0, name='place_node_worker',
+            backlog=p.frame_backlog).start()
         self.create_timer(p.diagnostics_period, self._publish_diagnostics)
         self.get_logger().info(
             f'ready: mode {p.mode}, map {p.map_dir} ({self._map_size()} places), top_k {p.top_k}, '
-            f'inputs {", ".join(self.resolve_topic_name(t) for t in self.image_topics.values())}')
+            f'initialpose {p.initialpose_policy}, inputs '
+            f'{", ".join(self.resolve_topic_name(i.topic) for i in self.inputs if i.role in ("left", "right"))}')
 
     # -- start-up ---------------------------------------------------------------------------------
 
     def _build_localizer(self, p: NodeParams):
         from i2p_rec_core.depth.factory import build_depth, default_backend
-        from i2p_rec_core.localizer import Localizer
+        from i2p_rec_core.localizer import FrameGate, Localizer
         from i2p_rec_core.retrieval.check import VerifyConfig
         from i2p_rec_core.retrieval.sequence import SequenceConfig
 
         check = VerifyConfig(p.check_k, p.check_radius)
         sequence = SequenceConfig(length=p.sequence_length)
+        gate = FrameGate(min_bev_cells=p.min_bev_cells)
         spec = p.depth_backend or default_backend(p.mode)
         try:
             depth = build_depth(spec, require=p.mode)
         except I2PRecError as err:
             msg = f'mode {p.mode}, depth_backend {spec!r}: {err}'
             raise type(err)(msg) from None
-        if p.mode == 'stereo':
-            return Localizer.from_paths(p.map_dir, p.model_path or None, depth=depth, top_k=p.top_k, verify=check,
-                                        sequence=sequence)
-        return Localizer.from_paths(p.map_dir, p.model_path or None, mono_depth=depth, top_k=p.top_k,
-                                    verify=check, sequence=sequence)
+        stereo = p.mode == 'stereo'
+        mount = None if p.camera_mount.strip() in ('', 'tf') else CameraMount.parse(p.camera_mount)
+        return Localizer.from_paths(p.map_dir, p.model_path or None, depth=depth if stereo else None,
+                                    mono_depth=None if stereo else depth, top_k=p.top_k, verify=check,
+                                    sequence=sequence, gate=gate, mount=mount)
 
     def _map_size(self) -> int:
         db = getattr(self.localizer, 'database', None)
         return len(db.poses) if db is not None else -1
 
-    # -- executor thread: callbacks ---------------------------------------------------------------
+    # -- executor thread: inputs --------------------------------------------------------------------
 
-    def _on_stereo(self, side: str, msg: Any) -> None:
+    def _input_qos(self, reliability: ReliabilityPolicy) -> QoSProfile:
+        return QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=reliability,
+                          durability=DurabilityPolicy.VOLATILE)
+
+    @_guarded
+    def _refresh_inputs(self) -> None:
+        """Subscribe each input with the reliability its publishers call for (qos auto) or the fixed one."""
+        for inp in self.inputs:
+            infos = self.get_publishers_info_by_topic(self.resolve_topic_name(inp.topic))
+            inp.publishers = len(infos)
+            if self.params.qos == 'reliable':
+                want = ReliabilityPolicy.RELIABLE
+            elif self.params.qos == 'sensor_data':
+                want = ReliabilityPolicy.BEST_EFFORT
+            elif not infos:
+                # auto, nobody publishes yet: subscribe once a publisher is known, with its reliability (as
+                # rosbag2 records); a subscription made for earlier publishers stays as it is
+                continue
+            else:
+                reliable = all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
+                want = ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT
+            if inp.subscription is not None and want == inp.reliability:
+                continue
+            if inp.subscription is not None:
+                self.destroy_subscription(inp.subscription)
+            events = SubscriptionEventCallbacks(
+                incompatible_qos=functools.partial(self._on_incompatible_qos, inp.topic),
+                message_lost=functools.partial(self._on_message_lost, inp),
+                matched=functools.partial(self._on_matched, inp))
+            inp.matched = 0
+            inp.subscription = self.create_subscription(inp.msg_type, inp.topic, inp.callback, self._input_qos(want),
+                                                        event_callbacks=events)
+            inp.reliability = want
+            if infos:
+                self.get_logger().info(f'input {self.resolve_topic_name(inp.topic)}: {len(infos)} publisher(s), '
+                                       f'subscribed {want.name.lower().replace("_", " ")}')
+        if self._publishers_since is None and any(i.publishers for i in self.inputs if i.role in ('left', 'right')):
+            self._publishers_since = time.monotonic()
+
+    @_guarded
+    def _on_matched(self, inp: _Input, info: Any) -> None:
+        inp.matched = int(info.current_count)
+
+    @_guarded
+    def _on_message_lost(self, inp: _Input, info: Any) -> None:
+        inp.lost += int(info.total_count_change)
+        inp.last_lost_t = time.monotonic()
+
+    @_guarded
+    def _on_incompatible_qos(self, topic: str, info: Any) -> None:
+        policy = qos_policy_name_from_kind(info.last_policy_kind)
+        self._warn(f'qos:{topic}', f'a publisher of {self.resolve_topic_name(topic)} offers a QoS this subscription '
+                                   f'cannot take ({policy}); set qos:=auto or match the publisher')
+
+    @_guarded
+    def _on_info(self, role: str, msg: Any) -> None:
+        self._seen(role)
+        self._infos[role] = msg
+
+    @_guarded
+    def _on_image(self, role: str, msg: Any) -> None:
+        self._seen(role)
         stamp = stamp_to_ns(msg)
-        pair = self.sync.add_left(stamp, msg) if side == 'left' else self.sync.add_right(stamp, msg)
+        self._check_stamp(stamp)
+        if self.params.mode == 'mono':
+            self._submit(stamp, msg, None)
+            return
+        pair = self.sync.add_left(stamp, msg) if role == 'left' else self.sync.add_right(stamp, msg)
         if self.sync.dropped > self._unmatched_seen:
             self._unmatched_seen = self.sync.dropped
             drop = self.sync.last_drop
             self._warn('sync', f'stereo images not paired: {drop.describe(self.sync.slop_ns)}')
         if pair is not None:
-            self._submit(pair.stamp_ns, pair.left, pair.right, time.perf_counter())
+            self._submit(pair.stamp_ns, pair.left, pair.right)
 
-    def _on_mono(self, msg: Any) -> None:
-        self._submit(stamp_to_ns(msg), msg, None, time.perf_counter())
+    def _seen(self, role: str) -> None:
+        for inp in self.inputs:
+            if inp.role == role:
+                inp.received += 1
+                inp.last_t = time.monotonic()
 
-    def _submit(self, stamp_ns: int, left: Any, right: Any | None, received: float) -> None:
+    def _check_stamp(self, stamp_ns: int) -> None:
+        jump = self.stamps.check(stamp_ns)
+        if jump is None:
+            return
+        # Backwards, every later pair would be 'late' and the waiting frame is from before: start over.
+        if jump == 'backward':
+            self.sync.clear()
+            self.worker.discard_pending()
+        self._epoch += 1
+        self.handoff.reset()
+        self.stats.stamp_jump()
+        self._log(f'image stamps jumped {jump} by {abs(self.stamps.last_jump_s):.1f} s (a bag loop, a simulation '
+                  f'reset or a driver restart): stereo pairing, the waiting frame, the hand-off run and the '
+                  f'sequence history start over')
+
+    def _submit(self, stamp_ns: int, left: Any, right: Any | None) -> None:
         self.stats.frame_in()
-        missing = [self.info_topics[s] for s in self.info_topics if s not in self._infos]
+        need = ('left_info', 'right_info') if right is not None else ('left_info',)
+        missing = [i.topic for i in self.inputs if i.role in need and i.role not in self._infos]
         if missing:
             names = ', '.join(self.resolve_topic_name(t) for t in missing)
-            self._skip(stamp_ns, f'no CameraInfo received yet on {names}')
+            self._skip(stamp_ns, f'no CameraInfo received yet on {names}', key='no CameraInfo')
             return
-        self.worker.submit(_Frame(FrameInput(stamp_ns, left, self._infos['left'], right, self._infos.get('right')),
-                                  received))
+        self._last_complete = time.monotonic()
+        frame = FrameInput(stamp_ns, left, self._infos['left_info'], right, self._infos.get('right_info'))
+        self.worker.submit(_Frame(frame, time.perf_counter(), self._epoch))
+
+    @_guarded
+    def _on_tf_static(self, msg: Any) -> None:
+        self._tf_static.append(msg)
+
+    def _resolve_mount(self, frame: FrameInput) -> str | None:
+        """camera_mount 'tf': the camera's mount from /tf_static (once); a reason to skip the frame while it
+        cannot be had."""
+        camera_frame = str(frame.left_info.header.frame_id)
+        try:
+            T = static_transform(list(self._tf_static), self.params.base_frame, camera_frame)
+            mount = CameraMount(T)
+        except I2PRecError as err:
+            return f'camera_mount tf: no {self.params.base_frame} -> {camera_frame} on /tf_static yet ({err})'
+        self.localizer.set_mount(mount)
+        self._mount_pending = False
+        xyz = T[:3, 3]
+        self.get_logger().info(f'camera mount from /tf_static: {camera_frame} at ({xyz[0]:.3f}, {xyz[1]:.3f}, '
+                               f'{xyz[2]:.3f}) m in {self.params.base_frame}')
+        return None
+
+    @_guarded
+    def _on_relocalize(self, request: Any, response: Any) -> Any:
+        response.message = self.handoff.rearm()
+        response.success = self.params.initialpose_policy != 'never'
+        self._epoch += 1  # a kidnapped robot: the sequence history is of another place
+        self.get_logger().info(f'relocalize: {response.message}')
+        return response
 
     # -- worker thread: msg -> numpy -> Localizer -> msg (msg_tools.frame, shared with the replay) ----------
 
     def _process(self, frame: _Frame) -> None:
+        if frame.epoch != self._worker_epoch:
+            self._worker_epoch = frame.epoch
+            self.localizer.reset_sequence()
+        if self._mount_pending:
+            waiting = self._resolve_mount(frame.input)
+            if waiting is not None:
+                self._skip(frame.input.stamp_ns, waiting, key='camera mount')
+                return
         try:
-            answer = answer_frame(self.localizer, frame.input, self.output, self.types)
+            answer = answer_frame(self.localizer, frame.input, self.output, self.types, self.handoff)
+        except FrameRefused as err:
+            self.stats.frame_refused(err.reason)
+            self._warn(f'refused:{err.reason}', f'frame {frame.input.stamp_ns / 1e9:.6f} refused: {err}')
+            return
         except I2PRecError as err:
             self._skip(frame.input.stamp_ns, str(err))
             return
@@ -198,9 +409,13 @@ class PlaceNode(Node):
         for name, msg in answer.messages.items():
             self.publishers_by_output[name].publish(msg)
         t1, c1 = time.perf_counter(), time.thread_time()
+        if answer.handed_off:
+            best = answer.candidates[0].position
+            self.get_logger().info(f'initialpose: handed off ({best[0]:.1f}, {best[1]:.1f}) in '
+                                   f'{self.params.frame_id}, confidence {answer.result.confidence:.3f}')
         self.stats.frame_out((t1 - frame.received) * 1e3, answer.convert_ms, answer.messages_ms + (t1 - t0) * 1e3,
                              answer.result.timing_ms, answer.cpu_ms + (c1 - c0) * 1e3, answer.result.confidence,
-                             answer.withheld)
+                             answer.handed_off)
 
     def _on_worker_error(self, err: BaseException) -> None:
         # Not an I2PRecError: a bug or an unexpected input; keep serving and say what it was.
@@ -210,27 +425,72 @@ class PlaceNode(Node):
         self.stats.frame_failed(text)
         self._warn(f'error:{type(err).__name__}', f'frame failed: {text}', error=True)
 
+    def _on_callback_error(self, where: str, err: BaseException) -> None:
+        text = f'{type(err).__name__}: {err}'
+        self.stats.frame_failed(f'{where}: {text}')
+        self._warn(f'callback:{where}:{type(err).__name__}', f'{where} failed: {text}', error=True)
+
     # -- reporting --------------------------------------------------------------------------------
 
-    def _skip(self, stamp_ns: int, reason: str) -> None:
+    def _skip(self, stamp_ns: int, reason: str, key: str | None = None) -> None:
         self.stats.frame_skipped(reason)
-        self._warn(reason, f'frame {stamp_ns / 1e9:.6f} skipped: {reason}')
+        self._warn(key or reason, f'frame {stamp_ns / 1e9:.6f} skipped: {reason}')
 
     def _warn(self, key: str, text: str, error: bool = False) -> None:
         """A warning throttled per problem (``key``): the same problem at most once per warn_period."""
         now = time.monotonic()
-        last = self._warned.get(key)
-        if last is not None and now - last < self.params.warn_period:
-            return
-        if len(self._warned) > 256:  # many distinct problems: forget old ones rather than grow
-            self._warned.clear()
-        self._warned[key] = now
-        (self.get_logger().error if error else self.get_logger().warning)(text)
+        with self._warn_lock:  # the executor and the worker both warn
+            last = self._warned.get(key)
+            if last is not None and now - last < self.params.warn_period:
+                return
+            if len(self._warned) > 256:  # many distinct problems: forget old ones rather than grow
+                self._warned.clear()
+            self._warned[key] = now
+        self._log(text, error)
+
+    def _log(self, text: str, error: bool = False) -> None:
+        # One call site per severity: rclpy refuses a call site whose severity changes between calls.
+        logger = self.get_logger()
+        if error:
+            logger.error(text)
+        else:
+            logger.warning(text)
+
+    def input_warning(self) -> str | None:
+        """Why no complete frame arrives though the image topics have publishers (None: no such problem)."""
+        now = time.monotonic()
+        images = [i for i in self.inputs if i.role in ('left', 'right')]
+        if not all(i.publishers for i in images) or self._publishers_since is None:
+            return None
+        if now - self._publishers_since < STALL_S:
+            return None
+        if self._last_complete is not None and now - self._last_complete < STALL_S:
+            return None
+        silent = [i for i in images if i.last_t is None or now - i.last_t >= STALL_S]
+        lossy = [i for i in images if i.last_lost_t is not None and now - i.last_lost_t < STALL_S]
+        if silent or lossy:
+            names = ', '.join(self.resolve_topic_name(i.topic) for i in (silent or lossy))
+            mode = ', '.join(sorted({i.reliability.name.lower().replace('_', ' ') for i in images if i.reliability}))
+            lost = sum(i.lost for i in images)
+            return (f'{names}: publishers, but no complete frame for {STALL_S:.0f} s ({lost} images lost in '
+                    f'transport, subscribed {mode}): {_TRANSPORT_FIX}')
+        infos = [i for i in self.inputs if i.role.endswith('_info') and i.role not in self._infos]
+        if infos:
+            names = ', '.join(self.resolve_topic_name(i.topic) for i in infos)
+            return f'images arrive but no CameraInfo on {names}: check its remapping and its publisher'
+        return (f'images arrive but no stereo pair for {STALL_S:.0f} s: left and right stamps differ by more '
+                f'than sync_slop ({self.params.sync_slop} s)?')
 
     def diagnostics(self):
         """The current :class:`~i2p_rec_ros.diagnostics.DiagnosticsSnapshot`."""
-        return self.stats.snapshot(self.worker.dropped, self.sync.dropped, self.worker.pending)
+        inputs = [(f'publishers {i.topic}', f'{i.publishers} ({i.reliability.name.lower() if i.reliability else "-"})')
+                  for i in self.inputs]
+        inputs += [(f'matched {i.topic}', str(i.matched)) for i in self.inputs]
+        inputs += [(f'lost in transport {i.topic}', str(i.lost)) for i in self.inputs if i.role in ('left', 'right')]
+        return self.stats.snapshot(self.worker.dropped, self.sync.dropped, self.worker.pending,
+                                   handoff=self.handoff.describe(), extra=inputs, warning=self.input_warning())
 
+    @_guarded
     def _publish_diagnostics(self) -> None:
         self.pub_diag.publish(diagnostic_array(self.diagnostics(), self.get_clock().now().to_msg(),
                                                f'{self.get_name()}: localization', 'i2p_rec'))

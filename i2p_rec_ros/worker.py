@@ -1,10 +1,14 @@
-"""A worker thread that always processes the latest frame and never builds a backlog.
+"""A worker thread that processes the newest frames and never builds more than a short backlog.
 
-The executor's callbacks ``submit`` frames; the worker holds one slot. A frame that arrives
-while another one still waits in the slot replaces it, and the replaced one is counted in
-``dropped``: however fast frames come, at most one waits, so latency and memory stay flat
-under a flood. With ``min_interval_s`` (the node's ``max_rate``), the worker also waits that long
-between the starts of two frames, taking whichever frame is newest when it may start again.
+The executor's callbacks ``submit`` frames; the worker keeps at most ``backlog`` of them waiting. A frame that
+arrives when that many wait pushes out the oldest, which is counted in ``dropped``: however fast frames come,
+latency and memory stay bounded (``backlog`` processing times at most). Waiting frames are handled in the order
+they came (their stamps keep growing, as sequence matching and the hand-off's consistency window need). A
+backlog of a few frames lets a burst be answered in full, as reliable DDS delivers one after a stall
+(retransmitted fragments of large images arrive together); ``backlog=1`` keeps only the newest frame.
+
+With ``min_interval_s`` (the node's ``max_rate``) the worker waits that long between the starts of two frames
+and then takes the newest waiting frame, dropping the older ones: a rate limit means "skip frames".
 
 Pure Python, no rclpy.
 """
@@ -13,8 +17,11 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Generic, TypeVar
+
+from i2p_rec_core.errors import ConfigError
 
 __all__ = ['LatestFrameWorker']
 
@@ -22,14 +29,16 @@ T = TypeVar('T')
 
 
 class LatestFrameWorker(Generic[T]):
-    """Runs ``handle(frame)`` on a thread of its own for the newest submitted frame.
+    """Runs ``handle(frame)`` on a thread of its own for the newest submitted frames (see the module).
 
     Args:
         handle: called on the worker thread, one frame at a time.
         on_error: called with any exception ``handle`` raises (the worker keeps running);
             default: the exception is kept in ``last_error`` only.
-        min_interval_s: least time between the starts of two ``handle`` calls (0 = none).
+        min_interval_s: least time between the starts of two ``handle`` calls (0 = none); the newest
+            waiting frame is taken when the next may start.
         name: the thread's name.
+        backlog: most frames waiting (>= 1); a frame arriving when that many wait pushes out the oldest.
     """
 
     def __init__(
@@ -38,13 +47,17 @@ class LatestFrameWorker(Generic[T]):
         on_error: Callable[[BaseException], None] | None = None,
         min_interval_s: float = 0.0,
         name: str = 'latest-frame-worker',
+        backlog: int = 1,
     ) -> None:
+        if int(backlog) < 1:
+            msg = f'backlog must be >= 1 frame, got {backlog}'
+            raise ConfigError(msg)
         self._handle = handle
         self._on_error = on_error
         self.min_interval_s = max(0.0, float(min_interval_s))
+        self.backlog = int(backlog)
         self._cond = threading.Condition()
-        self._slot: T | None = None
-        self._has_item = False
+        self._waiting: deque[T] = deque()
         self._stopping = False
         self._busy = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
@@ -59,16 +72,16 @@ class LatestFrameWorker(Generic[T]):
         return self
 
     def submit(self, frame: T) -> bool:
-        """Hand a frame over; False when it replaced a frame still waiting (that one is dropped)."""
+        """Hand a frame over; False when it pushed out the oldest waiting frame (that one is dropped)."""
         with self._cond:
             if self._stopping:
                 return False
-            replaced = self._has_item
-            self._slot = frame
-            self._has_item = True
-            self.submitted += 1
+            replaced = len(self._waiting) >= self.backlog
             if replaced:
+                self._waiting.popleft()
                 self.dropped += 1
+            self._waiting.append(frame)
+            self.submitted += 1
             # notify_all: wait_idle() may wait on the same condition as the worker.
             self._cond.notify_all()
             return not replaced
@@ -80,15 +93,22 @@ class LatestFrameWorker(Generic[T]):
 
     @property
     def pending(self) -> int:
-        """Frames waiting (0 or 1)."""
-        return int(self._has_item)
+        """Frames waiting (0 to ``backlog``)."""
+        return len(self._waiting)
+
+    def discard_pending(self) -> int:
+        """Forget the waiting frames (not counted as dropped: the stream started over); how many there were."""
+        with self._cond:
+            had = len(self._waiting)
+            self._waiting.clear()
+            self._cond.notify_all()
+            return had
 
     def stop(self, timeout: float | None = 5.0) -> bool:
         """Stop after the frame being handled (a waiting one is discarded, not counted); True when joined."""
         with self._cond:
             self._stopping = True
-            self._slot = None
-            self._has_item = False
+            self._waiting.clear()
             self._cond.notify_all()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout)
@@ -98,7 +118,7 @@ class LatestFrameWorker(Generic[T]):
         """Block until nothing waits and nothing runs; True when that happened within ``timeout`` seconds."""
         deadline = time.monotonic() + timeout
         with self._cond:
-            while self._has_item or self._busy:
+            while self._waiting or self._busy:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
@@ -109,21 +129,24 @@ class LatestFrameWorker(Generic[T]):
         last_start = -float('inf')
         while True:
             with self._cond:
-                while not self._has_item and not self._stopping:
+                while not self._waiting and not self._stopping:
                     self._cond.wait()
                 if self._stopping:
                     return
-                # Rate limit: sleep with the slot open, so newer frames replace the waiting one.
-                while not self._stopping:
-                    left = last_start + self.min_interval_s - time.monotonic()
-                    if left <= 0:
-                        break
-                    self._cond.wait(left)
-                if self._stopping:
-                    return
-                frame = self._slot
-                self._slot = None
-                self._has_item = False
+                if self.min_interval_s > 0:
+                    # Rate limit: sleep with the queue open, then take the newest frame and drop the older ones.
+                    while not self._stopping:
+                        left = last_start + self.min_interval_s - time.monotonic()
+                        if left <= 0:
+                            break
+                        self._cond.wait(left)
+                    if self._stopping:
+                        return
+                    self.dropped += len(self._waiting) - 1
+                    frame = self._waiting.pop()
+                    self._waiting.clear()
+                else:
+                    frame = self._waiting.popleft()
                 self._busy = True
             last_start = time.monotonic()
             try:

@@ -19,12 +19,19 @@ from .candidates import (
     candidates_covariance,
     candidates_to_pose_array,
     candidates_to_pose_with_covariance,
-    candidates_to_scores,
-    scores_to_numpy,
+    candidates_to_scored,
+    scored_candidates_to_numpy,
 )
 from .errors import BagError, MessageError
 from .header import make_header, make_time, stamp_to_ns
-from .image import IMAGE_ENCODINGS, camera_image_to_numpy, image_to_numpy, numpy_to_image
+from .image import (
+    IMAGE_ENCODINGS,
+    camera_image_to_numpy,
+    compressed_image_to_numpy,
+    image_to_numpy,
+    numpy_to_compressed_image,
+    numpy_to_image,
+)
 from .pointcloud import numpy_to_pointcloud2, pointcloud2_to_numpy
 from .poses import (
     matrices_to_pose_array,
@@ -35,9 +42,10 @@ from .poses import (
     pose_to_matrix,
     pose_to_position_quaternion_msg,
     position_quaternion_to_pose,
+    static_transform,
     transform_to_matrix,
 )
-from .sync import Drop, StereoPair, StereoSynchronizer
+from .sync import Drop, StampWatch, StereoPair, StereoSynchronizer
 from .types import MESSAGE_TYPES, MessageTypes, RclpyTypes, RosbagsTypes, msgtype_of
 
 __all__ = [
@@ -49,6 +57,7 @@ __all__ = [
     'MessageTypes',
     'RclpyTypes',
     'RosbagsTypes',
+    'StampWatch',
     'StereoPair',
     'StereoSynchronizer',
     'camera_image_to_numpy',
@@ -57,7 +66,8 @@ __all__ = [
     'candidates_covariance',
     'candidates_to_pose_array',
     'candidates_to_pose_with_covariance',
-    'candidates_to_scores',
+    'candidates_to_scored',
+    'compressed_image_to_numpy',
     'image_to_numpy',
     'make_header',
     'make_time',
@@ -66,6 +76,7 @@ __all__ = [
     'matrix_to_pose_stamped',
     'matrix_to_transform_stamped',
     'msgtype_of',
+    'numpy_to_compressed_image',
     'numpy_to_image',
     'numpy_to_pointcloud2',
     'pointcloud2_to_numpy',
@@ -73,7 +84,8 @@ __all__ = [
     'pose_to_matrix',
     'pose_to_position_quaternion_msg',
     'position_quaternion_to_pose',
-    'scores_to_numpy',
+    'scored_candidates_to_numpy',
     'stamp_to_ns',
+    'static_transform',
     'transform_to_matrix',
 ]

@@ -14,12 +14,13 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
-import tempfile
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import Any
+
+from i2p_rec_core.io import partial_dir
 
 from .errors import BagError
 from .types import RosbagsTypes, msgtype_of
@@ -71,7 +72,7 @@ class BagWriter:
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmpdir = Path(tempfile.mkdtemp(prefix=f'.{self.path.name}.partial-', dir=self.path.parent))
+        self._tmpdir = partial_dir(self.path, 'partial')
         plugin = StoragePlugin.MCAP if self.storage == 'mcap' else StoragePlugin.SQLITE3
         # Inside the temporary directory the bag already has its final name, so the storage
         # file (<name>_0.mcap) matches the directory after the rename.

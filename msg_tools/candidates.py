@@ -1,15 +1,15 @@
-"""Localizer candidates -> the three messages the node and the replay publish.
+"""Localizer candidates -> the messages the node and the replay publish.
 
 * ``candidates``: geometry_msgs/PoseArray of the top-K map poses (base_link -> map), best first.
-* ``candidate_scores``: std_msgs/Float32MultiArray, one dimension labelled ``candidates``,
-  ``data[i]`` = descriptor distance of ``candidates.poses[i]`` (L2 between normalised
-  descriptors: smaller is better, 0..2). Float32MultiArray has no header, so the pair is
-  matched by publication order: scores are published right after their PoseArray.
-* ``best_pose``: geometry_msgs/PoseWithCovarianceStamped, the top-1 pose with a covariance
+* ``scored_candidates``: sensor_msgs/PointCloud2, one point per candidate, best first, stamped like
+  ``candidates``: a standard, stamped and self-describing table (:data:`CANDIDATE_FIELDS`: the pose, the
+  descriptor distance, the BEV check's score, the answer's confidence, the map row and frame), so a consumer
+  never has to match two topics by arrival order. Read it with :func:`scored_candidates_to_numpy`.
+* ``best_pose`` / ``initialpose``: geometry_msgs/PoseWithCovarianceStamped, the top-1 pose with a covariance
   from the spread of the top candidates (see :func:`candidates_covariance`).
 
-A candidate is anything with ``pose`` (float64 [4, 4]) and ``distance`` attributes, such as
-``i2p_rec_core.localizer.Candidate``.
+A candidate is anything with ``pose`` (float64 [4, 4]) and ``distance`` attributes (and, for the table,
+``index``, ``frame`` and ``check``), such as ``i2p_rec_core.localizer.Candidate``.
 """
 
 from __future__ import annotations
@@ -19,23 +19,37 @@ from typing import Any
 
 import numpy as np
 
-from i2p_rec_core.geometry import matrix_to_quaternion
+from i2p_rec_core.geometry import matrix_to_quaternion, pose_to_position_quaternion
 
 from .errors import MessageError
 from .header import Stamp, make_header
+from .image import _buffer
 from .poses import matrices_to_poses, matrix_to_pose
 from .types import MessageTypes
 
 __all__ = [
+    'CANDIDATE_FIELDS',
     'COVARIANCE_TOP',
     'MIN_SIGMA_POSITION',
     'MIN_SIGMA_ROTATION',
     'candidates_covariance',
     'candidates_to_pose_array',
     'candidates_to_pose_with_covariance',
-    'candidates_to_scores',
-    'scores_to_numpy',
+    'candidates_to_scored',
+    'scored_candidates_to_numpy',
 ]
+
+#: the fields of ``scored_candidates``, in order: name -> numpy dtype (little-endian). x..qw: the candidate's
+#: pose (base_link in the map frame); distance: descriptor L2 distance (smaller is better, 0..2); check: the
+#: BEV check's cosine (NaN where not checked); confidence: the answer's (the same in every row; NaN when it
+#: cannot be told); map_index: the map row; frame: the map scan's source frame id; rank: 1 = best.
+CANDIDATE_FIELDS: dict[str, str] = {
+    'x': '<f8', 'y': '<f8', 'z': '<f8', 'qx': '<f8', 'qy': '<f8', 'qz': '<f8', 'qw': '<f8',
+    'distance': '<f4', 'check': '<f4', 'confidence': '<f4', 'map_index': '<u4', 'frame': '<i4', 'rank': '<u4',
+}
+# numpy dtype -> sensor_msgs/PointField datatype
+_DATATYPE = {'<f8': 8, '<f4': 7, '<u4': 6, '<i4': 5}
+_TABLE = np.dtype([(name, dt) for name, dt in CANDIDATE_FIELDS.items()])
 
 #: how many of the best candidates the covariance is computed from
 COVARIANCE_TOP = 5
@@ -96,26 +110,45 @@ def candidates_to_pose_array(candidates: Sequence[Any], stamp: Stamp, frame_id: 
                                   poses=matrices_to_poses(_poses(candidates), types))
 
 
-def candidates_to_scores(candidates: Sequence[Any], types: MessageTypes) -> Any:
-    """std_msgs/Float32MultiArray of the candidates' descriptor distances, aligned with the PoseArray."""
-    distances = np.array([float(c.distance) for c in candidates], dtype=np.float32)
-    n = len(distances)
-    layout = types.cls('MultiArrayLayout')(
-        dim=[types.cls('MultiArrayDimension')(label='candidates', size=n, stride=n)], data_offset=0,
-    )
-    return types.cls('Float32MultiArray')(layout=layout, data=types.array(distances, np.float32))
+def candidates_to_scored(candidates: Sequence[Any], confidence: float | None, stamp: Stamp, frame_id: str,
+                         types: MessageTypes) -> Any:
+    """sensor_msgs/PointCloud2 ``scored_candidates``: one row of :data:`CANDIDATE_FIELDS` per candidate, best first."""
+    poses = _poses(candidates)
+    table = np.zeros(len(candidates), _TABLE)
+    if len(candidates):
+        xyz, q = pose_to_position_quaternion(poses)
+        for i, name in enumerate(('x', 'y', 'z')):
+            table[name] = xyz[:, i]
+        for i, name in enumerate(('qx', 'qy', 'qz', 'qw')):
+            table[name] = q[:, i]
+        table['distance'] = [float(c.distance) for c in candidates]
+        table['check'] = [np.nan if c.check is None else float(c.check) for c in candidates]
+        table['confidence'] = np.nan if confidence is None else float(confidence)
+        table['map_index'] = [int(c.index) for c in candidates]
+        table['frame'] = [int(c.frame) for c in candidates]
+        table['rank'] = np.arange(1, len(candidates) + 1)
+    PointField = types.cls('PointField')
+    fields = [PointField(name=name, offset=_TABLE.fields[name][1], datatype=_DATATYPE[dt], count=1)
+              for name, dt in CANDIDATE_FIELDS.items()]
+    return types.cls('PointCloud2')(
+        header=make_header(stamp, frame_id, types), height=1, width=len(table), fields=fields, is_bigendian=False,
+        point_step=_TABLE.itemsize, row_step=_TABLE.itemsize * len(table),
+        data=types.array(table.tobytes(), np.uint8), is_dense=False)
 
 
-def scores_to_numpy(msg: Any) -> np.ndarray:
-    """float32 [N] distances of a ``candidate_scores`` message (layout checked)."""
-    data = np.asarray(msg.data, dtype=np.float32).reshape(-1)
-    dims = list(msg.layout.dim)
-    offset = int(msg.layout.data_offset)
-    if len(dims) != 1 or int(dims[0].size) != data.size - offset:
-        sizes = [int(d.size) for d in dims]
-        msg_ = f'candidate scores layout {sizes} (offset {offset}) does not fit {data.size} values'
+def scored_candidates_to_numpy(msg: Any) -> np.ndarray:
+    """The structured array (fields :data:`CANDIDATE_FIELDS`) of a ``scored_candidates`` message, best first."""
+    have = {str(f.name): (int(f.offset), int(f.datatype)) for f in msg.fields}
+    want = {name: (_TABLE.fields[name][1], _DATATYPE[dt]) for name, dt in CANDIDATE_FIELDS.items()}
+    if have != want or int(msg.point_step) != _TABLE.itemsize or bool(msg.is_bigendian) or int(msg.height) != 1:
+        msg_ = f'not a scored_candidates table (fields {sorted(have)}, point_step {int(msg.point_step)})'
         raise MessageError(msg_)
-    return data[offset:]
+    data = _buffer(msg.data).tobytes()
+    n = int(msg.width)
+    if len(data) != n * _TABLE.itemsize:
+        msg_ = f'scored_candidates holds {len(data)} bytes, {n} rows need {n * _TABLE.itemsize}'
+        raise MessageError(msg_)
+    return np.frombuffer(data, _TABLE).copy()
 
 
 def candidates_to_pose_with_covariance(

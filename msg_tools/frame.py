@@ -5,9 +5,12 @@ CameraInfos), localizes it and builds the messages place_node publishes:
 
 * ``candidates`` - geometry_msgs/PoseArray of the top-K map poses, best first, frame ``frame_id``,
   stamped with the (left) image's stamp;
-* ``candidate_scores`` - std_msgs/Float32MultiArray of their descriptor distances (:mod:`msg_tools.candidates`);
-* ``best_pose`` - geometry_msgs/PoseWithCovarianceStamped of the top-1, unless ``best_pose`` is off or the
-  answer's confidence is under ``min_confidence`` (then ``withheld``);
+* ``scored_candidates`` - sensor_msgs/PointCloud2, the same candidates as a stamped table of pose, descriptor
+  distance, BEV-check score, the answer's confidence, map row and frame (:mod:`msg_tools.candidates`);
+* ``best_pose`` - geometry_msgs/PoseWithCovarianceStamped of the top-1, every answered frame (unless
+  ``best_pose`` is off): the answer stream, for monitoring;
+* ``initialpose`` - the same message when the stream's :class:`~msg_tools.handoff.HandOff` hands this answer
+  off to the localizer (confident, consistent with the answers before it; at most once under policy ``once``);
 * ``bev`` - sensor_msgs/Image mono8 of the query BEV, with ``bev``.
 
 The node publishes them (keeping its threads, QoS and diagnostics), the replay writes them to a bag
@@ -24,23 +27,24 @@ from typing import Any
 
 import numpy as np
 
-from i2p_rec_core.errors import ConfigError
+from i2p_rec_core.errors import ConfigError, FrameRefused
 from i2p_rec_core.localizer import Localizer, LocalizeResult, Query
-from i2p_rec_core.retrieval.confidence import confident_enough
 
 from .camera_info import camera_info_to_camera
-from .candidates import candidates_to_pose_array, candidates_to_pose_with_covariance, candidates_to_scores
+from .candidates import candidates_to_pose_array, candidates_to_pose_with_covariance, candidates_to_scored
+from .handoff import HandOff
 from .image import camera_image_to_numpy, numpy_to_image
 from .types import MessageTypes
 
 __all__ = ['OUTPUTS', 'OUTPUT_TYPES', 'FrameAnswer', 'FrameInput', 'OutputConfig', 'answer_frame']
 
-#: the output names, in publication order (candidate_scores right after candidates)
-OUTPUTS: tuple[str, ...] = ('candidates', 'candidate_scores', 'best_pose', 'bev')
+#: the output names, in publication order
+OUTPUTS: tuple[str, ...] = ('candidates', 'scored_candidates', 'best_pose', 'initialpose', 'bev')
 #: output name -> its message type
 OUTPUT_TYPES: dict[str, str] = {'candidates': 'geometry_msgs/msg/PoseArray',
-                                'candidate_scores': 'std_msgs/msg/Float32MultiArray',
+                                'scored_candidates': 'sensor_msgs/msg/PointCloud2',
                                 'best_pose': 'geometry_msgs/msg/PoseWithCovarianceStamped',
+                                'initialpose': 'geometry_msgs/msg/PoseWithCovarianceStamped',
                                 'bev': 'sensor_msgs/msg/Image'}
 
 
@@ -75,7 +79,6 @@ class OutputConfig:
         depth: rows of the ranking kept in :attr:`FrameAnswer.result` (>= top_k; the replay keeps more
             for its recall@N curve; the published messages hold top_k).
         best_pose: publish ``best_pose`` at all.
-        min_confidence: publish ``best_pose`` only for answers at least this confident (0 = every answer).
         bev: publish the query BEV as a mono8 image.
     """
 
@@ -83,7 +86,6 @@ class OutputConfig:
     top_k: int | None = None
     depth: int | None = None
     best_pose: bool = True
-    min_confidence: float = 0.0
     bev: bool = False
 
     def __post_init__(self) -> None:
@@ -92,9 +94,6 @@ class OutputConfig:
             raise ConfigError(msg)
         if self.top_k is not None and int(self.top_k) < 1:
             msg = f'top_k must be >= 1, got {self.top_k}'
-            raise ConfigError(msg)
-        if not 0.0 <= self.min_confidence <= 1.0:
-            msg = f'min_confidence must be in [0, 1], got {self.min_confidence}'
             raise ConfigError(msg)
 
 
@@ -106,7 +105,7 @@ class FrameAnswer:
         result: the Localizer's result (its candidates ``depth`` deep).
         candidates: the published top-K candidates.
         messages: output name (:data:`OUTPUTS`) -> message, for the outputs this frame publishes, in order.
-        withheld: ``best_pose`` was held back by ``min_confidence``.
+        handed_off: this answer went out as ``initialpose``.
         convert_ms, messages_ms: wall time of msg -> numpy and of building the output messages.
         cpu_ms: this thread's CPU time for those two (the node's own cost beside the Localizer's).
     """
@@ -114,16 +113,20 @@ class FrameAnswer:
     result: LocalizeResult
     candidates: list
     messages: dict[str, Any]
-    withheld: bool
+    handed_off: bool
     convert_ms: float
     messages_ms: float
     cpu_ms: float
 
 
-def answer_frame(localizer: Localizer, frame: FrameInput, config: OutputConfig, types: MessageTypes) -> FrameAnswer:
+def answer_frame(localizer: Localizer, frame: FrameInput, config: OutputConfig, types: MessageTypes,
+                 handoff: HandOff | None = None) -> FrameAnswer:
     """Localize one frame and build its output messages (see the module docstring).
 
+    ``handoff``: the stream's hand-off state (None: no ``initialpose``); a refused frame breaks its run.
+
     Raises:
+        FrameRefused: the frame carries no place (blank, too small, an empty BEV): nothing is published.
         I2PRecError: the frame cannot be localized (bad CameraInfo, undecodable image, sizes that do not fit,
             no mono depth back-end, ...); the caller skips the frame and says why.
     """
@@ -134,18 +137,27 @@ def answer_frame(localizer: Localizer, frame: FrameInput, config: OutputConfig, 
              else Query.mono(left, camera))
     t1, c1 = time.perf_counter(), time.thread_time()
     k = int(config.top_k or localizer.top_k)
-    result = localizer.localize(query, top_k=max(k, int(config.depth or k)), stamp=frame.stamp_ns * 1e-9)
+    try:
+        result = localizer.localize(query, top_k=max(k, int(config.depth or k)), stamp=frame.stamp_ns * 1e-9)
+    except FrameRefused:
+        if handoff is not None:  # no answer breaks a run of consistent answers
+            handoff.offer(frame.stamp_ns * 1e-9, None, None)
+        raise
     t2, c2 = time.perf_counter(), time.thread_time()
     stamp = frame.left.header.stamp
     cands = result.candidates[:k]
     messages = {'candidates': candidates_to_pose_array(cands, stamp, config.frame_id, types),
-                'candidate_scores': candidates_to_scores(cands, types)}
-    withheld = config.best_pose and bool(cands) and not confident_enough(result.confidence, config.min_confidence)
-    if config.best_pose and cands and not withheld:
-        messages['best_pose'] = candidates_to_pose_with_covariance(cands, stamp, config.frame_id, types)
+                'scored_candidates': candidates_to_scored(cands, result.confidence, stamp, config.frame_id, types)}
+    best = candidates_to_pose_with_covariance(cands, stamp, config.frame_id, types) if cands else None
+    if config.best_pose and best is not None:
+        messages['best_pose'] = best
+    handed_off = handoff is not None and handoff.offer(
+        frame.stamp_ns * 1e-9, cands[0].position if cands else None, result.confidence)
+    if handed_off and best is not None:
+        messages['initialpose'] = best
     if config.bev:
         bev8 = (result.bev.clip(0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
         messages['bev'] = numpy_to_image(bev8, 'mono8', stamp, frame.left.header.frame_id, types)
     t3, c3 = time.perf_counter(), time.thread_time()
-    return FrameAnswer(result, cands, messages, withheld, (t1 - t0) * 1e3, (t3 - t2) * 1e3,
+    return FrameAnswer(result, cands, messages, handed_off, (t1 - t0) * 1e3, (t3 - t2) * 1e3,
                        ((c1 - c0) + (c3 - c2)) * 1e3)

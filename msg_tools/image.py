@@ -19,7 +19,14 @@ from .errors import MessageError
 from .header import Stamp, make_header
 from .types import MessageTypes
 
-__all__ = ['IMAGE_ENCODINGS', 'camera_image_to_numpy', 'image_to_numpy', 'numpy_to_image']
+__all__ = [
+    'IMAGE_ENCODINGS',
+    'camera_image_to_numpy',
+    'compressed_image_to_numpy',
+    'image_to_numpy',
+    'numpy_to_compressed_image',
+    'numpy_to_image',
+]
 
 #: encoding -> (dtype, channels)
 IMAGE_ENCODINGS: dict[str, tuple[np.dtype, int]] = {
@@ -106,11 +113,44 @@ def image_to_numpy(msg: Any, encoding: str | None = None) -> np.ndarray:
     return arr
 
 
+def compressed_image_to_numpy(msg: Any) -> np.ndarray:
+    """uint8 RGB [H, W, 3] or grey [H, W] of a sensor_msgs/CompressedImage (JPEG or PNG, as image_transport's
+    ``compressed`` plugin writes them: ``format`` like ``rgb8; jpeg compressed bgr8``, or just ``jpeg``)."""
+    import cv2
+
+    fmt = str(msg.format).lower()
+    buf = _buffer(msg.data)
+    if buf.size == 0:
+        msg_ = f'compressed image holds no data (format {msg.format!r})'
+        raise MessageError(msg_)
+    if 'compresseddepth' in fmt.replace(' ', ''):
+        msg_ = f'expected a compressed camera image, got a compressed depth image (format {msg.format!r})'
+        raise MessageError(msg_)
+    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        msg_ = f'cannot decode the compressed image (format {msg.format!r}, {buf.size} bytes)'
+        raise MessageError(msg_)
+    if img.dtype != np.uint8:
+        msg_ = f'expected an 8-bit camera image, the compressed image decodes to {img.dtype}'
+        raise MessageError(msg_)
+    if img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 1):
+        return img.reshape(img.shape[:2])
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        # OpenCV decodes to BGR(A); image_transport encodes rgb8 images as such too.
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+    msg_ = f'unsupported compressed image layout {img.shape}'
+    raise MessageError(msg_)
+
+
 def camera_image_to_numpy(msg: Any) -> np.ndarray:
     """A camera image as the core's depth estimators take it: uint8 RGB [H, W, 3] or grey [H, W].
 
-    ``bgr8`` is turned to RGB; ``mono16`` / ``32FC1`` are not camera images and raise.
+    ``bgr8`` is turned to RGB; ``mono16`` / ``32FC1`` are not camera images and raise. A
+    sensor_msgs/CompressedImage (it has ``format``, not ``encoding``) is decoded
+    (:func:`compressed_image_to_numpy`).
     """
+    if not hasattr(msg, 'encoding') and hasattr(msg, 'format'):
+        return compressed_image_to_numpy(msg)
     src = str(msg.encoding)
     if src in ('rgb8', 'bgr8'):
         return image_to_numpy(msg, 'rgb8')
@@ -154,3 +194,29 @@ def numpy_to_image(
         step=int(width * channels * dtype.itemsize),
         data=types.array(data, np.uint8),
     )
+
+
+def numpy_to_compressed_image(arr: np.ndarray, stamp: Stamp, frame_id: str, types: MessageTypes,
+                              fmt: str = 'jpeg', quality: int = 95) -> Any:
+    """sensor_msgs/CompressedImage of ``types`` from uint8 RGB [H, W, 3] or grey [H, W] pixels, as
+    image_transport's ``compressed`` plugin writes it (``format`` ``rgb8; jpeg compressed bgr8``)."""
+    import cv2
+
+    a = np.asarray(arr)
+    if a.dtype != np.uint8 or a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] != 3):
+        msg_ = f'expected uint8 [H, W] or [H, W, 3] pixels, got {a.dtype} {list(a.shape)}'
+        raise MessageError(msg_)
+    if fmt not in ('jpeg', 'png'):
+        msg_ = f'compressed format must be jpeg or png, got {fmt!r}'
+        raise MessageError(msg_)
+    src = 'rgb8' if a.ndim == 3 else 'mono8'
+    bgr = cv2.cvtColor(a, cv2.COLOR_RGB2BGR) if a.ndim == 3 else a
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if fmt == 'jpeg' else []
+    ok, data = cv2.imencode(f'.{"jpg" if fmt == "jpeg" else "png"}', bgr, params)
+    if not ok:
+        msg_ = f'cannot encode a {a.shape} image as {fmt}'
+        raise MessageError(msg_)
+    target = 'bgr8' if a.ndim == 3 else 'mono8'
+    return types.cls('CompressedImage')(header=make_header(stamp, frame_id, types),
+                                        format=f'{src}; {fmt} compressed {target}',
+                                        data=types.array(data.tobytes(), np.uint8))

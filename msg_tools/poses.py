@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from i2p_rec_core.errors import DataError
 from i2p_rec_core.geometry import (
     matrix_to_quaternion,
     pose_from_position_quaternion,
@@ -31,6 +32,7 @@ __all__ = [
     'pose_to_matrix',
     'pose_to_position_quaternion_msg',
     'position_quaternion_to_pose',
+    'static_transform',
     'transform_to_matrix',
 ]
 
@@ -146,3 +148,37 @@ def matrix_to_transform_stamped(
             rotation=types.cls('Quaternion')(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
         ),
     )
+
+
+def static_transform(tf_msgs: list[Any], target: str, source: str) -> np.ndarray:
+    """float64 [4, 4] mapping ``source`` coordinates into ``target`` from /tf_static messages.
+
+    Both frames must hang below one common root of the static tree.
+    """
+    parent: dict[str, tuple[str, np.ndarray]] = {}
+    for m in tf_msgs:
+        for t in m.transforms:
+            parent[str(t.child_frame_id).lstrip('/')] = (str(t.header.frame_id).lstrip('/'), transform_to_matrix(t))
+
+    def to_root(frame: str) -> tuple[str, np.ndarray]:
+        M = np.eye(4)
+        seen = set()
+        while frame in parent:
+            if frame in seen:
+                msg = f'/tf_static has a loop through {frame!r}'
+                raise DataError(msg)
+            seen.add(frame)
+            p, T_p_f = parent[frame]
+            M = T_p_f @ M
+            frame = p
+        return frame, M
+
+    target, source = target.lstrip('/'), source.lstrip('/')
+    rt, T_rt_target = to_root(target)
+    rs, T_rs_source = to_root(source)
+    if rt != rs:
+        known = sorted(set(parent) | {p for p, _ in parent.values()})
+        msg = (f'/tf_static does not connect {source!r} to {target!r} (roots {rs!r} and {rt!r}); '
+               f'frames known: {", ".join(known) or "none"}')
+        raise DataError(msg)
+    return np.linalg.inv(T_rt_target) @ T_rs_source

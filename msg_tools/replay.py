@@ -7,10 +7,15 @@ results bag gets exactly what ``place_node`` publishes:
 
 * ``/candidates`` geometry_msgs/PoseArray, top-K map poses best first, frame ``map``,
   stamp = the left image's stamp;
-* ``/candidate_scores`` std_msgs/Float32MultiArray, the descriptor distances aligned with
-  ``/candidates`` (see :mod:`msg_tools.candidates`);
-* ``/best_pose`` geometry_msgs/PoseWithCovarianceStamped (unless ``publish_best_pose=False``);
+* ``/scored_candidates`` sensor_msgs/PointCloud2, the same candidates as a stamped table (pose, descriptor
+  distance, BEV check, confidence, map row, frame; see :mod:`msg_tools.candidates`);
+* ``/best_pose`` geometry_msgs/PoseWithCovarianceStamped, every answer (unless ``publish_best_pose=False``);
+* ``/initialpose`` the same type, when the hand-off (:mod:`msg_tools.handoff`, the node's policy) hands an
+  answer off;
 * ``/bev`` sensor_msgs/Image mono8 of the query BEV (only with ``publish_bev=True``).
+
+Frames that carry no place are refused and counted by reason, as the node does; a jump of the image
+stamps starts the pairing, the hand-off run and the sequence history over.
 
 The node's ``/diagnostics`` describe a live input stream (rates, latency) and are not replayed.
 Receive times in the results bag are the image stamps. When the input bag carries ground-truth
@@ -40,25 +45,27 @@ from typing import Any
 
 import numpy as np
 
-from i2p_rec_core.errors import DataError, I2PRecError
+from i2p_rec_core.errors import FrameRefused, I2PRecError
 
 from . import topics as T
 from .bag import BagWriter, ReadStats, custom_data, open_reader, read_messages
 from .camera_info import camera_info_to_camera
 from .errors import BagError
+from .handoff import HandOff, HandOffConfig
 from .header import stamp_to_ns
 from .pointcloud import pointcloud2_to_numpy
-from .poses import pose_to_matrix, transform_to_matrix
+from .poses import pose_to_matrix, static_transform
 from .types import RosbagsTypes
 
 __all__ = [
     'FrameResult',
     'ReplayResult',
     'ReplayTopics',
+    'bag_camera_mount',
     'bag_frame_ids',
     'build_map_from_bag',
+    'read_camera_mount',
     'replay_bag',
-    'static_transform',
 ]
 
 #: a ranking this deep is kept for the metrics (recall@N curve up to 25), whatever top_k is published
@@ -91,7 +98,8 @@ class FrameResult:
         timing_ms: the Localizer's per-stage times.
         bev: float32 [rows, cols] query BEV, when ``keep_bevs``.
         confidence: the answer's confidence (:mod:`i2p_rec_core.retrieval.confidence`), None when it cannot be told.
-        best_pose: whether ``/best_pose`` was written for it (not when under ``min_confidence``).
+        best_pose: whether ``/best_pose`` was written for it.
+        initialpose: whether it was handed off (``/initialpose`` written).
     """
 
     stamp_ns: int
@@ -102,6 +110,7 @@ class FrameResult:
     bev: np.ndarray | None = None
     confidence: float | None = None
     best_pose: bool = False
+    initialpose: bool = False
 
 
 @dataclass(frozen=True)
@@ -141,7 +150,7 @@ class ReplayResult:
             **self.extra,
             'frames': [
                 {'stamp_ns': f.stamp_ns, 'frame': f.frame, 'candidates': [c.to_dict() for c in f.candidates],
-                 'confidence': f.confidence, 'best_pose': f.best_pose,
+                 'confidence': f.confidence, 'best_pose': f.best_pose, 'initialpose': f.initialpose,
                  'timing_ms': {k: round(v, 3) for k, v in f.timing_ms.items()}}
                 for f in self.frames
             ],
@@ -169,38 +178,23 @@ def _check_topics(reader: Any, needed: dict[str, str], bag: Path) -> None:
         raise BagError(msg)
 
 
-def static_transform(tf_msgs: list[Any], target: str, source: str) -> np.ndarray:
-    """float64 [4, 4] mapping ``source`` coordinates into ``target`` from /tf_static messages.
+def bag_camera_mount(tf_msgs: list[Any], info: Any, base_frame: str = T.BASE_FRAME) -> Any:
+    """The camera's :class:`~i2p_rec_core.calib.CameraMount`: ``base_frame`` -> the CameraInfo ``info``'s frame,
+    from a bag's /tf_static messages."""
+    from i2p_rec_core.calib import CameraMount
 
-    Both frames must hang below one common root of the static tree.
-    """
-    parent: dict[str, tuple[str, np.ndarray]] = {}
-    for m in tf_msgs:
-        for t in m.transforms:
-            parent[str(t.child_frame_id).lstrip('/')] = (str(t.header.frame_id).lstrip('/'), transform_to_matrix(t))
+    return CameraMount(static_transform(tf_msgs, base_frame, str(info.header.frame_id)))
 
-    def to_root(frame: str) -> tuple[str, np.ndarray]:
-        M = np.eye(4)
-        seen = set()
-        while frame in parent:
-            if frame in seen:
-                msg = f'/tf_static has a loop through {frame!r}'
-                raise DataError(msg)
-            seen.add(frame)
-            p, T_p_f = parent[frame]
-            M = T_p_f @ M
-            frame = p
-        return frame, M
 
-    target, source = target.lstrip('/'), source.lstrip('/')
-    rt, T_rt_target = to_root(target)
-    rs, T_rs_source = to_root(source)
-    if rt != rs:
-        known = sorted(set(parent) | {p for p, _ in parent.values()})
-        msg = (f'/tf_static does not connect {source!r} to {target!r} (roots {rs!r} and {rt!r}); '
-               f'frames known: {", ".join(known) or "none"}')
-        raise DataError(msg)
-    return np.linalg.inv(T_rt_target) @ T_rs_source
+def read_camera_mount(bag: str | Path, topics: ReplayTopics = ReplayTopics(), base_frame: str = T.BASE_FRAME) -> Any:
+    """The left camera's mount on ``base_frame`` from a bag's /tf_static and left CameraInfo (``replay
+    --camera-mount tf``)."""
+    bag = Path(bag)
+    small, _ = _read_small(bag, topics, (topics.tf_static, topics.left_info))
+    if not small[topics.left_info]:
+        msg = f'{bag}: no readable CameraInfo on {topics.left_info}: no camera frame to find the mount of'
+        raise BagError(msg)
+    return bag_camera_mount(small[topics.tf_static], small[topics.left_info][0], base_frame)
 
 
 def _nearest(stamps: np.ndarray, values: list, stamp: int, slop_ns: int) -> Any:
@@ -236,7 +230,7 @@ def _gt_table(msgs: list[Any]) -> tuple[np.ndarray, list[np.ndarray]]:
 def build_map_from_bag(
     bag: str | Path, out_map: str | Path, describer: Any, *, topics: ReplayTopics = ReplayTopics(),
     crop: str = 'frustum', pose_slop_s: float = 0.05, overwrite: bool = False, progress: bool = True,
-    bev_sink: dict[int, np.ndarray] | None = None,
+    bev_sink: dict[int, np.ndarray] | None = None, camera_mount: Any = None, base_frame: str = T.BASE_FRAME,
 ) -> tuple[Path, dict]:
     """A map directory from a bag's LiDAR scans and ground-truth poses; returns (path, report).
 
@@ -244,7 +238,10 @@ def build_map_from_bag(
     frame (``/tf_static`` gives velodyne -> camera, the left CameraInfo gives the frustum),
     posed by the ground-truth PoseStamped nearest in stamp (within ``pose_slop_s``; scans
     without one are skipped and counted). ``bev_sink``, when given, receives frame id -> the
-    scan's float32 BEV (for figures).
+    scan's float32 BEV (for figures). ``camera_mount``: the mapping camera's mount (a
+    :class:`~i2p_rec_core.calib.CameraMount`, ``'tf'`` = ``base_frame`` -> the left CameraInfo's frame from
+    the bag's /tf_static, or None = level at base_link): the BEVs are then gravity-aligned, and the mount is
+    recorded in the map's schema.
     """
     from tqdm import tqdm
 
@@ -266,7 +263,9 @@ def build_map_from_bag(
         msg = f'{bag}: no readable CameraInfo on {topics.left_info}'
         raise BagError(msg)
     info = small[topics.left_info][0]
-    camera = camera_info_to_camera(info)
+    tf = isinstance(camera_mount, str) and camera_mount == 'tf'
+    mount = bag_camera_mount(small[topics.tf_static], info, base_frame) if tf else camera_mount
+    camera = camera_info_to_camera(info).with_mount(mount)
     gt_stamps, gt_poses = _gt_table(small[topics.ground_truth])
     config = describer.bev_config
     slop = round(pose_slop_s * 1e9)
@@ -306,7 +305,7 @@ def build_map_from_bag(
               'pose_topic': topics.ground_truth, 'camera_frame': str(info.header.frame_id)}
     t0 = time.perf_counter()
     it = tqdm(scans(), total=n_clouds, desc='map from bag', unit='scan', disable=not progress, file=sys.stderr)
-    out = build_map(it, describer, out_map, crop=crop, source=source, overwrite=overwrite)
+    out = build_map(it, describer, out_map, crop=crop, source=source, overwrite=overwrite, camera_mount=mount)
     report = {'map': str(out), 'scans_in_bag': n_clouds, 'skipped': dict(skipped), 'truncated': stats.truncated,
               'seconds': round(time.perf_counter() - t0, 3)}
     return out, report
@@ -326,7 +325,7 @@ def replay_bag(
     topics: ReplayTopics = ReplayTopics(), sync_slop_s: float = 0.01, sync_queue_size: int = 5,
     gt_slop_s: float = 0.05, storage: str = 'mcap', frame_id: str = T.MAP_FRAME,
     publish_best_pose: bool = True, publish_bev: bool = False, keep_bevs: bool = False, progress: bool = True,
-    min_confidence: float = 0.0,
+    handoff: HandOffConfig | None = None,
 ) -> ReplayResult:
     """Localize every frame of ``bag`` and write the node's topics to the results bag ``out``.
 
@@ -336,12 +335,13 @@ def replay_bag(
         top_k: candidates published per frame (default: the Localizer's).
         sync_slop_s, sync_queue_size: the stereo pairing, as the node's parameters.
         gt_slop_s: a ground-truth pose counts for a frame within this many seconds of its stamp.
-        min_confidence: write ``/best_pose`` only for answers at least this confident (place_node's parameter).
+        handoff: when an answer is written to ``/initialpose`` (place_node's initialpose_policy,
+            min_confidence, consistency_frames, consistency_radius; default: the node's defaults).
     """
     from tqdm import tqdm
 
     from .frame import OUTPUT_TYPES, OUTPUTS, FrameInput, OutputConfig, answer_frame
-    from .sync import StereoSynchronizer
+    from .sync import StampWatch, StereoSynchronizer
 
     if mode not in ('stereo', 'mono'):
         msg = f'replay mode must be stereo or mono, got {mode!r}'
@@ -349,14 +349,13 @@ def replay_bag(
     if mode == 'mono' and getattr(localizer, 'mono_depth', None) is None:
         msg = 'mono replay needs a Localizer with a mono depth backend (none configured)'
         raise I2PRecError(msg)
-    if not 0.0 <= min_confidence <= 1.0:
-        msg = f'min_confidence must be in [0, 1], got {min_confidence}'
-        raise I2PRecError(msg)
     bag, out = Path(bag), Path(out)
     k = int(top_k or localizer.top_k)
     map_size = len(localizer.database)
     output = OutputConfig(frame_id=frame_id, top_k=k, depth=min(max(k, EVAL_DEPTH), map_size),
-                          best_pose=publish_best_pose, min_confidence=min_confidence, bev=publish_bev)
+                          best_pose=publish_best_pose, bev=publish_bev)
+    hand = HandOff(handoff or HandOffConfig())
+    watch = StampWatch()
     stereo = mode == 'stereo'
     needed = {topics.left_image: 'left image', topics.left_info: 'left CameraInfo'}
     if stereo:
@@ -392,7 +391,10 @@ def replay_bag(
             return
         frame = FrameInput(p.stamp_ns, p.left, infos['left'], p.right, infos.get('right') if stereo else None)
         try:
-            answer = answer_frame(localizer, frame, output, types)
+            answer = answer_frame(localizer, frame, output, types, hand)
+        except FrameRefused as err:  # counted by reason: the message holds this frame's numbers
+            skipped[f'refused: {err.reason}'] += 1
+            return
         except I2PRecError as err:
             skipped[f'{type(err).__name__}: {err}'] += 1
             return
@@ -402,10 +404,19 @@ def replay_bag(
         ranking = np.array([c.index for c in result.candidates], dtype=np.int64)
         frames.append(FrameResult(p.stamp_ns, p.frame, answer.candidates, ranking, result.timing_ms,
                                   result.bev if keep_bevs else None, result.confidence,
-                                  'best_pose' in answer.messages))
+                                  'best_pose' in answer.messages, answer.handed_off))
+
+    def restart(jump: str | None) -> None:
+        """A stamp jump starts the stream over, as in the node: pairing (backwards), hand-off run, sequence."""
+        if jump == 'backward':
+            sync.clear()
+        if jump is not None:
+            hand.reset()
+            localizer.reset_sequence()
 
     with BagWriter(out, storage, types) as writer:
-        off = {'best_pose': not publish_best_pose, 'bev': not publish_bev}
+        off = {'best_pose': not publish_best_pose, 'initialpose': hand.config.policy == 'never',
+               'bev': not publish_bev}
         for name in OUTPUTS:
             if not off.get(name, False):
                 writer.add_topic(T.OUTPUT_TOPICS[name], OUTPUT_TYPES[name])
@@ -427,7 +438,9 @@ def replay_bag(
                     infos['right'] = msg
                 elif topic == topics.ground_truth:
                     gt_msgs.append(msg)
-                elif topic == topics.left_image:
+                if topic in (topics.left_image, topics.right_image):
+                    restart(watch.check(stamp_to_ns(msg)))
+                if topic == topics.left_image:
                     fid = frame_ids[left_ordinal] if frame_ids and left_ordinal < len(frame_ids) else left_ordinal
                     left_ordinal += 1
                     bar.update()
@@ -470,4 +483,5 @@ def replay_bag(
         for key in frames[0].timing_ms:
             timing[key] = float(np.mean([f.timing_ms.get(key, 0.0) for f in frames]))
     return ReplayResult(out, frames, dict(skipped), stats.truncated, ground_truth, timing, messages_written,
-                        seconds, {'mode': mode, 'top_k': k, 'map_size': map_size, 'bag': str(bag)})
+                        seconds, {'mode': mode, 'top_k': k, 'map_size': map_size, 'bag': str(bag),
+                                  'stamp_jumps': watch.jumps, 'initialposes': sum(f.initialpose for f in frames)})

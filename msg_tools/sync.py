@@ -11,7 +11,8 @@ same class serves the node and its tests. The policy is a small approximate-time
   oldest is discarded and counted; a message older than the last emitted pair is discarded at once.
 
 Every discard is recorded in ``last_drop`` so the node can say *why* stereo stamps do not match.
-Not thread-safe: call it from one thread (the node's executor callbacks).
+Not thread-safe: call it from one thread (the node's executor callbacks). After the stamps jump back
+(:class:`StampWatch`) every new message would be 'late': :meth:`StereoSynchronizer.clear` starts over.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from typing import Any, Literal
 
 from i2p_rec_core.errors import ConfigError
 
-__all__ = ['Drop', 'StereoPair', 'StereoSynchronizer']
+__all__ = ['Drop', 'StampWatch', 'StereoPair', 'StereoSynchronizer']
 
 Side = Literal['left', 'right']
 
@@ -186,3 +187,41 @@ class StereoSynchronizer:
             del stamps[0]
             del items[0]
         return None
+
+
+class StampWatch:
+    """Notices the input stamps jumping: a bag played with ``--loop``, a simulation reset, a driver restart.
+
+    :meth:`check` sees every image stamp of the stream (left and right alike) and says ``backward`` when one is
+    more than ``backward_s`` older than the newest seen (images of two cameras arrive a little out of order,
+    so a small step back is no jump), ``forward`` when one is more than ``forward_s`` newer, else None. After a
+    jump the new stamp is the reference. Pure Python; call it from one thread.
+    """
+
+    def __init__(self, backward_s: float = 1.0, forward_s: float = 5.0) -> None:
+        if not (backward_s >= 0 and forward_s > 0):
+            msg = f'stamp jump limits must be >= 0 and > 0 seconds, got {backward_s}, {forward_s}'
+            raise ConfigError(msg)
+        self.backward_ns = round(backward_s * 1e9)
+        self.forward_ns = round(forward_s * 1e9)
+        self._newest: int | None = None
+        self.jumps = 0
+        self.last_jump_s = 0.0  # signed size of the last jump, seconds
+
+    def check(self, stamp_ns: int) -> str | None:
+        stamp_ns = int(stamp_ns)
+        newest = self._newest
+        if newest is None or stamp_ns > newest:
+            self._newest = stamp_ns
+        if newest is None:
+            return None
+        step = stamp_ns - newest
+        if -step > self.backward_ns or step > self.forward_ns:
+            self._newest = stamp_ns
+            self.jumps += 1
+            self.last_jump_s = step / 1e9
+            return 'backward' if step < 0 else 'forward'
+        return None
+
+    def reset(self) -> None:
+        self._newest = None

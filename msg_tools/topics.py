@@ -21,6 +21,7 @@ __all__ = [
     'BEV_TOPIC',
     'CANDIDATES_TOPIC',
     'GROUND_TRUTH_TOPIC',
+    'INITIALPOSE_TOPIC',
     'LEFT_FRAME',
     'LEFT_IMAGE_TOPIC',
     'LEFT_INFO_TOPIC',
@@ -30,7 +31,7 @@ __all__ = [
     'RIGHT_FRAME',
     'RIGHT_IMAGE_TOPIC',
     'RIGHT_INFO_TOPIC',
-    'SCORES_TOPIC',
+    'SCORED_TOPIC',
     'TF_STATIC_TOPIC',
     'VELODYNE_FRAME',
     'VELODYNE_TOPIC',
@@ -53,12 +54,13 @@ TF_STATIC_TOPIC = '/tf_static'
 
 # Output topics of the node / the replay (node-relative names, resolved at the root).
 CANDIDATES_TOPIC = '/candidates'
-SCORES_TOPIC = '/candidate_scores'
+SCORED_TOPIC = '/scored_candidates'
 BEST_POSE_TOPIC = '/best_pose'
+INITIALPOSE_TOPIC = '/initialpose'
 BEV_TOPIC = '/bev'
 #: msg_tools.frame's output name -> its topic in a results bag
-OUTPUT_TOPICS = {'candidates': CANDIDATES_TOPIC, 'candidate_scores': SCORES_TOPIC, 'best_pose': BEST_POSE_TOPIC,
-                 'bev': BEV_TOPIC}
+OUTPUT_TOPICS = {'candidates': CANDIDATES_TOPIC, 'scored_candidates': SCORED_TOPIC, 'best_pose': BEST_POSE_TOPIC,
+                 'initialpose': INITIALPOSE_TOPIC, 'bev': BEV_TOPIC}
 
 #: KITTI odometry times.txt holds seconds since the drive's start; stamps add this fixed epoch
 #: (2011-09-26T01:20:00Z, near when KITTI was recorded) so no stamp is 0 ("unset" in ROS).

@@ -154,6 +154,32 @@ def clean_shm(before: set[str]) -> None:
             subprocess.run([str(tool), 'shm', 'clean'], capture_output=True, timeout=30, check=False)
 
 
+class Session:
+    """A node subprocess plus a test client on one domain; :meth:`close` ends both and cleans the shared memory.
+
+    ``profile``: start the node with the shipped Fast DDS profile (False: Fast DDS's defaults, as on a robot
+    nobody configured)."""
+
+    def __init__(self, domain: int, params: dict, log_dir: Path, params_file: Path | None = PARAMS_YAML,
+                 profile: bool = True) -> None:
+        self.before = shm_files()
+        env = dds_env(domain)
+        if not profile:
+            env.pop('FASTRTPS_DEFAULT_PROFILES_FILE')
+        self.node = NodeProcess(node_command(params, params_file=params_file), env, log_dir)
+        self.client = RosClient(domain)
+        self.code: int | None = None
+
+    def close(self) -> int:
+        if self.code is None:
+            try:
+                self.code = self.node.stop()
+            finally:
+                self.client.close()
+                clean_shm(self.before)
+        return self.code
+
+
 @dataclass
 class Received:
     """One message a :class:`RosClient` subscription got: wall-clock receive time and the message."""
@@ -319,3 +345,26 @@ def run_cli(args: list[str], timeout: float = 300.0) -> subprocess.CompletedProc
         msg = f'i2p-rec {" ".join(map(str, args))} failed ({proc.returncode}):\n{proc.stderr[-3000:]}'
         raise AssertionError(msg)
     return proc
+
+
+def publish_bag_process(bag: Path, domain_id: int, *, reliability: str = 'reliable', rate_hz: float = 5.0,
+                        frames: int = 10, profile: bool = False, stamp_offset_s: float = 0.0,
+                        timeout: float = 120.0) -> dict:
+    """Publish a bag's stereo frames from a process of its own (test/publish_bag.py), with default QoS of the
+    given reliability and, unless ``profile``, no Fast DDS profile: a camera driver the node did not configure.
+    Gives its report: ``{'matched': bool, 'sent': [stamp_ns, ...]}``."""
+    import json
+
+    env = dds_env(domain_id)
+    if not profile:
+        env.pop('FASTRTPS_DEFAULT_PROFILES_FILE')
+    cmd = [sys.executable, str(REPO / 'test' / 'publish_bag.py'), '--bag', str(bag), '--domain', str(domain_id),
+           '--reliability', reliability, '--rate', str(rate_hz), '--frames', str(frames),
+           '--stamp-offset', str(stamp_offset_s)]
+    proc = subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout, check=False)
+    if proc.returncode != 0:
+        msg = f'publish_bag.py failed ({proc.returncode}):\n{proc.stderr[-3000:]}'
+        raise AssertionError(msg)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith('{')]  # Fast DDS may print to stdout too
+    return json.loads(lines[-1])

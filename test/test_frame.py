@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from i2p_rec_core.errors import DepthError, I2PRecError
+from i2p_rec_core.errors import DepthError, FrameRefused, I2PRecError
 from i2p_rec_core.localizer import Localizer, Query
 from i2p_rec_core.mapping import build_map, kitti_map_scans
 from i2p_rec_core.model import TrainingFreeDescriptor
@@ -22,9 +22,11 @@ from msg_tools import (
     image_to_numpy,
     numpy_to_image,
     pose_array_to_matrices,
-    scores_to_numpy,
+    scored_candidates_to_numpy,
+    stamp_to_ns,
 )
 from msg_tools.frame import OUTPUT_TYPES, OUTPUTS, FrameInput, OutputConfig, answer_frame
+from msg_tools.handoff import HandOff, HandOffConfig
 
 REPO = Path(__file__).resolve().parent.parent
 STAMP = 1_317_000_000_123_456_789
@@ -56,14 +58,17 @@ def test_answer_is_the_localizers_and_the_messages_say_it(kitti_seq, localizer, 
     assert [c.index for c in answer.result.candidates] == [c.index for c in want.candidates]
     assert answer.result.confidence == want.confidence and len(answer.result.candidates) == 8
     assert [c.index for c in answer.candidates] == [c.index for c in want.candidates[:3]]
-    assert list(answer.messages) == ['candidates', 'candidate_scores', 'best_pose', 'bev']
-    assert not answer.withheld
+    assert list(answer.messages) == ['candidates', 'scored_candidates', 'best_pose', 'bev']
+    assert not answer.handed_off  # no hand-off state given: no initialpose
     poses = answer.messages['candidates']
     assert poses.header.frame_id == 'map' and (poses.header.stamp.sec, poses.header.stamp.nanosec) == \
         divmod(STAMP, 1_000_000_000)
     assert np.allclose(pose_array_to_matrices(poses), np.stack([c.pose for c in want.candidates[:3]]), atol=1e-9)
-    assert np.allclose(scores_to_numpy(answer.messages['candidate_scores']),
-                       [c.distance for c in want.candidates[:3]], atol=1e-6)
+    table = scored_candidates_to_numpy(answer.messages['scored_candidates'])
+    assert np.allclose(table['distance'], [c.distance for c in want.candidates[:3]], atol=1e-6)
+    assert list(table['map_index']) == [c.index for c in want.candidates[:3]]
+    assert np.allclose(table['confidence'], want.confidence) and stamp_to_ns(answer.messages['scored_candidates']) \
+        == STAMP
     best = answer.messages['best_pose']
     assert best.header.frame_id == 'map' and np.isclose(best.pose.pose.position.x, want.candidates[0].position[0])
     bev = image_to_numpy(answer.messages['bev'])
@@ -72,18 +77,29 @@ def test_answer_is_the_localizers_and_the_messages_say_it(kitti_seq, localizer, 
     assert answer.convert_ms > 0 and answer.messages_ms > 0 and answer.cpu_ms > 0
 
 
-def test_best_pose_gate_and_switches(kitti_seq, localizer):
+def test_hand_off_and_switches(kitti_seq, localizer):
     types = RosbagsTypes()
-    frame = frame_input(kitti_seq, 10, types)
-    gated = answer_frame(localizer, frame, OutputConfig(min_confidence=1.0), types)
-    assert gated.withheld and 'best_pose' not in gated.messages and 'candidates' in gated.messages
-    off = answer_frame(localizer, frame, OutputConfig(best_pose=False, min_confidence=1.0), types)
-    assert not off.withheld and list(off.messages) == ['candidates', 'candidate_scores']
-    default = answer_frame(localizer, frame, OutputConfig(), types)
+    frames = [frame_input(kitti_seq, i, types) for i in (10, 11, 12, 13)]
+    frames = [FrameInput(STAMP + i * 100_000_000, f.left, f.left_info, f.right, f.right_info)
+              for i, f in enumerate(frames)]  # 0.1 s apart, like a 10 Hz camera
+    once = HandOff(HandOffConfig('once', min_confidence=0.0, consistency_frames=3, consistency_radius_m=20.0))
+    answers = [answer_frame(localizer, f, OutputConfig(), types, once) for f in frames]
+    # the third consistent answer goes out on initialpose, once; best_pose carries every answer
+    assert [a.handed_off for a in answers] == [False, False, True, False]
+    assert ['initialpose' in a.messages for a in answers] == [False, False, True, False]
+    assert all('best_pose' in a.messages for a in answers) and once.state == 'handed off'
+    assert answers[2].messages['initialpose'] is answers[2].messages['best_pose']
+    once.rearm()
+    assert once.state == 'armed'
+    strict = HandOff(HandOffConfig('always', min_confidence=1.0))
+    assert not any(answer_frame(localizer, f, OutputConfig(), types, strict).handed_off for f in frames)
+    off = answer_frame(localizer, frames[0], OutputConfig(best_pose=False), types)
+    assert list(off.messages) == ['candidates', 'scored_candidates']
+    default = answer_frame(localizer, frames[0], OutputConfig(), types)
     assert len(default.candidates) == localizer.top_k and 'bev' not in default.messages
     assert set(OUTPUT_TYPES) == set(OUTPUTS)
-    with pytest.raises(I2PRecError, match='min_confidence must be in'):
-        OutputConfig(min_confidence=1.5)
+    with pytest.raises(I2PRecError, match='initialpose policy must be one of'):
+        HandOffConfig('sometimes')
 
 
 def test_frames_that_cannot_be_answered_raise_project_errors(kitti_seq, localizer):
@@ -95,6 +111,25 @@ def test_frames_that_cannot_be_answered_raise_project_errors(kitti_seq, localize
     with pytest.raises(I2PRecError):
         answer_frame(localizer, FrameInput(STAMP, small, good.left_info, good.right, good.right_info), OutputConfig(),
                      types)
+    # Blank, tiny and noise pairs carry no place: refused by reason, and a refusal breaks a hand-off run.
+    shape = kitti_seq.read_pair(kitti_seq.frames[0])[0].shape
+    rng = np.random.default_rng(0)
+    hand = HandOff(HandOffConfig('always', min_confidence=0.0, consistency_frames=2))
+    answer_frame(localizer, good, OutputConfig(), types, hand)
+    for pixels, reason in [(np.zeros(shape, np.uint8), 'featureless image'),
+                           (np.full(shape, 255, np.uint8), 'featureless image'),
+                           (rng.integers(0, 256, shape, dtype=np.uint8), 'empty BEV')]:
+        img = numpy_to_image(pixels, 'rgb8', STAMP, 'cam_left', types)
+        with pytest.raises(FrameRefused) as refused:
+            answer_frame(localizer, FrameInput(STAMP, img, good.left_info, img, good.right_info), OutputConfig(),
+                         types, hand)
+        assert refused.value.reason == reason
+    assert hand.describe().startswith('armed (0 of 2')
+    tiny = numpy_to_image(np.full((8, 8, 3), 90, np.uint8), 'rgb8', STAMP, 'cam_left', types)
+    cam8 = kitti_seq.calib.camera.with_size(8, 8)
+    infos8 = [camera_to_camera_info(cam8, STAMP, 'cam', types, right=r) for r in (False, True)]
+    with pytest.raises(FrameRefused, match=r'image too small\): 8x8 image, the least is 64x32'):
+        answer_frame(localizer, FrameInput(STAMP, tiny, infos8[0], tiny, infos8[1]), OutputConfig(), types)
 
 
 def _calls(path: Path) -> set[str]:
@@ -110,7 +145,7 @@ def _calls(path: Path) -> set[str]:
 def test_one_implementation_of_the_frame_path():
     """The node and the replay turn frames into answers through answer_frame, and nothing else in the adapters
     builds the answer messages or calls the Localizer."""
-    builders = {'candidates_to_pose_array', 'candidates_to_scores', 'candidates_to_pose_with_covariance',
+    builders = {'candidates_to_pose_array', 'candidates_to_scored', 'candidates_to_pose_with_covariance',
                 'localize', 'camera_info_to_camera'}
     users = {}
     for pkg in ('msg_tools', 'i2p_rec_ros'):
@@ -118,7 +153,7 @@ def test_one_implementation_of_the_frame_path():
             for name in _calls(path) & builders:
                 users.setdefault(name, set()).add(f'{pkg}/{path.name}')
     assert users['localize'] == {'msg_tools/frame.py'}
-    for name in ('candidates_to_pose_array', 'candidates_to_scores', 'candidates_to_pose_with_covariance'):
+    for name in ('candidates_to_pose_array', 'candidates_to_scored', 'candidates_to_pose_with_covariance'):
         assert users[name] == {'msg_tools/frame.py'}, name
     # the map builder of the replay reads a CameraInfo too (for the LiDAR crop); frames only through answer_frame
     assert users['camera_info_to_camera'] == {'msg_tools/frame.py', 'msg_tools/replay.py'}

@@ -10,7 +10,7 @@ import torch
 
 from i2p_rec_core.bev import BevConfig
 from i2p_rec_core.errors import ConfigError, DatabaseError, ModelError
-from i2p_rec_core.localizer import Localizer, Query
+from i2p_rec_core.localizer import FrameGate, Localizer, Query
 from i2p_rec_core.map import MapDatabase, write_map
 from i2p_rec_core.mapping import build_map
 from i2p_rec_core.model import (
@@ -329,7 +329,8 @@ def test_map_of_a_network_and_its_refusals(net, bevs, tmp_path):
     out = build_map(scans, load_describer(ckpt), tmp_path / 'map', batch_size=5)
     db = MapDatabase.load(out)
     assert db.kind == 'netvlad' and db.dim == 8192
-    loc = Localizer.from_paths(out, ckpt, top_k=3)
+    # hand-made BEVs of 400 scattered cells: no refusal of sparse BEVs here
+    loc = Localizer.from_paths(out, ckpt, top_k=3, gate=FrameGate(min_bev_cells=0))
     r = loc.localize(Query.from_bev(bevs[4]))
     assert r.candidates[0].index == 4 and r.candidates[0].distance < 1e-3
     # Another network (other weights) is refused, naming the two hashes.

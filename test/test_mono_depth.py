@@ -219,7 +219,8 @@ def test_train_depth_and_depth_eval_commands(tiny_town, tmp_path, capsys):
                  '--out', str(tmp_path / 'map')]) == 0
     capsys.readouterr()
     assert main(['localize', '--map', str(tmp_path / 'map'), '--kitti-root', str(tiny_town), '--sequence', '00',
-                 '--frame', '3', '--mode', 'mono', '--depth', f'mono:{out / "model.pt"}', '--top-k', '3']) == 0
+                 '--frame', '3', '--mode', 'mono', '--depth', f'mono:{out / "model.pt"}', '--top-k', '3',
+                 '--min-bev-cells', '0']) == 0  # an 8-channel network of a few steps: its BEVs are sparse
     result = json.loads(capsys.readouterr().out)
     assert len(result['candidates']) == 3 and result['timing_ms']['depth'] > 0
     assert main(['localize', '--map', str(tmp_path / 'map'), '--kitti-root', str(tiny_town), '--sequence', '00',

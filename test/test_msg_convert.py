@@ -20,22 +20,25 @@ from msg_tools import (
     candidates_covariance,
     candidates_to_pose_array,
     candidates_to_pose_with_covariance,
-    candidates_to_scores,
+    candidates_to_scored,
+    compressed_image_to_numpy,
     image_to_numpy,
     matrices_to_pose_array,
     matrix_to_pose,
     matrix_to_pose_stamped,
     matrix_to_transform_stamped,
+    numpy_to_compressed_image,
     numpy_to_image,
     numpy_to_pointcloud2,
     pointcloud2_to_numpy,
     pose_array_to_matrices,
     pose_to_matrix,
-    scores_to_numpy,
+    scored_candidates_to_numpy,
     stamp_to_ns,
     transform_to_matrix,
 )
 from msg_tools.bag import BagWriter, ReadStats, open_reader, read_messages
+from msg_tools.candidates import CANDIDATE_FIELDS
 
 RB = RosbagsTypes()
 STAMP = 1_317_000_000_123_456_789
@@ -308,25 +311,40 @@ def test_pose_roundtrip(tmp_path, family):
 class Cand:
     pose: np.ndarray
     distance: float
+    index: int = 0
+    frame: int = 0
+    check: float | None = None
 
 
 def test_candidates_messages(tmp_path):
     rng = np.random.default_rng(7)
     T = random_poses(rng, 4)
-    cands = [Cand(T[i], 0.1 * (i + 1)) for i in range(4)]
+    cands = [Cand(T[i], 0.1 * (i + 1), index=10 + i, frame=100 + i, check=None if i else 0.5) for i in range(4)]
     arr = candidates_to_pose_array(cands, STAMP, 'map', RB)
-    scores = candidates_to_scores(cands, RB)
+    scored = candidates_to_scored(cands, 0.25, STAMP, 'map', RB)
     best = candidates_to_pose_with_covariance(cands, STAMP, 'map', RB)
-    arr_b, scores_b, best_b = bag_roundtrip(tmp_path, [arr, scores, best])
+    arr_b, scored_b, best_b = bag_roundtrip(tmp_path, [arr, scored, best])
     assert np.allclose(pose_array_to_matrices(arr_b), T, atol=1e-12) and stamp_to_ns(arr_b) == STAMP
-    assert np.allclose(scores_to_numpy(scores_b), [0.1, 0.2, 0.3, 0.4])
-    assert scores_b.layout.dim[0].label == 'candidates'
+    # The stamped table: the pose, the scores and the map row of each candidate together, best first.
+    table = scored_candidates_to_numpy(scored_b)
+    assert stamp_to_ns(scored_b) == STAMP and scored_b.header.frame_id == 'map'
+    assert list(table.dtype.names) == list(CANDIDATE_FIELDS)
+    assert np.allclose(table['distance'], [0.1, 0.2, 0.3, 0.4])
+    assert list(table['map_index']) == [10, 11, 12, 13] and list(table['frame']) == [100, 101, 102, 103]
+    assert list(table['rank']) == [1, 2, 3, 4] and np.allclose(table['confidence'], 0.25)
+    assert table['check'][0] == np.float32(0.5) and np.all(np.isnan(table['check'][1:]))
+    xyzq = np.stack([table[k] for k in ('x', 'y', 'z', 'qx', 'qy', 'qz', 'qw')], axis=1)
+    assert np.allclose(pose_from_position_quaternion(xyzq[:, :3], xyzq[:, 3:]), T, atol=1e-9)
+    assert scored_candidates_to_numpy(candidates_to_scored([], None, STAMP, 'map', RB)).shape == (0,)
+    with pytest.raises(MessageError, match='not a scored_candidates table'):
+        scored_candidates_to_numpy(numpy_to_pointcloud2(np.zeros((2, 3)), STAMP, 'map', RB))
     assert np.allclose(pose_to_matrix(best_b), T[0], atol=1e-12)
     cov = np.asarray(best_b.pose.covariance).reshape(6, 6)
     assert np.allclose(cov, candidates_covariance(T)) and np.allclose(cov, cov.T)
     assert np.all(np.linalg.eigvalsh(cov) > 0)
     rc = RclpyTypes()
-    assert np.allclose(scores_to_numpy(candidates_to_scores(cands, rc)), [0.1, 0.2, 0.3, 0.4])
+    rtable = scored_candidates_to_numpy(candidates_to_scored(cands, None, STAMP, 'map', rc))
+    assert np.allclose(rtable['distance'], [0.1, 0.2, 0.3, 0.4]) and np.all(np.isnan(rtable['confidence']))
     assert len(candidates_to_pose_array(cands, STAMP, 'map', rc).poses) == 4
     with pytest.raises(MessageError, match='no candidates'):
         candidates_to_pose_with_covariance([], STAMP, 'map', RB)
@@ -363,3 +381,28 @@ def test_bag_writer_refuses_existing_and_leaves_nothing_on_error(tmp_path):
     reader = open_reader(tmp_path / 'ok')
     assert len(list(read_messages(reader, stats=stats))) == 1 and stats.truncated == ''
     reader.close()
+
+
+@pytest.mark.parametrize('types', [RB, RclpyTypes()], ids=['rosbags', 'rclpy'])
+def test_compressed_images_decode_like_raw_ones(types, tmp_path):
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    png = numpy_to_compressed_image(rgb, STAMP, 'cam', types, fmt='png')
+    assert png.format == 'rgb8; png compressed bgr8'
+    assert np.array_equal(camera_image_to_numpy(png), rgb)  # PNG is lossless: the same pixels, in RGB
+    grey = rgb[..., 1].copy()
+    assert np.array_equal(compressed_image_to_numpy(numpy_to_compressed_image(grey, STAMP, 'cam', types, 'png')),
+                          grey)
+    smooth = np.repeat(np.linspace(0, 255, 64, dtype=np.uint8)[None, :, None], 32, 0).repeat(3, 2)
+    jpeg = numpy_to_compressed_image(smooth, STAMP, 'cam', types)
+    assert np.abs(camera_image_to_numpy(jpeg).astype(int) - smooth).max() <= 8
+    if types is RB:
+        (back,) = bag_roundtrip(tmp_path, [png])
+        assert np.array_equal(camera_image_to_numpy(back), rgb)
+    bad = types.cls('CompressedImage')(header=png.header, format='jpeg', data=types.array(b'not an image', np.uint8))
+    with pytest.raises(MessageError, match='cannot decode the compressed image'):
+        camera_image_to_numpy(bad)
+    depth = types.cls('CompressedImage')(header=png.header, format='16UC1; compressedDepth png',
+                                         data=png.data)
+    with pytest.raises(MessageError, match='compressed depth image'):
+        camera_image_to_numpy(depth)

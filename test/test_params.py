@@ -50,3 +50,18 @@ def test_help_text_and_generator_command():
     out = subprocess.run([sys.executable, '-m', 'i2p_rec_ros.params'], capture_output=True, text=True, timeout=60,
                          check=False)
     assert out.returncode == 2 and 'one of the arguments --yaml --markdown is required' in out.stderr
+
+
+def test_a_ros_install_keeps_its_own_rclpy():
+    """rclpy and the ROS messages from PyPI are an extra (the Makefile's venv installs it): a package built on a
+    machine with ROS (colcon, apt) must not pull a second rclpy through install_requires."""
+    from importlib.metadata import requires
+
+    reqs = requires('i2p_rec_ros') or []
+    plain = [r for r in reqs if 'extra ==' not in r]
+    assert not [r for r in plain if r.startswith('ros-')], plain
+    ros_pip = [r for r in reqs if 'extra == "ros-pip"' in r]
+    assert any(r.startswith('ros-jazzy-rclpy') for r in ros_pip), reqs
+    package = (REPO / 'package.xml').read_text()
+    for dep in ('rclpy', 'std_srvs', 'sensor_msgs', 'geometry_msgs', 'diagnostic_msgs', 'tf2_msgs', 'python3-numpy'):
+        assert f'<exec_depend>{dep}</exec_depend>' in package, dep

@@ -18,18 +18,14 @@ import yaml
 from node_harness import (
     PARAMS_YAML,
     REPO,
-    NodeProcess,
     RosClient,
+    Session,
     bag_frames,
-    clean_shm,
-    dds_env,
     decoded_frames,
     diagnostic_values,
-    node_command,
     publish_frame,
     publish_restamped,
     run_cli,
-    shm_files,
     stamp_ns,
     stereo_publishers,
 )
@@ -63,24 +59,6 @@ def kitti_bag(tmp_path_factory, kitti_dir) -> Path:
     return out
 
 
-class Session:
-    """A node subprocess plus a test client on one domain; cleaned up (processes, shm) on exit."""
-
-    def __init__(self, domain: int, params: dict, log_dir: Path, params_file: Path | None = PARAMS_YAML) -> None:
-        self.before = shm_files()
-        self.node = NodeProcess(node_command(params, params_file=params_file), dds_env(domain), log_dir)
-        self.client = RosClient(domain)
-        self.code: int | None = None
-
-    def close(self) -> int:
-        try:
-            self.code = self.node.stop()
-        finally:
-            self.client.close()
-            clean_shm(self.before)
-        return self.code
-
-
 @pytest.fixture
 def session_factory(tmp_path):
     sessions: list[Session] = []
@@ -97,13 +75,21 @@ def session_factory(tmp_path):
 
 
 def _outputs(client: RosClient):
+    """Subscriptions to candidates, scored_candidates, best_pose, initialpose and /diagnostics."""
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
-    from std_msgs.msg import Float32MultiArray
+    from sensor_msgs.msg import PointCloud2
 
-    return (client.subscribe(PoseArray, '/candidates'), client.subscribe(Float32MultiArray, '/candidate_scores'),
+    return (client.subscribe(PoseArray, '/candidates'), client.subscribe(PointCloud2, '/scored_candidates'),
             client.subscribe(PoseWithCovarianceStamped, '/best_pose'),
+            client.subscribe(PoseWithCovarianceStamped, '/initialpose'),
             client.subscribe(DiagnosticArray, '/diagnostics'))
+
+
+def _distances(scored) -> np.ndarray:
+    from msg_tools import scored_candidates_to_numpy
+
+    return scored_candidates_to_numpy(scored)['distance']
 
 
 def _position(pose) -> np.ndarray:
@@ -119,6 +105,7 @@ def _settled(client: RosClient, diags, received: int, timeout: float) -> dict:
         if not v or int(v['frames received']) < received:
             return False
         settled = sum(int(v[k]) for k in ('frames answered', 'frames dropped', 'frames skipped', 'frame errors'))
+        settled += sum(int(n) for k, n in v.items() if k.startswith('frames refused'))
         return settled == int(v['frames received']) and v['frames waiting'] == '0'
 
     client.wait_for(done, timeout)
@@ -224,8 +211,8 @@ def offline(kitti_bag, kitti_map, tmp_path_factory):
 
 
 def _replay(session: Session, frames, rate_hz: float, keys: tuple[str, ...]):
-    """Publish the frames' raw CDR at ``rate_hz``; gives (candidates, scores, best, diagnostics) collected."""
-    cands, scores, best, diags = _outputs(session.client)
+    """Publish the frames' raw CDR at ``rate_hz``; gives (candidates, scored, best, initialpose, diagnostics)."""
+    cands, scores, best, initial, diags = _outputs(session.client)
     pubs = {k: p for k, p in stereo_publishers(session.client).items() if k in keys}
     assert session.node.wait_log(r'\bready\b', 120), f'node did not come up:\n{session.node.log()}'
     assert session.client.wait_matched(list(pubs.values())), 'the node never subscribed to the camera topics'
@@ -239,7 +226,7 @@ def _replay(session: Session, frames, rate_hz: float, keys: tuple[str, ...]):
     for i, frame in enumerate(frames):
         time.sleep(max(0.0, t0 + i * period - time.monotonic()))
         publish_frame(pubs, frame, keys)
-    return cands, scores, best, diags
+    return cands, scores, best, initial, diags
 
 
 @pytest.mark.parametrize(('mode', 'domain'), [
@@ -251,16 +238,17 @@ def test_replayed_bag_gives_offline_replay_top1(session_factory, kitti_bag, kitt
     frames = bag_frames(kitti_bag)
     assert len(frames) == REPLAY_FRAMES
     reference = offline(mode)
-    # min_confidence between two of the offline answers' confidences: best_pose only for the frames above it.
+    # min_confidence between two of the offline answers' confidences, hand-off runs of one answer, policy always:
+    # initialpose only for the frames above it; best_pose for every answer.
     conf = sorted(r['confidence'] for r in reference.values())
     gate = (conf[len(conf) // 2 - 1] + conf[len(conf) // 2]) / 2
     s = session_factory(domain, map_dir=kitti_map, mode=mode, top_k=TOP_K, diagnostics_period=0.25,
-                        min_confidence=gate)
-    cands, scores, best, diags = _replay(s, frames, 10.0, MODE_KEYS[mode])
+                        min_confidence=gate, initialpose_policy='always', consistency_frames=1)
+    cands, scores, best, initial, diags = _replay(s, frames, 10.0, MODE_KEYS[mode])
     sent = {f.stamp_ns for f in frames}
     values = _settled(s.client, diags, len(frames), 60)
     answered = int(values.get('frames answered', -1))
-    s.client.wait_for(lambda: len(cands) >= answered and len(scores) >= answered, 10)
+    s.client.wait_for(lambda: len(cands) >= answered and len(scores) >= answered and len(best) >= answered, 10)
     time.sleep(0.5)  # nothing more may come
     values = diagnostic_values(diags)
     code = s.close()
@@ -276,27 +264,31 @@ def test_replayed_bag_gives_offline_replay_top1(session_factory, kitti_bag, kitt
     assert stamps == sorted(stamps) and set(stamps) <= sent
     assert stamp_ns(cands[0].msg) == frames[0].stamp_ns  # the first frame always finds the worker idle
     for c, sc in zip(cands, scores):
-        assert c.msg.header.frame_id == 'map' and len(c.msg.poses) == TOP_K
-        d = np.asarray(sc.msg.data)
+        assert c.msg.header.frame_id == sc.msg.header.frame_id == 'map' and len(c.msg.poses) == TOP_K
+        assert stamp_ns(sc.msg) == stamp_ns(c.msg)  # stamped: nothing is matched by arrival order
+        d = _distances(sc.msg)
         # Aligned with the poses; not monotone, since the BEV check re-orders the first candidates.
         assert d.shape == (TOP_K,) and np.all(d >= 0)
     best_by_stamp = {stamp_ns(b.msg): b.msg for b in best}
+    assert set(best_by_stamp) == set(stamps)
+    initial_by_stamp = {stamp_ns(b.msg): b.msg for b in initial}
     confident = {st for st in stamps if reference[st]['confidence'] >= gate}
-    assert set(best_by_stamp) == confident
-    assert values['best_pose withheld (low confidence)'] == str(len(stamps) - len(confident)), values
+    assert set(initial_by_stamp) == confident
+    assert values['initialposes published'] == str(len(confident)), values
     last = reference[stamps[-1]]['confidence']
     assert float(values['confidence last']) == pytest.approx(last, abs=1e-3), values
-    scores_by_stamp = {stamp_ns(c.msg): np.asarray(sc.msg.data) for c, sc in zip(cands, scores)}
+    scores_by_stamp = {stamp_ns(sc.msg): _distances(sc.msg) for sc in scores}
     for c in cands:
         ref = reference[stamp_ns(c.msg)]['candidates']
         top1 = ref[0]
         np.testing.assert_allclose(_position(c.msg.poses[0]), top1['position'], atol=1e-6)
         np.testing.assert_allclose(scores_by_stamp[stamp_ns(c.msg)], [r['distance'] for r in ref], atol=1e-5)
-        if stamp_ns(c.msg) in best_by_stamp:
-            np.testing.assert_allclose(_position(best_by_stamp[stamp_ns(c.msg)].pose.pose), top1['position'],
+        np.testing.assert_allclose(_position(best_by_stamp[stamp_ns(c.msg)].pose.pose), top1['position'], atol=1e-6)
+        if stamp_ns(c.msg) in initial_by_stamp:
+            np.testing.assert_allclose(_position(initial_by_stamp[stamp_ns(c.msg)].pose.pose), top1['position'],
                                        atol=1e-6)
     print(f'\n{mode} replay at 10 Hz: {answered}/{len(frames)} answered, {len(confident)} confident enough for '
-          f'best_pose (min_confidence {gate:.3f}), {dropped} dropped (newer frame took '
+          f'initialpose (min_confidence {gate:.3f}), {dropped} dropped (newer frame took '
           f'over); latency p50 {values["latency p50 (ms)"]} ms, p95 {values["latency p95 (ms)"]} ms, '
           f'total per frame {values["total mean (ms)"]} ms')
 
@@ -311,7 +303,7 @@ def test_sequence_matching_in_the_node_equals_offline_replay(session_factory, ki
     reference = {int(f['stamp_ns']): f for f in json.loads((ref_dir / 'replay.json').read_text())['frames']}
     frames = bag_frames(kitti_bag)
     s = session_factory(89, map_dir=kitti_map, top_k=TOP_K, diagnostics_period=0.25, sequence_length=5)
-    cands, scores, _, diags = _replay(s, frames, 3.0, MODE_KEYS['stereo'])
+    cands, scores, _, _, diags = _replay(s, frames, 3.0, MODE_KEYS['stereo'])
     values = _settled(s.client, diags, len(frames), 60)
     s.client.wait_for(lambda: len(scores) >= len(frames), 10)
     assert s.close() == 0, s.node.log()
@@ -319,7 +311,7 @@ def test_sequence_matching_in_the_node_equals_offline_replay(session_factory, ki
     for c, sc in zip(cands, scores, strict=True):
         ref = reference[stamp_ns(c.msg)]['candidates']
         np.testing.assert_allclose(_position(c.msg.poses[0]), ref[0]['position'], atol=1e-6)
-        np.testing.assert_allclose(np.asarray(sc.msg.data), [r['distance'] for r in ref], atol=1e-5)
+        np.testing.assert_allclose(_distances(sc.msg), [r['distance'] for r in ref], atol=1e-5)
 
 
 # -- bad input ------------------------------------------------------------------------------------------
@@ -333,7 +325,7 @@ def test_bad_input_is_skipped_with_warnings_and_the_next_good_frame_answered(ses
     camera = kitti_seq.calib.camera
     left, right = kitti_seq.read_pair(kitti_seq.frames[0])
     s = session_factory(84, map_dir=kitti_map, warn_period=0.0, diagnostics_period=0.25)
-    cands, _, _, diags = _outputs(s.client)
+    cands, _, _, _, diags = _outputs(s.client)
     pubs = stereo_publishers(s.client)
     node = s.node
     assert node.wait_log(r'\bready\b', 60), node.log()
@@ -366,7 +358,18 @@ def test_bad_input_is_skipped_with_warnings_and_the_next_good_frame_answered(ses
     # 4. images of another size than their CameraInfo
     images(base + 3 * 10**8, np.ascontiguousarray(left[:300, :600]), np.ascontiguousarray(right[:300, :600]))
     expect(r'WARN.*skipped: image is 600x300 but the camera calibration is 1226x370')
-    # 5. stereo stamps 50 ms apart never pair (reported once a later pair supersedes them)
+    # 5. an 8x8 pair with a matching CameraInfo: refused (too small), never handed to OpenCV; then a warning of
+    #    another kind (5b) must still be logged: the node survives both (one logger call site per severity)
+    tiny_cam = camera.with_size(8, 8)
+    pubs['left_info'].publish(camera_to_camera_info(tiny_cam, base, T.LEFT_FRAME, types))
+    pubs['right_info'].publish(camera_to_camera_info(tiny_cam, base, T.RIGHT_FRAME, types, right=True))
+    time.sleep(0.3)
+    tiny = np.full((8, 8, 3), 100, np.uint8)
+    images(base + 35 * 10**7, tiny, tiny)
+    expect(r'WARN.*refused: frame refused \(image too small\): 8x8 image')
+    infos(base)
+    time.sleep(0.3)
+    # 5b. stereo stamps 50 ms apart never pair (reported once a later pair supersedes them)
     pubs['left'].publish(numpy_to_image(left, 'rgb8', base + 4 * 10**8, T.LEFT_FRAME, types))
     pubs['right'].publish(numpy_to_image(right, 'rgb8', base + 4 * 10**8 + 5 * 10**7, T.RIGHT_FRAME, types))
     time.sleep(0.3)
@@ -375,12 +378,13 @@ def test_bad_input_is_skipped_with_warnings_and_the_next_good_frame_answered(ses
     images(good, left, right)
     expect(r'WARN.*stereo images not paired: .* 50\.0 ms away, sync_slop is 10\.0 ms')
     assert s.client.wait_for(lambda: any(stamp_ns(c.msg) == good for c in cands), 30), node.log()
-    values = _settled(s.client, diags, 5, 30)
+    values = _settled(s.client, diags, 6, 30)
     alive = node.proc.poll() is None
     code = s.close()
     assert alive and code == 0, node.log()
     assert [stamp_ns(c.msg) for c in cands] == [good]
     assert values['frames skipped'] == '4' and values['frames unmatched'] == '2', values
+    assert values['frames refused (image too small)'] == '1', values
     assert values['frames answered'] == '1' and values['frame errors'] == '0', values
     assert 'Traceback' not in node.log()
 
@@ -393,7 +397,7 @@ def test_flood_at_30hz_keeps_latency_flat_and_reports_drops(session_factory, kit
     # Full-resolution SGBM (~110 ms a frame) keeps the node slower than the 30 Hz input even on a quiet
     # machine, so it really is a flood; the default sgbm-fast may keep up with it.
     s = session_factory(85, map_dir=kitti_map, diagnostics_period=0.25, depth_backend='sgbm')
-    cands, _, _, diags = _outputs(s.client)
+    cands, _, _, _, diags = _outputs(s.client)
     pubs = stereo_publishers(s.client)
     assert s.node.wait_log(r'\bready\b', 60), s.node.log()
     assert s.client.wait_matched(list(pubs.values()))

@@ -13,10 +13,11 @@ from i2p_rec_core.jobs.cli import main as cli_main
 from i2p_rec_core.localizer import Localizer, Query
 from i2p_rec_core.map import MapDatabase
 from i2p_rec_core.retrieval.sequence import SequenceConfig
-from msg_tools import RosbagsTypes, pose_array_to_matrices, pose_to_matrix, scores_to_numpy, stamp_to_ns
+from msg_tools import RosbagsTypes, pose_array_to_matrices, pose_to_matrix, scored_candidates_to_numpy, stamp_to_ns
 from msg_tools import topics as T
 from msg_tools.bag import BagWriter, open_reader, read_messages
-from msg_tools.replay import static_transform
+from msg_tools.handoff import HandOff
+from msg_tools.poses import static_transform
 
 RB = RosbagsTypes()
 FRAMES = '0:51:5'  # 11 query frames keep SGBM time small
@@ -82,18 +83,21 @@ def test_replay_equals_localize(kitti_dir, sample):
     # The results bag: exactly the node's topics and types, one message each per frame, image stamps.
     msgs, types = read_bag(out)
     assert types == {T.CANDIDATES_TOPIC: 'geometry_msgs/msg/PoseArray',
-                     T.SCORES_TOPIC: 'std_msgs/msg/Float32MultiArray',
-                     T.BEST_POSE_TOPIC: 'geometry_msgs/msg/PoseWithCovarianceStamped'}
+                     T.SCORED_TOPIC: 'sensor_msgs/msg/PointCloud2',
+                     T.BEST_POSE_TOPIC: 'geometry_msgs/msg/PoseWithCovarianceStamped',
+                     T.INITIALPOSE_TOPIC: 'geometry_msgs/msg/PoseWithCovarianceStamped'}
     stamps = [T.ODOMETRY_EPOCH_NS + round(f.time * 1e9) for f in frames]
     db = MapDatabase.load(kitti_map)
     for i, rec in enumerate(report['frames']):
-        (r1, arr), (_, scores), (r3, best) = (msgs[t][i] for t in (T.CANDIDATES_TOPIC, T.SCORES_TOPIC,
-                                                                   T.BEST_POSE_TOPIC))
-        assert r1 == r3 == stamps[i] and stamp_to_ns(arr) == stamp_to_ns(best) == stamps[i]
+        (r1, arr), (r2, scored), (r3, best) = (msgs[t][i] for t in (T.CANDIDATES_TOPIC, T.SCORED_TOPIC,
+                                                                    T.BEST_POSE_TOPIC))
+        assert r1 == r2 == r3 == stamps[i] and stamp_to_ns(arr) == stamp_to_ns(scored) == stamp_to_ns(best) == stamps[i]
         assert arr.header.frame_id == best.header.frame_id == T.MAP_FRAME
         idx = [c['index'] for c in rec['candidates']]
         assert np.allclose(pose_array_to_matrices(arr), db.poses[idx], atol=1e-9)
-        assert np.allclose(scores_to_numpy(scores), [c['distance'] for c in rec['candidates']], atol=1e-6)
+        table = scored_candidates_to_numpy(scored)
+        assert np.allclose(table['distance'], [c['distance'] for c in rec['candidates']], atol=1e-6)
+        assert list(table['map_index']) == idx and np.allclose(table['confidence'], rec['confidence'], atol=1e-6)
         assert np.allclose(pose_to_matrix(best), db.poses[idx[0]], atol=1e-9)
     # Ground truth was in the bag: metrics against the map.
     m = report['metrics']
@@ -103,18 +107,27 @@ def test_replay_equals_localize(kitti_dir, sample):
     assert m['recall@1_by_heading']['0-30']['queries'] == m['queries'] - m['queries_without_positive']
     assert set(m['confidence']) == {'auc', 'average_precision', 'recall_at_precision'}
 
-    # --min-confidence: /best_pose only for the answers at least that confident; candidates for every frame.
+    # The default hand-off (once): /initialpose exactly where the node's HandOff puts it, one message.
+    hand = HandOff()
+    expect = [hand.offer(f['stamp_ns'] * 1e-9, np.array(f['candidates'][0]['position']), f['confidence'])
+              for f in report['frames']]
+    assert sum(expect) == 1 and [f['initialpose'] for f in report['frames']] == expect
+    assert [r for r, _ in msgs[T.INITIALPOSE_TOPIC]] == [st for st, ok in zip(stamps, expect) if ok]
+
+    # --min-confidence with policy always and runs of 1: /initialpose for exactly the answers at least that
+    # confident; best_pose and the candidates for every frame.
     conf = sorted(f['confidence'] for f in report['frames'])
     gate = (conf[5] + conf[6]) / 2  # between two measured values: 5 frames pass
     out2, js2 = root / 'results_gated', root / 'results_gated.json'
     assert cli_main(['replay', '--bag', str(bag), '--map', str(kitti_map), '--out', str(out2), '--json', str(js2),
-                     '--top-k', '5', '--no-progress', '--depth-backend', 'sgbm', '--min-confidence', str(gate)]) == 0
+                     '--top-k', '5', '--no-progress', '--depth-backend', 'sgbm', '--min-confidence', str(gate),
+                     '--initialpose-policy', 'always', '--consistency-frames', '1']) == 0
     gated = json.loads(js2.read_text())['frames']
     passed = [f['confidence'] >= gate for f in report['frames']]
-    assert sum(passed) == 5 and [f['best_pose'] for f in gated] == passed
+    assert sum(passed) == 5 and [f['initialpose'] for f in gated] == passed and all(f['best_pose'] for f in gated)
     msgs2, _ = read_bag(out2)
-    assert len(msgs2[T.CANDIDATES_TOPIC]) == len(frames)
-    assert [r for r, _ in msgs2[T.BEST_POSE_TOPIC]] == [st for st, ok in zip(stamps, passed) if ok]
+    assert len(msgs2[T.CANDIDATES_TOPIC]) == len(msgs2[T.BEST_POSE_TOPIC]) == len(frames)
+    assert [r for r, _ in msgs2[T.INITIALPOSE_TOPIC]] == [st for st, ok in zip(stamps, passed) if ok]
     assert cli_main(['replay', '--bag', str(bag), '--map', str(kitti_map), '--out', str(root / 'bad'),
                      '--min-confidence', '1.5', '--no-progress']) == 2
 

@@ -117,6 +117,55 @@ def test_worker_takes_latest_and_counts_drops():
     assert (worker.submitted, worker.processed, worker.dropped) == (10, 2, 8)
 
 
+def test_worker_backlog_answers_a_burst_in_order_and_stays_bounded():
+    """backlog=4: a burst of 4 while one frame runs is handled in full, in order; a flood keeps the newest 4."""
+    seen: list[int] = []
+    gate = threading.Event()
+
+    def handle(i: int) -> None:
+        gate.wait(5)
+        seen.append(i)
+
+    worker = LatestFrameWorker(handle, backlog=4).start()
+    try:
+        worker.submit(0)
+        deadline = time.monotonic() + 5
+        while not worker.busy and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert all(worker.submit(i) for i in range(1, 5)) and worker.pending == 4
+        gate.set()
+        assert worker.wait_idle(5)
+        assert seen == [0, 1, 2, 3, 4] and worker.dropped == 0
+        gate.clear()
+        worker.submit(10)
+        deadline = time.monotonic() + 5
+        while not worker.busy and time.monotonic() < deadline:
+            time.sleep(0.001)
+        results = [worker.submit(i) for i in range(11, 21)]  # 10 while 10 runs: 11..16 pushed out
+        assert results == [True] * 4 + [False] * 6 and worker.pending == 4
+        gate.set()
+        assert worker.wait_idle(5)
+    finally:
+        assert worker.stop()
+    assert seen[5:] == [10, 17, 18, 19, 20] and worker.dropped == 6
+    with pytest.raises(ConfigError, match='backlog must be >= 1'):
+        LatestFrameWorker(handle, backlog=0)
+
+
+def test_worker_rate_limit_takes_the_newest_of_a_backlog():
+    starts: list[int] = []
+    worker = LatestFrameWorker(starts.append, min_interval_s=0.3, backlog=4).start()
+    try:
+        worker.submit(0)
+        assert worker.wait_idle(2)
+        for i in range(1, 4):  # within the pause: the newest is taken, the others dropped
+            worker.submit(i)
+        assert worker.wait_idle(2)
+    finally:
+        worker.stop()
+    assert starts == [0, 3] and worker.dropped == 2
+
+
 def test_worker_survives_errors_and_reports_them():
     errors: list[BaseException] = []
 
@@ -179,17 +228,25 @@ def test_node_stats_snapshot_levels_and_values():
     snap = stats.snapshot(dropped=0, unmatched=0)
     assert snap.value('confidence p50') == snap.value('confidence last') == 'n/a'
     stats.frame_out(120.0, 0.5, 1.5, {'depth': 90.0, 'total': 110.0}, confidence=0.3)
-    stats.frame_out(80.0, 1.0, 3.0, {'depth': 70.0, 'total': 75.0}, confidence=0.1, withheld=True)
-    snap = stats.snapshot(dropped=3, unmatched=1, pending=1)
+    stats.frame_out(80.0, 1.0, 3.0, {'depth': 70.0, 'total': 75.0}, confidence=0.1, handed_off=True)
+    stats.frame_refused('empty BEV')
+    stats.frame_refused('empty BEV')
+    stats.stamp_jump()
+    snap = stats.snapshot(dropped=3, unmatched=1, pending=1, handoff='handed off', extra=[('publishers x', '1')])
     assert snap.value('confidence p50') == '0.200' and snap.value('confidence last') == '0.100'
-    assert snap.value('best_pose withheld (low confidence)') == '1'
+    assert snap.value('initialposes published') == '1' and snap.value('initialpose') == 'handed off'
+    assert snap.value('frames refused (empty BEV)') == '2' and snap.value('stamp jumps') == '1'
+    assert snap.value('publishers x') == '1'
     assert snap.level == 1  # the error is recent
     assert snap.value('frames dropped') == '3' and snap.value('frames unmatched') == '1'
     assert snap.value('frames answered') == '2' and snap.value('frames skipped') == '1'
     assert snap.value('latency p50 (ms)') == '100.0' and snap.value('latency last (ms)') == '80.0'
     assert snap.value('depth mean (ms)') == '80.0' and snap.value('search mean (ms)') == 'n/a'
     assert snap.value('node overhead p50 (ms)') == '3.0' and snap.value('conversion p50 (ms)') == '0.8'
-    assert snap.value('last error') == 'left image encoding mono16 not supported'
+    assert snap.value('last error') == 'frame refused: empty BEV'
+    # an input problem (publishers, but no complete frame) turns the status WARN with its message
+    warned = NodeStats().snapshot(0, 0, warning='no image arrived')
+    assert warned.level == 1 and warned.message == 'no image arrived'
 
 
 def test_superseded_drop_reports_its_nearest_chance():
@@ -201,3 +258,34 @@ def test_superseded_drop_reports_its_nearest_chance():
     assert sync.dropped == 2
     # Both stale images were 50 ms from their closest partner, whichever was discarded last.
     assert '50.0 ms away' in sync.last_drop.describe(sync.slop_ns)
+
+
+def test_stamp_watch_notices_jumps_not_jitter():
+    from msg_tools import StampWatch
+
+    w = StampWatch(backward_s=1.0, forward_s=5.0)
+    s = 1_000 * 10**9
+    assert w.check(s) is None and w.check(s + 100 * MS) is None
+    assert w.check(s + 50 * MS) is None  # the other camera's image, a little older: no jump
+    assert w.check(s - 100 * 10**9) == 'backward' and w.last_jump_s == pytest.approx(-100.1)
+    assert w.check(s - 100 * 10**9 + 100 * MS) is None  # the new stream goes on from there
+    assert w.check(s + 10**10) == 'forward' and w.jumps == 2
+
+
+def test_worker_discards_the_waiting_frame():
+    import threading
+
+    gate = threading.Event()
+    seen = []
+    worker = LatestFrameWorker(lambda f: (gate.wait(5), seen.append(f))).start()
+    try:
+        worker.submit('a')
+        assert worker.wait_idle(0.0) is False
+        time.sleep(0.05)  # 'a' is being handled
+        worker.submit('b')
+        assert worker.discard_pending() == 1 and worker.pending == 0 and worker.dropped == 0
+        gate.set()
+        assert worker.wait_idle(5)
+    finally:
+        worker.stop()
+    assert seen == ['a']

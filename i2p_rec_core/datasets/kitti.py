@@ -1,9 +1,13 @@
 """KITTI odometry reader: frames of a sequence with images, Velodyne scans, times and poses.
 
 Poses are given in the project's **map frame** (REP-103: x forward, y left, z up): the
-first frame's cam0 with its optical axes turned to forward-left-up. A frame's pose is the
-pose of its ``base_link`` (at cam0, forward-left-up) in ``map``:
-``T_map_base = A @ T_kitti @ A^-1`` with ``A`` the optical -> FLU rotation.
+first frame's ``base_link``. A frame's pose is the pose of its ``base_link`` in ``map``:
+``T_map_base = B @ T_kitti @ B^-1``, ``T_kitti`` the cam0 pose of ``poses/XX.txt`` and ``B`` cam0 ->
+base_link. In KITTI, base_link is cam0 with its optical axes turned to forward-left-up (``B`` = the
+optical -> FLU rotation). A sequence whose cameras are mounted otherwise on the robot (a pitched or
+raised camera) says so with an extra calib.txt line ``T_base_cam0:`` (12 numbers, cam0 optical ->
+base_link, 3x4 row-major): then base_link is the robot's, and :attr:`KittiOdometry.mount` is the left
+camera's mount, which makes its BEV gravity-aligned (:class:`~i2p_rec_core.calib.CameraMount`).
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..calib import StereoCalib, read_kitti_odometry_calib
+from ..calib import CameraMount, StereoCalib, read_kitti_odometry_calib, read_kitti_rig_mount
 from ..errors import DataError
 
 __all__ = [
@@ -176,6 +180,9 @@ class KittiOdometry:
         if n == 0:
             msg = f'{self.seq_dir / "times.txt"}: no frames'
             raise DataError(msg)
+        calib_path = self.seq_dir / 'calib.txt'
+        #: cam0 optical -> base_link of a rig that declares its mount (calib.txt T_base_cam0), else None
+        self._T_base_cam0 = read_kitti_rig_mount(calib_path) if calib_path.is_file() else None
         pose_path = self.root / 'poses' / f'{self.sequence}.txt'
         poses = None
         if pose_path.exists():
@@ -185,7 +192,8 @@ class KittiOdometry:
                 raise DataError(msg)
             kitti = np.tile(np.eye(4), (n, 1, 1))
             kitti[:, :3, :] = rows.reshape(n, 3, 4)
-            poses = OPTICAL_TO_FLU @ kitti @ OPTICAL_TO_FLU.T
+            B = self._T_base_cam0 if self._T_base_cam0 is not None else OPTICAL_TO_FLU
+            poses = B @ kitti @ np.linalg.inv(B)
         self.times = times
         self.poses = poses
         depth_dir = self.seq_dir / 'depth_2'
@@ -217,7 +225,17 @@ class KittiOdometry:
 
     @cached_property
     def calib(self) -> StereoCalib:
-        return read_kitti_odometry_calib(self.seq_dir / 'calib.txt', self.image_size)
+        """The rig's calibration; with a declared mount, the left camera's BEV is gravity-aligned by it."""
+        calib = read_kitti_odometry_calib(self.seq_dir / 'calib.txt', self.image_size)
+        return calib if self.mount is None else calib.with_mount(self.mount)
+
+    @cached_property
+    def mount(self) -> CameraMount | None:
+        """The left colour camera's mount on base_link, when calib.txt declares the rig's (``T_base_cam0``)."""
+        if self._T_base_cam0 is None:
+            return None
+        raw = read_kitti_odometry_calib(self.seq_dir / 'calib.txt', self.image_size)
+        return CameraMount(self._T_base_cam0 @ raw.T_cam0_cam)
 
     def read_pair(self, frame: KittiFrame) -> tuple[np.ndarray, np.ndarray]:
         """Left and right RGB images of a frame, checked to be of one size."""

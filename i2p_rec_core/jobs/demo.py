@@ -238,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
         wrong = (f', wrong ones {c["wrong_median"]:.3f}' if c['wrong_median'] is not None
                  else ' (no wrong answer to compare)')
         print(f'   confidence {c["right_median"]:.3f}  (median of the right answers{wrong}; place_node\'s '
-              f'min_confidence gates best_pose on it)')
+              f'min_confidence gates the hand-off to initialpose on it)')
     print('   per frame  ' + ', '.join(f'{k} {v:.1f} ms' for k, v in ms.items()))
     print('   stages     ' + ', '.join(f'{k} {v:.1f} s' for k, v in s['stage_seconds'].items()))
     if s['skipped']:

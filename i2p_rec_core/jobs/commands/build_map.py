@@ -24,7 +24,8 @@ the BEVs in batches and writes a map directory:
 The directory is written beside OUT under a hidden name and renamed into place when complete:
 an interrupted build leaves no map. Descriptor: --model PATH (a checkpoint), or --descriptor
 training-free | default (default: the shipped model i2p_rec_core/data/i2p_fused_bev.pt when it is
-installed, else training-free). Prints scans/s at the end.
+installed, else training-free). Prints scans/s at the end. A sequence whose calib.txt declares the
+rig's camera mount (T_base_cam0) gets gravity-aligned BEVs, and the mount is recorded in the schema.
 """
 
 
@@ -44,23 +45,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='fit PCA-whitening on the map descriptors down to this dimension (default: none)')
     p.add_argument('--no-whiten', action='store_true', help='with --pca-dim: plain PCA, no whitening')
     p.add_argument('--float16', action='store_true', help='store descriptors as float16 (half the size)')
-    p.add_argument('--overwrite', action='store_true', help='replace an existing map at --out')
+    p.add_argument('--overwrite', action='store_true',
+                   help='replace an existing map at --out (only a map directory: anything else is refused)')
     p.add_argument('--no-bevs', action='store_true',
                    help='do not store the scans\' BEVs (smaller map; queries then get no BEV check)')
 
 
 def run(args: argparse.Namespace) -> int:
+    import json
+    import sys
     import time
 
     from tqdm import tqdm
 
     from ...datasets.kitti import KittiOdometry, parse_frames
     from ...errors import DatabaseError
+    from ...map import is_map_dir
     from ...mapping import build_map, kitti_map_scans
     from ...model.checkpoint import load_describer
 
     if args.out.exists() and not args.overwrite:
         msg = f'{args.out}: already exists (pass --overwrite to replace it)'
+        raise DatabaseError(msg)
+    if args.out.exists() and not is_map_dir(args.out):  # checked before the work; write_map checks again
+        msg = f'{args.out}: exists and is not a map: --overwrite replaces only a map directory'
         raise DatabaseError(msg)
     seq = KittiOdometry(args.kitti_root, args.sequence)
     frames = parse_frames(args.frames, len(seq))
@@ -72,9 +80,12 @@ def run(args: argparse.Namespace) -> int:
     out = build_map(tqdm(scans, total=len(frames), desc='build-map', unit='scan', disable=None), describer,
                     args.out, batch_size=args.batch_size, pca_dim=args.pca_dim, whiten=not args.no_whiten,
                     dtype='float16' if args.float16 else 'float32', crop=args.crop, source=source,
-                    overwrite=args.overwrite, store_bevs=not args.no_bevs)
+                    overwrite=args.overwrite, store_bevs=not args.no_bevs, camera_mount=seq.mount)
     dt = time.perf_counter() - t0
     dim = args.pca_dim or describer.dim
-    print(f'built {out}: {len(frames)} scans, {describer.kind} descriptor, dim {dim}, '
+    skipped = json.loads((out / 'schema.json').read_text()).get('scans_skipped') or {}
+    for reason, n in skipped.items():
+        print(f'i2p-rec build-map: warning: {n} scan(s) left out: {reason}', file=sys.stderr)
+    print(f'built {out}: {len(frames) - sum(skipped.values())} scans, {describer.kind} descriptor, dim {dim}, '
           f'{dt:.2f} s, {len(frames) / dt:.1f} scans/s')
     return 0

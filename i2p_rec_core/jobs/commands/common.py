@@ -9,7 +9,8 @@ from pathlib import Path
 
 from ...io import atomic_write_bytes
 
-__all__ = ['add_check_arguments', 'add_kitti_arguments', 'check_config', 'write_json']
+__all__ = ['add_check_arguments', 'add_gate_arguments', 'add_kitti_arguments', 'check_config', 'gate_config',
+           'write_json']
 
 
 def add_kitti_arguments(parser: argparse.ArgumentParser, frames_default: str | None = None) -> None:
@@ -29,6 +30,23 @@ def add_check_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--check-radius', type=float, default=5.0,
                         help='BEV check radius in metres: how far the check may move the answer '
                              '(default: %(default)s)')
+
+
+def add_gate_arguments(parser: argparse.ArgumentParser) -> None:
+    """--min-bev-cells: the refusal of frames that carry no place (i2p_rec_core.localizer.FrameGate)."""
+    from ...localizer import DEFAULT_MIN_BEV_CELLS
+
+    parser.add_argument('--min-bev-cells', type=int, default=DEFAULT_MIN_BEV_CELLS,
+                        help="frames whose BEV has fewer occupied cells (of 125 x 125) are refused as carrying no "
+                             "place, like place_node's min_bev_cells (0 = none refused for it; "
+                             'default: %(default)s)')
+
+
+def gate_config(args: argparse.Namespace):
+    """The FrameGate of --min-bev-cells."""
+    from ...localizer import FrameGate
+
+    return FrameGate(min_bev_cells=int(args.min_bev_cells))
 
 
 def check_config(args: argparse.Namespace):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import add_check_arguments, add_kitti_arguments
+from .common import add_check_arguments, add_gate_arguments, add_kitti_arguments
 
 HELP = 'evaluate place recognition: image queries of a sequence against a map (recall@N, plots)'
 DESCRIPTION = """\
@@ -30,8 +30,10 @@ a place seen again only from another direction shares little of the camera's vie
 confidence {auc, average_precision, recall_at_precision {0.95, 0.99: recall, min_confidence}}:
 how well the answer's confidence (1 - its descriptor distance / the best other place's, 20 m away
 or more) tells right from wrong answers, and which min_confidence (place_node) keeps that precision,
-timing_ms (mean per stage), queries_per_s, counts. --plot: Top-N curve, recall@1 vs threshold,
-trajectory coloured by correct / wrong top-1, and precision vs answers kept as min_confidence rises.
+queries_refused {reason: count} (frames the Localizer refuses as carrying no place, e.g. an empty
+BEV: they count as missed), timing_ms (mean per stage), queries_per_s, counts. --plot: Top-N curve,
+recall@1 vs threshold, trajectory coloured by correct / wrong top-1, and precision vs answers kept
+as min_confidence rises.
 Without --model the describer the map was built with is used.
 
 The BEV check (--check-k, default on when the map stores BEVs) re-ranks each query's first
@@ -60,7 +62,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='sequence matching over the last N queries of the frame range, in order; it restarts '
                         'where two queries are more than 2 s apart, so use a dense frame range (1 = off; '
                         'i2p_rec_core/retrieval/sequence.py; default: %(default)s)')
+    p.add_argument('--no-mount', action='store_true',
+                   help="take the queries' camera as level at base_link even when the sequence declares its mount "
+                        '(calib.txt T_base_cam0): no gravity alignment of the BEVs')
     add_check_arguments(p)
+    add_gate_arguments(p)
 
 
 def _same_sequence(schema: dict, root: Path, sequence: str) -> bool:
@@ -82,12 +88,12 @@ def run(args: argparse.Namespace) -> int:
     from ...cloud import transform
     from ...datasets.kitti import KittiOdometry
     from ...depth import OracleDepth, build_depth
-    from ...errors import DataError
+    from ...errors import DataError, FrameRefused
     from ...geometry import yaw
     from ...localizer import Localizer, Query
     from ...retrieval.sequence import SequenceConfig
     from ..evaluate import TOP_N, evaluate_retrieval, exclude_by_time, save_evaluation_plot
-    from .common import check_config, write_json
+    from .common import check_config, gate_config, write_json
 
     seq = KittiOdometry(args.kitti_root, args.sequence)
     if seq.poses is None:
@@ -97,12 +103,16 @@ def run(args: argparse.Namespace) -> int:
     check = check_config(args)
     estimator = None if args.depth == 'oracle' else build_depth(args.depth)
     mono = estimator is not None and not estimator.needs_right
+    # A rig that declares its camera mount (calib.txt T_base_cam0) gets gravity-aligned BEVs and base_link
+    # answers; --no-mount takes its camera as level, as a node without camera_mount would.
+    mount = None if args.no_mount else seq.mount
     loc = Localizer.from_paths(args.map, args.model, depth=None if mono else estimator,
                                mono_depth=estimator if mono else None, verify=check,
-                               sequence=SequenceConfig(length=args.sequence_length))
+                               sequence=SequenceConfig(length=args.sequence_length), gate=gate_config(args),
+                               mount=mount)
     db = loc.database
     calib = seq.calib
-    camera = calib.camera
+    camera = calib.camera.with_mount(mount)
     query_times = np.array([f.time for f in frames])
     candidates = None
     same_seq = _same_sequence(db.schema, args.kitti_root, seq.sequence)
@@ -112,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
     ranked = np.full((len(frames), k), -1, dtype=np.int64)
     confidence = np.full(len(frames), np.nan)
     timings: list[dict] = []
+    refused: dict[str, int] = {}
     t0 = time.perf_counter()
     for i, frame in enumerate(tqdm(frames, desc='evaluate', unit='query', disable=None)):
         if mono:
@@ -124,7 +135,11 @@ def run(args: argparse.Namespace) -> int:
             query = Query.stereo(*seq.read_pair(frame), camera)
         # The protocol's exclusions go in as the allowed rows, so the Localizer's BEV check and confidence
         # see exactly the map rows this query may be answered by, as the node would on such a map.
-        res = loc.localize(query, k, stamp=frame.time, allowed=None if candidates is None else candidates[i])
+        try:
+            res = loc.localize(query, k, stamp=frame.time, allowed=None if candidates is None else candidates[i])
+        except FrameRefused as err:  # no answer: the query counts as missed (its ranking stays empty)
+            refused[err.reason] = refused.get(err.reason, 0) + 1
+            continue
         idx = [c.index for c in res.candidates]
         ranked[i, : len(idx)] = idx
         confidence[i] = np.nan if res.confidence is None else res.confidence
@@ -145,8 +160,10 @@ def run(args: argparse.Namespace) -> int:
         'exclude_seconds': args.exclude_seconds if candidates is not None else None,
         'check': {'applied': loc.checks, 'k': check.k, 'radius_m': check.radius_m},
         'sequence_length': args.sequence_length,
+        'camera_mount': None if seq.mount is None else ('ignored' if args.no_mount else seq.mount.to_dict()),
         **ev.report,
-        'timing_ms': {key: float(np.mean([t[key] for t in timings])) for key in timings[0]},
+        'queries_refused': refused,
+        'timing_ms': {key: float(np.mean([t[key] for t in timings])) for key in timings[0]} if timings else {},
         'queries_per_s': len(frames) / elapsed,
     }
     write_json(report, args.json)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import add_check_arguments
+from .common import add_check_arguments, add_gate_arguments
 
 HELP = 'localize one stereo pair (or, with --mode mono, one image) on a map: top-K map poses as JSON'
 DESCRIPTION = """\
@@ -45,16 +45,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         '(see docs/depth_backends.md; default: sgbm in stereo mode, mono in mono mode)')
     p.add_argument('--json', default='-', help='output path, or - for stdout (default: %(default)s)')
     add_check_arguments(p)
+    add_gate_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
     import sys
 
-    from ...calib import read_kitti_odometry_calib
+    from ...calib import CameraMount, read_kitti_odometry_calib, read_kitti_rig_mount
     from ...datasets.kitti import KittiOdometry, parse_frames, read_image
     from ...errors import ConfigError, DataError
     from ...localizer import Localizer, Query
-    from .common import check_config, write_json
+    from .common import check_config, gate_config, write_json
 
     mono = args.mode == 'mono'
     explicit = (args.left, args.calib) if mono else (args.left, args.right, args.calib)
@@ -65,24 +66,27 @@ def run(args: argparse.Namespace) -> int:
         seq = KittiOdometry(args.kitti_root, args.sequence)
         frame = seq.frames[parse_frames(str(args.frame), len(seq))[0]]
         left, right = (frame.read_left(), None) if mono else seq.read_pair(frame)
-        camera = seq.calib.camera
+        camera, mount = seq.calib.camera, seq.mount
     elif all(x is not None for x in explicit):
         left, right = read_image(args.left), (None if mono else read_image(args.right))
         if right is not None and left.shape != right.shape:
             msg = f'{args.right}: {right.shape[1]}x{right.shape[0]}, left image is {left.shape[1]}x{left.shape[0]}'
             raise DataError(msg)
-        camera = read_kitti_odometry_calib(args.calib, (left.shape[1], left.shape[0])).camera
+        calib = read_kitti_odometry_calib(args.calib, (left.shape[1], left.shape[0]))
+        rig = read_kitti_rig_mount(args.calib)
+        camera, mount = calib.camera, None if rig is None else CameraMount(rig @ calib.T_cam0_cam)
     else:
         msg = 'give either --kitti-root with --frame, or --left, --right and --calib (no --right with --mode mono)'
         raise ConfigError(msg)
-    check = check_config(args)
+    check, gate = check_config(args), gate_config(args)
+    # A calib.txt that declares the rig's mount (T_base_cam0): gravity-aligned BEV, the robot's base_link pose.
     if mono:
         localizer = Localizer.from_paths(args.map, args.model, mono_depth=args.depth or 'mono', top_k=args.top_k,
-                                         verify=check)
+                                         verify=check, gate=gate, mount=mount)
         result = localizer.localize(Query.mono(left, camera))
     else:
         localizer = Localizer.from_paths(args.map, args.model, depth=args.depth or 'sgbm', top_k=args.top_k,
-                                         verify=check)
+                                         verify=check, gate=gate, mount=mount)
         result = localizer.localize(Query.stereo(left, right, camera))
     write_json(result.to_dict(), args.json)
     if str(args.json) != '-':

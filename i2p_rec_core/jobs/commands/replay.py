@@ -5,17 +5,25 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import add_check_arguments
+from msg_tools.handoff import DEFAULT_CONSISTENCY_RADIUS_M, DEFAULT_MIN_CONFIDENCE, HANDOFF_POLICIES
+
+from .common import add_check_arguments, add_gate_arguments
 
 HELP = 'localize every frame of a rosbag2 offline and write the node\'s output topics to a results bag'
 DESCRIPTION = """\
 Reads the image + CameraInfo topics of a rosbag2 (default: the topics `i2p-rec kitti2bag` writes),
 pairs left/right images by stamp (as place_node does, --sync-slop), runs the Localizer on each
 frame and writes a results bag with the topics and types place_node publishes:
-  /candidates        geometry_msgs/PoseArray: top-K map poses, best first, frame map, stamp = image stamp
-  /candidate_scores  std_msgs/Float32MultiArray: descriptor distances aligned with /candidates
-  /best_pose         geometry_msgs/PoseWithCovarianceStamped: top-1, covariance from the top-5 spread
-  /bev               sensor_msgs/Image mono8 query BEV (only with --bev)
+  /candidates         geometry_msgs/PoseArray: top-K map poses, best first, frame map, stamp = image stamp
+  /scored_candidates  sensor_msgs/PointCloud2: the same candidates as a stamped table (pose, descriptor
+                      distance, BEV check, confidence, map row, frame)
+  /best_pose          geometry_msgs/PoseWithCovarianceStamped: top-1 of every answer, covariance from the
+                      top-5 spread
+  /initialpose        the same, only for the answers handed off (--initialpose-policy, --min-confidence,
+                      --consistency-frames, --consistency-radius: place_node's parameters and defaults)
+  /bev                sensor_msgs/Image mono8 query BEV (only with --bev)
+Frames that carry no place (blank, too small, an empty BEV) are refused and counted, and a jump of the
+image stamps (a looped recording) starts the pairing and the hand-off over, as in the node.
 If the input bag has ground-truth poses (/kitti/ground_truth/pose), recall@1, recall@1 %, the
 recall@N curve and top-1 errors against the map's poses are printed and written to --json.
 
@@ -58,9 +66,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--sequence-length', type=int, default=1,
                    help="sequence matching over the last N frames (place_node's sequence_length; 1 = off; "
                         'default: %(default)s)')
-    p.add_argument('--min-confidence', type=float, default=0.0,
-                   help="write /best_pose only for answers at least this confident, 0..1 (place_node's "
-                        'min_confidence; docs/place_node.md "Confidence"); default: %(default)s = every answer')
+    p.add_argument('--initialpose-policy', default='once', choices=HANDOFF_POLICIES,
+                   help="when an answer is written to /initialpose (place_node's initialpose_policy; "
+                        'default: %(default)s)')
+    p.add_argument('--min-confidence', type=float, default=DEFAULT_MIN_CONFIDENCE,
+                   help="least confidence of an answer that counts towards a hand-off, 0..1 (place_node's "
+                        'min_confidence; docs/place_node.md "Confidence"); default: %(default)s')
+    p.add_argument('--consistency-frames', type=int, default=3,
+                   help='consecutive confident answers that must agree before a hand-off (default: %(default)s)')
+    p.add_argument('--consistency-radius', type=float, default=DEFAULT_CONSISTENCY_RADIUS_M,
+                   help='largest distance between the answers of a hand-off run, metres (default: %(default)s)')
     p.add_argument('--left-topic', default='/kitti/camera_left/image_rect', help='left (mono: the) image topic')
     p.add_argument('--left-info-topic', default='/kitti/camera_left/camera_info', help='left CameraInfo topic')
     p.add_argument('--right-topic', default='/kitti/camera_right/image_rect', help='right image topic')
@@ -68,35 +83,49 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--gt-topic', default='/kitti/ground_truth/pose', help='ground-truth PoseStamped topic')
     p.add_argument('--cloud-topic', default='/kitti/velodyne/points', help='LiDAR PointCloud2 topic (map building)')
     p.add_argument('--no-progress', action='store_true', help='no progress bars')
+    p.add_argument('--camera-mount', default='',
+                   help="where the camera sits on the robot, as place_node's camera_mount: '' = level at base_link "
+                        "(the poses are the map scans'), 'x y z roll pitch yaw' (metres, radians) or 'tf' (the "
+                        "bag's /tf_static: --base-frame -> the left CameraInfo's frame); it applies to the map built "
+                        'with --build-map-from-bag and to the queries')
+    p.add_argument('--base-frame', default='base_link', help="robot frame of --camera-mount tf (default: %(default)s)")
     add_check_arguments(p)
+    add_gate_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
-    from msg_tools.replay import ReplayTopics, build_map_from_bag, replay_bag
+    from msg_tools.handoff import HandOffConfig
+    from msg_tools.replay import ReplayTopics, build_map_from_bag, read_camera_mount, replay_bag
 
+    from ...calib import CameraMount
     from ...depth.factory import build_depth, default_backend
     from ...errors import ConfigError
     from ...localizer import Localizer
     from ...model.checkpoint import load_describer
     from ...retrieval.sequence import SequenceConfig
     from ..evaluate import replay_metrics
-    from .common import check_config, write_json
+    from .common import check_config, gate_config, write_json
 
     if args.top_k < 1:
         msg = f'--top-k must be >= 1, got {args.top_k}'
         raise ConfigError(msg)
-    if not 0.0 <= args.min_confidence <= 1.0:
-        msg = f'--min-confidence must be in [0, 1], got {args.min_confidence}'
-        raise ConfigError(msg)
-    sequence = SequenceConfig(length=args.sequence_length)  # a bad length fails before any work
+    # bad values fail before any work
+    handoff = HandOffConfig(args.initialpose_policy, args.min_confidence, args.consistency_frames,
+                            args.consistency_radius)
+    sequence = SequenceConfig(length=args.sequence_length)
+    gate = gate_config(args)
     topics = ReplayTopics(left_image=args.left_topic, left_info=args.left_info_topic, right_image=args.right_topic,
                           right_info=args.right_info_topic, ground_truth=args.gt_topic, cloud=args.cloud_topic)
     progress = not args.no_progress
+    mount_spec = args.camera_mount.strip()
+    fixed_mount = None if mount_spec in ('', 'tf') else CameraMount.parse(mount_spec)
     if args.build_map_from_bag is not None:
         source = Path(args.build_map_from_bag) if args.build_map_from_bag else args.bag
         describer = load_describer(args.model if args.model is not None else 'default')
         _, report = build_map_from_bag(source, args.map, describer, topics=topics, crop=args.crop,
-                                       overwrite=args.overwrite_map, progress=progress)
+                                       overwrite=args.overwrite_map, progress=progress,
+                                       camera_mount='tf' if mount_spec == 'tf' else fixed_mount,
+                                       base_frame=args.base_frame)
         skipped = sum(report['skipped'].values())
         print(f'built map {args.map} from {source}: {report["scans_in_bag"] - skipped} scans '
               f'({describer.kind} descriptor), {report["seconds"]:.1f} s'
@@ -104,22 +133,26 @@ def run(args: argparse.Namespace) -> int:
     spec = args.depth_backend or default_backend(args.mode)
     depth = build_depth(spec, require=args.mode)
     check = check_config(args)
-    if args.mode == 'stereo':
-        localizer = Localizer.from_paths(args.map, args.model, depth=depth, top_k=args.top_k, verify=check,
-                                         sequence=sequence)
-    else:
-        localizer = Localizer.from_paths(args.map, args.model, mono_depth=depth, top_k=args.top_k, verify=check,
-                                         sequence=sequence)
+    stereo = args.mode == 'stereo'
+    localizer = Localizer.from_paths(args.map, args.model, depth=depth if stereo else None,
+                                     mono_depth=None if stereo else depth, top_k=args.top_k, verify=check,
+                                     sequence=sequence, gate=gate,
+                                     mount=read_camera_mount(args.bag, topics, args.base_frame) if mount_spec == 'tf'
+                                     else fixed_mount)
     res = replay_bag(args.bag, localizer, args.out, mode=args.mode, top_k=args.top_k, topics=topics,
                      sync_slop_s=args.sync_slop, storage=args.storage,
                      publish_best_pose=not args.no_best_pose, publish_bev=args.bev, progress=progress,
-                     min_confidence=args.min_confidence)
+                     handoff=handoff)
     print(f'replayed {args.bag}: {len(res.frames)} frames localized on a {len(localizer.database)}-scan map, '
           f'{res.messages_written} messages -> {res.out} ({res.seconds:.1f} s)')
     for reason, n in res.skipped.items():
         print(f'  skipped {n}: {reason}')
     if res.truncated:
         print(f'  input truncated: {res.truncated}')
+    if handoff.policy != 'never':
+        print(f'  /initialpose written {res.extra["initialposes"]} time(s) (policy {handoff.policy}, '
+              f'min_confidence {handoff.min_confidence:g}, {handoff.consistency_frames} answers within '
+              f'{handoff.consistency_radius_m:g} m)')
     metrics = replay_metrics(res, localizer.database, args.threshold)
     if metrics is not None:
         m = metrics

@@ -61,10 +61,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--workers', type=int, default=min(2, os.cpu_count() or 1),
                    help='processes rendering frames in parallel, ~1 frame/s each at 1242x375 '
                         '(default: %(default)s, the CPUs up to 2)')
+    p.add_argument('--camera-mount', default='',
+                   help="where the cameras sit on the vehicle: 'x y z roll pitch yaw' (metres, radians) of cam0's "
+                        "body frame (x forward, y left, z up) relative to KITTI's place for it (level, 1.65 m above "
+                        "the road); e.g. '0 0 0.5 0 0.14 0' = 0.5 m higher, pitched 8 deg down. The LiDAR stays. "
+                        "calib.txt then says T_base_cam0 (default: '' = KITTI's rig)")
     p.add_argument('--overwrite', action='store_true', help='replace a sequence made with other parameters')
 
 
 def run(args: argparse.Namespace) -> int:
+    from ...calib import CameraMount
     from ..synth import generate_sequence
 
     if args.frames < 1 or args.workers < 1:
@@ -73,10 +79,11 @@ def run(args: argparse.Namespace) -> int:
     if min(args.blocks) < 2:
         msg = f'--blocks must be at least 2x2 (got {args.blocks[0]}x{args.blocks[1]})'
         raise ConfigError(msg)
+    mount = CameraMount.parse(args.camera_mount) if args.camera_mount.strip() else None
     root = generate_sequence(
         args.out, sequence=args.sequence, town_seed=args.town_seed, drive_seed=args.drive_seed,
         frames=args.frames, image_size=args.image_size, blocks=args.blocks, workers=args.workers,
-        overwrite=args.overwrite,
+        overwrite=args.overwrite, camera_mount=mount,
     )
     print(f'wrote {root / "sequences" / args.sequence}')
     return 0

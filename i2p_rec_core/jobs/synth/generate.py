@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from ...calib import OPTICAL_TO_FLU, CameraMount
 from ...errors import ConfigError, DataError
 from .drive import T_CAM0_VELO, Drive, plan_drive
 from .lidar import LidarModel, scan
@@ -45,6 +46,30 @@ class World:
     image_size: tuple[int, int]
     lidar: LidarModel
     seeds: tuple[int, int]
+    #: cam0 optical -> the rig's base_link when the cameras are mounted otherwise than KITTI's (pitched,
+    #: raised); None: cam0 is the base, level, as in KITTI. The LiDAR stays on the base either way.
+    T_base_cam0: np.ndarray | None = None
+
+    def T_world_cam0(self, index: int) -> np.ndarray:
+        """float64 [4, 4] cam0 optical -> world at frame ``index`` (with the mount, when there is one)."""
+        level = self.drive.T_world_cam0[index]
+        if self.T_base_cam0 is None:
+            return level
+        return level @ OPTICAL_TO_FLU.T @ self.T_base_cam0
+
+    def kitti_poses(self) -> np.ndarray:
+        """float64 [N, 4, 4] cam0 poses in the first frame's cam0 frame (poses/XX.txt)."""
+        if self.T_base_cam0 is None:
+            return self.drive.kitti_poses()
+        cams = np.stack([self.T_world_cam0(i) for i in range(len(self.drive.T_world_cam0))])
+        return np.linalg.inv(cams[0]) @ cams
+
+    @property
+    def T_cam0_velo(self) -> np.ndarray:
+        """float64 [4, 4] Velodyne -> cam0 (calib.txt Tr): the LiDAR sits on the base, the cameras on the mount."""
+        if self.T_base_cam0 is None:
+            return T_CAM0_VELO
+        return np.linalg.inv(self.T_base_cam0) @ OPTICAL_TO_FLU @ T_CAM0_VELO
 
 
 @dataclass(frozen=True)
@@ -58,8 +83,12 @@ class FrameData:
 
 
 def make_world(town_seed: int, drive_seed: int, frames: int, image_size: tuple[int, int] = (1242, 375),
-               blocks: tuple[int, int] = DEFAULT_BLOCKS, town: Town | None = None) -> World:
-    """Town, drive and parked cars for the seeds (pass ``town`` to reuse one already made)."""
+               blocks: tuple[int, int] = DEFAULT_BLOCKS, town: Town | None = None,
+               camera_mount: CameraMount | None = None) -> World:
+    """Town, drive and parked cars for the seeds (pass ``town`` to reuse one already made).
+
+    ``camera_mount``: where cam0 (the rig of the four cameras) sits on the base, whose place is cam0's
+    default (level, CAMERA_HEIGHT above the road); None = there (KITTI's rig)."""
     width, height = (int(v) for v in image_size)
     if width < 32 or height < 16 or width > 4096 or height > 4096:
         msg = f'image size {width}x{height} is out of range (32x16 .. 4096x4096)'
@@ -72,14 +101,14 @@ def make_world(town_seed: int, drive_seed: int, frames: int, image_size: tuple[i
     cars_rng = np.random.default_rng(np.random.SeedSequence([int(town_seed), int(drive_seed), 0xCA25]))
     scene = town.scene.merged(parked_cars(town, cars_rng))
     return World(town, drive, scene, kitti_intrinsics(width, height), (width, height), LidarModel(),
-                 (int(town_seed), int(drive_seed)))
+                 (int(town_seed), int(drive_seed)), None if camera_mount is None else camera_mount.T_base_cam)
 
 
 def camera_pose(world: World, index: int, cam: int) -> np.ndarray:
     """float64 [4, 4] optical frame -> world of KITTI camera ``cam`` (0..3) at frame ``index``."""
     T = np.eye(4)
     T[0, 3] = CAMERA_X[cam]
-    return world.drive.T_world_cam0[index] @ T
+    return world.T_world_cam0(index) @ T
 
 
 _NOISE: dict[tuple, np.ndarray] = {}
@@ -156,6 +185,7 @@ def generate_sequence(
     overwrite: bool = False,
     progress: bool = True,
     town: Town | None = None,
+    camera_mount: CameraMount | None = None,
 ) -> Path:
     """Generate a synthetic KITTI odometry sequence and return the KITTI root (``out_root``).
 
@@ -172,6 +202,8 @@ def generate_sequence(
         blocks: town size in blocks (x, y).
         workers: processes rendering frames in parallel (fork; 1 = in this process).
         town: a town made before with :func:`make_town` for ``town_seed`` (saves regenerating it).
+        camera_mount: the cameras' rig (cam0) on the base (:func:`make_world`); written to calib.txt as
+            ``T_base_cam0``, which :class:`~i2p_rec_core.datasets.kitti.KittiOdometry` reads.
     """
     root = Path(out_root)
     if not (str(sequence).isdigit() and len(str(sequence)) == 2):
@@ -183,6 +215,8 @@ def generate_sequence(
         'drive_seed': int(drive_seed), 'frames': int(frames), 'image_size': [int(v) for v in image_size],
         'blocks': [int(v) for v in blocks],
     }
+    if camera_mount is not None:
+        manifest['camera_mount'] = camera_mount.to_dict()
     mark = seq_dir / 'synth.json'
     if mark.exists() and not overwrite:
         try:
@@ -198,7 +232,7 @@ def generate_sequence(
     if mark.exists():
         mark.unlink()
     t0 = time.perf_counter()
-    world = make_world(town_seed, drive_seed, frames, image_size, blocks, town)
+    world = make_world(town_seed, drive_seed, frames, image_size, blocks, town, camera_mount)
     for sub in ('image_2', 'image_3', 'depth_2', 'velodyne'):
         (seq_dir / sub).mkdir(parents=True, exist_ok=True)
     t_setup = time.perf_counter() - t0
@@ -220,7 +254,8 @@ def generate_sequence(
         _WORKER_WORLD = None
         bar.close()
     elapsed = time.perf_counter() - t1
-    write_sequence_meta(root, sequence, world.K, world.drive.times, world.drive.kitti_poses(), manifest)
+    write_sequence_meta(root, sequence, world.K, world.drive.times, world.kitti_poses(), manifest,
+                        world.T_cam0_velo, world.T_base_cam0)
     if progress:
         print(f'{seq_dir}: {frames} frames in {elapsed:.1f} s ({frames / max(elapsed, 1e-9):.2f} frames/s, '
               f'town and drive {t_setup:.1f} s, {workers} worker(s), pid {os.getpid()})')

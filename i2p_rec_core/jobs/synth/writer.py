@@ -44,15 +44,19 @@ def kitti_intrinsics(width: int, height: int) -> np.ndarray:
     return np.array([[f, 0.0, 607.1928 * width / 1241.0], [0.0, f, 185.2157 * height / 376.0], [0.0, 0.0, 1.0]])
 
 
-def kitti_calib_text(K: np.ndarray) -> str:
-    """calib.txt contents: P0..P3 and Tr, 12 numbers each, KITTI's number format."""
+def kitti_calib_text(K: np.ndarray, T_cam0_velo: np.ndarray = T_CAM0_VELO,
+                     T_base_cam0: np.ndarray | None = None) -> str:
+    """calib.txt contents: P0..P3 and Tr, 12 numbers each, KITTI's number format; with a rig that is not KITTI's,
+    also ``T_base_cam0`` (cam0 optical -> base_link)."""
     lines = []
     for i, x in enumerate(CAMERA_X):
         P = np.zeros((3, 4))
         P[:, :3] = K
         P[0, 3] = -K[0, 0] * x
         lines.append(f'P{i}: ' + ' '.join(f'{v:.12e}' for v in P.ravel()))
-    lines.append('Tr: ' + ' '.join(f'{v:.12e}' for v in T_CAM0_VELO[:3].ravel()))
+    lines.append('Tr: ' + ' '.join(f'{v:.12e}' for v in np.asarray(T_cam0_velo)[:3].ravel()))
+    if T_base_cam0 is not None:
+        lines.append('T_base_cam0: ' + ' '.join(f'{v:.12e}' for v in np.asarray(T_base_cam0)[:3].ravel()))
     return '\n'.join(lines) + '\n'
 
 
@@ -87,10 +91,11 @@ def write_frame(seq_dir: Path, index: int, left: np.ndarray, right: np.ndarray, 
 
 
 def write_sequence_meta(root: Path, sequence: str, K: np.ndarray, times: np.ndarray, kitti_poses: np.ndarray,
-                        manifest: dict) -> None:
+                        manifest: dict, T_cam0_velo: np.ndarray = T_CAM0_VELO,
+                        T_base_cam0: np.ndarray | None = None) -> None:
     """calib.txt, times.txt, poses/XX.txt, then synth.json (the completion mark)."""
     seq_dir = root / 'sequences' / sequence
-    atomic_write_bytes(seq_dir / 'calib.txt', kitti_calib_text(K).encode())
+    atomic_write_bytes(seq_dir / 'calib.txt', kitti_calib_text(K, T_cam0_velo, T_base_cam0).encode())
     atomic_write_bytes(seq_dir / 'times.txt', ''.join(f'{t:.6e}\n' for t in times).encode())
     rows = ''.join(' '.join(f'{v:.9e}' for v in T[:3].ravel()) + '\n' for T in kitti_poses)
     atomic_write_bytes(root / 'poses' / f'{sequence}.txt', rows.encode())
