@@ -18,6 +18,7 @@ from .errors import ConfigError
 __all__ = [
     'CropMode',
     'backproject',
+    'bev_view_transform',
     'crop_frustum',
     'crop_window',
     'depth_to_points',
@@ -137,6 +138,18 @@ def depth_window_xy(depth: np.ndarray, camera: CameraModel, config: BevConfig) -
 def points_to_camera(points_bev: np.ndarray, camera: CameraModel) -> np.ndarray:
     """BEV-frame points back into the camera's optical frame (float64 [N, 3])."""
     return transform(np.linalg.inv(camera.T_bev_cam), points_bev.astype(np.float64))
+
+
+def bev_view_transform(view_yaw: float = 0.0, view_left_m: float = 0.0) -> np.ndarray:
+    """float64 [4, 4] BEV frame -> the BEV frame of a camera moved ``view_left_m`` metres to the left and turned
+    ``view_yaw`` radians to the left about its vertical (a view of a 360 deg LiDAR scan the camera did not face).
+
+    The BEV frame is x right, y forward, z up: a camera moved left (-x) sees every point further right."""
+    c, s = np.cos(view_yaw), np.sin(view_yaw)
+    T = np.eye(4)
+    T[:2, :2] = [[c, s], [-s, c]]
+    T[:2, 3] = T[:2, :2] @ [view_left_m, 0.0]
+    return T
 
 
 def crop_window(points: np.ndarray, config: BevConfig) -> np.ndarray:

@@ -258,7 +258,7 @@ class Localizer:
         self.index = database.build_index(index) if isinstance(index, str) else index
         self.verify = verify or VerifyConfig()
         self.sequence = sequence or SequenceConfig()
-        self._matcher = SequenceMatcher(self.sequence)
+        self._matcher = SequenceMatcher(self.sequence, database.view_lanes() if database.views > 1 else None)
         self.gate = gate or FrameGate()
         self.set_mount(mount)
 
@@ -442,7 +442,8 @@ class Localizer:
         conf_rows, conf_dist = idx[:CONFIDENCE_ROWS], dist[:CONFIDENCE_ROWS]
         t6 = t5  # a check that does not run takes no time
         if self.checks:
-            new, check = verify_ranking(idx[None], bev[None], db.bevs, db.positions, self.verify)
+            new, check = verify_ranking(idx[None], bev[None], db.bevs, db.positions, self.verify,
+                                        self.bev_config.cell)
             where = {int(i): j for j, i in enumerate(idx)}
             dist = dist[[where[int(i)] for i in new[0]]]
             idx, check = new[0], check[0]

@@ -14,6 +14,10 @@ Layout of a map directory (format version 1)::
                        declared one (its BEVs are then gravity-aligned by it); absent or null: level at base_link
     bevs.npy           uint8 [N, rows, cols] the scans' BEVs (1/255 steps), for the BEV check
                        (:mod:`i2p_rec_core.retrieval.check`); optional (schema ``bevs``), about 15 kB a scan
+    view_yaw.npy       float64 [N] for a map of several views per scan (schema ``views``: [yaw_deg, left_m]
+                       each, :class:`~i2p_rec_core.mapping.View`; ``view_yaw`` true): how far each row's view
+                       is turned from its scan's camera heading (radians, to the left); the row's pose is
+                       the robot's at the view. Absent: one view per scan, the camera's own (all 0)
 
 This module reads and writes that directory and nothing else; :mod:`i2p_rec_core.mapping` makes a map
 from LiDAR scans. A map is written into a hidden temporary directory beside the target and renamed into
@@ -58,6 +62,7 @@ _SCHEMA = 'schema.json'
 _ARRAYS = ('descriptors', 'poses', 'stamps', 'frame_ids')
 _PCA_ARRAYS = ('pca_mean', 'pca_projection')
 _BEVS = 'bevs.npy'
+_VIEW_YAW = 'view_yaw'
 
 
 @dataclass(frozen=True)
@@ -72,6 +77,7 @@ class MapDatabase:
         schema: the parsed ``schema.json``.
         pca: the map's PCA-whitening (queries go through it), or None.
         bevs: uint8 [N, rows, cols] the scans' BEVs (memory-mapped), or None for a map built without them.
+        view_yaw: float64 [N] each row's view turn (radians; zeros for a map of one view per scan).
         path: the directory it was loaded from (None when built in memory).
         positions: float64 [N, 3], orientations: float64 [N, 4] (qx, qy, qz, qw); derived from ``poses``
             when not given.
@@ -87,12 +93,39 @@ class MapDatabase:
     positions: np.ndarray | None = field(default=None, repr=False)
     orientations: np.ndarray | None = field(default=None, repr=False)
     bevs: np.ndarray | None = field(default=None, repr=False)
+    view_yaw: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.positions is None or self.orientations is None:
             p, q = pose_to_position_quaternion(self.poses)
             object.__setattr__(self, 'positions', p)
             object.__setattr__(self, 'orientations', q)
+        if self.view_yaw is None:
+            object.__setattr__(self, 'view_yaw', np.zeros(len(self.poses)))
+
+    @property
+    def views(self) -> int:
+        """Views per scan (1: the camera's own cone, as the paper's map; schema ``views`` lists them)."""
+        return len(self.schema.get('views', [[0.0, 0.0]]))
+
+    @property
+    def scan_yaw(self) -> np.ndarray:
+        """float64 [N] the heading of each row's scan (the mapping robot's), whatever view the row is."""
+        from .geometry import yaw
+
+        return yaw(self.poses) - self.view_yaw
+
+    def view_lanes(self) -> list[np.ndarray]:
+        """The rows of each view (one turn), in the order a drive along the mapped streets meets them: drive
+        order for views facing the camera's way (within 90 deg), reverse drive order for those facing back,
+        which a stream driving the other way passes (sequence matching, :mod:`~i2p_rec_core.retrieval.sequence`).
+        Rows of one view are assumed stored in drive order, as :func:`~i2p_rec_core.mapping.build_map` does."""
+        lanes = []
+        for turn in np.unique(self.view_yaw):
+            rows = np.flatnonzero(self.view_yaw == turn)
+            back = abs(np.angle(np.exp(1j * turn))) > np.pi / 2
+            lanes.append(rows[::-1] if back else rows)
+        return lanes
 
     def __len__(self) -> int:
         return len(self.descriptors)
@@ -198,9 +231,16 @@ class MapDatabase:
             raise DatabaseError(msg)
         pca = _load_pca(path, schema)
         bevs = _load_bevs(path, schema)
+        view_yaw = None
+        if f'{_VIEW_YAW}.npy' in files:
+            view_yaw = _load_array(path / f'{_VIEW_YAW}.npy')
+            if view_yaw.shape != (n,) or view_yaw.dtype != np.float64 or not np.all(np.isfinite(view_yaw)):
+                msg = (f'{path / _VIEW_YAW}.npy: expected finite float64 [{n}], '
+                       f'got {view_yaw.dtype} {list(view_yaw.shape)}')
+                raise DatabaseError(msg)
         # Positions and quaternions are handed out exactly as stored; the 4x4 poses are rebuilt from them.
         return cls(desc, pose_from_position_quaternion(xyzq[:, :3], xyzq[:, 3:]), arrays['stamps'],
-                   arrays['frame_ids'], schema, pca, path, xyzq[:, :3].copy(), xyzq[:, 3:].copy(), bevs)
+                   arrays['frame_ids'], schema, pca, path, xyzq[:, :3].copy(), xyzq[:, 3:].copy(), bevs, view_yaw)
 
 
 def _read_schema(path: Path) -> dict:
@@ -234,6 +274,8 @@ def _read_schema(path: Path) -> dict:
     names = {f'{a}.npy' for a in _ARRAYS} | ({f'{a}.npy' for a in _PCA_ARRAYS} if schema['pca'] else set())
     if schema.get('bevs'):
         names.add(_BEVS)
+    if schema.get('view_yaw'):
+        names.add(f'{_VIEW_YAW}.npy')
     if set(schema['files']) != names:
         msg = f'{file}: file list {sorted(schema["files"])} is not the expected {sorted(names)}'
         raise DatabaseError(msg)
@@ -272,6 +314,12 @@ def _check_schema_types(schema: dict, file: Path) -> None:
         raise bad('pca', 'null or {"dim_in": integer, "dim_out": integer, "whiten": bool}')
     if not isinstance(schema.get('bevs', False), bool):
         raise bad('bevs', 'true or false')
+    views = schema.get('views', [[0.0, 0.0]])
+    if not (isinstance(views, list) and views and all(
+            isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v) for v in views)):
+        raise bad('views', 'a list of [yaw_deg, left_m] pairs')
+    if not isinstance(schema.get('view_yaw', False), bool):
+        raise bad('view_yaw', 'true or false')
     if not isinstance(schema.get('source', {}), dict):
         raise bad('source', 'an object')
     if schema.get('camera_mount') is not None and not isinstance(schema['camera_mount'], dict):
@@ -378,6 +426,8 @@ def write_map(
     bevs: np.ndarray | None = None,
     camera_mount: CameraMount | None = None,
     skipped: dict[str, int] | None = None,
+    view_yaw: np.ndarray | None = None,
+    views: list | None = None,
 ) -> Path:
     """Write a map directory atomically; returns its path.
 
@@ -394,6 +444,10 @@ def write_map(
         overwrite: replace ``out_dir`` if it is a map (a directory with a map schema); anything else there is
             never replaced.
         skipped: scans left out and why (``{reason: count}``), recorded as ``scans_skipped``.
+        view_yaw: float [N] each row's view turn (radians) for a map of several views per scan (``poses`` are
+            then the turned robots'); None = one view per scan.
+        views: the distinct views, ``[[yaw_deg, left_m], ...]`` (:class:`~i2p_rec_core.mapping.View`), recorded
+            as the schema's ``views`` when a row is not the camera's own view.
     """
     out = Path(out_dir)
     if dtype not in ('float32', 'float16'):
@@ -432,6 +486,15 @@ def write_map(
         'stamps': np.asarray(stamps, dtype=np.float64),
         'frame_ids': np.asarray(frame_ids, dtype=np.int64),
     }
+    if view_yaw is not None:
+        vy = np.asarray(view_yaw, dtype=np.float64)
+        if vy.shape != (n,) or not np.all(np.isfinite(vy)):
+            msg = f'view_yaw must be finite float [{n}] (one per row), got {list(vy.shape)}'
+            raise DatabaseError(msg)
+        if np.any(vy != 0):
+            arrays[_VIEW_YAW] = vy
+    views = [list(map(float, v)) for v in views or []]
+    turned = _VIEW_YAW in arrays or any(v != [0.0, 0.0] for v in views)
     if pca is not None:
         arrays |= {'pca_mean': pca.mean, 'pca_projection': pca.projection}
     if bevs is not None:
@@ -457,6 +520,9 @@ def write_map(
     }
     if camera_mount is not None:
         schema['camera_mount'] = camera_mount.to_dict()
+    if turned:
+        schema['views'] = views
+        schema['view_yaw'] = _VIEW_YAW in arrays
     if skipped:
         schema['scans_skipped'] = {str(k): int(v) for k, v in skipped.items()}
     out.parent.mkdir(parents=True, exist_ok=True)

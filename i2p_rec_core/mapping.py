@@ -16,16 +16,29 @@ from pathlib import Path
 
 import numpy as np
 
-from .bev import BevConfig
+from .bev import BevConfig, bev_image
 from .calib import CameraMount
-from .cloud import CropMode
+from .cloud import CropMode, bev_view_transform, lidar_points
 from .errors import ConfigError, DatabaseError
 from .map import quantize_bevs, write_map
 from .model.base import Describer
-from .pipeline import lidar_bev
 from .retrieval.search import fit_pca
 
-__all__ = ['MapScan', 'build_map', 'kitti_map_scans']
+__all__ = ['DEFAULT_VIEWS', 'MapScan', 'View', 'build_map', 'kitti_map_scans', 'parse_views', 'scan_views',
+           'view_pose']
+
+
+@dataclass(frozen=True)
+class View:
+    """One view of a 360 deg map scan: the mapping camera turned ``yaw`` radians to the left about its vertical
+    and moved ``left_m`` metres to its left (before the turn) — where a camera of another robot would be, e.g.
+    one driving the other way in the next lane."""
+
+    yaw: float = 0.0
+    left_m: float = 0.0
+
+    def to_list(self) -> list[float]:
+        return [round(float(np.degrees(self.yaw)), 6), float(self.left_m)]
 
 
 @dataclass(frozen=True)
@@ -37,12 +50,15 @@ class MapScan:
         pose: float64 [4, 4] base_link -> map.
         stamp: seconds.
         frame: source frame id.
+        view: for a map of several views per scan, which view of it this is; ``pose`` is then the base_link of
+            a robot whose camera sits at the view's place (what an answer from this row gives).
     """
 
     bev: np.ndarray
     pose: np.ndarray
     stamp: float
     frame: int
+    view: View = View()  # the view of the scan this BEV is (see ``View``)
 
 
 def _batches(scans: Iterable[MapScan], size: int) -> Iterator[list[MapScan]]:
@@ -88,7 +104,7 @@ def build_map(
     if batch_size < 1:
         msg = f'batch size must be >= 1, got {batch_size}'
         raise ConfigError(msg)
-    desc, poses, stamps, frames, bevs = [], [], [], [], []
+    desc, poses, stamps, frames, bevs, yaws = [], [], [], [], [], []
     skipped: dict[str, int] = {}
 
     def placed(scan: MapScan) -> bool:
@@ -106,6 +122,7 @@ def build_map(
         poses.extend(np.asarray(s.pose, dtype=np.float64) for s in batch)
         stamps.extend(float(s.stamp) for s in batch)
         frames.extend(int(s.frame) for s in batch)
+        yaws.extend(s.view for s in batch)
     if not desc:
         why = f' ({skipped["empty BEV"]} scans with an empty BEV were left out)' if skipped else ''
         msg = f'no map scans to build a map from{why}'
@@ -118,12 +135,86 @@ def build_map(
     return write_map(out_dir, descriptors, np.stack(poses), np.array(stamps), np.array(frames),
                      describer.identity(), crop=crop, source=source, pca=pca, dtype=dtype, overwrite=overwrite,
                      bevs=np.concatenate(bevs) if store_bevs else None, camera_mount=camera_mount,
-                     skipped=skipped)
+                     skipped=skipped, view_yaw=np.array([v.yaw for v in yaws]),
+                     views=[v.to_list() for v in dict.fromkeys(yaws)])
+
+
+#: the views a map keeps of each scan by default: the camera's own, and the rear seen from one lane to the
+#: left, where the other direction drives in right-hand traffic (left-hand traffic: ``0,180:-3.5``). 3.5 m is
+#: a lane's width (typically 3.25-3.75 m), a prior, not a fitted figure. Chosen on validation town 77 by a rule
+#: written down first (mean cross-drive recall@1 of a same- and an opposite-direction drive, revisit recall
+#: not below today's - 0.01): 0.573 with the camera's view alone, 0.648 with the rear from the camera's own
+#: place, 0.815 with this (docs/design.md, "Views").
+DEFAULT_VIEWS = '0,180:3.5'
+
+
+def parse_views(spec: str | int) -> tuple[View, ...]:
+    """Views from a spec: ``N`` (N evenly spaced headings from the camera's own: 1, 2 = and the rear, 4 = every
+    90 deg) or comma-separated ``YAW[:LEFT]`` (degrees to the left, metres to the left), e.g. ``0,180:3.5`` = the
+    camera's view and the rear view from one lane to the left (the other direction's lane in right-hand traffic).
+    """
+    text = str(spec).strip()
+    if text.isdigit():
+        n = int(text)
+        if not 1 <= n <= 36:
+            msg = f'views: a count from 1 to 36, or YAW[:LEFT],... (degrees, metres); got {spec!r}'
+            raise ConfigError(msg)
+        return tuple(View(2.0 * np.pi * k / n) for k in range(n))
+    views = []
+    for part in text.split(','):
+        yaw_text, _, left_text = part.strip().partition(':')
+        try:
+            yaw_deg, left = float(yaw_text), float(left_text) if left_text else 0.0
+        except ValueError:
+            msg = f'views: bad view {part!r} in {spec!r}: expected YAW[:LEFT] (degrees, metres), e.g. 180:3.5'
+            raise ConfigError(msg) from None
+        if not (np.isfinite(yaw_deg) and np.isfinite(left) and abs(left) <= 20):
+            msg = f'views: view {part!r} must have a finite yaw and a left offset within 20 m'
+            raise ConfigError(msg)
+        views.append(View(float(np.radians(yaw_deg % 360.0)), left))
+    if len(views) > 36 or len(set(views)) != len(views):
+        msg = f'views: at most 36 distinct views, got {spec!r}'
+        raise ConfigError(msg)
+    return tuple(views)
+
+
+def _turn_z(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    return T
+
+
+def view_pose(pose: np.ndarray, view: View, mount: CameraMount | None = None) -> np.ndarray:
+    """float64 [4, 4] the base_link of a robot whose camera sits at the view's place (the mapping camera moved
+    ``left_m`` to its left and turned ``yaw`` about its vertical: its level frame when the rig declares a mount,
+    else base_link, which is the camera's place in KITTI's rig)."""
+    if view.yaw == 0.0 and view.left_m == 0.0:
+        return np.asarray(pose, dtype=np.float64)
+    L = np.eye(4) if mount is None else mount.T_base_level
+    move = np.eye(4)
+    move[1, 3] = view.left_m
+    return np.asarray(pose, dtype=np.float64) @ L @ move @ _turn_z(view.yaw) @ np.linalg.inv(L)
+
+
+def scan_views(
+    points: np.ndarray, T_bev_velo: np.ndarray, camera, config: BevConfig, crop: CropMode | str,
+    pose: np.ndarray, stamp: float, frame: int, views: tuple[View, ...] = (View(),),
+    mount: CameraMount | None = None,
+) -> list[MapScan]:
+    """The MapScans of one LiDAR scan (float [N, >=3] in its own frame, ``T_bev_velo`` into the mapping
+    camera's BEV frame, ``pose`` its base_link in the map): one per view, the BEV seen from the view's place."""
+    out = []
+    for v in views:
+        T = T_bev_velo if v == View() else bev_view_transform(v.yaw, v.left_m) @ T_bev_velo
+        bev = bev_image(lidar_points(points, T, config, camera, crop), config)
+        out.append(MapScan(bev, view_pose(pose, v, mount), float(stamp), int(frame), v))
+    return out
 
 
 def kitti_map_scans(
     sequence, frames: Iterable[int] | None = None, config: BevConfig | None = None,
-    crop: CropMode | str = CropMode.FRUSTUM, workers: int = 1,
+    crop: CropMode | str = CropMode.FRUSTUM, workers: int = 1, views: tuple[View, ...] | str | int = 1,
 ) -> Iterator[MapScan]:
     """MapScan records of a :class:`~i2p_rec_core.datasets.kitti.KittiOdometry` sequence's LiDAR scans, in order.
 
@@ -131,6 +222,8 @@ def kitti_map_scans(
         workers: threads reading + projecting scans ahead of the consumer (numpy and file reads
             release the GIL, so 2 threads on 2 cores keep the describer fed); at most
             ``2 * workers`` scans are in flight, whatever the sequence length.
+        views: views of each 360 deg scan (:class:`View`, or a :func:`parse_views` spec): one MapScan each,
+            scan by scan; 1 = the camera's own view (the paper's map).
 
     Raises DatabaseError when the sequence has no poses (a map needs them).
     """
@@ -142,12 +235,17 @@ def kitti_map_scans(
     crop = CropMode(crop)
     indices = list(range(len(sequence)) if frames is None else frames)
 
-    def one(i: int) -> MapScan:
+    views = views if isinstance(views, tuple) else parse_views(views)
+    mount = sequence.mount
+
+    def one(i: int) -> list[MapScan]:
         f = sequence.frames[i]
-        return MapScan(lidar_bev(f.read_scan(), calib, config, crop), f.pose, f.time, f.index)
+        return scan_views(f.read_scan(), calib.T_bev_velo, calib.camera, config, crop, f.pose, f.time, f.index,
+                          views, mount)
 
     if workers <= 1:
-        yield from map(one, indices)
+        for i in indices:
+            yield from one(i)
         return
     with ThreadPoolExecutor(workers, thread_name_prefix='map-scan') as pool:
         pending: deque = deque()
@@ -157,8 +255,8 @@ def kitti_map_scans(
             if len(pending) >= 2 * workers:
                 break
         while pending:
-            scan = pending.popleft().result()
+            scans = pending.popleft().result()
             nxt = next(it, None)
             if nxt is not None:
                 pending.append(pool.submit(one, nxt))
-            yield scan
+            yield from scans

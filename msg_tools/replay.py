@@ -231,6 +231,7 @@ def build_map_from_bag(
     bag: str | Path, out_map: str | Path, describer: Any, *, topics: ReplayTopics = ReplayTopics(),
     crop: str = 'frustum', pose_slop_s: float = 0.05, overwrite: bool = False, progress: bool = True,
     bev_sink: dict[int, np.ndarray] | None = None, camera_mount: Any = None, base_frame: str = T.BASE_FRAME,
+    views: Any = None,
 ) -> tuple[Path, dict]:
     """A map directory from a bag's LiDAR scans and ground-truth poses; returns (path, report).
 
@@ -241,13 +242,15 @@ def build_map_from_bag(
     scan's float32 BEV (for figures). ``camera_mount``: the mapping camera's mount (a
     :class:`~i2p_rec_core.calib.CameraMount`, ``'tf'`` = ``base_frame`` -> the left CameraInfo's frame from
     the bag's /tf_static, or None = level at base_link): the BEVs are then gravity-aligned, and the mount is
-    recorded in the map's schema.
+    recorded in the map's schema. ``views``: the views kept of each scan (a
+    :func:`~i2p_rec_core.mapping.parse_views` spec or Views; None = the default,
+    :data:`~i2p_rec_core.mapping.DEFAULT_VIEWS`); ``bev_sink`` gets the camera's own view.
     """
     from tqdm import tqdm
 
-    from i2p_rec_core.bev import bev_image
-    from i2p_rec_core.cloud import lidar_points
-    from i2p_rec_core.mapping import MapScan, build_map
+    from i2p_rec_core.mapping import DEFAULT_VIEWS, MapScan, View, build_map, parse_views, scan_views
+
+    views = views if isinstance(views, tuple) else parse_views(DEFAULT_VIEWS if views is None else views)
 
     bag = Path(bag)
     reader = open_reader(bag)
@@ -293,18 +296,19 @@ def build_map_from_bag(
                 if frame not in T_cam_velo:
                     T_cam_velo[frame] = static_transform(small[topics.tf_static], str(info.header.frame_id), frame)
                 T_bev_velo = camera.T_bev_cam @ T_cam_velo[frame]
-                bev = bev_image(lidar_points(points, T_bev_velo, config, camera, crop), config)
                 fid = frame_ids[ordinal] if frame_ids is not None and ordinal < len(frame_ids) else ordinal
+                rows = scan_views(points, T_bev_velo, camera, config, crop, pose, stamp / 1e9, fid, views, mount)
                 if bev_sink is not None:
-                    bev_sink[fid] = bev
-                yield MapScan(bev, pose, stamp / 1e9, fid)
+                    bev_sink[fid] = next((r.bev for r in rows if r.view == View()), rows[0].bev)
+                yield from rows
         finally:
             reader.close()
 
     source = {'dataset': 'rosbag2', 'bag': str(bag), 'cloud_topic': topics.cloud,
               'pose_topic': topics.ground_truth, 'camera_frame': str(info.header.frame_id)}
     t0 = time.perf_counter()
-    it = tqdm(scans(), total=n_clouds, desc='map from bag', unit='scan', disable=not progress, file=sys.stderr)
+    it = tqdm(scans(), total=n_clouds * len(views), desc='map from bag', unit='view', disable=not progress,
+              file=sys.stderr)
     out = build_map(it, describer, out_map, crop=crop, source=source, overwrite=overwrite, camera_mount=mount)
     report = {'map': str(out), 'scans_in_bag': n_clouds, 'skipped': dict(skipped), 'truncated': stats.truncated,
               'seconds': round(time.perf_counter() - t0, 3)}

@@ -94,7 +94,7 @@ def test_overwrite_replaces_only_a_map(kitti_dir, tmp_path, capsys):
                  '--out', str(m)]) == 0
     assert main(['build-map', '--kitti-root', str(kitti_dir), '--frames', '0:5', '--descriptor', 'training-free',
                  '--out', str(m), '--overwrite']) == 0
-    assert len(MapDatabase.load(m)) == 5
+    assert len(MapDatabase.load(m)) == 10  # 5 scans, 2 views each (the default)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith('.')]  # no partial or old directory left
 
 
@@ -116,9 +116,9 @@ def test_empty_and_invalid_scans_are_skipped_and_counted(kitti_dir, tmp_path, ca
     assert main(['build-map', '--kitti-root', str(root), '--frames', '0:6', '--descriptor', 'training-free',
                  '--out', str(tmp_path / 'map')]) == 0
     err = capsys.readouterr().err
-    assert 'warning: 2 scan(s) left out: empty BEV' in err
+    assert 'warning: 4 scan view(s) left out: empty BEV' in err  # 2 scans x 2 views
     db = MapDatabase.load(tmp_path / 'map')  # the map loads
-    assert list(db.frame_ids) == [0, 1, 3, 5] and db.schema['scans_skipped'] == {'empty BEV': 2}
+    assert list(db.frame_ids) == [0, 0, 1, 1, 3, 3, 5, 5] and db.schema['scans_skipped'] == {'empty BEV': 4}
 
 
 def test_a_run_after_a_killed_one_leaves_no_partial_directory(kitti_dir, tmp_path):

@@ -249,7 +249,7 @@ def test_cli_build_map_and_localize(kitti_dir, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert 'scans/s' in printed and '26 scans' in printed
     db = MapDatabase.load(out)
-    assert len(db) == 26 and db.frame_ids.tolist() == list(range(0, 51, 2))
+    assert len(db) == 2 * 26 and db.frame_ids.tolist() == [f for f in range(0, 51, 2) for _ in '01']  # 2 views
     assert db.schema['source']['sequence'] == '04' and db.schema['source']['frames'] == '0:51:2'
     # PCA-whitened float16 map: queries are projected through the stored PCA.
     small = tmp_path / 'pca'

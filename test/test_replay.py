@@ -158,7 +158,7 @@ def test_map_from_bag_equals_map_from_kitti(sample):
     assert cli_main(['replay', '--bag', str(bag), '--map', str(bag_map), '--build-map-from-bag', '--model',
                      'training-free', '--out', str(out), '--top-k', '3', '--no-progress']) == 0
     a, b = MapDatabase.load(kitti_map), MapDatabase.load(bag_map)
-    assert np.array_equal(a.frame_ids, b.frame_ids) and len(a) == 11
+    assert np.array_equal(a.frame_ids, b.frame_ids) and len(a) == 22  # 11 scans x 2 views
     assert np.allclose(a.poses, b.poses, atol=1e-6)
     # The Velodyne -> camera transform went through /tf_static quaternions: the BEVs match to the cell.
     assert np.allclose(a.descriptors, b.descriptors, atol=1e-3)

@@ -183,7 +183,7 @@ def test_train_and_evaluate_cli(tiny_town, tmp_path, capsys):
     for key in ('recall@1', 'recall@1%', 'recall_at_n', 'threshold_sweep', 'random_recall@1', 'top1_error_m',
                 'timing_ms', 'exact@1'):
         assert key in r
-    assert r['describer'] == 'netvlad' and r['queries'] == r['map_size']
+    assert r['describer'] == 'netvlad' and 2 * r['queries'] == r['map_size']  # 2 views a scan
     by_heading = r['recall@1_by_heading']
     assert list(by_heading) == ['0-30', '30-60', '60-90', '90-180']
     answerable = r['queries'] - r['queries_without_positive']
@@ -198,7 +198,7 @@ def test_train_and_evaluate_cli(tiny_town, tmp_path, capsys):
                  '--json', str(report)]) == 0
     r = json.loads(report.read_text())
     assert r['exclude_seconds'] == 0.5 and r['protocol'] == 'revisit' and 'exact@1' not in r
-    assert r['check'] == {'applied': True, 'k': 10, 'radius_m': 5.0} and r['timing_ms']['check'] > 0
+    assert r['check'] == {'applied': True, 'k': 10, 'radius_m': 5.0, 'shift_m': 0.0} and r['timing_ms']['check'] > 0
     assert main([*evaluate, '--frames', '0:30:3', '--check-k', '0', '--json', str(report)]) == 0
     r = json.loads(report.read_text())
     assert not r['check']['applied'] and r['timing_ms']['check'] == 0.0
@@ -218,6 +218,8 @@ def test_paper_table_check_rows(tiny_town, tmp_path):
              '--cache-dir', str(tmp_path / 'cache'), '--out', str(tmp_path / 't.md')]
     assert main([*table, '--json', str(tmp_path / 't.json')]) == 0
     rows = json.loads((tmp_path / 't.json').read_text())
+    costs = rows.pop('map_costs')
+    assert costs['1'][next(iter(costs['1']))]['rows_per_scan'] == 1
     assert set(rows) == {'I2P (netvlad) | oracle', 'I2P (netvlad) + BEV check | oracle',
                          'training-free | oracle', 'training-free + BEV check | oracle'}
     for cells in rows.values():
@@ -225,7 +227,8 @@ def test_paper_table_check_rows(tiny_town, tmp_path):
         assert 0.0 <= same['exact@1'] <= 1.0
     assert '| training-free + BEV check | oracle |' in (tmp_path / 't.md').read_text()
     assert main([*table, '--check-k', '0', '--json', str(tmp_path / 't0.json')]) == 0
-    assert set(json.loads((tmp_path / 't0.json').read_text())) == {'I2P (netvlad) | oracle', 'training-free | oracle'}
+    assert set(json.loads((tmp_path / 't0.json').read_text())) == {'I2P (netvlad) | oracle', 'training-free | oracle',
+                                                                   'map_costs'}
 
 
 def test_train_cli_fuses_the_grid_and_the_map_uses_it(tiny_town, tmp_path):

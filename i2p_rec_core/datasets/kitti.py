@@ -12,6 +12,7 @@ camera's mount, which makes its BEV gravity-aligned (:class:`~i2p_rec_core.calib
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -24,6 +25,7 @@ from ..errors import DataError
 
 __all__ = [
     'OPTICAL_TO_FLU',
+    'CommonFrame',
     'KittiFrame',
     'KittiOdometry',
     'parse_frames',
@@ -164,6 +166,29 @@ class KittiFrame:
         return read_velodyne(self.velodyne)
 
 
+@dataclass(frozen=True)
+class CommonFrame:
+    """A frame several drives share (a town's): ``name`` tells which, ``T_common_base0`` float64 [4, 4] is the
+    sequence's first base_link in it, so ``T_common_base0 @ pose`` puts a frame's pose there."""
+
+    name: str
+    T_common_base0: np.ndarray
+
+    def to_dict(self) -> dict:
+        return {'name': self.name, 'T_common_base0': [float(v) for v in self.T_common_base0[:3].ravel()]}
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = 'common_frame') -> CommonFrame:
+        values = d.get('T_common_base0') if isinstance(d, dict) else None
+        if (not isinstance(d, dict) or not isinstance(d.get('name'), str) or not isinstance(values, list)
+                or len(values) != 12 or not all(isinstance(v, (int, float)) for v in values)):
+            msg = f'{where}: expected {{"name": str, "T_common_base0": 12 numbers}}, got {d!r}'
+            raise DataError(msg)
+        T = np.eye(4)
+        T[:3] = np.asarray(values, dtype=np.float64).reshape(3, 4)
+        return cls(d['name'], T)
+
+
 class KittiOdometry:
     """A KITTI odometry sequence: ``root/sequences/XX/{image_2,image_3,velodyne,calib.txt,times.txt}``
     and ``root/poses/XX.txt``."""
@@ -236,6 +261,32 @@ class KittiOdometry:
             return None
         raw = read_kitti_odometry_calib(self.seq_dir / 'calib.txt', self.image_size)
         return CameraMount(self._T_base_cam0 @ raw.T_cam0_cam)
+
+    @cached_property
+    def common_frame(self) -> CommonFrame | None:
+        """The frame this sequence shares with other drives of the same place, when it declares one: a
+        synthetic town's (synth.json ``T_town_base0``, the first frame's base_link in the town). None otherwise
+        (a KITTI sequence's poses start at its own first frame)."""
+        path = self.seq_dir / 'synth.json'
+        if not path.is_file():
+            return None
+        try:
+            meta = json.loads(path.read_text())
+        except (OSError, ValueError) as err:
+            msg = f'{path}: not a readable JSON file ({err})'
+            raise DataError(msg) from None
+        if not isinstance(meta, dict) or 'T_town_base0' not in meta:
+            return None
+        values = meta['T_town_base0']
+        if (not isinstance(values, list) or len(values) != 12
+                or not all(isinstance(v, (int, float)) and np.isfinite(v) for v in values)):
+            msg = f'{path}: T_town_base0 must be 12 finite numbers (a 3x4 pose), got {values!r}'
+            raise DataError(msg)
+        T = np.eye(4)
+        T[:3] = np.asarray(values, dtype=np.float64).reshape(3, 4)
+        name = (f"synth town {meta.get('town_seed')} {'x'.join(map(str, meta.get('blocks', [])))} "
+                f"format {meta.get('format_version')}")
+        return CommonFrame(name, T)
 
     def read_pair(self, frame: KittiFrame) -> tuple[np.ndarray, np.ndarray]:
         """Left and right RGB images of a frame, checked to be of one size."""

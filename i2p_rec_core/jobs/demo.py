@@ -173,7 +173,8 @@ def run_demo(out: Path, kitti_root: Path | None, synthetic: bool, frames: int | 
     summary = {
         'source': source,
         'frames': conv.frames,
-        'map_scans': len(db),
+        'map_scans': len(np.unique(db.frame_ids)),
+        'map_rows': len(db),  # map_scans x views
         'descriptor': describer.kind,
         'recall@1': m['recall@1'],
         'recall@1%': m['recall@1%'],

@@ -36,16 +36,20 @@ import numpy as np
 from ..errors import ConfigError
 
 __all__ = [
+    'DIRECTIONS',
     'HEADING_EDGES_DEG',
     'PRECISIONS',
     'THRESHOLDS',
     'TOP_N',
     'Evaluation',
     'confidence_metrics',
+    'cross_drive_transform',
+    'direction_recall',
     'distance_matrix',
     'error_stats',
     'evaluate_retrieval',
     'exclude_by_time',
+    'heading_errors',
     'heading_recall',
     'one_percent_n',
     'positives_mask',
@@ -267,6 +271,82 @@ def heading_recall(
     return out
 
 
+#: named direction buckets of a revisit (degrees between the query's heading and its best-aligned positive's)
+DIRECTIONS: tuple[tuple[str, float, float], ...] = (('same', 0.0, 45.0), ('crossing', 45.0, 135.0),
+                                                      ('opposite', 135.0, 180.0))
+
+
+def direction_recall(
+    predictions: np.ndarray, query_xyz: np.ndarray, map_xyz: np.ndarray, query_yaw: np.ndarray,
+    map_yaw: np.ndarray, thresholds: Sequence[float] = (10.0, 3.0), candidates: np.ndarray | None = None,
+) -> dict[str, dict]:
+    """recall@1 of the queries by the direction they revisit a place in: same, crossing or opposite.
+
+    A query's direction is the heading difference to its best-aligned map row within the first threshold
+    (positives, :func:`heading_recall`'s rule), so a drive the other way on one street is ``opposite``
+    and a pass through a junction on the cross street ``crossing``. Each bucket reports its answerable
+    queries and recall@1 at every threshold (``recall@1`` for the first, ``recall@1_at_{t}m`` for the
+    others, over the bucket's queries answerable at that threshold).
+    """
+    dist = distance_matrix(query_xyz, map_xyz)
+    qy = np.asarray(query_yaw, dtype=np.float64)
+    my = np.asarray(map_yaw, dtype=np.float64)
+    turn = np.degrees(np.abs(np.angle(np.exp(1j * (qy[:, None] - my[None, :])))))
+    pos0 = positives_mask(dist, thresholds[0], candidates)
+    best = np.where(pos0, turn, np.inf).min(axis=1)
+    pred = np.asarray(predictions, dtype=np.int64)
+    top1 = pred[:, 0]
+    out: dict[str, dict] = {}
+    for name, lo, hi in DIRECTIONS:
+        sel = pos0.any(1) & (best >= lo) & ((best < hi) if hi < 180 else (best <= hi))
+        entry: dict = {'queries': int(sel.sum())}
+        for j, t in enumerate(thresholds):
+            pos = positives_mask(dist, t, candidates)
+            ok = sel & pos.any(1)
+            right = np.where(top1 >= 0, pos[np.arange(len(pred)), np.clip(top1, 0, None)], False)
+            key = 'recall@1' if j == 0 else f'recall@1_at_{t:g}m'
+            entry[key] = float(right[ok].mean()) if ok.any() else None
+        out[name] = entry
+    return out
+
+
+def heading_errors(answer_yaw: np.ndarray, query_yaw: np.ndarray, correct: np.ndarray,
+                   within_deg: float = 15.0) -> dict:
+    """How far the answers' headings are from the truth, over the right answers (``correct`` bool [Q]).
+
+    Returns ``{"median", "p90", "within_15deg"}`` (degrees, and the share of right answers within
+    ``within_deg``); NaN / None when no answer is right.
+    """
+    a = np.asarray(answer_yaw, dtype=np.float64)
+    q = np.asarray(query_yaw, dtype=np.float64)
+    ok = np.asarray(correct, dtype=bool) & np.isfinite(a)
+    err = np.degrees(np.abs(np.angle(np.exp(1j * (a[ok] - q[ok])))))
+    key = f'within_{within_deg:g}deg'
+    if not len(err):
+        return {'median': float('nan'), 'p90': float('nan'), key: None}
+    return {'median': float(np.median(err)), 'p90': float(np.percentile(err, 90)),
+            key: float((err <= within_deg).mean())}
+
+
+def cross_drive_transform(map_frame, query_frame, map_where: str, query_where: str) -> np.ndarray:
+    """float64 [4, 4] the query drive's frame -> the map drive's, through the frame both declare (a synthetic
+    town's, :class:`~i2p_rec_core.datasets.kitti.CommonFrame`); ``*_where`` name their sources in errors.
+
+    Raises DataError when either declares none or they are not the same place."""
+    from ..errors import DataError
+
+    for frame, where in ((map_frame, map_where), (query_frame, query_where)):
+        if frame is None:
+            msg = (f'cross-drive: {where} declares no common frame (a synthetic town\'s synth.json T_town_base0; '
+                   'regenerate it, and build its map, with this version)')
+            raise DataError(msg)
+    if query_frame.name != map_frame.name:
+        msg = (f'cross-drive: the map is of "{map_frame.name}" ({map_where}), the queries of '
+               f'"{query_frame.name}" ({query_where}): not the same place')
+        raise DataError(msg)
+    return np.linalg.inv(map_frame.T_common_base0) @ query_frame.T_common_base0
+
+
 def rank_with_mask(
     order: np.ndarray, candidates: np.ndarray | None, k: int,
 ) -> np.ndarray:
@@ -328,6 +408,7 @@ def evaluate_retrieval(
     query_yaw: np.ndarray | None = None,
     map_yaw: np.ndarray | None = None,
     confidence: np.ndarray | None = None,
+    answer_yaw: np.ndarray | None = None,
 ) -> Evaluation:
     """Every metric of the issue from one ranking.
 
@@ -343,6 +424,8 @@ def evaluate_retrieval(
             ``recall@1_by_heading`` (:func:`heading_recall`).
         confidence: float [Q] each query's confidence in its top-1; when given the report gets
             ``confidence`` (:func:`confidence_metrics` over the answerable queries).
+        answer_yaw: float [Q] the heading each top-1 answer gives the query (radians; NaN = none); with
+            ``query_yaw`` the report gets ``top1_heading_error_deg`` (:func:`heading_errors`).
     Returns:
         Evaluation with report keys ``recall@1``, ``recall@1%``, ``recall_at_n``, ``threshold_sweep``,
         ``random_recall@1``, ``top1_error_m`` and counts.
@@ -377,6 +460,10 @@ def evaluate_retrieval(
         report['confidence'] = confidence_metrics(conf[ans], correct[ans])
     if query_yaw is not None and map_yaw is not None:
         report['recall@1_by_heading'] = heading_recall(pred, pos, query_yaw, map_yaw)
+        report['recall@1_by_direction'] = direction_recall(pred, query_xyz, map_xyz, query_yaw, map_yaw,
+                                                           (float(threshold), 3.0), candidates)
+    if answer_yaw is not None and query_yaw is not None:
+        report['top1_heading_error_deg'] = heading_errors(answer_yaw, query_yaw, correct)
     if query_frames is not None and map_frames is not None:
         mf = np.asarray(map_frames, dtype=np.int64)
         qf = np.asarray(query_frames, dtype=np.int64)
@@ -414,7 +501,7 @@ def replay_metrics(replay, database, threshold_m: float = 10.0) -> dict | None:
     conf = np.array([np.nan if f.confidence is None else f.confidence for f in frames])
     ev = evaluate_retrieval(pred[ok], gt[ok, :3, 3], database.positions, threshold=threshold_m,
                             query_frames=qf[ok], map_frames=database.frame_ids,
-                            query_yaw=yaw(gt[ok]), map_yaw=yaw(database.poses), confidence=conf[ok])
+                            query_yaw=yaw(gt[ok]), map_yaw=database.scan_yaw, confidence=conf[ok])
     report = dict(ev.report)
     report['frames_with_ground_truth'] = int(ok.sum())
     report['correct_top1'] = [bool(c) for c in ev.correct]

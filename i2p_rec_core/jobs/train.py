@@ -47,11 +47,13 @@ __all__ = [
     'REPRESENTATIONS',
     'DataSpec',
     'FrameSet',
+    'MapViews',
     'TrainConfig',
     'build_model',
     'describe_frames',
     'lazy_triplet_loss',
     'load_frame_set',
+    'map_views',
     'sample_points',
     'train',
     'triplet_candidates',
@@ -288,6 +290,69 @@ def load_frame_set(
                             lidar_bev=lidar, anchor_points=anchor_pts, lidar_points=lidar_pts)
         atomic_write_bytes(path, buf.getvalue())
     return fs
+
+
+@dataclass(frozen=True)
+class MapViews:
+    """The map side of a frame set with several views per scan (:func:`~i2p_rec_core.mapping.parse_views`):
+    row ``i * V + k`` is scan ``i``'s view ``k``, as ``build-map --views`` stores them.
+
+    Attributes: frames, times [N*V]; poses [N*V, 4, 4] the robot at each view (its answer); view_yaw [N*V];
+    lidar_bev [N*V, rows, cols]; lidar_points [N*V, P, 3].
+    """
+
+    frames: np.ndarray
+    times: np.ndarray
+    poses: np.ndarray
+    view_yaw: np.ndarray
+    lidar_bev: np.ndarray
+    lidar_points: np.ndarray
+
+    def lidar(self, representation: str) -> np.ndarray:
+        return self.lidar_bev if representation == 'bev' else self.lidar_points
+
+    @property
+    def positions(self) -> np.ndarray:
+        return self.poses[:, :3, 3]
+
+    @property
+    def scan_yaw(self) -> np.ndarray:
+        return pose_yaw(self.poses) - self.view_yaw
+
+
+def map_views(fs: FrameSet, spec: DataSpec, views, bev_config: BevConfig | None = None, crop: str = 'frustum',
+              num_points: int = 2048, progress: bool = True) -> MapViews:
+    """:class:`MapViews` of a frame set's LiDAR scans: the camera's own view from ``fs`` (cached), the others
+    projected from the scans (``views``: Views or a parse_views spec); point sets sampled as load_frame_set's."""
+    from tqdm import tqdm
+
+    from ..cloud import bev_view_transform, lidar_points
+    from ..datasets.kitti import KittiOdometry
+    from ..mapping import View, parse_views, view_pose
+
+    views = views if isinstance(views, tuple) else parse_views(views)
+    bev_config = bev_config or BevConfig()
+    seq = KittiOdometry(spec.root, spec.sequence)
+    calib, mount = seq.calib, seq.mount
+    n, nv = len(fs), len(views)
+    bevs = np.zeros((n * nv, *bev_config.shape), np.float32)
+    pts = np.zeros((n * nv, fs.lidar_points.shape[1] if n else num_points, 3), np.float32)
+    poses = np.zeros((n * nv, 4, 4))
+    for i, frame_id in enumerate(tqdm(fs.frames, desc=f'views {spec}', unit='scan', disable=not progress or None)):
+        scan = None
+        for k, v in enumerate(views):
+            r = i * nv + k
+            poses[r] = view_pose(fs.poses[i], v, mount)
+            if v == View():
+                bevs[r], pts[r] = fs.lidar_bev[i], fs.lidar_points[i]
+                continue
+            scan = seq.frames[int(frame_id)].read_scan() if scan is None else scan
+            cloud = lidar_points(scan, bev_view_transform(v.yaw, v.left_m) @ calib.T_bev_velo, bev_config,
+                                 calib.camera, crop)
+            bevs[r] = bev_image(cloud, bev_config)
+            pts[r] = sample_points(cloud, pts.shape[1], np.random.default_rng([int(frame_id), k]))
+    return MapViews(np.repeat(fs.frames, nv), np.repeat(fs.times, nv), poses,
+                    np.tile([v.yaw for v in views], n).astype(np.float64), bevs, pts)
 
 
 def triplet_candidates(fs: FrameSet, config: TrainConfig) -> tuple[list[np.ndarray], list[np.ndarray]]:

@@ -22,7 +22,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..model.training_free import center_and_normalize
 
-__all__ = ['VerifyConfig', 'bev_features', 'verify_ranking']
+__all__ = ['VerifyConfig', 'bev_features', 'shifted_cosines', 'verify_ranking']
 
 
 @dataclass(frozen=True)
@@ -32,13 +32,19 @@ class VerifyConfig:
 
     k: int = 10
     radius_m: float = 5.0
+    #: also try the query BEV shifted by up to this many metres in x and y (0 = aligned only): the score is
+    #: the best cosine over the shifts, found by FFT cross-correlation
+    shift_m: float = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.k, int) or isinstance(self.k, bool) or self.k < 0:
             msg = f'BEV check k must be an integer >= 0, got {self.k!r}'
             raise ConfigError(msg)
-        if not np.isfinite(self.radius_m) or self.radius_m < 0:
-            msg = f'BEV check radius must be a finite number of metres >= 0, got {self.radius_m!r}'
+        if not (self.radius_m >= 0):  # inf: every checked candidate may take the top-1's place
+            msg = f'BEV check radius must be a number of metres >= 0 (inf allowed), got {self.radius_m!r}'
+            raise ConfigError(msg)
+        if not np.isfinite(self.shift_m) or not 0 <= self.shift_m <= 20:
+            msg = f'BEV check shift must be 0 to 20 m, got {self.shift_m!r}'
             raise ConfigError(msg)
 
     @property
@@ -55,12 +61,43 @@ def bev_features(bevs: np.ndarray) -> np.ndarray:
     return center_and_normalize(b.reshape(len(b), -1).astype(np.float32))
 
 
+def shifted_cosines(query: np.ndarray, candidates: np.ndarray, shift_cells: int) -> tuple[np.ndarray, np.ndarray]:
+    """Best cosine of each candidate BEV with the query BEV shifted by up to ``shift_cells`` cells each way.
+
+    Both are mean-removed and L2-normalised over the whole image (as :func:`bev_features`), so the aligned
+    cosine (shift 0) is :func:`bev_features`'s; shifted ones count the overlap only. Linear (not circular)
+    correlation by zero-padded FFTs.
+
+    Args:
+        query: [rows, cols] BEV.  candidates: [M, rows, cols] BEVs.
+    Returns:
+        (float32 [M] best cosines, int [M, 2] the (row, col) shift of the query that gives them).
+    """
+    rows, cols = np.shape(query)
+    q = bev_features(np.asarray(query)[None])[0].reshape(rows, cols)
+    c = bev_features(candidates).reshape(len(candidates), rows, cols)
+    if shift_cells <= 0:
+        return (c.reshape(len(c), -1) @ q.ravel()).astype(np.float32), np.zeros((len(c), 2), dtype=np.int64)
+    size = (rows + shift_cells, cols + shift_cells)
+    fq = np.fft.rfft2(q, size)
+    fc = np.fft.rfft2(c, size)
+    corr = np.fft.irfft2(np.conj(fc) * fq[None], size)  # corr[d] = sum_x c[x] q[x + d], circular over size
+    r = np.r_[0:shift_cells + 1, -shift_cells:0] % size[0]
+    k = np.r_[0:shift_cells + 1, -shift_cells:0] % size[1]
+    window = corr[:, r][:, :, k].reshape(len(c), -1)
+    best = np.argmax(window, axis=1)
+    shifts = np.stack([np.r_[0:shift_cells + 1, -shift_cells:0][best // len(k)],
+                       np.r_[0:shift_cells + 1, -shift_cells:0][best % len(k)]], axis=1)
+    return window[np.arange(len(c)), best].astype(np.float32), shifts
+
+
 def verify_ranking(
     ranked: np.ndarray,
     query_bevs: np.ndarray,
     map_bevs: np.ndarray,
     map_xyz: np.ndarray,
     config: VerifyConfig | None = None,
+    cell_m: float = 0.4,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Re-order each query's first candidates by the BEV check.
 
@@ -85,6 +122,7 @@ def verify_ranking(
     xyz = np.asarray(map_xyz, dtype=np.float64)
     k = min(config.k, out.shape[1])
     q = bev_features(query_bevs)
+    shift_cells = round(config.shift_m / cell_m) if config.shift_m > 0 else 0
     for i in range(len(out)):
         top = out[i, :k]
         top = top[top >= 0]
@@ -92,7 +130,10 @@ def verify_ranking(
             continue
         near = np.linalg.norm(xyz[top] - xyz[top[0]], axis=1) <= config.radius_m
         cand = top[near]
-        s = bev_features(map_bevs[cand]) @ q[i]
+        if shift_cells:
+            s, _ = shifted_cosines(np.asarray(query_bevs[i]), np.asarray(map_bevs[cand]), shift_cells)
+        else:
+            s = bev_features(map_bevs[cand]) @ q[i]
         order = np.argsort(-s, kind='stable')
         # Candidates outside the radius keep their places; the checked ones fill the others, best first.
         slots = np.flatnonzero(near)

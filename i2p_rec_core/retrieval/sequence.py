@@ -14,7 +14,8 @@ docs/experiments.md): through ``i2p-rec evaluate``, revisit recall@1 0.948 -> 0.
 (every 3rd frame) with length 10; 3 and 5 gained less. On the test towns, measured once afterwards, it was
 mixed (town 09 0.914 -> 0.904, town 91 0.789 -> 0.817), and the answers kept at 99 % precision rose on both.
 Off by default (length 1): it assumes frames arrive in order, at roughly the map's spacing or up to twice
-it, from a drive along mapped roads.
+it, from a drive along mapped roads. On a map of several views per scan the lines run within each view's rows
+(a "lane"): a stream driving the mapped street the other way meets the rear views in reverse drive order.
 """
 
 from __future__ import annotations
@@ -54,17 +55,26 @@ class SequenceConfig:
         return int(self.length) > 1
 
 
-def sequence_distances(history: np.ndarray, velocities: tuple[float, ...]) -> np.ndarray:
+def sequence_distances(history: np.ndarray, velocities: tuple[float, ...],
+                       lanes: list[np.ndarray] | None = None) -> np.ndarray:
     """float64 [M]: for each map row, the smallest mean distance along a line ending there.
 
     Args:
         history: float [n, M] descriptor distances of the last n queries to every map row, oldest first.
         velocities: map rows per query frame to try.
+        lanes: for a map of several views per scan, the rows of each view in the order a query stream meets
+            them (int arrays that partition the rows; :meth:`~i2p_rec_core.map.MapDatabase.view_lanes`): lines
+            run within a lane. None: one lane, every row in map order.
     """
     h = np.asarray(history, dtype=np.float64)
     if h.ndim != 2 or len(h) == 0:
         msg = f'history must be [n >= 1, M], got shape {h.shape}'
         raise ConfigError(msg)
+    if lanes is not None:
+        out = np.full(h.shape[1], np.inf)
+        for lane in lanes:
+            out[lane] = sequence_distances(h[:, lane], velocities)
+        return out
     n, m = h.shape
     rows = np.arange(m)
     best = np.full(m, np.inf)
@@ -83,8 +93,9 @@ def sequence_distances(history: np.ndarray, velocities: tuple[float, ...]) -> np
 class SequenceMatcher:
     """The history of one query stream; :meth:`push` adds the newest query and scores the map."""
 
-    def __init__(self, config: SequenceConfig) -> None:
+    def __init__(self, config: SequenceConfig, lanes: list[np.ndarray] | None = None) -> None:
         self.config = config
+        self.lanes = lanes  # see sequence_distances
         self._history: deque[np.ndarray] = deque(maxlen=int(config.length))
         self._last_stamp: float | None = None
 
@@ -106,4 +117,4 @@ class SequenceMatcher:
             self.reset()
         self._last_stamp = stamp
         self._history.append(d)
-        return sequence_distances(np.stack(self._history), self.config.velocities)
+        return sequence_distances(np.stack(self._history), self.config.velocities, self.lanes)

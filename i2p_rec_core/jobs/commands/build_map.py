@@ -26,6 +26,12 @@ an interrupted build leaves no map. Descriptor: --model PATH (a checkpoint), or 
 training-free | default (default: the shipped model i2p_rec_core/data/i2p_fused_bev.pt when it is
 installed, else training-free). Prints scans/s at the end. A sequence whose calib.txt declares the
 rig's camera mount (T_base_cam0) gets gravity-aligned BEVs, and the mount is recorded in the schema.
+
+--views: the views kept of each 360 deg scan, one map row each (OUT/view_yaw.npy): the camera's cone
+turned to other headings and moved sideways. The default, 0,180:3.5, keeps the camera's view and the
+rear seen from the next lane to the left, so a street driven the other way is recognised and the
+answer's pose is that lane's, heading the other way. Map size and search time grow with the number
+of views (2x by default); --views 1 gives the paper's map of the camera's cone alone.
 """
 
 
@@ -49,6 +55,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='replace an existing map at --out (only a map directory: anything else is refused)')
     p.add_argument('--no-bevs', action='store_true',
                    help='do not store the scans\' BEVs (smaller map; queries then get no BEV check)')
+    p.add_argument('--views', default=None,
+                   help='views of each 360 deg scan: a count (1 = the camera\'s cone only, the paper\'s map; 2 = '
+                        'and the rear; 4 = every 90 deg) or YAW[:LEFT],... in degrees and metres to the left '
+                        '(default: 0,180:3.5 = the camera\'s view and the rear seen from one lane to the left, '
+                        'where the other direction drives in right-hand traffic; 0,180:-3.5 for left-hand '
+                        'traffic)')
 
 
 def run(args: argparse.Namespace) -> int:
@@ -56,12 +68,13 @@ def run(args: argparse.Namespace) -> int:
     import sys
     import time
 
+    import numpy as np
     from tqdm import tqdm
 
     from ...datasets.kitti import KittiOdometry, parse_frames
     from ...errors import DatabaseError
     from ...map import is_map_dir
-    from ...mapping import build_map, kitti_map_scans
+    from ...mapping import DEFAULT_VIEWS, build_map, kitti_map_scans, parse_views
     from ...model.checkpoint import load_describer
 
     if args.out.exists() and not args.overwrite:
@@ -73,19 +86,26 @@ def run(args: argparse.Namespace) -> int:
     seq = KittiOdometry(args.kitti_root, args.sequence)
     frames = parse_frames(args.frames, len(seq))
     describer = load_describer(args.model if args.model is not None else args.descriptor)
-    scans = kitti_map_scans(seq, frames, describer.bev_config, args.crop, workers=args.workers)
+    views = parse_views(DEFAULT_VIEWS if args.views is None else args.views)
+    scans = kitti_map_scans(seq, frames, describer.bev_config, args.crop, workers=args.workers, views=views)
     source = {'dataset': 'kitti_odometry', 'root': str(args.kitti_root), 'sequence': seq.sequence,
               'frames': args.frames or ':'}
+    if seq.common_frame is not None:  # a town's drives share it: cross-drive evaluation needs it
+        source['common_frame'] = seq.common_frame.to_dict()
     t0 = time.perf_counter()
-    out = build_map(tqdm(scans, total=len(frames), desc='build-map', unit='scan', disable=None), describer,
+    out = build_map(tqdm(scans, total=len(frames) * len(views), desc='build-map', unit='view', disable=None),
+                    describer,
                     args.out, batch_size=args.batch_size, pca_dim=args.pca_dim, whiten=not args.no_whiten,
                     dtype='float16' if args.float16 else 'float32', crop=args.crop, source=source,
                     overwrite=args.overwrite, store_bevs=not args.no_bevs, camera_mount=seq.mount)
     dt = time.perf_counter() - t0
     dim = args.pca_dim or describer.dim
     skipped = json.loads((out / 'schema.json').read_text()).get('scans_skipped') or {}
+    what = 'scan view(s)' if len(views) > 1 else 'scan(s)'  # with several views, a row is one view of a scan
     for reason, n in skipped.items():
-        print(f'i2p-rec build-map: warning: {n} scan(s) left out: {reason}', file=sys.stderr)
-    print(f'built {out}: {len(frames) - sum(skipped.values())} scans, {describer.kind} descriptor, dim {dim}, '
-          f'{dt:.2f} s, {len(frames) / dt:.1f} scans/s')
+        print(f'i2p-rec build-map: warning: {n} {what} left out: {reason}', file=sys.stderr)
+    frame_ids = np.load(out / 'frame_ids.npy')
+    rows = f' ({len(frame_ids)} rows: {len(views)} views)' if len(views) > 1 else ''
+    print(f'built {out}: {len(np.unique(frame_ids))} scans{rows}, {describer.kind} '
+          f'descriptor, dim {dim}, {dt:.2f} s, {len(frames) / dt:.1f} scans/s')
     return 0

@@ -28,8 +28,11 @@ def add_check_arguments(parser: argparse.ArgumentParser) -> None:
                              'top-1 by full-resolution BEV similarity (needs a map that stores BEVs; '
                              '0 = off; default: %(default)s)')
     parser.add_argument('--check-radius', type=float, default=5.0,
-                        help='BEV check radius in metres: how far the check may move the answer '
-                             '(default: %(default)s)')
+                        help='BEV check radius in metres: how far the check may move the answer; inf lets any '
+                             'checked candidate take the top-1\'s place (default: %(default)s)')
+    parser.add_argument('--check-shift', type=float, default=0.0,
+                        help='BEV check: also try the query BEV shifted by up to this many metres, scoring each '
+                             'candidate by its best shift (0 = aligned only; default: %(default)s)')
 
 
 def add_gate_arguments(parser: argparse.ArgumentParser) -> None:
@@ -53,7 +56,7 @@ def check_config(args: argparse.Namespace):
     """The VerifyConfig of --check-k / --check-radius."""
     from ...retrieval.check import VerifyConfig
 
-    return VerifyConfig(int(args.check_k), float(args.check_radius))
+    return VerifyConfig(int(args.check_k), float(args.check_radius), float(getattr(args, 'check_shift', 0.0)))
 
 
 def write_json(obj: object, path: str | Path) -> None:

@@ -19,6 +19,10 @@ Protocols:
   revisit    a place seen again later: the map comes from another drive/pass of the same town
              (then every map row is a candidate), or from the same sequence, when map rows within
              --exclude-seconds of the query are removed from its ranking.
+  cross-drive  the map is another drive of the same place (a synthetic town's drives, `i2p-rec synth
+             --route-seed/--reverse`): the query poses are brought into the map's frame through the
+             frame both sequences declare (synth.json T_town_base0, recorded in the map's schema);
+             every map row is a candidate.
 A map row is a positive when it lies within --threshold m of the query (default 10 m).
 Queries with no positive in the map are left out of the recalls (counted in the JSON).
 
@@ -27,6 +31,9 @@ threshold_sweep {5..50 m: recall@1}, random_recall@1 (exact expectation of a uni
 top1_error_m {median, p90}, recall@1_at_3m, exact@1 (same-time), recall@1_by_heading (the
 queries split by how far their best-aligned positive is turned: 0-30/30-60/60-90/90-180 degrees;
 a place seen again only from another direction shares little of the camera's view),
+recall@1_by_direction {same, crossing, opposite: queries, recall@1, recall@1_at_3m} (0-45, 45-135,
+135-180 degrees), top1_heading_error_deg {median, p90, within_15deg} (the answer's heading against
+the query's, over the right answers),
 confidence {auc, average_precision, recall_at_precision {0.95, 0.99: recall, min_confidence}}:
 how well the answer's confidence (1 - its descriptor distance / the best other place's, 20 m away
 or more) tells right from wrong answers, and which min_confidence (place_node) keeps that precision,
@@ -51,7 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='query depth: sgbm (stereo), oracle (the LiDAR projected into the image), mono (the '
                         'shipped monocular network: queries use the left image only), mono:PATH, '
                         'torchscript:PATH or onnx:PATH (docs/depth_backends.md); default: %(default)s')
-    p.add_argument('--protocol', default='same-time', choices=['same-time', 'revisit'],
+    p.add_argument('--protocol', default='same-time', choices=['same-time', 'revisit', 'cross-drive'],
                    help='evaluation protocol (default: %(default)s)')
     p.add_argument('--threshold', type=float, default=10.0, help='positive radius in metres (default: %(default)s)')
     p.add_argument('--exclude-seconds', type=float, default=30.0,
@@ -76,6 +83,22 @@ def _same_sequence(schema: dict, root: Path, sequence: str) -> bool:
     except OSError:
         same_root = False
     return same_root and str(src.get('sequence')) == sequence
+
+
+def cross_drive_poses(schema: dict, seq, poses, same_seq: bool, map_dir: Path):
+    """The query sequence's poses in the map's frame, through the frame both drives declare (a town's)."""
+    from ...datasets.kitti import CommonFrame
+    from ...errors import DataError
+    from ..evaluate import cross_drive_transform
+
+    if same_seq:
+        msg = (f'--protocol cross-drive: {map_dir} was built from this very sequence ({seq.sequence}); '
+               'use a map of another drive (or --protocol revisit)')
+        raise DataError(msg)
+    recorded = (schema.get('source') or {}).get('common_frame')
+    map_frame = None if recorded is None else CommonFrame.from_dict(
+        recorded, f'{map_dir}/schema.json source.common_frame')
+    return cross_drive_transform(map_frame, seq.common_frame, f'the map {map_dir}', str(seq.seq_dir)) @ poses
 
 
 def run(args: argparse.Namespace) -> int:
@@ -118,9 +141,13 @@ def run(args: argparse.Namespace) -> int:
     same_seq = _same_sequence(db.schema, args.kitti_root, seq.sequence)
     if args.protocol == 'revisit' and same_seq:
         candidates = exclude_by_time(query_times, db.stamps, args.exclude_seconds)
+    query_poses = np.stack([f.pose for f in frames])
+    if args.protocol == 'cross-drive':
+        query_poses = cross_drive_poses(db.schema, seq, query_poses, same_seq, args.map)
     k = max(TOP_N)
     ranked = np.full((len(frames), k), -1, dtype=np.int64)
     confidence = np.full(len(frames), np.nan)
+    answer_yaw = np.full(len(frames), np.nan)
     timings: list[dict] = []
     refused: dict[str, int] = {}
     t0 = time.perf_counter()
@@ -143,22 +170,26 @@ def run(args: argparse.Namespace) -> int:
         idx = [c.index for c in res.candidates]
         ranked[i, : len(idx)] = idx
         confidence[i] = np.nan if res.confidence is None else res.confidence
+        if res.candidates:
+            answer_yaw[i] = yaw(res.candidates[0].pose[None])[0]
         timings.append(res.timing_ms)
     elapsed = time.perf_counter() - t0
     same_time = same_seq and args.protocol == 'same-time'
-    query_xyz = np.stack([f.pose[:3, 3] for f in frames])
+    query_xyz = query_poses[:, :3, 3]
     ev = evaluate_retrieval(
         ranked, query_xyz, db.positions, args.threshold, candidates=candidates,
         # exact@1 only where the query's own scan can be retrieved: same-time on the map's own sequence
         query_frames=np.array([f.index for f in frames]) if same_time else None,
         map_frames=db.frame_ids if same_time else None, extra_thresholds=(3.0,),
-        query_yaw=yaw(np.stack([f.pose for f in frames])), map_yaw=yaw(db.poses), confidence=confidence,
+        query_yaw=yaw(query_poses), map_yaw=db.scan_yaw, confidence=confidence, answer_yaw=answer_yaw,
     )
     report = {
         'protocol': args.protocol, 'depth': args.depth, 'map': str(args.map),
         'describer': loc.describer.kind, 'sequence': seq.sequence, 'frames': args.frames or ':',
         'exclude_seconds': args.exclude_seconds if candidates is not None else None,
-        'check': {'applied': loc.checks, 'k': check.k, 'radius_m': check.radius_m},
+        'check': {'applied': loc.checks, 'k': check.k,
+                  'radius_m': check.radius_m if np.isfinite(check.radius_m) else None,  # None: unlimited
+                  'shift_m': check.shift_m},
         'sequence_length': args.sequence_length,
         'camera_mount': None if seq.mount is None else ('ignored' if args.no_mount else seq.mount.to_dict()),
         **ev.report,

@@ -23,6 +23,14 @@ Evaluation sets (repeatable; specs ROOT:SEQUENCE[:a:b[:s]]):
   --same-time SPEC           map = LiDAR scans of SPEC, queries = its images (the paper's protocol)
   --revisit MAP_SPEC=QUERY   map from one drive, queries from another drive of the same town
   --revisit SPEC             one sequence, map rows within --exclude-seconds of a query ignored
+  --cross-drive MAP=QUERY    map from one drive of a synthetic town, queries from another drive
+                             (another day, or the other way: `synth --route-seed/--reverse`), the
+                             queries' ground truth brought into the map's frame through the town's;
+                             a second table splits these by direction (same / crossing / opposite,
+                             recall@1 at 10 m and 3 m) with the answers' heading error
+Map views (--views, repeatable: one row block each): the views kept of each scan, as build-map's;
+default 1 (the paper's map) for --same-time / --revisit and build-map's default (0,180:3.5) for
+--cross-drive. A third table gives each view set's map rows and search + check time per query.
 Query BEVs and point sets are cached (--cache-dir) exactly as `i2p-rec train` caches them.
 With --check-k > 1 (default 10) every method also gets a "+ BEV check" row: its ranking after the
 BEV check of the node and `evaluate` (the first K candidates within --check-radius m of the top-1
@@ -35,6 +43,11 @@ Also writes --json with every metric of every cell.
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--same-time', action='append', default=[], metavar='SPEC', help='same-time evaluation set')
     p.add_argument('--revisit', action='append', default=[], metavar='MAP[=QUERY]', help='revisit evaluation set')
+    p.add_argument('--cross-drive', action='append', default=[], metavar='MAP=QUERY',
+                   help='cross-drive evaluation set: map and query drives of one synthetic town')
+    p.add_argument('--views', action='append', default=None, metavar='VIEWS',
+                   help='map views (build-map --views); repeat for a row block each (default: 1 for same-time '
+                        'and revisit sets, 0,180:3.5 for cross-drive sets)')
     p.add_argument('--model', default=None, help='I2P checkpoint (default: the shipped model)')
     p.add_argument('--points-model', type=Path, default=None,
                    help='PointNetVLAD checkpoint (from train --representation points)')
@@ -59,18 +72,21 @@ def _label(spec, query=None) -> str:
 
 def run(args: argparse.Namespace) -> int:
     import json
+    import time
 
     import numpy as np
 
+    from ...datasets.kitti import KittiOdometry
     from ...errors import ConfigError
     from ...geometry import yaw
     from ...io import atomic_write_bytes
     from ...map import quantize_bevs
+    from ...mapping import DEFAULT_VIEWS, parse_views
     from ...model.checkpoint import default_describer_name, load_describer
     from ...model.training_free import TrainingFreeDescriptor
     from ...retrieval.check import verify_ranking
-    from ..evaluate import evaluate_retrieval, exclude_by_time, retrieve
-    from ..train import DataSpec, load_frame_set
+    from ..evaluate import cross_drive_transform, evaluate_retrieval, exclude_by_time, retrieve
+    from ..train import DataSpec, load_frame_set, map_views
     from .common import check_config
 
     sets = []  # (label, protocol, map spec, query spec or None)
@@ -81,10 +97,22 @@ def run(args: argparse.Namespace) -> int:
         m, _, q = s.partition('=')
         ms, qs = DataSpec.parse(m), DataSpec.parse(q) if q else None
         sets.append((_label(ms, qs) + ' revisit', 'revisit', ms, qs))
+    for s in args.cross_drive:
+        m, _, q = s.partition('=')
+        if not q:
+            msg = f'--cross-drive {s!r}: expected MAP_SPEC=QUERY_SPEC (two drives of one town)'
+            raise ConfigError(msg)
+        ms, qs = DataSpec.parse(m), DataSpec.parse(q)
+        sets.append((_label(ms, qs) + ' cross-drive', 'cross-drive', ms, qs))
     check = check_config(args)
     if not sets:
-        msg = 'give at least one --same-time or --revisit evaluation set'
+        msg = 'give at least one --same-time, --revisit or --cross-drive evaluation set'
         raise ConfigError(msg)
+    view_specs = {spec: parse_views(spec) for spec in (args.views or [])}  # bad specs fail before any work
+    blocks = len(view_specs) > 1  # row blocks, one per view set, named by it
+
+    def set_views(protocol: str) -> list[str]:
+        return list(view_specs) if view_specs else ([DEFAULT_VIEWS] if protocol == 'cross-drive' else ['1'])
     i2p = load_describer(args.model or default_describer_name())
     methods: list[tuple[str, str, object]] = [(f'I2P ({i2p.kind})', 'bev', i2p)]
     if args.points_model is not None:
@@ -97,48 +125,107 @@ def run(args: argparse.Namespace) -> int:
         return model.describe(data) if rep == 'bev' else model.describe_points(data)
 
     results: dict = {}
+    costs: dict = {}  # view set -> label -> {map_rows, rows_per_scan, search_ms, check_ms} (the I2P method)
     for label, protocol, map_spec, query_spec in sets:
         for depth in args.depth:
             map_fs = load_frame_set(map_spec, depth, cache_dir=args.cache_dir)
             q_fs = map_fs if query_spec is None else load_frame_set(query_spec, depth, cache_dir=args.cache_dir)
-            cand = None
-            if protocol == 'revisit' and query_spec is None:
-                cand = exclude_by_time(q_fs.times, map_fs.times, args.exclude_seconds)
-            map_bevs = quantize_bevs(map_fs.lidar_bev) if check.enabled else None
-            for name, rep, model in methods:
-                m_desc = describe(model, rep, map_fs.lidar(rep))
-                q_desc = describe(model, rep, q_fs.anchors(rep))
-                ranked = retrieve(q_desc, m_desc, 25, cand)
-                rankings = [(name, ranked)]
-                if check.enabled:
-                    checked, _ = verify_ranking(ranked, q_fs.anchor_bev, map_bevs, map_fs.positions, check)
-                    rankings.append((f'{name} + BEV check', checked))
-                same = protocol == 'same-time'
-                for row, r in rankings:
-                    ev = evaluate_retrieval(r, q_fs.positions, map_fs.positions, args.threshold, candidates=cand,
-                                            query_frames=q_fs.frames if same else None,
-                                            map_frames=map_fs.frames if same else None, extra_thresholds=(3.0,),
-                                            query_yaw=yaw(q_fs.poses), map_yaw=yaw(map_fs.poses))
-                    results.setdefault(f'{row} | {depth}', {})[label] = ev.report
-                    exact = f' exact@1 {ev.report["exact@1"]:.3f}' if 'exact@1' in ev.report else ''
-                    print(f'{label:40s} {row:36s} {depth:6s} recall@1 {ev.report["recall@1"]:.3f} '
-                          f'recall@1% {ev.report["recall@1%"]:.3f}{exact}', flush=True)
+            q_poses = q_fs.poses
+            if protocol == 'cross-drive':
+                def where(spec):
+                    return f'{spec.root}/sequences/{spec.sequence}'
+
+                mseq, qseq = KittiOdometry(map_spec.root, map_spec.sequence), KittiOdometry(query_spec.root,
+                                                                                          query_spec.sequence)
+                q_poses = cross_drive_transform(mseq.common_frame, qseq.common_frame, where(map_spec),
+                                                where(query_spec)) @ q_poses
+            for vspec in set_views(protocol):
+                views = view_specs.get(vspec) or parse_views(vspec)
+                mv = map_views(map_fs, map_spec, views)
+                cand = None
+                if protocol == 'revisit' and query_spec is None:
+                    cand = exclude_by_time(q_fs.times, mv.times, args.exclude_seconds)
+                map_bevs = quantize_bevs(mv.lidar_bev) if check.enabled else None
+                for name, rep, model in methods:
+                    m_desc = describe(model, rep, mv.lidar(rep))
+                    q_desc = describe(model, rep, q_fs.anchors(rep))
+                    t0 = time.perf_counter()
+                    ranked = retrieve(q_desc, m_desc, 25, cand)
+                    t1 = time.perf_counter()
+                    rankings = [(name, ranked)]
+                    if check.enabled:
+                        checked, _ = verify_ranking(ranked, q_fs.anchor_bev, map_bevs, mv.positions, check)
+                        rankings.append((f'{name} + BEV check', checked))
+                    t2 = time.perf_counter()
+                    if model is i2p:
+                        costs.setdefault(vspec, {})[label] = {
+                            'map_rows': len(mv.frames), 'rows_per_scan': len(views),
+                            'search_ms_per_query': 1e3 * (t1 - t0) / max(len(q_fs), 1),
+                            'check_ms_per_query': 1e3 * (t2 - t1) / max(len(q_fs), 1)}
+                    same = protocol == 'same-time'
+                    for row, r in rankings:
+                        top1 = np.clip(r[:, 0], 0, None)
+                        ev = evaluate_retrieval(r, q_poses[:, :3, 3], mv.positions, args.threshold,
+                                                candidates=cand, query_frames=q_fs.frames if same else None,
+                                                map_frames=mv.frames if same else None, extra_thresholds=(3.0,),
+                                                query_yaw=yaw(q_poses), map_yaw=mv.scan_yaw,
+                                                answer_yaw=np.where(r[:, 0] >= 0, yaw(mv.poses[top1]), np.nan))
+                        row_name = f'{row} [views {vspec}]' if blocks else row
+                        results.setdefault(f'{row_name} | {depth}', {})[label] = ev.report
+                        exact = f' exact@1 {ev.report["exact@1"]:.3f}' if 'exact@1' in ev.report else ''
+                        print(f'{label:40s} {row_name:36s} {depth:6s} recall@1 {ev.report["recall@1"]:.3f} '
+                              f'recall@1% {ev.report["recall@1%"]:.3f}{exact}', flush=True)
     labels = [s[0] for s in sets]
+    def cell(report: dict | None, fmt) -> str:
+        return '-' if report is None else fmt(report)
+
     lines = ['| Method | Depth | ' + ' | '.join(f'{lb} R@1 / R@1%' for lb in labels) + ' |',
              '|---|---|' + '---|' * len(labels)]
     for row, cells in results.items():
         name, depth = row.split(' | ')
-        vals = [f'{100 * cells[lb]["recall@1"]:.1f} / {100 * cells[lb]["recall@1%"]:.1f}' for lb in labels]
+        vals = [cell(cells.get(lb), lambda r: f'{100 * r["recall@1"]:.1f} / {100 * r["recall@1%"]:.1f}')
+                for lb in labels]
         lines.append(f'| {name} | {depth} | ' + ' | '.join(vals) + ' |')
-    rand = ['{:.1f}'.format(100 * next(iter(results.values()))[lb]['random_recall@1']) for lb in labels]
-    lines.append('| random guess | - | ' + ' | '.join(f'{r} / -' for r in rand) + ' |')
+    rand = [cell(next((c[lb] for c in results.values() if lb in c), None),
+                 lambda r: f'{100 * r["random_recall@1"]:.1f} / -') for lb in labels]
+    lines.append('| random guess | - | ' + ' | '.join(rand) + ' |')
     text = '\n'.join(lines) + f'\n\nrecall in %, positives within {args.threshold:g} m.'
     if check.enabled:
         text += (f' "+ BEV check": the first {check.k} candidates within {check.radius_m:g} m of the top-1 '
                  're-ranked by full-resolution BEV similarity.')
     text += '\n'
+    cross = [s[0] for s in sets if s[1] == 'cross-drive']
+    if cross:
+        names = [(lb, d) for lb in cross for d in ('same', 'crossing', 'opposite')]
+        lines = ['', '| Method | Depth | ' + ' | '.join(f'{lb} {d} R@1 / @3 m (n)' for lb, d in names)
+                 + ' | heading within 15 deg |', '|---|---|' + '---|' * (len(names) + 1)]
+
+        def by_dir(r, d):
+            b = r['recall@1_by_direction'][d]
+            if not b['queries']:
+                return '- (0)'
+            pct = ['-' if v is None else f'{100 * v:.1f}' for v in (b['recall@1'], b['recall@1_at_3m'])]
+            return f"{pct[0]} / {pct[1]} ({b['queries']})"
+
+        for row, cells in results.items():
+            name, depth = row.split(' | ')
+            vals = [cell(cells.get(lb), lambda r, d=d: by_dir(r, d)) for lb, d in names]
+            head = [cells[lb].get('top1_heading_error_deg', {}).get('within_15deg') for lb in cross if lb in cells]
+            lines.append(f'| {name} | {depth} | ' + ' | '.join(vals) + ' | '
+                         + ' / '.join('-' if h is None else f'{100 * h:.0f}' for h in head) + ' |')
+        text += '\n'.join(lines) + ('\n\nCross-drive by direction: the query\'s heading against its best-aligned '
+                                    'map scan within the threshold (same < 45 deg, crossing 45-135, opposite > 135); '
+                                    'recall@1 in % at the threshold and at 3 m; heading: right answers whose pose '
+                                    'heads within 15 deg of the query.\n')
+    lines = ['', '| Views | Set | Map rows | Rows per scan | Search ms/query | Check ms/query |',
+             '|---|---|---|---|---|---|']
+    for vspec, per in costs.items():
+        for lb, c in per.items():
+            lines.append(f"| {vspec} | {lb} | {c['map_rows']} | {c['rows_per_scan']} | "
+                         f"{c['search_ms_per_query']:.2f} | {c['check_ms_per_query']:.2f} |")
+    text += '\n'.join(lines) + '\n\nSearch: exact top-25 of the I2P descriptor; check: its BEV check.\n'
     atomic_write_bytes(args.out, text.encode())
     if args.json is not None:
-        atomic_write_bytes(args.json, (json.dumps(results, indent=2) + '\n').encode())
+        atomic_write_bytes(args.json, (json.dumps({**results, 'map_costs': costs}, indent=2) + '\n').encode())
     print(text)
     return 0

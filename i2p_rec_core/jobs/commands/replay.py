@@ -30,7 +30,7 @@ recall@N curve and top-1 errors against the map's poses are printed and written 
 --build-map-from-bag [BAG] first builds the map directory --map (which must not exist, unless
 --overwrite-map) from BAG's (default: --bag's) PointCloud2 + ground-truth pose topics, with the
 Velodyne -> camera transform from /tf_static, using --model (default: the shipped model, else
-the training-free descriptor).
+the training-free descriptor), with build-map's views of each scan (--views).
 
 Problems never hang the replay: a missing topic is an error before anything is written; a
 truncated bag is read up to the cut; unpairable stereo, frames before any CameraInfo and bad
@@ -55,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--build-map-from-bag', nargs='?', const='', default=None, metavar='BAG',
                    help='build --map from this bag\'s LiDAR + pose topics first (no value: --bag)')
     p.add_argument('--overwrite-map', action='store_true', help='with --build-map-from-bag: replace an existing --map')
+    p.add_argument('--views', default=None,
+                   help='with --build-map-from-bag: the views kept of each scan, as build-map --views (default: '
+                        "0,180:3.5, the camera's view and the rear seen from one lane to the left)")
     p.add_argument('--crop', default='frustum', choices=['frustum', 'window'],
                    help='LiDAR crop when building the map (default: %(default)s)')
     p.add_argument('--sync-slop', type=float, default=0.01,
@@ -125,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
         _, report = build_map_from_bag(source, args.map, describer, topics=topics, crop=args.crop,
                                        overwrite=args.overwrite_map, progress=progress,
                                        camera_mount='tf' if mount_spec == 'tf' else fixed_mount,
-                                       base_frame=args.base_frame)
+                                       base_frame=args.base_frame, views=args.views)
         skipped = sum(report['skipped'].values())
         print(f'built map {args.map} from {source}: {report["scans_in_bag"] - skipped} scans '
               f'({describer.kind} descriptor), {report["seconds"]:.1f} s'

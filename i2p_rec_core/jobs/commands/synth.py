@@ -25,6 +25,12 @@ camera and a 64-beam Velodyne scan. Output, in KITTI's odometry layout (KittiOdo
 Same seeds and options give byte-identical files. Two drives (drive seeds) of one town share its
 streets but not all its parked cars. A sequence already generated with the same parameters is
 skipped; use --overwrite to replace one made with other parameters.
+
+A second drive of one route, on another day (other parked cars, other lane and speed noise):
+--route-seed S drives the route of drive seed S; add --reverse to drive it backwards (the other
+lane). synth.json records the first frame's pose in the town frame (T_town_base0), so the drives
+of one town share a ground truth: `i2p-rec evaluate --protocol cross-drive` scores a map of one
+drive against the images of another.
 """
 
 
@@ -66,6 +72,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "body frame (x forward, y left, z up) relative to KITTI's place for it (level, 1.65 m above "
                         "the road); e.g. '0 0 0.5 0 0.14 0' = 0.5 m higher, pitched 8 deg down. The LiDAR stays. "
                         "calib.txt then says T_base_cam0 (default: '' = KITTI's rig)")
+    p.add_argument('--route-seed', type=int, default=None,
+                   help='drive the route of this drive seed (with --frames as that drive had) instead of the '
+                        "drive seed's own; the parked cars stay the drive seed's (default: the drive seed's route)")
+    p.add_argument('--reverse', action='store_true',
+                   help='drive the route backwards, in the other lane (with --route-seed: that route)')
     p.add_argument('--overwrite', action='store_true', help='replace a sequence made with other parameters')
 
 
@@ -83,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     root = generate_sequence(
         args.out, sequence=args.sequence, town_seed=args.town_seed, drive_seed=args.drive_seed,
         frames=args.frames, image_size=args.image_size, blocks=args.blocks, workers=args.workers,
-        overwrite=args.overwrite, camera_mount=mount,
+        overwrite=args.overwrite, camera_mount=mount, route_seed=args.route_seed, reverse=args.reverse,
     )
     print(f'wrote {root / "sequences" / args.sequence}')
     return 0

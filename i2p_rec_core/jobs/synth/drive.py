@@ -217,11 +217,51 @@ def _frame_from_ground(town: Town, xy: np.ndarray, yaw: np.ndarray, pitch_noise,
     return T
 
 
-def plan_drive(town: Town, seed: int, frames: int) -> Drive:
-    """The drive of a seed through a town: ``frames`` poses about 1 m apart (deterministic)."""
+def plan_drive(town: Town, seed: int, frames: int, route_seed: int | None = None, reverse: bool = False) -> Drive:
+    """The drive of a seed through a town: ``frames`` poses about 1 m apart (deterministic).
+
+    Args:
+        route_seed: drive the route of that drive seed instead of this seed's own (the same streets in the
+            same order: a second drive of one route, on another day), with this seed's lane, speed and
+            attitude noise. None: this seed's route (and, as before, one random stream for all).
+        reverse: drive the route backwards, in the other lane as traffic does: from a little past where the
+            forward drive of as many frames ends back to its start, and on round the town's central loop
+            (where every route begins) as far as the frames go.
+    """
     rng = np.random.default_rng(np.random.SeedSequence([int(town.seed), int(seed), 0xD21E]))
+    length = frames * 1.4 + 100.0
+    if (route_seed is None or int(route_seed) == int(seed)) and not reverse:
+        return _drive(town, _route(town, rng, length), rng, frames)[0]
+    own = int(seed) if route_seed is None else int(route_seed)
+    route_rng = np.random.default_rng(np.random.SeedSequence([int(town.seed), own, 0xD21E]))
+    route = _route(town, route_rng, length)
+    if reverse:
+        route = _reversed_route(town, route, _drive(town, route, route_rng, frames)[1])
+    rng = np.random.default_rng(np.random.SeedSequence([int(town.seed), int(seed), 0xD21E, 1]))
+    return _drive(town, route, rng, frames)[0]
+
+
+def _reversed_route(town: Town, route: list[int], covered: float) -> list[int]:
+    """The junctions of ``route`` driven backwards from just past ``covered`` metres along it (where its forward
+    drive ended), then round the central loop the route began with, the other way."""
     roads = town.roads
-    route = _route(town, rng, frames * 1.4 + 100.0)
+    pts = roads.nodes[route]
+    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    last = int(np.searchsorted(along, covered + 30.0))  # a junction a little past the end
+    back = route[:min(last, len(route) - 1) + 1][::-1]
+    n_loop = len(_central_loop(roads))  # the route opens with that closed loop: route[0] == route[n_loop - 1]
+    loop = route[:n_loop]
+    if loop[0] != loop[-1]:
+        msg = 'synthetic route does not open with the central loop; cannot reverse it'
+        raise DataError(msg)
+    return back + loop[::-1][1:] * 2  # on round the loop the other way (twice: room for any frame count)
+
+
+def _drive(town: Town, route: list[int], rng: np.random.Generator, frames: int) -> tuple[Drive, float]:
+    """The rig's poses along a route of junctions: the centre line smoothed into turns, the right-hand lane with
+    a wandering lane position, frames ~1 m apart (slower in turns), attitude from the terrain plus noise; and how
+    far along the route (metres) the last frame is."""
+    roads = town.roads
     pts = roads.nodes[route]
     # Dense centre line, 0.5 m samples.
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
@@ -253,7 +293,7 @@ def plan_drive(town: Town, seed: int, frames: int) -> Drive:
     T_world_base = _frame_from_ground(town, xy, yaw, pitch, roll)
     T_world_cam0 = T_world_base @ OPTICAL_TO_FLU
     times = np.arange(frames) * _FRAME_DT
-    return Drive(T_world_cam0, times, route)
+    return Drive(T_world_cam0, times, route), float(fs[-1])
 
 
 _LANE_OFFSET = 1.7  # right-hand traffic: the lane centre, metres right of the street's centre line

@@ -24,8 +24,8 @@ from .town import Town, make_town, parked_cars
 from .writer import CAMERA_X, kitti_intrinsics, write_frame, write_sequence_meta
 
 __all__ = [
-    'DEFAULT_BLOCKS', 'DEFAULT_FRAMES', 'FORMAT_VERSION', 'FrameData', 'World', 'camera_pose', 'generate_sequence',
-    'make_world', 'render_frame',
+    'DEFAULT_BLOCKS', 'DEFAULT_FRAMES', 'FORMAT_VERSION', 'TOWN_POSE_KEY', 'FrameData', 'World', 'camera_pose',
+    'generate_sequence', 'make_world', 'render_frame',
 ]
 
 #: bumped whenever the generator's output for given seeds changes
@@ -33,6 +33,8 @@ FORMAT_VERSION = 2
 DEFAULT_BLOCKS = (5, 5)
 #: a default-length drive: ~1 km, long enough for several revisits
 DEFAULT_FRAMES = 1000
+#: synth.json's key of the first frame's base_link in the town frame (3x4 row-major): not a parameter
+TOWN_POSE_KEY = 'T_town_base0'
 
 
 @dataclass(frozen=True)
@@ -56,6 +58,12 @@ class World:
         if self.T_base_cam0 is None:
             return level
         return level @ OPTICAL_TO_FLU.T @ self.T_base_cam0
+
+    @property
+    def T_town_base0(self) -> np.ndarray:
+        """float64 [4, 4] the first frame's base_link in the town frame: the common ground truth of all drives of
+        a town (the KITTI reader's poses are ``inv(T_town_base0) @ T_town_base_i``, with or without a mount)."""
+        return self.drive.T_world_cam0[0] @ OPTICAL_TO_FLU.T
 
     def kitti_poses(self) -> np.ndarray:
         """float64 [N, 4, 4] cam0 poses in the first frame's cam0 frame (poses/XX.txt)."""
@@ -84,11 +92,13 @@ class FrameData:
 
 def make_world(town_seed: int, drive_seed: int, frames: int, image_size: tuple[int, int] = (1242, 375),
                blocks: tuple[int, int] = DEFAULT_BLOCKS, town: Town | None = None,
-               camera_mount: CameraMount | None = None) -> World:
+               camera_mount: CameraMount | None = None, route_seed: int | None = None,
+               reverse: bool = False) -> World:
     """Town, drive and parked cars for the seeds (pass ``town`` to reuse one already made).
 
     ``camera_mount``: where cam0 (the rig of the four cameras) sits on the base, whose place is cam0's
-    default (level, CAMERA_HEIGHT above the road); None = there (KITTI's rig)."""
+    default (level, CAMERA_HEIGHT above the road); None = there (KITTI's rig). ``route_seed``, ``reverse``:
+    the route driven (:func:`~.drive.plan_drive`); the parked cars are always the drive seed's."""
     width, height = (int(v) for v in image_size)
     if width < 32 or height < 16 or width > 4096 or height > 4096:
         msg = f'image size {width}x{height} is out of range (32x16 .. 4096x4096)'
@@ -97,7 +107,7 @@ def make_world(town_seed: int, drive_seed: int, frames: int, image_size: tuple[i
         msg = f'frames must be >= 1, got {frames}'
         raise ConfigError(msg)
     town = town if town is not None and town.seed == town_seed else make_town(town_seed, blocks)
-    drive = plan_drive(town, drive_seed, frames)
+    drive = plan_drive(town, drive_seed, frames, route_seed, reverse)
     cars_rng = np.random.default_rng(np.random.SeedSequence([int(town_seed), int(drive_seed), 0xCA25]))
     scene = town.scene.merged(parked_cars(town, cars_rng))
     return World(town, drive, scene, kitti_intrinsics(width, height), (width, height), LidarModel(),
@@ -186,6 +196,8 @@ def generate_sequence(
     progress: bool = True,
     town: Town | None = None,
     camera_mount: CameraMount | None = None,
+    route_seed: int | None = None,
+    reverse: bool = False,
 ) -> Path:
     """Generate a synthetic KITTI odometry sequence and return the KITTI root (``out_root``).
 
@@ -204,6 +216,10 @@ def generate_sequence(
         town: a town made before with :func:`make_town` for ``town_seed`` (saves regenerating it).
         camera_mount: the cameras' rig (cam0) on the base (:func:`make_world`); written to calib.txt as
             ``T_base_cam0``, which :class:`~i2p_rec_core.datasets.kitti.KittiOdometry` reads.
+        route_seed, reverse: drive the route of another drive seed, or backwards (:func:`~.drive.plan_drive`).
+
+    synth.json records the parameters and ``T_town_base0``, the first frame's base_link in the town frame,
+    so drives of one town share a ground truth (:attr:`KittiOdometry.common_frame`).
     """
     root = Path(out_root)
     if not (str(sequence).isdigit() and len(str(sequence)) == 2):
@@ -217,13 +233,17 @@ def generate_sequence(
     }
     if camera_mount is not None:
         manifest['camera_mount'] = camera_mount.to_dict()
+    if route_seed is not None and int(route_seed) != int(drive_seed):
+        manifest['route_seed'] = int(route_seed)
+    if reverse:
+        manifest['reverse'] = True
     mark = seq_dir / 'synth.json'
     if mark.exists() and not overwrite:
         try:
             old = json.loads(mark.read_text())
         except (OSError, ValueError):
             old = None
-        if old == manifest:
+        if isinstance(old, dict) and {k: v for k, v in old.items() if k != TOWN_POSE_KEY} == manifest:
             if progress:
                 print(f'{seq_dir}: already generated with these parameters, skipped')
             return root
@@ -232,7 +252,7 @@ def generate_sequence(
     if mark.exists():
         mark.unlink()
     t0 = time.perf_counter()
-    world = make_world(town_seed, drive_seed, frames, image_size, blocks, town, camera_mount)
+    world = make_world(town_seed, drive_seed, frames, image_size, blocks, town, camera_mount, route_seed, reverse)
     for sub in ('image_2', 'image_3', 'depth_2', 'velodyne'):
         (seq_dir / sub).mkdir(parents=True, exist_ok=True)
     t_setup = time.perf_counter() - t0
@@ -254,6 +274,7 @@ def generate_sequence(
         _WORKER_WORLD = None
         bar.close()
     elapsed = time.perf_counter() - t1
+    manifest[TOWN_POSE_KEY] = [float(v) for v in world.T_town_base0[:3].ravel()]
     write_sequence_meta(root, sequence, world.K, world.drive.times, world.kitti_poses(), manifest,
                         world.T_cam0_velo, world.T_base_cam0)
     if progress:

@@ -1,0 +1,304 @@
+"""Step 10: drives of one town on other days and the other way, their common ground truth, and maps of several
+views per 360 deg scan (a street driven the other way is recognised, and the answer heads the query's way)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from i2p_rec_core.cloud import bev_view_transform, transform
+from i2p_rec_core.datasets.kitti import CommonFrame, KittiOdometry
+from i2p_rec_core.errors import ConfigError, DatabaseError, DataError
+from i2p_rec_core.geometry import yaw
+from i2p_rec_core.jobs.evaluate import direction_recall, heading_errors
+from i2p_rec_core.jobs.synth import generate_sequence, make_town, make_world
+from i2p_rec_core.jobs.synth.drive import plan_drive
+from i2p_rec_core.map import MapDatabase, write_map
+from i2p_rec_core.mapping import DEFAULT_VIEWS, View, build_map, kitti_map_scans, parse_views, scan_views, view_pose
+from i2p_rec_core.model import TrainingFreeDescriptor
+from i2p_rec_core.retrieval.check import bev_features, shifted_cosines
+from i2p_rec_core.retrieval.sequence import sequence_distances
+
+# ---------------------------------------------------------------------------------------------- the drives
+
+
+def _nearest(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each position of a [N, 2]: the distance to the nearest of b [M, 2] and its index."""
+    d = np.linalg.norm(a[:, None] - b[None], axis=2)
+    return d.min(axis=1), d.argmin(axis=1)
+
+
+def test_a_route_driven_again_and_backwards():
+    town = make_town(0, (3, 3))
+    a = plan_drive(town, 0, 300)
+    again = plan_drive(town, 1, 300, route_seed=0)  # another day: same streets, same way
+    back = plan_drive(town, 2, 300, route_seed=0, reverse=True)  # the other way, in the other lane
+    fwd = {k: d.T_world_cam0[:, :3, 2] for k, d in (('a', a), ('again', again), ('back', back))}  # optical axes
+    dist, j = _nearest(again.positions[:, :2], a.positions[:, :2])
+    assert (dist < 2).mean() > 0.95  # the same lane, give or take its wander
+    assert ((fwd['again'] * fwd['a'][j]).sum(1) > 0.9).mean() > 0.95
+    assert not np.allclose(again.positions, a.positions)  # but not the same drive
+    dist, j = _nearest(back.positions[:, :2], a.positions[:, :2])
+    near = dist < 10
+    assert near.mean() > 0.95
+    assert ((fwd['back'][near] * fwd['a'][j[near]]).sum(1) < -0.9).mean() > 0.95
+    # right-hand traffic both ways: the lanes are ~2 x 1.7 m apart
+    assert 2.5 < np.median(dist) < 4.5
+    for d in (again, back):
+        assert np.all(town.roads.clearance(d.positions[:, :2]) < 0)
+    # Its own route again is its own drive, bit for bit; the default drive is as before this option existed.
+    assert np.array_equal(plan_drive(town, 0, 300, route_seed=0).T_world_cam0, a.T_world_cam0)
+    short = plan_drive(town, 0, 100).T_world_cam0
+    assert np.allclose(short[50, :3, 3], [-55.27006107, -22.57551526, 1.44466141], atol=1e-6)
+
+
+def test_synth_json_gives_drives_one_ground_truth(tmp_path):
+    """synth.json's T_town_base0 puts every drive's poses in the town frame: the common frame of the reader,
+    recorded by build-map; with a camera mount too."""
+    from i2p_rec_core.calib import OPTICAL_TO_FLU, CameraMount
+
+    mount = CameraMount.parse('0 0 0.4 0 0.1 0')
+    kw = dict(town_seed=3, frames=3, image_size=(160, 48), blocks=(2, 2), progress=False)
+    generate_sequence(tmp_path, '01', drive_seed=0, **kw)
+    generate_sequence(tmp_path, '02', drive_seed=1, route_seed=0, reverse=True, camera_mount=mount, **kw)
+    meta = json.loads((tmp_path / 'sequences/02/synth.json').read_text())
+    assert meta['route_seed'] == 0 and meta['reverse'] is True and len(meta['T_town_base0']) == 12
+    assert 'route_seed' not in json.loads((tmp_path / 'sequences/01/synth.json').read_text())
+    # the same parameters again: skipped (the town pose is a result, not a parameter)
+    generate_sequence(tmp_path, '02', drive_seed=1, route_seed=0, reverse=True, camera_mount=mount, **kw)
+    for seq, world in (('01', make_world(3, 0, 3, (160, 48), (2, 2))),
+                       ('02', make_world(3, 1, 3, (160, 48), (2, 2), camera_mount=mount, route_seed=0,
+                                         reverse=True))):
+        s = KittiOdometry(tmp_path, seq)
+        common = s.common_frame
+        assert common.name == 'synth town 3 2x2 format 2'
+        truth = world.drive.T_world_cam0 @ OPTICAL_TO_FLU.T  # base_link in the town
+        assert np.allclose(common.T_common_base0 @ s.poses, truth, atol=1e-6)
+        assert CommonFrame.from_dict(common.to_dict()).name == common.name
+    with pytest.raises(DataError, match='T_common_base0'):
+        CommonFrame.from_dict({'name': 'x', 'T_common_base0': [0.0] * 11})
+    (tmp_path / 'sequences/01/synth.json').write_text(json.dumps({**meta, 'T_town_base0': [1.0] * 11}))
+    with pytest.raises(DataError, match='synth.json: T_town_base0 must be 12 finite numbers'):
+        _ = KittiOdometry(tmp_path, '01').common_frame
+
+
+# ---------------------------------------------------------------------------------------------- the views
+
+
+def test_parse_views():
+    assert parse_views('1') == (View(),)
+    assert [round(np.degrees(v.yaw)) for v in parse_views(4)] == [0, 90, 180, 270]
+    two = parse_views(DEFAULT_VIEWS)
+    assert two == (View(), View(np.pi, 3.5)) and [v.to_list() for v in two] == [[0.0, 0.0], [180.0, 3.5]]
+    assert parse_views('0, -90:-1.5')[1] == View(float(np.radians(270)), -1.5)
+    for bad in ('0', '37', '0,x', '0,180:y', '0,0', '180:25', '0,nan'):
+        with pytest.raises(ConfigError, match='views'):
+            parse_views(bad)
+
+
+def test_view_pose_and_view_transform_agree():
+    """A point seen from a view: through view_pose (base_link of a robot at the view, x forward, y left) and
+    through bev_view_transform (BEV frame, x right, y forward), the same place."""
+    rng = np.random.default_rng(0)
+    pose = np.eye(4)
+    pose[:2, :2] = [[np.cos(0.7), -np.sin(0.7)], [np.sin(0.7), np.cos(0.7)]]
+    pose[:3, 3] = [10.0, -4.0, 0.5]
+    p_base = rng.uniform(-20, 20, (50, 3))
+    for v in (View(np.pi, 3.5), View(np.pi / 2, -2.0), View(0.0, 1.0)):
+        vp = view_pose(pose, v)
+        in_view = transform(np.linalg.inv(vp) @ pose, p_base)  # the view robot's base_link
+        bev = np.stack([-p_base[:, 1], p_base[:, 0], p_base[:, 2]], axis=1)  # base -> BEV axes
+        bev_v = transform(bev_view_transform(v.yaw, v.left_m), bev)
+        assert np.allclose(bev_v, np.stack([-in_view[:, 1], in_view[:, 0], in_view[:, 2]], axis=1))
+        assert np.isclose(np.angle(np.exp(1j * (yaw(vp) - yaw(pose) - v.yaw))), 0)
+    # 10 m behind the camera = 10 m ahead in the rear view, and 3.5 m to its left when that view sits one
+    # lane to the camera's left (the point is then to the right of the view's place, seen turned round)
+    assert np.allclose(transform(bev_view_transform(np.pi, 3.5), np.array([[0.0, -10.0, 0.0]])), [[-3.5, 10, 0]])
+    assert view_pose(pose, View()) is not None and np.array_equal(view_pose(pose, View()), pose)
+
+
+def test_scan_views_see_behind_the_camera(kitti_seq):
+    """Real KITTI scans: the rear view's BEV is the scan behind the car (another image), its row heads the
+    other way and sits 3.5 m to the left."""
+    from i2p_rec_core.bev import BevConfig
+
+    scans = list(kitti_map_scans(kitti_seq, [0, 10], views=DEFAULT_VIEWS))
+    assert [s.frame for s in scans] == [0, 0, 10, 10] and [s.view for s in scans[:2]] == list(parse_views(
+        DEFAULT_VIEWS))
+    f = kitti_seq.frames[10]
+    front, rear = scans[2], scans[3]
+    assert np.array_equal(front.pose, f.pose) and front.bev.sum() > 100 and rear.bev.sum() > 100
+    assert float(bev_features(front.bev[None])[0] @ bev_features(rear.bev[None])[0]) < 0.5
+    turn = np.angle(np.exp(1j * (yaw(rear.pose) - yaw(f.pose))))
+    assert abs(abs(turn) - np.pi) < 1e-9
+    left = np.linalg.inv(f.pose) @ rear.pose
+    assert np.allclose(left[:2, 3], [0.0, 3.5], atol=0.05)  # KITTI's camera is ~level on base_link
+    # the same rear view from scan_views directly
+    calib = kitti_seq.calib
+    again = scan_views(f.read_scan(), calib.T_bev_velo, calib.camera, BevConfig(), 'frustum', f.pose, f.time,
+                       f.index, (View(np.pi, 3.5),), kitti_seq.mount)
+    assert np.array_equal(again[0].bev, rear.bev)
+
+
+def test_map_of_views_round_trip_and_validation(tmp_path):
+    rng = np.random.default_rng(0)
+    bevs = (rng.random((6, 125, 125)) ** 6).astype(np.float32)
+    poses = np.repeat(np.eye(4)[None], 3, axis=0)
+    poses[:, 0, 3] = [0.0, 1.0, 2.0]
+    views = parse_views(DEFAULT_VIEWS)
+    from i2p_rec_core.mapping import MapScan
+
+    scans = [MapScan(bevs[2 * i + k], view_pose(poses[i], v), float(i), i, v)
+             for i in range(3) for k, v in enumerate(views)]
+    out = build_map(scans, TrainingFreeDescriptor(), tmp_path / 'map')
+    db = MapDatabase.load(out)
+    assert db.views == 2 and db.schema['views'] == [[0.0, 0.0], [180.0, 3.5]] and db.schema['view_yaw']
+    assert np.allclose(db.view_yaw, [0, np.pi] * 3)
+    assert np.allclose(np.angle(np.exp(1j * db.scan_yaw)), 0)  # every row's scan heads the mapping way
+    assert np.allclose(np.angle(np.exp(1j * yaw(db.poses[1::2]))), np.pi)  # the rear rows' robots the other
+    lanes = db.view_lanes()
+    assert [lane.tolist() for lane in lanes] == [[0, 2, 4], [5, 3, 1]]  # rear views met in reverse order
+    # a map of one view has no view file and zeros
+    one = MapDatabase.load(build_map(scans[::2], TrainingFreeDescriptor(), tmp_path / 'one'))
+    assert one.views == 1 and not one.view_yaw.any() and not (tmp_path / 'one' / 'view_yaw.npy').exists()
+    # a bad view file or schema entry is named
+    np.save(out / 'view_yaw.npy', np.zeros(5))
+    with pytest.raises(DatabaseError, match=r'view_yaw.npy: .* bytes, the schema says'):
+        MapDatabase.load(out)
+    schema = json.loads((out / 'schema.json').read_text())
+    (out / 'schema.json').write_text(json.dumps({**schema, 'views': [[180.0]]}))
+    with pytest.raises(DatabaseError, match='views'):
+        MapDatabase.load(out)
+    with pytest.raises(DatabaseError, match='view_yaw must be finite'):
+        write_map(tmp_path / 'bad', db.descriptors, db.poses, db.stamps, db.frame_ids,
+                  TrainingFreeDescriptor().identity(),
+                  view_yaw=np.zeros(5))
+
+
+def test_sequence_matching_runs_along_each_view():
+    """A stream driving the mapped street the other way walks the rear views in reverse drive order."""
+    m = 6  # 3 scans x 2 views, stored scan by scan: rows 0, 2, 4 the camera's view, 5, 3, 1 the rear met in turn
+    lanes = [np.array([0, 2, 4]), np.array([5, 3, 1])]
+    history = np.ones((3, m))
+    for t, row in enumerate([5, 3, 1]):  # three queries, each like the next rear row
+        history[t, row] = 0.0
+    d = sequence_distances(history, (1.0,), lanes)
+    assert d[1] == 0.0 and np.argmin(d) == 1 and np.all(d[[0, 2, 3, 4, 5]] > 0.3)
+    assert sequence_distances(history, (1.0,))[1] > 0.3  # one lane in map order: no line there
+
+
+# ------------------------------------------------------------------------------------------ the metrics
+
+
+def test_direction_recall_and_heading_errors_by_hand():
+    map_xyz = np.array([[0, 0, 0], [100, 0, 0], [200, 0, 0]], dtype=float)
+    map_yaw = np.zeros(3)
+    query_xyz = np.array([[1, 0, 0], [101, 0, 0], [202, 0, 0], [500, 0, 0]], dtype=float)
+    query_yaw = np.radians([10.0, 180.0, 90.0, 0.0])  # same, opposite, crossing, no positive
+    pred = np.array([[0, 1], [1, 0], [0, 2], [2, 1]])  # right, right (but 1 m off), wrong, -
+    d = direction_recall(pred, query_xyz, map_xyz, query_yaw, map_yaw, (10.0, 3.0))
+    assert d == {'same': {'queries': 1, 'recall@1': 1.0, 'recall@1_at_3m': 1.0},
+                 'crossing': {'queries': 1, 'recall@1': 0.0, 'recall@1_at_3m': 0.0},
+                 'opposite': {'queries': 1, 'recall@1': 1.0, 'recall@1_at_3m': 1.0}}
+    answer = np.radians([0.0, 170.0, 0.0, np.nan])
+    h = heading_errors(answer, query_yaw, np.array([True, True, False, False]))
+    assert np.isclose(h['median'], 10.0) and h['within_15deg'] == 1.0
+    assert heading_errors(answer, query_yaw, np.zeros(4, bool))['within_15deg'] is None
+
+
+def test_shifted_bev_check_finds_the_shift():
+    rng = np.random.default_rng(1)
+    a = np.zeros((40, 40), np.float32)
+    a[5:30, 5:30] = rng.random((25, 25)) ** 3
+    moved = np.roll(np.roll(a, 3, axis=0), -2, axis=1)
+    s, shift = shifted_cosines(moved, np.stack([a, rng.random((40, 40)).astype(np.float32)]), 4)
+    assert shift[0].tolist() == [3, -2] and s[0] > 0.95 and s[1] < 0.5  # (mean-removed: the rim misses)
+    s0, _ = shifted_cosines(moved, a[None], 0)
+    assert np.isclose(s0[0], bev_features(moved[None])[0] @ bev_features(a[None])[0], atol=1e-6)
+    assert s0[0] < 0.5
+
+
+# ------------------------------------------------------------------------- end to end, on generated drives
+
+
+@pytest.fixture(scope='module')
+def drives(tmp_path_factory):
+    """A small town's drive (10), the start of its route driven again (11) and the route driven backwards in
+    the other lane (12), 416x128 stereo: the KITTI root."""
+    root = tmp_path_factory.mktemp('drives')
+    kw = dict(town_seed=0, image_size=(416, 128), blocks=(3, 3), progress=False)
+    generate_sequence(root, '10', drive_seed=0, frames=300, **kw)
+    generate_sequence(root, '11', drive_seed=1, route_seed=0, frames=60, **kw)
+    generate_sequence(root, '12', drive_seed=2, route_seed=0, reverse=True, frames=300, **kw)
+    return root
+
+
+def _evaluate(root, map_dir, sequence, tmp_path, *extra) -> dict:
+    from i2p_rec_core.jobs.cli import main
+
+    out = tmp_path / f'{map_dir.name}_{sequence}.json'
+    assert main(['evaluate', '--map', str(map_dir), '--kitti-root', str(root), '--sequence', sequence,
+                 '--protocol', 'cross-drive', '--frames', '::4', '--json', str(out), *extra]) == 0
+    return json.loads(out.read_text())
+
+
+def test_the_other_way_is_recognised_with_the_rear_views(drives, tmp_path, kitti_dir, capsys):
+    """build-map's default views answer the drive the other way (SGBM, the shipped describer), the camera's
+    view alone does not; the answers head the query's way. A second drive the same way stays answered."""
+    from i2p_rec_core.jobs.cli import main
+
+    maps = {}
+    for views in ('1', DEFAULT_VIEWS):
+        maps[views] = tmp_path / ('map1' if views == '1' else 'map2')
+        assert main(['build-map', '--kitti-root', str(drives), '--sequence', '10', '--frames', '::2',
+                     '--out', str(maps[views]), '--views', views]) == 0
+    assert MapDatabase.load(maps[DEFAULT_VIEWS]).views == 2 and len(MapDatabase.load(maps[DEFAULT_VIEWS])) == 300
+    assert 'scans (300 rows: 2 views)' in capsys.readouterr().out
+    back = {v: _evaluate(drives, m, '12', tmp_path) for v, m in maps.items()}
+    for r in back.values():
+        d = r['recall@1_by_direction']
+        assert r['protocol'] == 'cross-drive' and d['same']['queries'] == 0 and d['opposite']['queries'] > 40
+    one, two = back['1'], back[DEFAULT_VIEWS]
+    print(f"\nthe other way (75 queries): recall@1 {one['recall@1']:.3f} -> {two['recall@1']:.3f}, at 3 m "
+          f"{one['recall@1_at_3m']:.3f} -> {two['recall@1_at_3m']:.3f}, heading within 15 deg "
+          f"{two['top1_heading_error_deg']['within_15deg']}")
+    assert one['recall@1'] <= 0.1 and two['recall@1'] >= 0.45 and two['recall@1_at_3m'] >= 0.3
+    assert two['recall@1_by_direction']['opposite']['recall@1'] >= 0.4
+    assert two['top1_heading_error_deg']['within_15deg'] >= 0.85  # the answer turns round with the rear view
+    again = _evaluate(drives, maps[DEFAULT_VIEWS], '11', tmp_path)
+    assert again['recall@1_by_direction']['same']['queries'] == again['queries'] - again['queries_without_positive']
+    assert again['recall@1'] >= 0.3 and again['top1_heading_error_deg']['within_15deg'] >= 0.85
+    # the protocol's refusals: the map's own drive; a map with no common frame (a KITTI sequence)
+    capsys.readouterr()
+    assert main(['evaluate', '--map', str(maps['1']), '--kitti-root', str(drives), '--sequence', '10',
+                 '--protocol', 'cross-drive', '--frames', '0:3']) == 2
+    assert 'built from this very sequence' in capsys.readouterr().err
+    kitti_map = tmp_path / 'kitti_map'
+    assert main(['build-map', '--kitti-root', str(kitti_dir), '--sequence', '04', '--frames', '0:6',
+                 '--descriptor', 'training-free', '--out', str(kitti_map)]) == 0
+    assert main(['evaluate', '--map', str(kitti_map), '--kitti-root', str(drives), '--sequence', '12',
+                 '--protocol', 'cross-drive', '--frames', '0:3']) == 2
+    assert 'declares no common frame' in capsys.readouterr().err
+
+
+def test_paper_table_cross_drive_block(drives, tmp_path):
+    """paper-table --cross-drive: the directions table and the cost of each view set, one row block each."""
+    from i2p_rec_core.jobs.cli import main
+
+    table = tmp_path / 't.md'
+    assert main(['paper-table', '--cross-drive', f'{drives}:10:0:300:2={drives}:12:0:300:4', '--views', '1',
+                 '--views', DEFAULT_VIEWS, '--depth', 'oracle', '--cache-dir', str(tmp_path / 'cache'),
+                 '--out', str(table), '--json', str(tmp_path / 't.json')]) == 0
+    res = json.loads((tmp_path / 't.json').read_text())
+    costs = res.pop('map_costs')
+    label = next(iter(costs['1']))
+    assert costs['1'][label]['map_rows'] == 150 and costs[DEFAULT_VIEWS][label]['map_rows'] == 300
+    one = res['I2P (netvlad) + BEV check [views 1] | oracle'][label]
+    two = res[f'I2P (netvlad) + BEV check [views {DEFAULT_VIEWS}] | oracle'][label]
+    assert two['recall@1_by_direction']['opposite']['recall@1'] > one['recall@1_by_direction']['opposite'][
+        'recall@1'] + 0.3
+    text = table.read_text()
+    assert 'opposite R@1 / @3 m (n)' in text and '| Views | Set | Map rows |' in text
+    assert f'| training-free [views {DEFAULT_VIEWS}] | oracle |' in text
