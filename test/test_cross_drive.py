@@ -302,3 +302,46 @@ def test_paper_table_cross_drive_block(drives, tmp_path):
     text = table.read_text()
     assert 'opposite R@1 / @3 m (n)' in text and '| Views | Set | Map rows |' in text
     assert f'| training-free [views {DEFAULT_VIEWS}] | oracle |' in text
+
+
+# ------------------------------------------------------------------------------ training against the views
+
+
+def test_a_pass_the_other_way_trains_against_the_rear_view():
+    """train --views: the LiDAR side has the map's views, so a later pass the other way, one lane over, gets the
+    earlier pass's rear view as a positive (and the earlier pass the later one's)."""
+    from i2p_rec_core.jobs.train import FrameSet, MapViews, TrainConfig, triplet_candidates
+
+    def pose(x, y, heading):
+        T = np.eye(4)
+        T[:2, :2] = [[np.cos(heading), -np.sin(heading)], [np.sin(heading), np.cos(heading)]]
+        T[:2, 3] = x, y
+        return T
+
+    poses = np.stack([pose(0, 0, 0.0), pose(0, 3.5, np.pi), pose(100, 0, 0.0)])  # east; west one lane north; far
+    empty = np.zeros((3, 1, 1), np.float32)
+    fs = FrameSet('s', np.arange(3), np.array([0.0, 60.0, 120.0]), poses, empty, empty, empty, empty)
+    views = parse_views(DEFAULT_VIEWS)
+    side = MapViews(np.repeat(fs.frames, 2), np.repeat(fs.times, 2),
+                    np.stack([view_pose(p, v) for p in poses for v in views]), np.tile([0.0, np.pi], 3),
+                    np.zeros((6, 1, 1), np.float32), np.zeros((6, 1, 3), np.float32))
+    config = TrainConfig(views=DEFAULT_VIEWS)
+    pos, neg = triplet_candidates(fs, config, side)
+    assert [p.tolist() for p in pos] == [[0, 3], [1, 2], [4]]  # own view + the other pass's rear view
+    assert [n.tolist() for n in neg] == [[4, 5], [4, 5], [0, 1, 2, 3]]
+    pos1, _ = triplet_candidates(fs, TrainConfig())
+    assert [p.tolist() for p in pos1] == [[0], [1], [2]]  # one view: the passes never meet
+    with pytest.raises(ConfigError, match='views'):
+        TrainConfig(views='0,0')
+
+
+def test_train_cli_with_views(tiny_town, tmp_path):
+    from i2p_rec_core.jobs.cli import main
+    from i2p_rec_core.model.checkpoint import load_checkpoint
+
+    out = tmp_path / 'run'
+    assert main(['train', '--train', f'{tiny_town}:00', '--out', str(out), '--epochs', '1', '--batch-size', '4',
+                 '--triplets-per-epoch', '4', '--pos-radius', '2', '--neg-radius', '6', '--threads', '2',
+                 '--views', DEFAULT_VIEWS]) == 0
+    _, meta = load_checkpoint(out / 'model.pt')
+    assert json.dumps(meta).count(DEFAULT_VIEWS) >= 1  # the run's config is recorded with its views

@@ -146,6 +146,9 @@ class TrainConfig:
     val_threshold: float = 10.0
     val_exclude_s: float = 30.0
     init: str = ''  # checkpoint to start from (fine-tuning) instead of a fresh network; '' = fresh
+    #: the LiDAR side's views of each scan (:func:`~i2p_rec_core.mapping.parse_views`), as the map keeps them:
+    #: with a rear view, a later pass the other way finds its positive in an earlier pass's rear view
+    views: str = '1'
 
     def __post_init__(self) -> None:
         if self.representation not in REPRESENTATIONS:
@@ -165,6 +168,9 @@ class TrainConfig:
         if self.lr <= 0 or self.margin <= 0:
             msg = f'lr and margin must be positive, got {self.lr} and {self.margin}'
             raise ConfigError(msg)
+        from ..mapping import parse_views
+
+        parse_views(self.views)  # ConfigError for a bad spec
 
     def run_key(self) -> dict:
         """The fields a resumed run must share with the original (all but the epoch count)."""
@@ -355,13 +361,17 @@ def map_views(fs: FrameSet, spec: DataSpec, views, bev_config: BevConfig | None 
                     np.tile([v.yaw for v in views], n).astype(np.float64), bevs, pts)
 
 
-def triplet_candidates(fs: FrameSet, config: TrainConfig) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Per anchor (row of ``fs``): the LiDAR rows that are positives and those that are negatives."""
+def triplet_candidates(fs: FrameSet, config: TrainConfig, lidar: MapViews | None = None,
+                       ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Per anchor (row of ``fs``): the LiDAR rows that are positives and those that are negatives.
+
+    ``lidar``: the LiDAR side as views of each scan (:func:`map_views`; rows = its rows, each at its view's
+    pose); None = ``fs``'s own LiDAR, one row per frame."""
     from .evaluate import distance_matrix
 
-    d = distance_matrix(fs.positions, fs.positions)
-    yaw = pose_yaw(fs.poses)
-    dyaw = np.abs(np.angle(np.exp(1j * (yaw[:, None] - yaw[None, :]))))
+    poses = fs.poses if lidar is None else lidar.poses
+    d = distance_matrix(fs.positions, poses[:, :3, 3])
+    dyaw = np.abs(np.angle(np.exp(1j * (pose_yaw(fs.poses)[:, None] - pose_yaw(poses)[None, :]))))
     pos = (d <= config.pos_radius) & (dyaw <= math.radians(config.pos_max_yaw_deg))
     neg = d > config.neg_radius
     return [np.flatnonzero(r) for r in pos], [np.flatnonzero(r) for r in neg]
@@ -493,18 +503,22 @@ class _Pool:
 
 def _pool(sets: Sequence[FrameSet], config: TrainConfig) -> _Pool:
     rep = config.representation
-    anchors, lidar, pos_all, neg_all, offset, revisits = [], [], [], [], 0, 0
+    anchors, lidar, pos_all, neg_all, a_offset, offset, revisits = [], [], [], [], 0, 0, 0
     for fs in sets:
-        pos, neg = triplet_candidates(fs, config)
+        side = None if config.views == '1' else map_views(fs, DataSpec.parse(fs.name), config.views,
+                                                          crop=config.crop, num_points=config.num_points)
+        times = fs.times if side is None else side.times
+        pos, neg = triplet_candidates(fs, config, side)
         for i, (p, n) in enumerate(zip(pos, neg)):
             if len(n) < config.negatives:
                 continue  # too few far frames to form this anchor's triplet
-            revisits += bool(np.any(np.abs(fs.times[p] - fs.times[i]) > config.val_exclude_s))
-            anchors.append(offset + i)
+            revisits += bool(np.any(np.abs(times[p] - fs.times[i]) > config.val_exclude_s))
+            anchors.append(a_offset + i)
             pos_all.append(offset + p)
             neg_all.append(offset + n)
-        lidar.append(fs.lidar(rep))
-        offset += len(fs)
+        lidar.append(fs.lidar(rep) if side is None else side.lidar(rep))
+        offset += len(lidar[-1])
+        a_offset += len(fs)
     if not anchors:
         msg = (f'no anchor has {config.negatives} negatives beyond {config.neg_radius} m: '
                'the training sequences are too short')
@@ -607,8 +621,9 @@ def train(
             msg = f'{state_path}: nothing to resume (no training state in {out_dir})'
             raise ModelError(msg)
         st = _load_state(state_path)
-        if st['config'] != config.run_key():
-            diff = {k: (st['config'].get(k), v) for k, v in config.run_key().items() if st['config'].get(k) != v}
+        saved = {'views': '1', **st['config']}  # a run started before views existed had one view
+        if saved != config.run_key():
+            diff = {k: (saved.get(k), v) for k, v in config.run_key().items() if saved.get(k) != v}
             msg = f'{state_path}: the run was started with other settings (saved vs now): {diff}'
             raise ConfigError(msg)
         model = build_model(rep, st['model_config'])

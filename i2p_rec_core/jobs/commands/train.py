@@ -49,6 +49,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--margin', type=float, default=d.margin, help='triplet margin m (default: %(default)s)')
     p.add_argument('--pos-radius', type=float, default=d.pos_radius, help='positive radius m (default: %(default)s)')
     p.add_argument('--neg-radius', type=float, default=d.neg_radius, help='negative radius m (default: %(default)s)')
+    p.add_argument('--views', default=d.views,
+                   help="the LiDAR side's views of each scan, as build-map --views (1 = the camera's view only, "
+                        "as before; 0,180:3.5 = the map's default: a later pass the other way is trained against an "
+                        "earlier pass's rear view; default: %(default)s)")
     p.add_argument('--hard-after', type=int, default=d.hard_after,
                    help='epochs of random negatives before hard mining (default: %(default)s)')
     p.add_argument('--triplets-per-epoch', type=int, default=d.triplets_per_epoch,
@@ -96,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
         lr=args.lr, margin=args.margin, pos_radius=args.pos_radius, neg_radius=args.neg_radius,
         hard_after=args.hard_after, triplets_per_epoch=args.triplets_per_epoch, seed=args.seed,
         num_points=args.num_points, init=str(args.init) if args.init else '',
-        val_exclude_s=args.val_exclude_seconds,
+        val_exclude_s=args.val_exclude_seconds, views=str(args.views),
     )
     model_config = {}
     if args.coords:
