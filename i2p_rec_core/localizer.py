@@ -29,8 +29,8 @@ from .retrieval.confidence import CONFIDENCE_ROWS, place_confidence
 from .retrieval.search import SearchIndex, squared_distances
 from .retrieval.sequence import SequenceConfig, SequenceMatcher
 
-__all__ = ['DEFAULT_MIN_BEV_CELLS', 'Candidate', 'FrameGate', 'LocalizeResult', 'Localizer', 'Query', 'QueryKind',
-           'make_depth']
+__all__ = ['DEFAULT_MIN_BEV_CELLS', 'INDEX_CHOICES', 'Candidate', 'FrameGate', 'LocalizeResult', 'Localizer', 'Query',
+           'QueryKind', 'make_depth']
 
 QueryKind = Literal['stereo', 'mono', 'depth', 'cloud', 'bev']
 
@@ -195,6 +195,25 @@ def make_depth(spec: str | DepthEstimator | None, require: str | None = 'stereo'
     return build_depth(spec, require=require)
 
 
+#: what ``index`` may name besides a FAISS kind
+INDEX_CHOICES = ('map', 'exact', 'faiss')
+
+
+def _resolve_index(database: MapDatabase, index: SearchIndex | str | None) -> SearchIndex | None:
+    if index is None or index == 'map':
+        return database.index
+    if not isinstance(index, str):
+        return index
+    if index == 'exact':
+        return None
+    if index == 'faiss':
+        if database.index is None:
+            msg = f'{database.path or "map"}: has no persisted index (build one: i2p-rec map-index --map MAP)'
+            raise ConfigError(msg)
+        return database.index
+    return database.build_index(index)
+
+
 class Localizer:
     """Map + describer + depth -> :meth:`localize` of one :class:`Query` -> :class:`LocalizeResult`.
 
@@ -205,7 +224,10 @@ class Localizer:
         mono_depth: monocular depth estimator for mono queries (None: mono queries are refused).
         top_k: candidates returned by default.
         bev_config: the query BEV; default (and it must equal) the describer's.
-        index: None for exact numpy search, or a FAISS :class:`SearchIndex` kind/object over the map.
+        index: how the map is searched: None = the map's own persisted index (``i2p-rec map-index``) when it
+            has one, else exact; ``exact`` = exact numpy search; ``faiss`` = the map's persisted index (a
+            ConfigError when it has none); another FAISS kind (``flat``, ``ivf``, ``ivfsq``, ``hnsw``) =
+            that index built in memory now; or a :class:`SearchIndex` over the map.
         verify: the BEV check of the first candidates (default ``VerifyConfig()``: top 10 within 5 m);
             it runs when the map stores BEVs and ``verify.k > 1``.
         sequence: sequence matching over the last queries (:mod:`i2p_rec_core.retrieval.sequence`; default
@@ -255,7 +277,7 @@ class Localizer:
         self.depth = depth if depth is not None else make_depth('sgbm')
         self.mono_depth = mono_depth
         self.top_k = int(top_k)
-        self.index = database.build_index(index) if isinstance(index, str) else index
+        self.index = _resolve_index(database, index)
         self.verify = verify or VerifyConfig()
         self.sequence = sequence or SequenceConfig()
         self._matcher = SequenceMatcher(self.sequence, database.view_lanes() if database.views > 1 else None)

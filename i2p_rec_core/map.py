@@ -14,10 +14,19 @@ Layout of a map directory (format version 1)::
                        declared one (its BEVs are then gravity-aligned by it); absent or null: level at base_link
     bevs.npy           uint8 [N, rows, cols] the scans' BEVs (1/255 steps), for the BEV check
                        (:mod:`i2p_rec_core.retrieval.check`); optional (schema ``bevs``), about 15 kB a scan
+    index-XXXX.faiss   a persisted FAISS index over the descriptors (schema ``index``: backend, kind, params,
+                       rerank, file), written by :func:`add_index` (``i2p-rec map-index``); optional
+    sources.npy        int32 [N] for a merged map (schema ``sources``: the merged maps' ``source`` records):
+                       which of them each row came from (:func:`merge_maps`, ``i2p-rec map-merge``)
     view_yaw.npy       float64 [N] for a map of several views per scan (schema ``views``: [yaw_deg, left_m]
                        each, :class:`~i2p_rec_core.mapping.View`; ``view_yaw`` true): how far each row's view
                        is turned from its scan's camera heading (radians, to the left); the row's pose is
                        the robot's at the view. Absent: one view per scan, the camera's own (all 0)
+
+Loading checks every file's size and a cheap checksum (the whole sha256 of files up to 64 MiB, of 16
+sampled MiB beyond), and the rows' content (finite, unit norm) in full up to 256 MiB of descriptors, on a
+sample beyond; :func:`verify_map` (``i2p-rec map-verify``) checks every byte. Float32 descriptors are
+memory-mapped, so a map larger than RAM loads and an indexed search touches only the rows it re-ranks.
 
 This module reads and writes that directory and nothing else; :mod:`i2p_rec_core.mapping` makes a map
 from LiDAR scans. A map is written into a hidden temporary directory beside the target and renamed into
@@ -45,14 +54,18 @@ from .errors import ConfigError, DatabaseError
 from .geometry import pose_from_position_quaternion, pose_to_position_quaternion
 from .io import partial_dir
 from .model.base import Describer, identity_mismatch
-from .retrieval.search import PcaWhitening, SearchIndex, build_index, search, squared_norms
+from .retrieval.search import PcaWhitening, SearchIndex, build_index, read_index, search, squared_norms, write_index
 
 __all__ = [
     'MAP_FORMAT',
     'MAP_VERSION',
     'MapDatabase',
+    'add_index',
     'is_map_dir',
+    'merge_maps',
     'quantize_bevs',
+    'remove_index',
+    'verify_map',
     'write_map',
 ]
 
@@ -63,6 +76,15 @@ _ARRAYS = ('descriptors', 'poses', 'stamps', 'frame_ids')
 _PCA_ARRAYS = ('pca_mean', 'pca_projection')
 _BEVS = 'bevs.npy'
 _VIEW_YAW = 'view_yaw'
+_SOURCES = 'sources'
+#: files up to this size get their whole sha256 checked at every load; larger ones a sample's
+_FULL_HASH_BYTES = 64 << 20
+#: descriptor files up to this size get every row's content checked at every load; larger ones a sample's
+_FULL_ROWS_BYTES = 256 << 20
+_SAMPLE_ROWS = 8192
+#: the cheap checksum's blocks: 16 of this size, evenly spread
+_SAMPLE_BLOCK = 1 << 20
+VerifyMode = str  # 'quick' (default) | 'full' | 'sizes'
 
 
 @dataclass(frozen=True)
@@ -78,6 +100,8 @@ class MapDatabase:
         pca: the map's PCA-whitening (queries go through it), or None.
         bevs: uint8 [N, rows, cols] the scans' BEVs (memory-mapped), or None for a map built without them.
         view_yaw: float64 [N] each row's view turn (radians; zeros for a map of one view per scan).
+        index: the map's persisted FAISS index (schema ``index``), or None: searches are exact.
+        sources: int32 [N] which merged map each row came from (schema ``sources``), or None.
         path: the directory it was loaded from (None when built in memory).
         positions: float64 [N, 3], orientations: float64 [N, 4] (qx, qy, qz, qw); derived from ``poses``
             when not given.
@@ -94,6 +118,8 @@ class MapDatabase:
     orientations: np.ndarray | None = field(default=None, repr=False)
     bevs: np.ndarray | None = field(default=None, repr=False)
     view_yaw: np.ndarray | None = field(default=None, repr=False)
+    index: SearchIndex | None = field(default=None, repr=False)
+    sources: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.positions is None or self.orientations is None:
@@ -176,28 +202,36 @@ class MapDatabase:
         return squared_norms(self.descriptors)
 
     def search(self, queries: np.ndarray, k: int, index: SearchIndex | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """``search(queries, self.descriptors, k, index)``; queries already in the map's space."""
+        """``search(queries, self.descriptors, k, index)``; queries already in the map's space. ``index`` None is
+        the exact search (the map's own index is :attr:`index`, chosen by the caller); an index re-ranks its
+        candidates on the map's rows when it was built with ``rerank``."""
         if index is not None:
             return search(queries, self.descriptors, k, index)
         return search(queries, self.descriptors, k, database_sq=self.squared_norms)
 
     @classmethod
-    def load(cls, path: str | Path, verify: bool = True) -> MapDatabase:
+    def load(cls, path: str | Path, verify: VerifyMode | bool = 'quick') -> MapDatabase:
         """Load and validate a map directory.
 
         Args:
-            verify: check every file's sha256 against the schema (catches corrupted files; costs a read).
+            verify: ``quick`` (default): every file's size, the cheap checksum (module docstring) and the rows'
+                content (in full, or a sample for large maps); ``full`` (or True): every byte's sha256 and
+                every row (:func:`verify_map`); ``sizes`` (or False): sizes and the sampled rows only.
 
         Raises:
             DatabaseError: missing/unreadable files, another format version, truncated or corrupted
                 arrays, wrong shapes/dtypes, NaN/inf, non-unit quaternions.
         """
+        mode = {True: 'full', False: 'sizes'}.get(verify, verify) if isinstance(verify, bool) else verify
+        if mode not in ('quick', 'full', 'sizes'):
+            msg = f'map verify mode must be quick, full or sizes, got {verify!r}'
+            raise ConfigError(msg)
         path = Path(path)
         schema = _read_schema(path)
         files = schema['files']
         for name, meta in files.items():
-            _check_file(path / name, meta, verify)
-        arrays = {name: _load_array(path / f'{name}.npy') for name in _ARRAYS}
+            _check_file(path / name, meta, mode)
+        arrays = {name: _load_array(path / f'{name}.npy', mmap=name == 'descriptors') for name in _ARRAYS}
         n, dim = int(schema['count']), int(schema['dim'])
         want = {
             'descriptors': ((n, dim), (np.float16, np.float32)),
@@ -205,25 +239,30 @@ class MapDatabase:
             'stamps': ((n,), (np.float64,)),
             'frame_ids': ((n,), (np.int64,)),
         }
+        big = mode != 'full' and files['descriptors.npy']['bytes'] > _FULL_ROWS_BYTES
+        rows = np.sort(np.random.default_rng(0).choice(n, _SAMPLE_ROWS, replace=False)) if big else slice(None)
         for name, (shape, dtypes) in want.items():
             a = arrays[name]
             if a.shape != shape or a.dtype not in dtypes:
                 msg = (f'{path / name}.npy: expected {"|".join(np.dtype(t).name for t in dtypes)} {list(shape)}, '
                        f'got {a.dtype} {list(a.shape)}')
                 raise DatabaseError(msg)
-            if a.dtype.kind == 'f' and not np.all(np.isfinite(a)):
-                bad = int(np.count_nonzero(~np.isfinite(a).reshape(len(a), -1).all(axis=1)))
-                msg = f'{path / name}.npy: {bad} of {n} rows hold NaN or inf'
+            part = a[rows] if name == 'descriptors' else a
+            if part.dtype.kind == 'f' and not np.all(np.isfinite(part)):
+                bad = int(np.count_nonzero(~np.isfinite(part).reshape(len(part), -1).all(axis=1)))
+                msg = f'{path / name}.npy: {bad} of {len(part)} {"sampled " if big else ""}rows hold NaN or inf'
                 raise DatabaseError(msg)
         if arrays['descriptors'].dtype.name != schema['dtype']:
             msg = f'{path}/descriptors.npy is {arrays["descriptors"].dtype}, schema says {schema["dtype"]}'
             raise DatabaseError(msg)
-        desc = arrays['descriptors'].astype(np.float32)
-        norms = np.linalg.norm(desc, axis=1)
+        # float32 stays memory-mapped (pages are read as searches touch them); float16 is widened in RAM.
+        desc = arrays['descriptors'] if schema['dtype'] == 'float32' else arrays['descriptors'].astype(np.float32)
+        norms = _row_norms(desc, rows)
         tol = 1e-2 if schema['dtype'] == 'float16' else 1e-4
         if np.any(np.abs(norms - 1.0) > tol):
             bad = int(np.count_nonzero(np.abs(norms - 1.0) > tol))
-            msg = f'{path}/descriptors.npy: {bad} of {n} descriptors are not L2-normalised'
+            what = 'sampled descriptors' if big else 'descriptors'
+            msg = f'{path}/descriptors.npy: {bad} of {len(norms)} {what} are not L2-normalised'
             raise DatabaseError(msg)
         xyzq = arrays['poses']
         if np.any(np.abs(np.linalg.norm(xyzq[:, 3:], axis=1) - 1.0) > 1e-6):
@@ -238,9 +277,30 @@ class MapDatabase:
                 msg = (f'{path / _VIEW_YAW}.npy: expected finite float64 [{n}], '
                        f'got {view_yaw.dtype} {list(view_yaw.shape)}')
                 raise DatabaseError(msg)
+        sources = None
+        if schema.get(_SOURCES):
+            sources = _load_array(path / f'{_SOURCES}.npy')
+            if (sources.shape != (n,) or sources.dtype != np.int32
+                    or (n and not 0 <= int(sources.min()) <= int(sources.max()) < len(schema[_SOURCES]))):
+                msg = (f'{path / _SOURCES}.npy: expected int32 [{n}] in 0..{len(schema[_SOURCES]) - 1}, '
+                       f'got {sources.dtype} {list(sources.shape)}')
+                raise DatabaseError(msg)
+        index = None
+        if schema.get('index'):
+            meta = schema['index']
+            index = read_index(path / meta['file'], meta['kind'], dim, n, meta.get('params'), meta.get('rerank', 0))
         # Positions and quaternions are handed out exactly as stored; the 4x4 poses are rebuilt from them.
         return cls(desc, pose_from_position_quaternion(xyzq[:, :3], xyzq[:, 3:]), arrays['stamps'],
-                   arrays['frame_ids'], schema, pca, path, xyzq[:, :3].copy(), xyzq[:, 3:].copy(), bevs, view_yaw)
+                   arrays['frame_ids'], schema, pca, path, xyzq[:, :3].copy(), xyzq[:, 3:].copy(), bevs, view_yaw,
+                   index, sources)
+
+
+def _row_norms(desc: np.ndarray, rows) -> np.ndarray:
+    """float32 norms of ``desc[rows]``, in blocks (a memory-mapped map is never widened whole)."""
+    if not isinstance(rows, slice):
+        return np.linalg.norm(np.asarray(desc[rows], dtype=np.float32), axis=1)
+    return np.concatenate([np.linalg.norm(np.asarray(desc[s:s + 65_536], dtype=np.float32), axis=1)
+                           for s in range(0, len(desc), 65_536)]) if len(desc) else np.zeros(0, np.float32)
 
 
 def _read_schema(path: Path) -> dict:
@@ -276,6 +336,10 @@ def _read_schema(path: Path) -> dict:
         names.add(_BEVS)
     if schema.get('view_yaw'):
         names.add(f'{_VIEW_YAW}.npy')
+    if schema.get(_SOURCES):
+        names.add(f'{_SOURCES}.npy')
+    if schema.get('index'):
+        names.add(schema['index']['file'])
     if set(schema['files']) != names:
         msg = f'{file}: file list {sorted(schema["files"])} is not the expected {sorted(names)}'
         raise DatabaseError(msg)
@@ -324,6 +388,16 @@ def _check_schema_types(schema: dict, file: Path) -> None:
         raise bad('source', 'an object')
     if schema.get('camera_mount') is not None and not isinstance(schema['camera_mount'], dict):
         raise bad('camera_mount', 'null or an object')
+    srcs = schema.get(_SOURCES)
+    if srcs is not None and not (isinstance(srcs, list) and all(isinstance(s, dict) for s in srcs)):
+        raise bad(_SOURCES, 'a list of source objects')
+    ix = schema.get('index')
+    if ix is not None and not (
+            isinstance(ix, dict) and ix.get('backend') == 'faiss' and isinstance(ix.get('kind'), str)
+            and isinstance(ix.get('file'), str) and '/' not in ix['file'] and ix['file'].endswith('.faiss')
+            and isinstance(ix.get('params', {}), dict) and _is_int(ix.get('rerank', 0))):
+        raise bad('index', 'null or {"backend": "faiss", "kind": string, "file": "NAME.faiss", "params": object, '
+                           '"rerank": integer}')
 
 
 def _sha256(path: Path) -> str:
@@ -334,7 +408,34 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _check_file(file: Path, meta: dict, verify: bool) -> None:
+def _sample_sha256(f, size: int) -> str:
+    """sha256 of a file's size and 16 evenly spread 1 MiB blocks (the first and the last among them): the cheap
+    checksum of a large map file, read in milliseconds (``f``: a binary file object)."""
+    h = hashlib.sha256(str(size).encode())
+    block = _SAMPLE_BLOCK
+    for off in np.linspace(0, max(size - block, 0), 16).astype(np.int64):
+        f.seek(int(off))
+        h.update(f.read(block))
+    return h.hexdigest()
+
+
+def _file_meta(data: bytes) -> dict:
+    meta = {'bytes': len(data), 'sha256': hashlib.sha256(data).hexdigest()}
+    if len(data) > _FULL_HASH_BYTES:
+        meta['sample_sha256'] = _sample_sha256(io.BytesIO(data), len(data))
+    return meta
+
+
+def _file_meta_of(file: Path) -> dict:
+    size = file.stat().st_size
+    meta = {'bytes': size, 'sha256': _sha256(file)}
+    if size > _FULL_HASH_BYTES:
+        with file.open('rb') as f:
+            meta['sample_sha256'] = _sample_sha256(f, size)
+    return meta
+
+
+def _check_file(file: Path, meta: dict, mode: str) -> None:
     try:
         size = file.stat().st_size
     except OSError:
@@ -343,14 +444,20 @@ def _check_file(file: Path, meta: dict, verify: bool) -> None:
     if size != meta.get('bytes'):
         msg = f'{file}: {size} bytes, the schema says {meta.get("bytes")} (truncated or replaced)'
         raise DatabaseError(msg)
-    if verify and _sha256(file) != meta.get('sha256'):
-        msg = f'{file}: sha256 does not match the schema (corrupted)'
-        raise DatabaseError(msg)
+    if mode == 'full' or (mode == 'quick' and size <= _FULL_HASH_BYTES):
+        if _sha256(file) != meta.get('sha256'):
+            msg = f'{file}: sha256 does not match the schema (corrupted)'
+            raise DatabaseError(msg)
+    elif mode == 'quick' and isinstance(meta.get('sample_sha256'), str):
+        with file.open('rb') as f:
+            if _sample_sha256(f, size) != meta['sample_sha256']:
+                msg = f'{file}: sampled checksum does not match the schema (corrupted)'
+                raise DatabaseError(msg)
 
 
-def _load_array(file: Path) -> np.ndarray:
+def _load_array(file: Path, mmap: bool = False) -> np.ndarray:
     try:
-        return np.load(file, allow_pickle=False)
+        return np.load(file, mmap_mode='r' if mmap else None, allow_pickle=False)
     except (OSError, ValueError, EOFError) as err:
         msg = f'{file}: not a readable .npy array ({err})'
         raise DatabaseError(msg) from None
@@ -428,6 +535,7 @@ def write_map(
     skipped: dict[str, int] | None = None,
     view_yaw: np.ndarray | None = None,
     views: list | None = None,
+    sources: tuple[list[dict], np.ndarray] | None = None,
 ) -> Path:
     """Write a map directory atomically; returns its path.
 
@@ -448,6 +556,7 @@ def write_map(
             then the turned robots'); None = one view per scan.
         views: the distinct views, ``[[yaw_deg, left_m], ...]`` (:class:`~i2p_rec_core.mapping.View`), recorded
             as the schema's ``views`` when a row is not the camera's own view.
+        sources: for a merged map, (the merged maps' source records, int [N] each row's record).
     """
     out = Path(out_dir)
     if dtype not in ('float32', 'float16'):
@@ -497,6 +606,13 @@ def write_map(
     turned = _VIEW_YAW in arrays or any(v != [0.0, 0.0] for v in views)
     if pca is not None:
         arrays |= {'pca_mean': pca.mean, 'pca_projection': pca.projection}
+    if sources is not None:
+        records, row_source = sources
+        row_source = np.asarray(row_source)
+        if row_source.shape != (n,) or not (0 <= row_source.min() and row_source.max() < len(records)):
+            msg = f'row sources must be [{n}] in 0..{len(records) - 1}, got {list(row_source.shape)}'
+            raise DatabaseError(msg)
+        arrays[_SOURCES] = row_source.astype(np.int32)
     if bevs is not None:
         shape = tuple(BevConfig.from_dict(identity.get('bev') or {}).shape)
         if np.shape(bevs) != (n, *shape):
@@ -525,13 +641,15 @@ def write_map(
         schema['view_yaw'] = _VIEW_YAW in arrays
     if skipped:
         schema['scans_skipped'] = {str(k): int(v) for k, v in skipped.items()}
+    if sources is not None:
+        schema[_SOURCES] = [dict(s) for s in sources[0]]
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = partial_dir(out, 'tmp')
     try:
         for name, a in arrays.items():
             data = _npy_bytes(a)
             (tmp / f'{name}.npy').write_bytes(data)
-            schema['files'][f'{name}.npy'] = {'bytes': len(data), 'sha256': hashlib.sha256(data).hexdigest()}
+            schema['files'][f'{name}.npy'] = _file_meta(data)
         # The schema goes last: a directory without it never loads.
         (tmp / _SCHEMA).write_text(json.dumps(schema, indent=2) + '\n')
         for f in tmp.iterdir():
@@ -563,3 +681,143 @@ def _replace_dir(tmp: Path, out: Path) -> None:
         fd = os.open(out.parent, os.O_RDONLY)
         os.fsync(fd)
         os.close(fd)
+
+
+def _write_schema(path: Path, schema: dict) -> None:
+    """Replace ``path``'s schema.json atomically (a temporary beside it, fsynced, renamed over)."""
+    tmp = path / f'.{_SCHEMA}.tmp'
+    with tmp.open('w') as f:
+        f.write(json.dumps(schema, indent=2) + '\n')
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path / _SCHEMA)
+
+
+def add_index(map_dir: str | Path, kind: str = 'auto', *, rerank: int | None = None, **options) -> SearchIndex:
+    """Build a FAISS index over a map's descriptors and persist it in the map directory (schema ``index``).
+
+    The index file gets a new name each time and the schema is replaced after it is complete, so a map
+    never names a half-written index; the index it replaces (one this function wrote) is removed after.
+
+    Args:
+        kind: ``auto`` (:func:`~i2p_rec_core.retrieval.search.auto_index_kind`: exact below 50,000 rows,
+            IVF with 8-bit codes above), ``flat``, ``ivf``, ``ivfsq`` or ``hnsw``.
+        rerank: candidates re-ranked by their exact distance on the map's rows (default: 100 for the
+            quantised ``ivfsq``, 0 otherwise).
+        options: :func:`~i2p_rec_core.retrieval.search.build_index`'s (``nlist``, ``nprobe``, ...).
+    """
+    path = Path(map_dir)
+    db = MapDatabase.load(path)
+    index = build_index(db.descriptors, kind, **options)
+    index.rerank = int(rerank if rerank is not None else (100 if index.kind == 'ivfsq' else 0))
+    if index.rerank < 0:
+        msg = f'rerank must be >= 0, got {rerank}'
+        raise ConfigError(msg)
+    schema = dict(db.schema)
+    old = (schema.get('index') or {}).get('file')
+    tmp = path / f'.index-{os.getpid()}.faiss.tmp'
+    try:
+        write_index(index, tmp)
+        meta = _file_meta_of(tmp)
+        name = f'index-{meta["sha256"][:12]}.faiss'
+        with tmp.open('rb') as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path / name)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    files = {k: v for k, v in schema['files'].items() if k != old}
+    files[name] = meta
+    schema['files'] = files
+    schema['index'] = {'backend': 'faiss', 'kind': index.kind, 'file': name, 'params': index.params,
+                       'rerank': index.rerank}
+    _write_schema(path, schema)
+    if old and old != name:
+        (path / old).unlink(missing_ok=True)
+    return index
+
+
+def remove_index(map_dir: str | Path) -> bool:
+    """Drop a map's persisted index (searches become exact); False when it had none."""
+    path = Path(map_dir)
+    schema = _read_schema(path)
+    old = (schema.get('index') or {}).get('file')
+    if not old:
+        return False
+    schema['files'] = {k: v for k, v in schema['files'].items() if k != old}
+    schema.pop('index')
+    _write_schema(path, schema)
+    (path / old).unlink(missing_ok=True)
+    return True
+
+
+def verify_map(map_dir: str | Path) -> dict:
+    """Check every byte of a map (each file's sha256, every row's content, the index's shape): what a quick
+    load samples. Returns a summary; raises DatabaseError naming the file at the first fault."""
+    db = MapDatabase.load(map_dir, verify='full')
+    files = db.schema['files']
+    return {'map': str(db.path), 'rows': len(db), 'dim': db.dim, 'files': len(files),
+            'bytes': int(sum(m['bytes'] for m in files.values())),
+            'index': None if db.index is None else db.index.kind, 'ok': True}
+
+
+def merge_maps(inputs: list[str | Path], out_dir: str | Path, *, overwrite: bool = False) -> Path:
+    """One map of the rows of several, without re-encoding: they must share the describer, its PCA, the BEV
+    and crop settings, the views and whether BEVs are kept (DatabaseError naming the first that differs).
+
+    Each row keeps where it came from: the output's ``sources.npy`` / schema ``sources`` (a merged input's
+    own sources are carried over). The output has no index (``map-index`` builds one for the whole).
+    """
+    if len(inputs) < 2:
+        msg = f'map-merge needs at least two maps, got {len(inputs)}'
+        raise ConfigError(msg)
+    out = Path(out_dir)
+    dbs = [MapDatabase.load(p) for p in inputs]
+    if any(db.path.resolve() == out.resolve() for db in dbs):
+        msg = f'{out}: the output is one of the inputs (write the merge to a new directory)'
+        raise DatabaseError(msg)
+    first = dbs[0]
+    for db in dbs[1:]:
+        diff = identity_mismatch(first.describer_identity, db.describer_identity)
+        checks = [
+            ('describer', diff),
+            ('descriptor dim', None if db.dim == first.dim else f'{first.dim} vs {db.dim}'),
+            ('dtype', None if db.schema['dtype'] == first.schema['dtype'] else
+             f'{first.schema["dtype"]} vs {db.schema["dtype"]}'),
+            ('crop', None if db.schema['crop'] == first.schema['crop'] else
+             f'{first.schema["crop"]} vs {db.schema["crop"]}'),
+            ('BEV config', None if db.schema['bev'] == first.schema['bev'] else 'differs'),
+            ('camera mount', None if db.schema.get('camera_mount') == first.schema.get('camera_mount') else 'differs'),
+            ('views', None if db.schema.get('views') == first.schema.get('views') else
+             f'{first.schema.get("views")} vs {db.schema.get("views")}'),
+            ('BEVs kept', None if (db.bevs is None) == (first.bevs is None) else 'one keeps BEVs, the other not'),
+            ('PCA', None if _same_pca(first.pca, db.pca) else 'another PCA-whitening (fit one PCA for all)'),
+        ]
+        for what, why in checks:
+            if why is not None:
+                msg = f'{db.path}: cannot merge into {first.path}: another {what} ({why})'
+                raise DatabaseError(msg)
+    records, row_source = [], []
+    for db in dbs:
+        if db.sources is not None:
+            row_source.append(db.sources.astype(np.int64) + len(records))
+            records.extend(db.schema[_SOURCES])
+        else:
+            row_source.append(np.full(len(db), len(records)))
+            records.append({**db.schema.get('source', {}), 'map': db.path.name, 'rows': len(db)})
+    cat = functools.partial(np.concatenate, axis=0)
+    return write_map(
+        out, cat([np.asarray(db.descriptors, np.float32) for db in dbs]), cat([db.poses for db in dbs]),
+        cat([db.stamps for db in dbs]), cat([db.frame_ids for db in dbs]), first.describer_identity,
+        crop=first.schema['crop'], source={'merged': [str(db.path) for db in dbs]}, pca=first.pca,
+        dtype=first.schema['dtype'], overwrite=overwrite,
+        bevs=None if first.bevs is None else cat([db.bevs for db in dbs]), camera_mount=first.camera_mount,
+        view_yaw=cat([db.view_yaw for db in dbs]), views=first.schema.get('views'),
+        sources=(records, cat(row_source)),
+    )
+
+
+def _same_pca(a: PcaWhitening | None, b: PcaWhitening | None) -> bool:
+    if a is None or b is None:
+        return a is b
+    return a.whiten == b.whiten and np.array_equal(a.mean, b.mean) and np.array_equal(a.projection, b.projection)

@@ -22,7 +22,7 @@ from .cloud import CropMode, bev_view_transform, lidar_points
 from .errors import ConfigError, DatabaseError
 from .map import quantize_bevs, write_map
 from .model.base import Describer
-from .retrieval.search import fit_pca
+from .retrieval.search import PcaWhitening, fit_pca
 
 __all__ = ['DEFAULT_VIEWS', 'MapScan', 'View', 'build_map', 'kitti_map_scans', 'parse_views', 'scan_views',
            'view_pose']
@@ -86,6 +86,7 @@ def build_map(
     overwrite: bool = False,
     store_bevs: bool = True,
     camera_mount: CameraMount | None = None,
+    pca: PcaWhitening | None = None,
 ) -> Path:
     """Describe map scans in batches and write the map (atomically); returns its path.
 
@@ -96,6 +97,7 @@ def build_map(
         scans: MapScan records (e.g. :func:`kitti_map_scans`); wrap in tqdm for progress.
         describer: what computes the descriptors (its identity goes into the schema).
         pca_dim: fit PCA(-whitening) on the map's descriptors down to this many dimensions.
+        pca: apply this PCA-whitening instead of fitting one (another map's, so that the two can be merged).
         store_bevs: keep each scan's BEV (uint8) in the map for the BEV check
             (:mod:`i2p_rec_core.retrieval.check`).
         camera_mount: the mapping camera's mount, when the scans' BEVs were gravity-aligned by it (recorded
@@ -128,9 +130,12 @@ def build_map(
         msg = f'no map scans to build a map from{why}'
         raise DatabaseError(msg)
     descriptors = np.concatenate(desc)
-    pca = None
+    if pca is not None and pca_dim is not None:
+        msg = 'give pca_dim (fit a PCA) or pca (apply one), not both'
+        raise ConfigError(msg)
     if pca_dim is not None:
         pca = fit_pca(descriptors, pca_dim, whiten)
+    if pca is not None:
         descriptors = pca.apply(descriptors)
     return write_map(out_dir, descriptors, np.stack(poses), np.array(stamps), np.array(frames),
                      describer.identity(), crop=crop, source=source, pca=pca, dtype=dtype, overwrite=overwrite,

@@ -60,6 +60,9 @@ PARAMETERS: dict[str, Param] = {
                            "mono (the shipped network), mono:PATH, torchscript:PATH or onnx:PATH "
                            "(docs/depth_backends.md); `i2p-rec replay` has the same default."),
     'top_k': Param(10, 'integer', 'Number of ranked candidates published per frame.', (1, 1000)),
+    'index': Param('map', 'string', "How the map is searched: 'map' = through the map's persisted index when it "
+                   "has one (`i2p-rec map-index`), else exact; 'exact' = every row; 'faiss' = the persisted index "
+                   "(the node refuses to start without one).", ('map', 'exact', 'faiss')),
     'check_k': Param(10, 'integer', 'BEV check of the first check_k retrieved scans; 0 = off. Those within '
                      'check_radius of the top-1 are re-ranked by full-resolution BEV similarity (maps built with '
                      'BEVs, the default of `build-map`).', (0, 1000)),
@@ -131,6 +134,7 @@ class NodeParams:
     mode: str
     depth_backend: str
     top_k: int
+    index: str
     check_k: int
     check_radius: float
     sequence_length: int

@@ -239,7 +239,7 @@ class PlaceNode(Node):
         mount = None if p.camera_mount.strip() in ('', 'tf') else CameraMount.parse(p.camera_mount)
         return Localizer.from_paths(p.map_dir, p.model_path or None, depth=depth if stereo else None,
                                     mono_depth=None if stereo else depth, top_k=p.top_k, verify=check,
-                                    sequence=sequence, gate=gate, mount=mount)
+                                    sequence=sequence, gate=gate, mount=mount, index=p.index)
 
     def _map_size(self) -> int:
         db = getattr(self.localizer, 'database', None)

@@ -1,5 +1,11 @@
 """Top-K retrieval as one array function, exact (numpy GEMM) or FAISS behind it, and PCA-whitening.
 
+FAISS indexes: ``flat`` (exact), ``ivf`` (IVF-Flat), ``ivfsq`` (IVF with 8-bit scalar-quantised codes: a
+quarter of the float32 rows' memory, what a city-scale map keeps in RAM), ``hnsw`` (graph). An index
+may re-rank its first ``rerank`` candidates by the exact distance to the database rows (read from a
+memory-mapped array, so only the candidates' rows are touched), which gives back what quantisation costs.
+:func:`write_index` / :func:`read_index` persist one (a map directory's ``index.faiss``).
+
 ``search(queries [Q, D], database [N, D], k) -> (indices int64 [Q, k], distances float32 [Q, k])``,
 best first, distances are Euclidean (not squared; computed as float32 ``|q|^2 + |x|^2 - 2 q.x``, so a
 distance near 0 may read up to ~1e-3). Ties are broken by the lower database index,
@@ -9,6 +15,7 @@ so a search is reproducible whatever the backend's internal order. ``k > N`` giv
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -16,12 +23,15 @@ import numpy as np
 from ..errors import ConfigError, DatabaseError
 
 __all__ = [
-    'INDEX_KINDS', 'PcaWhitening', 'SearchIndex', 'build_index', 'fit_pca', 'search', 'squared_distances',
-    'squared_norms',
+    'INDEX_KINDS', 'PcaWhitening', 'SearchIndex', 'auto_index_kind', 'build_index', 'fit_pca', 'read_index',
+    'search', 'squared_distances', 'squared_norms', 'write_index',
 ]
 
-IndexKind = Literal['flat', 'ivf', 'hnsw']
-INDEX_KINDS: tuple[str, ...] = ('flat', 'ivf', 'hnsw')
+IndexKind = Literal['flat', 'ivf', 'ivfsq', 'hnsw']
+INDEX_KINDS: tuple[str, ...] = ('flat', 'ivf', 'ivfsq', 'hnsw')
+
+#: below this many rows ``auto`` keeps an exact (flat) index: a 50,000 x 256 float32 scan is ~2 ms
+AUTO_FLAT_ROWS = 50_000
 
 # Queries per GEMM block in the exact search: bounds the [block, N] distance matrix to ~256 MB at N = 1M.
 _BLOCK_ELEMENTS = 64_000_000
@@ -98,22 +108,34 @@ def _exact(queries: np.ndarray, database: np.ndarray, k: int,
 
 
 class SearchIndex:
-    """A FAISS index over a fixed database (``flat`` exact, ``ivf`` inverted lists, ``hnsw`` graph)."""
+    """A FAISS index over a fixed database (``flat`` exact, ``ivf`` / ``ivfsq`` inverted lists, ``hnsw`` graph).
 
-    def __init__(self, kind: str, index, dim: int, count: int) -> None:
+    ``params``: how it was built (recorded in a map's schema). ``rerank``: with a ``database`` given to
+    :meth:`search`, the first ``max(k, rerank)`` candidates are re-ranked by their exact distances (0 = off).
+    """
+
+    def __init__(self, kind: str, index, dim: int, count: int, params: dict | None = None, rerank: int = 0) -> None:
         self.kind = kind
         self.index = index
         self.dim = dim
         self.count = count
+        self.params = dict(params or {})
+        self.rerank = int(rerank)
 
     def __repr__(self) -> str:
-        return f'SearchIndex(kind={self.kind!r}, count={self.count}, dim={self.dim})'
+        return f'SearchIndex(kind={self.kind!r}, count={self.count}, dim={self.dim}, rerank={self.rerank})'
 
-    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    def search(self, queries: np.ndarray, k: int, database: np.ndarray | None = None,
+               database_sq: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         q = _check_matrix(queries, 'queries', self.dim)
         k = _check_k(k, self.count)
-        d2, idx = self.index.search(q, k)
-        idx, d2 = _sort_rows(idx.astype(np.int64), d2)
+        deep = min(self.count, max(k, self.rerank)) if database is not None and self.rerank else k
+        d2, idx = self.index.search(q, deep)
+        idx = idx.astype(np.int64)
+        if deep > k or (database is not None and self.rerank):  # re-ranked: exact distances of the candidates
+            d2 = _exact_rows(q, database, idx, database_sq)
+        idx, d2 = _sort_rows(idx, d2)
+        idx, d2 = idx[:, :k], d2[:, :k]
         dist = np.sqrt(np.maximum(d2, 0.0)).astype(np.float32)
         dist[idx < 0] = np.inf
         return idx, dist
@@ -123,6 +145,56 @@ class SearchIndex:
         import faiss
 
         return int(faiss.serialize_index(self.index).nbytes)
+
+
+def _exact_rows(q: np.ndarray, database: np.ndarray, idx: np.ndarray,
+                database_sq: np.ndarray | None) -> np.ndarray:
+    """float32 [Q, C] exact squared distances of each query to its candidate rows ``idx`` (-1: inf); only
+    those rows of ``database`` are read (it may be memory-mapped, float16 or float32)."""
+    d2 = np.full(idx.shape, np.inf, dtype=np.float32)
+    for r in range(len(q)):
+        ok = idx[r] >= 0
+        rows = np.sort(np.unique(idx[r][ok]))
+        x = np.asarray(database[rows], dtype=np.float32)
+        xsq = np.einsum('ij,ij->i', x, x) if database_sq is None else database_sq[rows]
+        dr = np.maximum(float(q[r] @ q[r]) + xsq - 2.0 * (x @ q[r]), 0.0)
+        d2[r, ok] = dr[np.searchsorted(rows, idx[r][ok])]
+    return d2
+
+
+def auto_index_kind(n: int) -> str:
+    """The index ``map-index --kind auto`` builds for ``n`` rows: exact below :data:`AUTO_FLAT_ROWS`,
+    IVF with 8-bit codes (and an exact re-ranking) above."""
+    return 'flat' if n < AUTO_FLAT_ROWS else 'ivfsq'
+
+
+def write_index(index: SearchIndex, path: str | Path) -> None:
+    """Write the FAISS index to ``path`` (the caller renames it into place: this writes the file as given)."""
+    import faiss
+
+    faiss.write_index(index.index, str(path))
+
+
+def read_index(path: str | Path, kind: str, dim: int, count: int, params: dict | None = None,
+               rerank: int = 0) -> SearchIndex:
+    """A :class:`SearchIndex` read from a FAISS file; DatabaseError naming the file when it is not one, or not
+    an index of ``count`` x ``dim`` rows."""
+    import faiss
+
+    try:
+        index = faiss.read_index(str(path))
+    except RuntimeError as err:
+        msg = f'{path}: not a readable FAISS index ({str(err).strip().splitlines()[-1][:120]})'
+        raise DatabaseError(msg) from None
+    if index.d != dim or index.ntotal != count:
+        msg = f'{path}: a FAISS index of {index.ntotal} x {index.d} rows, the map has {count} x {dim}'
+        raise DatabaseError(msg)
+    params = dict(params or {})
+    if 'nprobe' in params and hasattr(index, 'nprobe'):
+        index.nprobe = int(params['nprobe'])
+    if 'ef_search' in params and hasattr(index, 'hnsw'):
+        index.hnsw.efSearch = int(params['ef_search'])
+    return SearchIndex(kind, index, dim, count, params, rerank)
 
 
 def build_index(
@@ -135,41 +207,53 @@ def build_index(
     ef_search: int = 64,
     train_size: int | None = None,
     seed: int = 0,
+    rerank: int = 0,
 ) -> SearchIndex:
     """A FAISS L2 index over float [N, D] descriptors.
 
     Args:
-        kind: ``flat`` (exact), ``ivf`` (IVF-Flat: k-means cells, ``nprobe`` visited per query) or
-            ``hnsw`` (graph with ``hnsw_m`` links per node, ``ef_search`` candidates per query).
+        kind: ``flat`` (exact), ``ivf`` (IVF-Flat: k-means cells, ``nprobe`` visited per query), ``ivfsq``
+            (the same cells holding 8-bit scalar-quantised rows), ``hnsw`` (graph with ``hnsw_m`` links per
+            node, ``ef_search`` candidates per query) or ``auto`` (:func:`auto_index_kind`).
+        rerank: candidates :meth:`SearchIndex.search` re-ranks exactly when given the database (0 = none).
         nlist: IVF cells; default ``sqrt(N)`` rounded, at most ``N // 39`` (FAISS wants 39 training points a cell).
         train_size: vectors the IVF k-means is trained on (a seeded sample); default ``64 * nlist``.
     """
     import faiss
 
-    x = _check_matrix(database, 'database')
-    n, dim = x.shape
+    n, dim = np.shape(database) if np.ndim(database) == 2 else (0, 0)
     if n == 0:
-        msg = 'cannot index an empty database'
+        msg = 'cannot index an empty database' if np.ndim(database) == 2 else 'the database must be [N, D]'
         raise DatabaseError(msg)
+    if kind == 'auto':
+        kind = auto_index_kind(n)
+    params: dict = {}
     if kind == 'flat':
         index = faiss.IndexFlatL2(dim)
-    elif kind == 'ivf':
+    elif kind in ('ivf', 'ivfsq'):
         nlist = nlist or max(1, min(round(np.sqrt(n)), n // 39))
         quantizer = faiss.IndexFlatL2(dim)
-        index = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss.METRIC_L2)
+        if kind == 'ivf':
+            index = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss.METRIC_L2)
+        else:
+            index = faiss.IndexIVFScalarQuantizer(quantizer, dim, nlist, faiss.ScalarQuantizer.QT_8bit,
+                                                  faiss.METRIC_L2)
         index.cp.seed = seed
         take = min(n, train_size or 64 * nlist)
-        sample = x if take == n else x[np.sort(np.random.default_rng(seed).choice(n, take, replace=False))]
-        index.train(sample)
+        rows = np.arange(n) if take == n else np.sort(np.random.default_rng(seed).choice(n, take, replace=False))
+        index.train(_check_matrix(database[rows], 'database'))
         index.nprobe = min(nprobe, nlist)
+        params = {'nlist': int(nlist), 'nprobe': int(index.nprobe), 'train_size': int(take), 'seed': int(seed)}
     elif kind == 'hnsw':
         index = faiss.IndexHNSWFlat(dim, hnsw_m, faiss.METRIC_L2)
         index.hnsw.efSearch = ef_search
+        params = {'hnsw_m': int(hnsw_m), 'ef_search': int(ef_search)}
     else:
-        msg = f'unknown index kind {kind!r}: expected one of {INDEX_KINDS}'
+        msg = f'unknown index kind {kind!r}: expected auto or one of {INDEX_KINDS}'
         raise ConfigError(msg)
-    index.add(x)
-    return SearchIndex(kind, index, dim, n)
+    for s in range(0, n, 65_536):  # in blocks: a memory-mapped database is never copied whole
+        index.add(_check_matrix(database[s:s + 65_536], 'database'))
+    return SearchIndex(kind, index, dim, n, params, rerank)
 
 
 def search(
@@ -187,7 +271,7 @@ def search(
     FAISS IVF/HNSW may find fewer than ``k``: those slots hold index -1 and distance inf.
     """
     if index is not None:
-        return index.search(queries, k)
+        return index.search(queries, k, database, database_sq)
     if database is None:
         msg = 'search needs the database array or an index'
         raise ConfigError(msg)

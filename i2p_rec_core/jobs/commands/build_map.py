@@ -50,6 +50,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--pca-dim', type=int, default=None,
                    help='fit PCA-whitening on the map descriptors down to this dimension (default: none)')
     p.add_argument('--no-whiten', action='store_true', help='with --pca-dim: plain PCA, no whitening')
+    p.add_argument('--pca-from', type=Path, default=None, metavar='MAP',
+                   help="apply that map's PCA-whitening instead of fitting one, so the two maps can be merged "
+                        '(i2p-rec map-merge); the map must be of the same describer')
     p.add_argument('--float16', action='store_true', help='store descriptors as float16 (half the size)')
     p.add_argument('--overwrite', action='store_true',
                    help='replace an existing map at --out (only a map directory: anything else is refused)')
@@ -72,8 +75,8 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from ...datasets.kitti import KittiOdometry, parse_frames
-    from ...errors import DatabaseError
-    from ...map import is_map_dir
+    from ...errors import ConfigError, DatabaseError
+    from ...map import MapDatabase, is_map_dir
     from ...mapping import DEFAULT_VIEWS, build_map, kitti_map_scans, parse_views
     from ...model.checkpoint import load_describer
 
@@ -92,14 +95,25 @@ def run(args: argparse.Namespace) -> int:
               'frames': args.frames or ':'}
     if seq.common_frame is not None:  # a town's drives share it: cross-drive evaluation needs it
         source['common_frame'] = seq.common_frame.to_dict()
+    pca = None
+    if args.pca_from is not None:
+        if args.pca_dim is not None:
+            msg = '--pca-dim and --pca-from exclude each other (fit a PCA, or take one)'
+            raise ConfigError(msg)
+        other = MapDatabase.load(args.pca_from)
+        other.check_describer(describer)
+        if other.pca is None:
+            msg = f'{args.pca_from}: has no PCA-whitening to take (--pca-from)'
+            raise DatabaseError(msg)
+        pca = other.pca
     t0 = time.perf_counter()
     out = build_map(tqdm(scans, total=len(frames) * len(views), desc='build-map', unit='view', disable=None),
                     describer,
                     args.out, batch_size=args.batch_size, pca_dim=args.pca_dim, whiten=not args.no_whiten,
                     dtype='float16' if args.float16 else 'float32', crop=args.crop, source=source,
-                    overwrite=args.overwrite, store_bevs=not args.no_bevs, camera_mount=seq.mount)
+                    overwrite=args.overwrite, store_bevs=not args.no_bevs, camera_mount=seq.mount, pca=pca)
     dt = time.perf_counter() - t0
-    dim = args.pca_dim or describer.dim
+    dim = args.pca_dim or (pca.dim_out if pca is not None else describer.dim)
     skipped = json.loads((out / 'schema.json').read_text()).get('scans_skipped') or {}
     what = 'scan view(s)' if len(views) > 1 else 'scan(s)'  # with several views, a row is one view of a scan
     for reason, n in skipped.items():

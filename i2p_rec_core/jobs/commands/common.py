@@ -9,8 +9,8 @@ from pathlib import Path
 
 from ...io import atomic_write_bytes
 
-__all__ = ['add_check_arguments', 'add_gate_arguments', 'add_kitti_arguments', 'check_config', 'gate_config',
-           'write_json']
+__all__ = ['add_check_arguments', 'add_gate_arguments', 'add_index_argument', 'add_kitti_arguments', 'check_config',
+           'gate_config', 'write_json']
 
 
 def add_kitti_arguments(parser: argparse.ArgumentParser, frames_default: str | None = None) -> None:
@@ -33,6 +33,14 @@ def add_check_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--check-shift', type=float, default=0.0,
                         help='BEV check: also try the query BEV shifted by up to this many metres, scoring each '
                              'candidate by its best shift (0 = aligned only; default: %(default)s)')
+
+
+def add_index_argument(parser: argparse.ArgumentParser) -> None:
+    """--index map|exact|faiss: how the map is searched (i2p_rec_core.localizer.Localizer's ``index``)."""
+    parser.add_argument('--index', default='map', choices=('map', 'exact', 'faiss'),
+                        help="how the map is searched: map = the map's persisted index when it has one "
+                             "(i2p-rec map-index), else exact; exact = exact search over every row; faiss = the "
+                             "map's persisted index (an error when it has none; default: %(default)s)")
 
 
 def add_gate_arguments(parser: argparse.ArgumentParser) -> None:

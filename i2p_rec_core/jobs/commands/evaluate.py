@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import add_check_arguments, add_gate_arguments, add_kitti_arguments
+from .common import add_check_arguments, add_gate_arguments, add_index_argument, add_kitti_arguments
 
 HELP = 'evaluate place recognition: image queries of a sequence against a map (recall@N, plots)'
 DESCRIPTION = """\
@@ -73,6 +73,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="take the queries' camera as level at base_link even when the sequence declares its mount "
                         '(calib.txt T_base_cam0): no gravity alignment of the BEVs')
     add_check_arguments(p)
+    add_index_argument(p)
     add_gate_arguments(p)
 
 
@@ -129,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
     # A rig that declares its camera mount (calib.txt T_base_cam0) gets gravity-aligned BEVs and base_link
     # answers; --no-mount takes its camera as level, as a node without camera_mount would.
     mount = None if args.no_mount else seq.mount
-    loc = Localizer.from_paths(args.map, args.model, depth=None if mono else estimator,
+    loc = Localizer.from_paths(args.map, args.model, index=args.index, depth=None if mono else estimator,
                                mono_depth=estimator if mono else None, verify=check,
                                sequence=SequenceConfig(length=args.sequence_length), gate=gate_config(args),
                                mount=mount)

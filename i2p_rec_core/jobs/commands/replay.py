@@ -7,7 +7,7 @@ from pathlib import Path
 
 from msg_tools.handoff import DEFAULT_CONSISTENCY_RADIUS_M, DEFAULT_MIN_CONFIDENCE, HANDOFF_POLICIES
 
-from .common import add_check_arguments, add_gate_arguments
+from .common import add_check_arguments, add_gate_arguments, add_index_argument
 
 HELP = 'localize every frame of a rosbag2 offline and write the node\'s output topics to a results bag'
 DESCRIPTION = """\
@@ -93,6 +93,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         'with --build-map-from-bag and to the queries')
     p.add_argument('--base-frame', default='base_link', help="robot frame of --camera-mount tf (default: %(default)s)")
     add_check_arguments(p)
+    add_index_argument(p)
     add_gate_arguments(p)
 
 
@@ -137,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
     depth = build_depth(spec, require=args.mode)
     check = check_config(args)
     stereo = args.mode == 'stereo'
-    localizer = Localizer.from_paths(args.map, args.model, depth=depth if stereo else None,
+    localizer = Localizer.from_paths(args.map, args.model, index=args.index, depth=depth if stereo else None,
                                      mono_depth=None if stereo else depth, top_k=args.top_k, verify=check,
                                      sequence=sequence, gate=gate,
                                      mount=read_camera_mount(args.bag, topics, args.base_frame) if mount_spec == 'tf'
