@@ -26,6 +26,10 @@ setup(
         'rosbags>=0.11,<0.12',
         'rosbags-image>=0.10,<0.11',
         'faiss-cpu>=1.8',
+        # a map served to a fleet from one Milvus (i2p_rec_core/retrieval/milvus.py); milvus-lite is the embedded
+        # engine behind a file URI (one machine, the tests), a server URI needs nothing more
+        'pymilvus>=3.0,<4',
+        'milvus-lite>=3.2,<4',
         'tqdm>=4.66',
         'matplotlib>=3.8',
         'PyYAML>=6',

@@ -1,22 +1,24 @@
 """A city-scale map: N rows written, indexed and loaded the way the product does, searched by the sample's real queries.
 
-The map holds the real KITTI 04 sample's 51 scans (described by the shipped default describer, SGBM queries of
+The map holds the real KITTI 04 sample's 51 scans (described by the shipped default describer; SGBM queries of
 the same 51 frames: the same-time protocol, the query's own scan in the map) plus N - 51 distractor rows "shaped
-like real descriptors": each is a real row mixed with a second one and perturbed, normalize(r_a + w r_b + s n),
-w ~ U(-0.5, 0.5), s = --noise, n isotropic Gaussian noise of unit expected norm, posed 5-50 km away (always a
-wrong answer). The rows are made compact as a large map's are: PCA-whitening to --pca-dim (fitted, as
-build-map --pca-dim does, on the map's own rows: the real ones and 3,000 distractors made in full 9216-D), then
-the other distractors are made directly in the PCA space from the real rows' projections and noise of the
-projected covariance (exact in distribution up to the r.n cross term of the norm, which has relative size
-~1/sqrt(9216) and is drawn independently). The map is written without BEVs (a million 125 x 125 BEVs are
-15.6 GB), so queries get no BEV check here.
+like real descriptors": Gaussian mixtures of the real rows with their mean and covariance,
+normalize(mean + sum_j g_j (r_j - mean) / sqrt(50) + s n), g_j ~ N(0, 1), plus isotropic noise n of unit
+expected norm (s = --noise) for the directions 51 rows do not span; posed 5-50 km away (always a wrong answer).
+The rows are made compact as a large map's are: PCA-whitening to --pca-dim, fitted as build-map --pca-dim does
+on the map's own rows (the real ones and 3,000 distractors made in full 9216-D); the other distractors are made
+directly in the PCA space (exact in distribution up to the cross term of the norm, of relative size
+~1/sqrt(9216), drawn independently). The map is written without BEVs (a million 125 x 125 BEVs are 15.6 GB), so
+queries get no BEV check here.
 
 Steps, as the product runs them: ``write_map`` (build_s: rows -> map directory, then ``add_index`` with the
-``auto`` kind: exact below 50,000 rows, IVF with 8-bit codes and an exact re-ranking of 100 above); then a fresh
+``auto`` kind: no index below 50,000 rows, IVF with 8-bit codes and an exact re-ranking of 100 above); then a fresh
 process (the node's) runs ``Localizer.from_paths`` on the map (load_s: the map, its index and the default
 describer; rss_mb: that process's peak resident memory after the indexed queries) and localizes each real query
 from its BEV: query_ms_* = the Localizer's search stage through the map's index; recall@1 (10 m) through the index
-and then with ``index='exact'`` on the same rows.
+and then with ``index='exact'`` on the same rows; top1/top10_as_exact: the share of queries whose indexed top-1 /
+whole ranked top-10 is the exact search's; held_out_top1_as_exact: the same for 200 fresh distractor draws (the
+figure the index's default nprobe was chosen on, so that the real queries are not).
 Issue 21's targets at 1,000,000 rows: top-10 search <= 5 ms p50, RSS <= 1.5 GB, load <= 10 s, indexed recall@1
 within 1 point of exact; this script <= 6 minutes at 1M on 2 cores.
 Run: .venv/bin/python bench/bench_city_map.py [--rows 1000000] [--json out.json] [--curve curve.png]
@@ -73,11 +75,23 @@ def real_rows(root: Path, work: Path) -> dict:
     return out
 
 
+def _basis(real: np.ndarray) -> np.ndarray:
+    """[R + 1, D]: the real rows' mean, then their centred rows / sqrt(R - 1) (a distractor's coefficients on it are
+    [1, g_1..g_R], g ~ N(0, 1), so the distractors have the real rows' mean and covariance)."""
+    mu = real.mean(axis=0)
+    return np.concatenate([mu[None], (real - mu) / np.sqrt(len(real) - 1)]).astype(np.float32)
+
+
+def _coefficients(r: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    return np.concatenate([np.ones((n, 1), np.float32), rng.standard_normal((n, r), dtype=np.float32)], axis=1)
+
+
 def distractors_full(real: np.ndarray, n: int, noise: float, rng: np.random.Generator) -> np.ndarray:
-    a, b = rng.integers(0, len(real), n), rng.integers(0, len(real), n)
-    w = rng.uniform(-0.5, 0.5, (n, 1)).astype(np.float32)
-    x = real[a] + w * real[b] + noise * rng.standard_normal((n, real.shape[1]), dtype=np.float32) / np.sqrt(
-        real.shape[1])
+    """normalize(mean + sum_j g_j (r_j - mean) / sqrt(R - 1) + s n): the real rows' first two moments, plus
+    isotropic noise ``n`` of unit expected norm (``s`` = noise) for the directions the real rows do not span."""
+    basis = _basis(real)
+    x = _coefficients(len(real), n, rng) @ basis
+    x += noise * rng.standard_normal(x.shape, dtype=np.float32) / np.sqrt(real.shape[1])
     return x / np.linalg.norm(x, axis=1, keepdims=True)
 
 
@@ -85,25 +99,24 @@ def distractors_projected(real: np.ndarray, pca, n: int, noise: float, rng: np.r
                           block: int = 100_000):
     """The same distribution as :func:`distractors_full` through ``pca``, made in the PCA space (blocks)."""
     d = real.shape[1]
-    rp = real @ pca.projection  # [R, k]
+    basis = _basis(real)
+    bp = basis @ pca.projection  # [R + 1, k]
     mp = pca.mean @ pca.projection  # [k]
-    gram = real @ real.T
+    gram = (basis @ basis.T).astype(np.float64)
     chol = np.linalg.cholesky((pca.projection.T @ pca.projection).astype(np.float64) / d + 1e-12 * np.eye(
         pca.dim_out)).astype(np.float32)
     for s in range(0, n, block):
         m = min(block, n - s)
-        a, b = rng.integers(0, len(real), m), rng.integers(0, len(real), m)
-        w = rng.uniform(-0.5, 0.5, m).astype(np.float32)
+        c = _coefficients(len(real), m, rng)
+        signal2 = np.einsum('ij,jk,ik->i', c, gram, c)  # |coef @ basis|^2, exactly
         noise_p = (rng.standard_normal((m, pca.dim_out), dtype=np.float32) @ chol.T) * noise
-        norm2 = (gram[a, a] + w * w * gram[b, b] + 2 * w * gram[a, b]
-                 + noise ** 2 * rng.chisquare(d, m).astype(np.float32) / d
-                 + 2 * noise * np.sqrt(np.maximum(gram[a, a] + w * w * gram[b, b] + 2 * w * gram[a, b], 0) / d)
-                 * rng.standard_normal(m).astype(np.float32))
-        y = (rp[a] + w[:, None] * rp[b] + noise_p) / np.sqrt(norm2)[:, None] - mp
+        norm2 = (signal2 + noise ** 2 * rng.chisquare(d, m) / d
+                 + 2 * noise * np.sqrt(signal2 / d) * rng.standard_normal(m))
+        y = (c @ bp + noise_p) / np.sqrt(norm2).astype(np.float32)[:, None] - mp
         yield y / np.linalg.norm(y, axis=1, keepdims=True)
 
 
-def build(rows: int, real: dict, work: Path, pca_dim: int, noise: float, seed: int = 0) -> dict:
+def build(rows: int, real: dict, work: Path, pca_dim: int, noise: float, whiten: bool, seed: int = 0) -> dict:
     from i2p_rec_core.map import add_index, write_map
     from i2p_rec_core.retrieval.search import fit_pca
 
@@ -112,7 +125,7 @@ def build(rows: int, real: dict, work: Path, pca_dim: int, noise: float, seed: i
     nr = len(desc_r)
     t0 = time.perf_counter()
     full = distractors_full(desc_r, min(FULL_SAMPLE, rows - nr), noise, rng)
-    pca = fit_pca(np.concatenate([desc_r, full]), pca_dim)
+    pca = fit_pca(np.concatenate([desc_r, full]), pca_dim, whiten)
     desc = np.empty((rows, pca_dim), np.float32)
     desc[:nr] = pca.apply(desc_r)
     desc[nr:nr + len(full)] = pca.apply(full)
@@ -137,7 +150,8 @@ def build(rows: int, real: dict, work: Path, pca_dim: int, noise: float, seed: i
     t0 = time.perf_counter()
     index = add_index(out, 'auto')
     t_index = time.perf_counter() - t0
-    return {'map': out, 'data_s': t_data, 'write_s': t_write, 'index_s': t_index, 'index_kind': index.kind}
+    return {'map': out, 'data_s': t_data, 'write_s': t_write, 'index_s': t_index,
+            'index_kind': 'exact' if index is None else index.kind}
 
 
 NODE = r'''
@@ -150,21 +164,25 @@ loc = Localizer.from_paths(args['map'], top_k=10)
 load_s = time.perf_counter() - t0
 bevs, pos = np.load(args['bevs']), np.load(args['pos'])
 def run(loc):
-    ms, ok = [], []
+    ms, ok, top = [], [], []
     for i, bev in enumerate(bevs):
         res = loc.localize(Query.from_bev(bev))
         ms.append(res.timing_ms['search'])
         ok.append(np.linalg.norm(res.candidates[0].position - pos[i]) <= 10.0)
-    return ms, float(np.mean(ok))
+        top.append([c.index for c in res.candidates])
+    return ms, float(np.mean(ok)), top
 run_warm = loc.localize(Query.from_bev(bevs[0]))
-ms, rec_index = run(loc)
+ms, rec_index, top_index = run(loc)
 # VmHWM: this process's peak resident memory (ru_maxrss would carry the parent's over the exec)
 rss_mb = next(int(ln.split()[1]) for ln in open('/proc/self/status') if ln.startswith('VmHWM')) / 1024
 exact = Localizer(loc.database, loc.describer, top_k=10, index='exact')
-ms_exact, rec_exact = run(exact)
+ms_exact, rec_exact, top_exact = run(exact)
+same10 = float(np.mean([a == b for a, b in zip(top_index, top_exact)]))
+same1 = float(np.mean([a[0] == b[0] for a, b in zip(top_index, top_exact)]))
 print(json.dumps({'load_s': load_s, 'rss_mb': rss_mb, 'query_ms_p50': float(np.percentile(ms, 50)),
                   'query_ms_p95': float(np.percentile(ms, 95)), 'exact_ms_p50': float(np.percentile(ms_exact, 50)),
                   'recall@1_indexed': rec_index, 'recall@1_exact': rec_exact,
+                  'top1_as_exact': same1, 'top10_as_exact': same10,
                   'index': None if loc.index is None else loc.index.kind}))
 '''
 
@@ -179,9 +197,23 @@ def node_run(map_dir: Path, work: Path, real: dict) -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+def held_out_agreement(map_dir: Path, real: dict, noise: float, queries: int = 200) -> float:
+    """Share of fresh distractor draws (not in the map, not the real queries) whose indexed top-1 is the exact
+    search's: the validation figure the IVF default ``nprobe`` was chosen on."""
+    from i2p_rec_core.map import MapDatabase
+
+    db = MapDatabase.load(map_dir)
+    if db.index is None:
+        return 1.0
+    qs = next(distractors_projected(real['desc'].astype(np.float32), db.pca, queries, noise,
+                                    np.random.default_rng(123)))
+    return float(np.mean(db.search(qs, 10, db.index)[0][:, 0] == db.search(qs, 10)[0][:, 0]))
+
+
 def one(rows: int, real: dict, work: Path, args) -> dict:
     t0 = time.perf_counter()
-    b = build(rows, real, work, args.pca_dim, args.noise)
+    b = build(rows, real, work, args.pca_dim, args.noise, args.whiten)
+    val = held_out_agreement(b['map'], real, args.noise)
     n = node_run(b['map'], work, real)
     disk = sum(f.stat().st_size for f in b['map'].iterdir())
     res = {'rows': rows, 'dim': args.pca_dim, 'bytes_on_disk': disk,
@@ -190,6 +222,8 @@ def one(rows: int, real: dict, work: Path, args) -> dict:
            'rss_mb': round(n['rss_mb'], 1), 'query_ms_p50': round(n['query_ms_p50'], 3),
            'query_ms_p95': round(n['query_ms_p95'], 3), 'exact_query_ms_p50': round(n['exact_ms_p50'], 3),
            'recall@1_exact': round(n['recall@1_exact'], 4), 'recall@1_indexed': round(n['recall@1_indexed'], 4),
+           'top1_as_exact': round(n['top1_as_exact'], 4), 'top10_as_exact': round(n['top10_as_exact'], 4),
+           'held_out_top1_as_exact': round(val, 4),
            'queries': len(real['query_bevs']), 'distractor_data_s': round(b['data_s'], 2),
            'total_s': round(time.perf_counter() - t0, 1)}
     shutil.rmtree(b['map'], ignore_errors=True)
@@ -200,7 +234,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--rows', type=int, default=1_000_000, help='map rows N (default: %(default)s)')
     ap.add_argument('--pca-dim', type=int, default=256, help='compact row size (default: %(default)s)')
-    ap.add_argument('--noise', type=float, default=1.0, help='distractor noise s (default: %(default)s)')
+    ap.add_argument('--noise', type=float, default=0.5,
+                    help='distractor noise s (default: %(default)s: the distractors are then as similar to the real '
+                         'rows as real places over 30 m apart are to each other, mean cosine 0.67 vs 0.66)')
+    ap.add_argument('--whiten', action='store_true',
+                    help='PCA-whitening instead of plain PCA (ill-posed here: 51 real rows span 50 directions, '
+                         'whitening blows the others up to unit variance)')
     ap.add_argument('--json', type=Path, help='write the figures here')
     ap.add_argument('--curve', type=Path, help='run N = 10k, 100k, 1M and plot query time and RSS here (PNG)')
     ap.add_argument('--kitti-root', help='KITTI sample root (default: I2P_REC_KITTI_DIR or ../shared/data)')

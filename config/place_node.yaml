@@ -9,7 +9,7 @@
     mode: stereo                        # 'stereo' (left/right image_rect + camera_info) or 'mono' (image + camera_info).
     depth_backend: ''                   # Depth back-end; '' = sgbm-fast in mode stereo, mono in mode mono.
     top_k: 10                           # Number of ranked candidates published per frame.
-    index: map                          # How the map is searched: 'map' = through the map's persisted index when it has one (`i2p-rec map-index`), else exact; 'exact' = every row; 'faiss' = the persisted index (the node refuses to start without one).
+    index: map                          # How the map is searched: 'map' = through the map's persisted index when it has one (`i2p-rec map-index`: FAISS in the map, or a Milvus collection a fleet shares), else exact; 'exact' = every row; 'faiss' / 'milvus' = the persisted index of that backend (the node refuses to start without one).
     check_k: 10                         # BEV check of the first check_k retrieved scans; 0 = off.
     check_radius: 5.0                   # BEV check radius [m]: how far the check may move the answer.
     sequence_length: 1                  # Sequence matching over the last sequence_length frames; 1 = off.

@@ -196,7 +196,7 @@ def make_depth(spec: str | DepthEstimator | None, require: str | None = 'stereo'
 
 
 #: what ``index`` may name besides a FAISS kind
-INDEX_CHOICES = ('map', 'exact', 'faiss')
+INDEX_CHOICES = ('map', 'exact', 'faiss', 'milvus')
 
 
 def _resolve_index(database: MapDatabase, index: SearchIndex | str | None) -> SearchIndex | None:
@@ -206,9 +206,11 @@ def _resolve_index(database: MapDatabase, index: SearchIndex | str | None) -> Se
         return index
     if index == 'exact':
         return None
-    if index == 'faiss':
-        if database.index is None:
-            msg = f'{database.path or "map"}: has no persisted index (build one: i2p-rec map-index --map MAP)'
+    if index in ('faiss', 'milvus'):
+        have = None if database.index is None else ('milvus' if database.index.kind == 'milvus' else 'faiss')
+        if have != index:
+            msg = (f'{database.path or "map"}: has no persisted {index} index (build one: i2p-rec map-index '
+                   f'--map MAP --backend {index}{" --uri URI" if index == "milvus" else ""})')
             raise ConfigError(msg)
         return database.index
     return database.build_index(index)
@@ -225,9 +227,10 @@ class Localizer:
         top_k: candidates returned by default.
         bev_config: the query BEV; default (and it must equal) the describer's.
         index: how the map is searched: None = the map's own persisted index (``i2p-rec map-index``) when it
-            has one, else exact; ``exact`` = exact numpy search; ``faiss`` = the map's persisted index (a
-            ConfigError when it has none); another FAISS kind (``flat``, ``ivf``, ``ivfsq``, ``hnsw``) =
-            that index built in memory now; or a :class:`SearchIndex` over the map.
+            has one, else exact; ``exact`` = exact numpy search; ``faiss`` / ``milvus`` = the map's persisted
+            index of that backend (a ConfigError when it has none); another FAISS kind (``flat``, ``ivf``,
+            ``ivfsq``, ``hnsw``) = that index built in memory now; or a :class:`SearchIndex` (or
+            :class:`~i2p_rec_core.retrieval.milvus.MilvusIndex`) over the map.
         verify: the BEV check of the first candidates (default ``VerifyConfig()``: top 10 within 5 m);
             it runs when the map stores BEVs and ``verify.k > 1``.
         sequence: sequence matching over the last queries (:mod:`i2p_rec_core.retrieval.sequence`; default
@@ -252,7 +255,7 @@ class Localizer:
         mono_depth: DepthEstimator | None = None,
         top_k: int = 10,
         bev_config: BevConfig | None = None,
-        index: SearchIndex | str | None = None,
+        index: SearchIndex | str | None = None,  # or a MilvusIndex
         torch_threads: int | None = 1,
         verify: VerifyConfig | None = None,
         sequence: SequenceConfig | None = None,

@@ -54,7 +54,16 @@ from .errors import ConfigError, DatabaseError
 from .geometry import pose_from_position_quaternion, pose_to_position_quaternion
 from .io import partial_dir
 from .model.base import Describer, identity_mismatch
-from .retrieval.search import PcaWhitening, SearchIndex, build_index, read_index, search, squared_norms, write_index
+from .retrieval.search import (
+    PcaWhitening,
+    SearchIndex,
+    build_index,
+    read_index,
+    search,
+    squared_norms,
+    take_rows,
+    write_index,
+)
 
 __all__ = [
     'MAP_FORMAT',
@@ -247,7 +256,7 @@ class MapDatabase:
                 msg = (f'{path / name}.npy: expected {"|".join(np.dtype(t).name for t in dtypes)} {list(shape)}, '
                        f'got {a.dtype} {list(a.shape)}')
                 raise DatabaseError(msg)
-            part = a[rows] if name == 'descriptors' else a
+            part = take_rows(a, rows) if name == 'descriptors' and big else a
             if part.dtype.kind == 'f' and not np.all(np.isfinite(part)):
                 bad = int(np.count_nonzero(~np.isfinite(part).reshape(len(part), -1).all(axis=1)))
                 msg = f'{path / name}.npy: {bad} of {len(part)} {"sampled " if big else ""}rows hold NaN or inf'
@@ -286,9 +295,13 @@ class MapDatabase:
                        f'got {sources.dtype} {list(sources.shape)}')
                 raise DatabaseError(msg)
         index = None
-        if schema.get('index'):
-            meta = schema['index']
+        meta = schema.get('index')
+        if meta and meta['backend'] == 'faiss':
             index = read_index(path / meta['file'], meta['kind'], dim, n, meta.get('params'), meta.get('rerank', 0))
+        elif meta:  # milvus: the rows are on the server; connecting checks that it holds this map's
+            from .retrieval.milvus import MilvusIndex
+
+            index = MilvusIndex.connect(meta['uri'], meta['collection'], dim, n, meta.get('params'))
         # Positions and quaternions are handed out exactly as stored; the 4x4 poses are rebuilt from them.
         return cls(desc, pose_from_position_quaternion(xyzq[:, :3], xyzq[:, 3:]), arrays['stamps'],
                    arrays['frame_ids'], schema, pca, path, xyzq[:, :3].copy(), xyzq[:, 3:].copy(), bevs, view_yaw,
@@ -298,7 +311,7 @@ class MapDatabase:
 def _row_norms(desc: np.ndarray, rows) -> np.ndarray:
     """float32 norms of ``desc[rows]``, in blocks (a memory-mapped map is never widened whole)."""
     if not isinstance(rows, slice):
-        return np.linalg.norm(np.asarray(desc[rows], dtype=np.float32), axis=1)
+        return np.linalg.norm(take_rows(desc, rows).astype(np.float32), axis=1)
     return np.concatenate([np.linalg.norm(np.asarray(desc[s:s + 65_536], dtype=np.float32), axis=1)
                            for s in range(0, len(desc), 65_536)]) if len(desc) else np.zeros(0, np.float32)
 
@@ -338,7 +351,7 @@ def _read_schema(path: Path) -> dict:
         names.add(f'{_VIEW_YAW}.npy')
     if schema.get(_SOURCES):
         names.add(f'{_SOURCES}.npy')
-    if schema.get('index'):
+    if schema.get('index') and schema['index']['backend'] == 'faiss':
         names.add(schema['index']['file'])
     if set(schema['files']) != names:
         msg = f'{file}: file list {sorted(schema["files"])} is not the expected {sorted(names)}'
@@ -392,12 +405,16 @@ def _check_schema_types(schema: dict, file: Path) -> None:
     if srcs is not None and not (isinstance(srcs, list) and all(isinstance(s, dict) for s in srcs)):
         raise bad(_SOURCES, 'a list of source objects')
     ix = schema.get('index')
-    if ix is not None and not (
-            isinstance(ix, dict) and ix.get('backend') == 'faiss' and isinstance(ix.get('kind'), str)
-            and isinstance(ix.get('file'), str) and '/' not in ix['file'] and ix['file'].endswith('.faiss')
-            and isinstance(ix.get('params', {}), dict) and _is_int(ix.get('rerank', 0))):
-        raise bad('index', 'null or {"backend": "faiss", "kind": string, "file": "NAME.faiss", "params": object, '
-                           '"rerank": integer}')
+    common = isinstance(ix, dict) and isinstance(ix.get('kind'), str) and isinstance(ix.get('params', {}), dict) \
+        and _is_int(ix.get('rerank', 0))
+    faiss_ok = common and ix.get('backend') == 'faiss' and isinstance(ix.get('file'), str) \
+        and '/' not in ix['file'] and ix['file'].endswith('.faiss')
+    milvus_ok = common and ix.get('backend') == 'milvus' and isinstance(ix.get('uri'), str) \
+        and isinstance(ix.get('collection'), str)
+    if ix is not None and not (faiss_ok or milvus_ok):
+        raise bad('index', 'null, {"backend": "faiss", "kind": string, "file": "NAME.faiss", "params": object, '
+                           '"rerank": integer} or {"backend": "milvus", "kind": string, "uri": string, '
+                           '"collection": string, "params": object}')
 
 
 def _sha256(path: Path) -> str:
@@ -693,21 +710,38 @@ def _write_schema(path: Path, schema: dict) -> None:
     os.replace(tmp, path / _SCHEMA)
 
 
-def add_index(map_dir: str | Path, kind: str = 'auto', *, rerank: int | None = None, **options) -> SearchIndex:
+def add_index(map_dir: str | Path, kind: str = 'auto', *, rerank: int | None = None, backend: str = 'faiss',
+              uri: str | None = None, collection: str | None = None, overwrite: bool = False,
+              **options) -> SearchIndex | None:
     """Build a FAISS index over a map's descriptors and persist it in the map directory (schema ``index``).
 
     The index file gets a new name each time and the schema is replaced after it is complete, so a map
     never names a half-written index; the index it replaces (one this function wrote) is removed after.
 
     Args:
-        kind: ``auto`` (:func:`~i2p_rec_core.retrieval.search.auto_index_kind`: exact below 50,000 rows,
+        kind: ``auto`` (:func:`~i2p_rec_core.retrieval.search.auto_index_kind`: below 50,000 rows no index,
+            the exact search being the fastest there, and None is returned with any stored index dropped;
             IVF with 8-bit codes above), ``flat``, ``ivf``, ``ivfsq`` or ``hnsw``.
         rerank: candidates re-ranked by their exact distance on the map's rows (default: 100 for the
             quantised ``ivfsq``, 0 otherwise).
         options: :func:`~i2p_rec_core.retrieval.search.build_index`'s (``nlist``, ``nprobe``, ...).
+        backend: ``faiss`` (the index file in the map) or ``milvus``: the descriptors go into a collection
+            on the Milvus at ``uri`` (:mod:`~i2p_rec_core.retrieval.milvus`; ``kind`` is then its index type,
+            ``auto`` = FLAT), named ``collection`` (default ``i2p_rec_`` and the first 16 hex digits of the
+            descriptors' sha256), which ``overwrite`` allows to replace; the schema records the URI.
     """
+    from .retrieval.search import auto_index_kind
+
     path = Path(map_dir)
     db = MapDatabase.load(path)
+    if backend == 'milvus':
+        return _add_milvus(path, db, 'FLAT' if kind == 'auto' else kind, uri, collection, overwrite)
+    if backend != 'faiss':
+        msg = f'index backend must be faiss or milvus, got {backend!r}'
+        raise ConfigError(msg)
+    if kind == 'auto' and auto_index_kind(len(db)) == 'exact':
+        remove_index(path)
+        return None
     index = build_index(db.descriptors, kind, **options)
     index.rerank = int(rerank if rerank is not None else (100 if index.kind == 'ivfsq' else 0))
     if index.rerank < 0:
@@ -737,17 +771,37 @@ def add_index(map_dir: str | Path, kind: str = 'auto', *, rerank: int | None = N
     return index
 
 
+def _add_milvus(path: Path, db: MapDatabase, kind: str, uri: str | None, collection: str | None,
+                overwrite: bool):
+    from .retrieval.milvus import milvus_put
+
+    if not uri:
+        msg = 'a Milvus index needs the server URI (--uri: a Milvus Lite file, or http://HOST:19530)'
+        raise ConfigError(msg)
+    name = collection or f'i2p_rec_{db.schema["files"]["descriptors.npy"]["sha256"][:16]}'
+    index = milvus_put(db.descriptors, uri, name, kind.upper(), overwrite=overwrite)
+    schema = dict(db.schema)
+    old = (schema.get('index') or {}).get('file')
+    schema['files'] = {k: v for k, v in schema['files'].items() if k != old}
+    schema['index'] = {'backend': 'milvus', 'kind': 'milvus', 'uri': uri, 'collection': name,
+                       'params': index.params, 'rerank': 0}
+    _write_schema(path, schema)
+    if old:
+        (path / old).unlink(missing_ok=True)
+    return index
+
+
 def remove_index(map_dir: str | Path) -> bool:
     """Drop a map's persisted index (searches become exact); False when it had none."""
     path = Path(map_dir)
     schema = _read_schema(path)
-    old = (schema.get('index') or {}).get('file')
-    if not old:
+    if not schema.get('index'):
         return False
+    old = schema.pop('index').get('file')  # a Milvus collection is left on its server (it may be shared)
     schema['files'] = {k: v for k, v in schema['files'].items() if k != old}
-    schema.pop('index')
     _write_schema(path, schema)
-    (path / old).unlink(missing_ok=True)
+    if old:
+        (path / old).unlink(missing_ok=True)
     return True
 
 

@@ -61,8 +61,9 @@ PARAMETERS: dict[str, Param] = {
                            "(docs/depth_backends.md); `i2p-rec replay` has the same default."),
     'top_k': Param(10, 'integer', 'Number of ranked candidates published per frame.', (1, 1000)),
     'index': Param('map', 'string', "How the map is searched: 'map' = through the map's persisted index when it "
-                   "has one (`i2p-rec map-index`), else exact; 'exact' = every row; 'faiss' = the persisted index "
-                   "(the node refuses to start without one).", ('map', 'exact', 'faiss')),
+                   "has one (`i2p-rec map-index`: FAISS in the map, or a Milvus collection a fleet shares), else "
+                   "exact; 'exact' = every row; 'faiss' / 'milvus' = the persisted index of that backend (the "
+                   "node refuses to start without one).", ('map', 'exact', 'faiss', 'milvus')),
     'check_k': Param(10, 'integer', 'BEV check of the first check_k retrieved scans; 0 = off. Those within '
                      'check_radius of the top-1 are re-ranked by full-resolution BEV similarity (maps built with '
                      'BEVs, the default of `build-map`).', (0, 1000)),

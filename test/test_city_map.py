@@ -84,7 +84,7 @@ def test_auto_kind_and_the_localizer_takes_the_map_index(kitti_seq, tmp_path):
 
     out = build_map(kitti_map_scans(kitti_seq), TrainingFreeDescriptor(), tmp_path / 'map04')
     calib = kitti_seq.calib
-    assert add_index(out).kind == 'flat'  # 51 rows: auto keeps the search exact
+    assert add_index(out) is None and MapDatabase.load(out).index is None  # 51 rows: auto keeps the exact search
     add_index(out, 'ivf', nlist=2, nprobe=2)
     loc = Localizer.from_paths(out, top_k=5)  # index None = the map's
     assert loc.index is not None and loc.index.kind == 'ivf'
@@ -96,7 +96,7 @@ def test_auto_kind_and_the_localizer_takes_the_map_index(kitti_seq, tmp_path):
         b = Localizer.from_paths(out, top_k=5, index='exact').localize(Query.from_cloud(pts))
         assert [c.index for c in a.candidates] == [c.index for c in b.candidates]  # every cell visited
     remove_index(out)
-    with pytest.raises(ConfigError, match='has no persisted index .*map-index'):
+    with pytest.raises(ConfigError, match='has no persisted faiss index .*map-index'):
         Localizer.from_paths(out, index='faiss')
 
 
@@ -238,7 +238,7 @@ def test_cli_localize_index_flag(kitti_dir, tmp_path):
                 'training-free', '--views', '1', '--out', m).returncode == 0
     base = ['localize', '--map', m, '--kitti-root', kitti_dir, '--sequence', '04', '--frame', '10', '--top-k', '3']
     r = _cli(*base, '--index', 'faiss', '--json', tmp_path / 'a.json')
-    assert r.returncode == 2 and 'no persisted index' in r.stderr and r.stderr.count('\n') == 1
+    assert r.returncode == 2 and 'no persisted faiss index' in r.stderr and r.stderr.count('\n') == 1
     assert _cli('map-index', '--map', m, '--kind', 'flat').returncode == 0
     results = []
     for how in ('faiss', 'exact'):
@@ -246,3 +246,57 @@ def test_cli_localize_index_flag(kitti_dir, tmp_path):
         assert r.returncode == 0, r.stderr
         results.append([c['index'] for c in json.loads((tmp_path / f'{how}.json').read_text())['candidates']])
     assert results[0] == results[1]
+
+
+# ------------------------------------------------------------------------------------- Milvus (a fleet's server)
+
+
+def test_milvus_lite_serves_the_map_with_the_exact_top5(kitti_seq, tmp_path):
+    """The descriptors in a Milvus collection (Milvus Lite: a file URI, embedded; a server URI is the same code);
+    the robots keep the map directory and ask the collection for the top rows."""
+    from i2p_rec_core.cloud import lidar_points
+
+    out = build_map(kitti_map_scans(kitti_seq), TrainingFreeDescriptor(), tmp_path / 'map04')
+    uri = str(tmp_path / 'fleet.db')
+    index = add_index(out, backend='milvus', uri=uri)
+    meta = json.loads((out / 'schema.json').read_text())['index']
+    assert meta['backend'] == 'milvus' and meta['uri'] == uri and meta['collection'].startswith('i2p_rec_')
+    assert index.count == len(MapDatabase.load(out, verify='sizes'))
+    robot = Localizer.from_paths(out, top_k=5)  # index None: the map's, i.e. the Milvus collection
+    assert robot.index.kind == 'milvus'
+    exact = Localizer.from_paths(out, top_k=5, index='exact')
+    calib = kitti_seq.calib
+    for f in kitti_seq.frames:
+        pts = lidar_points(f.read_scan(), calib.T_bev_velo, robot.bev_config, calib.camera)
+        a, b = robot.localize(Query.from_cloud(pts)), exact.localize(Query.from_cloud(pts))
+        assert [c.index for c in a.candidates] == [c.index for c in b.candidates], f.index
+        assert np.allclose([c.distance for c in a.candidates], [c.distance for c in b.candidates], atol=2e-3)
+    # The collection is this map's: a second put without overwrite is refused; a map it does not hold is named.
+    with pytest.raises(DatabaseError, match='exists'):
+        add_index(out, backend='milvus', uri=uri)
+    with pytest.raises(ConfigError, match='has no persisted faiss index'):
+        Localizer.from_paths(out, index='faiss')
+    schema = json.loads((out / 'schema.json').read_text())
+    schema['index']['collection'] = 'someone_else'
+    (out / 'schema.json').write_text(json.dumps(schema))
+    with pytest.raises(DatabaseError, match="no collection 'someone_else'"):
+        MapDatabase.load(out)
+    assert remove_index(out) and MapDatabase.load(out).index is None
+
+
+def test_cli_milvus_index(kitti_dir, tmp_path):
+    m = tmp_path / 'map'
+    assert _cli('build-map', '--kitti-root', kitti_dir, '--sequence', '04', '--frames', '0:51:5', '--descriptor',
+                'training-free', '--views', '1', '--out', m).returncode == 0
+    r = _cli('map-index', '--map', m, '--backend', 'milvus')
+    assert r.returncode == 2 and '--uri' in r.stderr
+    r = _cli('map-index', '--map', m, '--backend', 'milvus', '--uri', tmp_path / 'fleet.db')
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)['kind'] == 'milvus' and json.loads(r.stdout)['rows'] == 11
+    base = ['localize', '--map', m, '--kitti-root', kitti_dir, '--sequence', '04', '--frame', '20', '--top-k', '5']
+    got = []
+    for how in ('milvus', 'exact'):
+        r = _cli(*base, '--index', how, '--json', tmp_path / f'{how}.json')
+        assert r.returncode == 0, r.stderr
+        got.append([c['index'] for c in json.loads((tmp_path / f'{how}.json').read_text())['candidates']])
+    assert got[0] == got[1]

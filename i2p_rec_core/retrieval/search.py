@@ -14,6 +14,7 @@ so a search is reproducible whatever the backend's internal order. ``k > N`` giv
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -24,13 +25,14 @@ from ..errors import ConfigError, DatabaseError
 
 __all__ = [
     'INDEX_KINDS', 'PcaWhitening', 'SearchIndex', 'auto_index_kind', 'build_index', 'fit_pca', 'read_index',
-    'search', 'squared_distances', 'squared_norms', 'write_index',
+    'search', 'squared_distances', 'squared_norms', 'take_rows', 'write_index',
 ]
 
 IndexKind = Literal['flat', 'ivf', 'ivfsq', 'hnsw']
 INDEX_KINDS: tuple[str, ...] = ('flat', 'ivf', 'ivfsq', 'hnsw')
 
-#: below this many rows ``auto`` keeps an exact (flat) index: a 50,000 x 256 float32 scan is ~2 ms
+#: below this many rows ``auto`` keeps the exact numpy search (no index): at 10,000 x 256 rows it takes 0.6 ms a
+#: query against FAISS flat's 2.0 ms, at 100,000 4.0 ms against IVF's 1.2 ms (bench/bench_city_map.py)
 AUTO_FLAT_ROWS = 50_000
 
 # Queries per GEMM block in the exact search: bounds the [block, N] distance matrix to ~256 MB at N = 1M.
@@ -147,6 +149,26 @@ class SearchIndex:
         return int(faiss.serialize_index(self.index).nbytes)
 
 
+def take_rows(database: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``database[rows]`` (rows sorted); a memory-mapped .npy is read with ``pread`` instead of through the
+    mapping, so a long-running process does not accumulate the file's pages (and the kernel's readahead around
+    each) in its resident memory."""
+    rows = np.asarray(rows, dtype=np.int64)
+    if not (isinstance(database, np.memmap) and database.ndim == 2 and database.flags.c_contiguous
+            and isinstance(getattr(database, 'filename', None), (str, Path)) and database.base is not None
+            and database.offset is not None):
+        return np.asarray(database[rows])
+    width = database.shape[1] * database.itemsize
+    out = np.empty((len(rows), database.shape[1]), dtype=database.dtype)
+    fd = os.open(database.filename, os.O_RDONLY)
+    try:
+        for j, r in enumerate(rows):
+            out[j] = np.frombuffer(os.pread(fd, width, database.offset + int(r) * width), dtype=database.dtype)
+    finally:
+        os.close(fd)
+    return out
+
+
 def _exact_rows(q: np.ndarray, database: np.ndarray, idx: np.ndarray,
                 database_sq: np.ndarray | None) -> np.ndarray:
     """float32 [Q, C] exact squared distances of each query to its candidate rows ``idx`` (-1: inf); only
@@ -155,7 +177,7 @@ def _exact_rows(q: np.ndarray, database: np.ndarray, idx: np.ndarray,
     for r in range(len(q)):
         ok = idx[r] >= 0
         rows = np.sort(np.unique(idx[r][ok]))
-        x = np.asarray(database[rows], dtype=np.float32)
+        x = take_rows(database, rows).astype(np.float32, copy=False)
         xsq = np.einsum('ij,ij->i', x, x) if database_sq is None else database_sq[rows]
         dr = np.maximum(float(q[r] @ q[r]) + xsq - 2.0 * (x @ q[r]), 0.0)
         d2[r, ok] = dr[np.searchsorted(rows, idx[r][ok])]
@@ -163,9 +185,9 @@ def _exact_rows(q: np.ndarray, database: np.ndarray, idx: np.ndarray,
 
 
 def auto_index_kind(n: int) -> str:
-    """The index ``map-index --kind auto`` builds for ``n`` rows: exact below :data:`AUTO_FLAT_ROWS`,
-    IVF with 8-bit codes (and an exact re-ranking) above."""
-    return 'flat' if n < AUTO_FLAT_ROWS else 'ivfsq'
+    """The index ``map-index --kind auto`` builds for ``n`` rows: none (``exact``: the numpy search is the
+    fastest) below :data:`AUTO_FLAT_ROWS`, IVF with 8-bit codes (and an exact re-ranking) above."""
+    return 'exact' if n < AUTO_FLAT_ROWS else 'ivfsq'
 
 
 def write_index(index: SearchIndex, path: str | Path) -> None:
@@ -202,7 +224,7 @@ def build_index(
     kind: IndexKind | str = 'flat',
     *,
     nlist: int | None = None,
-    nprobe: int = 16,
+    nprobe: int | None = None,
     hnsw_m: int = 32,
     ef_search: int = 64,
     train_size: int | None = None,
@@ -217,6 +239,9 @@ def build_index(
             node, ``ef_search`` candidates per query) or ``auto`` (:func:`auto_index_kind`).
         rerank: candidates :meth:`SearchIndex.search` re-ranks exactly when given the database (0 = none).
         nlist: IVF cells; default ``sqrt(N)`` rounded, at most ``N // 39`` (FAISS wants 39 training points a cell).
+        nprobe: IVF cells visited per query; default ``max(16, nlist // 16)`` (at 1,000,000 x 256 rows, 62 of
+            1,000 cells: the fewest whose top-1 was the exact search's for >= 99 % of held-out queries,
+            ``bench/bench_city_map.py``; docs/model_and_map.md, "Large maps").
         train_size: vectors the IVF k-means is trained on (a seeded sample); default ``64 * nlist``.
     """
     import faiss
@@ -227,6 +252,7 @@ def build_index(
         raise DatabaseError(msg)
     if kind == 'auto':
         kind = auto_index_kind(n)
+        kind = 'flat' if kind == 'exact' else kind  # an index was asked for: the exact one
     params: dict = {}
     if kind == 'flat':
         index = faiss.IndexFlatL2(dim)
@@ -242,7 +268,7 @@ def build_index(
         take = min(n, train_size or 64 * nlist)
         rows = np.arange(n) if take == n else np.sort(np.random.default_rng(seed).choice(n, take, replace=False))
         index.train(_check_matrix(database[rows], 'database'))
-        index.nprobe = min(nprobe, nlist)
+        index.nprobe = min(nprobe or max(16, nlist // 16), nlist)
         params = {'nlist': int(nlist), 'nprobe': int(index.nprobe), 'train_size': int(take), 'seed': int(seed)}
     elif kind == 'hnsw':
         index = faiss.IndexHNSWFlat(dim, hnsw_m, faiss.METRIC_L2)

@@ -36,11 +36,12 @@ def add_check_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def add_index_argument(parser: argparse.ArgumentParser) -> None:
-    """--index map|exact|faiss: how the map is searched (i2p_rec_core.localizer.Localizer's ``index``)."""
-    parser.add_argument('--index', default='map', choices=('map', 'exact', 'faiss'),
+    """--index map|exact|faiss|milvus: how the map is searched (i2p_rec_core.localizer.Localizer's ``index``)."""
+    parser.add_argument('--index', default='map', choices=('map', 'exact', 'faiss', 'milvus'),
                         help="how the map is searched: map = the map's persisted index when it has one "
-                             "(i2p-rec map-index), else exact; exact = exact search over every row; faiss = the "
-                             "map's persisted index (an error when it has none; default: %(default)s)")
+                             "(i2p-rec map-index), else exact; exact = exact search over every row; faiss / "
+                             "milvus = the map's persisted index of that backend (an error when it has none; "
+                             'default: %(default)s)')
 
 
 def add_gate_arguments(parser: argparse.ArgumentParser) -> None:
