@@ -30,6 +30,8 @@ setup(
         # engine behind a file URI (one machine, the tests), a server URI needs nothing more
         'pymilvus>=3.0,<4',
         'milvus-lite>=3.2,<4',
+        # build-map --engine ray (i2p_rec_core/jobs/ray_build.py): a map's scans described on many cores/machines
+        'ray>=2.40,<3',
         'tqdm>=4.66',
         'matplotlib>=3.8',
         'PyYAML>=6',

@@ -9,7 +9,7 @@ writes the directory atomically. ``i2p-rec build-map`` (KITTI-format sequences) 
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,8 +24,8 @@ from .map import quantize_bevs, write_map
 from .model.base import Describer
 from .retrieval.search import PcaWhitening, fit_pca
 
-__all__ = ['DEFAULT_VIEWS', 'MapScan', 'View', 'build_map', 'kitti_map_scans', 'parse_views', 'scan_views',
-           'view_pose']
+__all__ = ['DEFAULT_VIEWS', 'MapScan', 'ScanRows', 'View', 'build_map', 'describe_scans', 'kitti_map_scans',
+           'parse_views', 'scan_views', 'view_pose', 'write_scan_rows']
 
 
 @dataclass(frozen=True)
@@ -103,6 +103,28 @@ def build_map(
         camera_mount: the mapping camera's mount, when the scans' BEVs were gravity-aligned by it (recorded
             in the schema; :func:`kitti_map_scans` uses the sequence's).
     """
+    rows = describe_scans(scans, describer, batch_size=batch_size, store_bevs=store_bevs)
+    return write_scan_rows([rows], describer.identity(), out_dir, pca_dim=pca_dim, whiten=whiten, dtype=dtype,
+                           crop=crop, source=source, overwrite=overwrite, camera_mount=camera_mount, pca=pca)
+
+
+@dataclass
+class ScanRows:
+    """Described map scans, one row each (:func:`describe_scans`): what a map is written from; a build split in
+    shards (``build-map --engine ray``) makes one per shard, in order."""
+
+    descriptors: np.ndarray  # float32 [n, D]
+    poses: np.ndarray  # float64 [n, 4, 4]
+    stamps: np.ndarray  # float64 [n]
+    frames: np.ndarray  # int64 [n]
+    views: list  # [n] View
+    bevs: np.ndarray | None  # uint8 [n, rows, cols], or None without BEVs
+    skipped: dict[str, int]
+
+
+def describe_scans(scans: Iterable[MapScan], describer: Describer, *, batch_size: int = 32,
+                   store_bevs: bool = True) -> ScanRows:
+    """Describe map scans in batches; a scan whose BEV is empty is left out and counted (``skipped``)."""
     if batch_size < 1:
         msg = f'batch size must be >= 1, got {batch_size}'
         raise ConfigError(msg)
@@ -125,11 +147,31 @@ def build_map(
         stamps.extend(float(s.stamp) for s in batch)
         frames.extend(int(s.frame) for s in batch)
         yaws.extend(s.view for s in batch)
-    if not desc:
+    shape = tuple(describer.bev_config.shape)
+    return ScanRows(
+        np.concatenate(desc).astype(np.float32) if desc else np.zeros((0, describer.dim), np.float32),
+        np.stack(poses) if poses else np.zeros((0, 4, 4)), np.array(stamps, dtype=np.float64),
+        np.array(frames, dtype=np.int64), yaws,
+        (np.concatenate(bevs) if bevs else np.zeros((0, *shape), np.uint8)) if store_bevs else None, skipped)
+
+
+def write_scan_rows(
+    parts: Sequence[ScanRows], identity: dict, out_dir: str | Path, *, pca_dim: int | None = None,
+    whiten: bool = True, dtype: str = 'float32', crop: CropMode | str = CropMode.FRUSTUM,
+    source: dict | None = None, overwrite: bool = False, camera_mount: CameraMount | None = None,
+    pca: PcaWhitening | None = None,
+) -> Path:
+    """Write the map of described scans (the parts in order; see :func:`build_map` for the options)."""
+    skipped: dict[str, int] = {}
+    for part in parts:
+        for k, v in part.skipped.items():
+            skipped[k] = skipped.get(k, 0) + v
+    parts = [p for p in parts if len(p.descriptors)]
+    if not parts:
         why = f' ({skipped["empty BEV"]} scans with an empty BEV were left out)' if skipped else ''
         msg = f'no map scans to build a map from{why}'
         raise DatabaseError(msg)
-    descriptors = np.concatenate(desc)
+    descriptors = np.concatenate([p.descriptors for p in parts])
     if pca is not None and pca_dim is not None:
         msg = 'give pca_dim (fit a PCA) or pca (apply one), not both'
         raise ConfigError(msg)
@@ -137,10 +179,13 @@ def build_map(
         pca = fit_pca(descriptors, pca_dim, whiten)
     if pca is not None:
         descriptors = pca.apply(descriptors)
-    return write_map(out_dir, descriptors, np.stack(poses), np.array(stamps), np.array(frames),
-                     describer.identity(), crop=crop, source=source, pca=pca, dtype=dtype, overwrite=overwrite,
-                     bevs=np.concatenate(bevs) if store_bevs else None, camera_mount=camera_mount,
-                     skipped=skipped, view_yaw=np.array([v.yaw for v in yaws]),
+    yaws = [v for p in parts for v in p.views]
+    store_bevs = parts[0].bevs is not None
+    return write_map(out_dir, descriptors, np.concatenate([p.poses for p in parts]),
+                     np.concatenate([p.stamps for p in parts]), np.concatenate([p.frames for p in parts]),
+                     identity, crop=crop, source=source, pca=pca, dtype=dtype, overwrite=overwrite,
+                     bevs=np.concatenate([p.bevs for p in parts]) if store_bevs else None,
+                     camera_mount=camera_mount, skipped=skipped, view_yaw=np.array([v.yaw for v in yaws]),
                      views=[v.to_list() for v in dict.fromkeys(yaws)])
 
 

@@ -300,3 +300,35 @@ def test_cli_milvus_index(kitti_dir, tmp_path):
         assert r.returncode == 0, r.stderr
         got.append([c['index'] for c in json.loads((tmp_path / f'{how}.json').read_text())['candidates']])
     assert got[0] == got[1]
+
+
+# ---------------------------------------------------------------------------------------------- Ray map build
+
+
+def test_ray_build_writes_the_serial_map(kitti_dir, tmp_path):
+    """build-map --engine ray (Ray started here on the loopback address, 2 workers, stopped after) writes the
+    map the serial build writes: the same rows in the same order, descriptors equal to 1e-5."""
+    common = ['build-map', '--kitti-root', kitti_dir, '--sequence', '04', '--frames', '0:51:2']
+    r = _cli(*common, '--out', tmp_path / 'serial')
+    assert r.returncode == 0, r.stderr
+    r = _cli(*common, '--out', tmp_path / 'ray', '--engine', 'ray', '--shards', '5')
+    assert r.returncode == 0, r.stderr
+    assert '(ray)' in r.stdout
+    a, b = MapDatabase.load(tmp_path / 'serial'), MapDatabase.load(tmp_path / 'ray')
+    assert len(a) == len(b) == 52  # 26 scans, 2 views each
+    assert np.abs(np.asarray(a.descriptors) - np.asarray(b.descriptors)).max() <= 1e-5
+    assert np.array_equal(a.frame_ids, b.frame_ids) and np.array_equal(a.poses, b.poses)
+    assert np.array_equal(a.view_yaw, b.view_yaw) and np.array_equal(a.bevs, b.bevs)
+    assert a.describer_identity == b.describer_identity and a.schema['views'] == b.schema['views']
+    r = _cli(*common, '--out', tmp_path / 'bad', '--engine', 'ray', '--shards', '0')
+    assert r.returncode == 2 and '--shards must be >= 1' in r.stderr
+
+
+def test_shards_are_contiguous_and_cover_the_frames():
+    from i2p_rec_core.jobs.ray_build import shard_frames
+
+    pieces = shard_frames(list(range(10, 33)), 4)
+    assert [len(p) for p in pieces] == [6, 6, 6, 5] and [f for p in pieces for f in p] == list(range(10, 33))
+    assert shard_frames([3, 4], 8) == [[3], [4]]
+    with pytest.raises(ConfigError, match='shards'):
+        shard_frames([1], 0)

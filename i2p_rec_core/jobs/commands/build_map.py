@@ -32,6 +32,13 @@ turned to other headings and moved sideways. The default, 0,180:3.5, keeps the c
 rear seen from the next lane to the left, so a street driven the other way is recognised and the
 answer's pose is that lane's, heading the other way. Map size and search time grow with the number
 of views (2x by default); --views 1 gives the paper's map of the camera's cone alone.
+
+--engine ray describes the scans in shards by Ray actors (one a core) and writes the same map as the
+serial build (descriptors equal to 1e-5): on this machine by default (Ray started on the loopback
+address with the machine's cores, stopped after), or on a cluster with --address (ray://HOST:10001 or
+HOST:6379; every machine must see --kitti-root at the same path; the describer is shipped to the
+workers by Ray). Maps of several sequences: build each (--pca-from the first when using PCA) and join
+them with i2p-rec map-merge.
 """
 
 
@@ -50,6 +57,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--pca-dim', type=int, default=None,
                    help='fit PCA-whitening on the map descriptors down to this dimension (default: none)')
     p.add_argument('--no-whiten', action='store_true', help='with --pca-dim: plain PCA, no whitening')
+    p.add_argument('--engine', default='serial', choices=('serial', 'ray'),
+                   help='serial: this process (--workers threads project scans); ray: Ray tasks, locally or on '
+                        '--address (default: %(default)s)')
+    p.add_argument('--address', default=None,
+                   help='--engine ray: the Ray cluster to run on (default: start Ray on this machine)')
+    p.add_argument('--shards', type=int, default=None,
+                   help='--engine ray: pieces the frames are cut into (default: 2 per CPU)')
     p.add_argument('--pca-from', type=Path, default=None, metavar='MAP',
                    help="apply that map's PCA-whitening instead of fitting one, so the two maps can be merged "
                         '(i2p-rec map-merge); the map must be of the same describer')
@@ -107,11 +121,23 @@ def run(args: argparse.Namespace) -> int:
             raise DatabaseError(msg)
         pca = other.pca
     t0 = time.perf_counter()
-    out = build_map(tqdm(scans, total=len(frames) * len(views), desc='build-map', unit='view', disable=None),
-                    describer,
-                    args.out, batch_size=args.batch_size, pca_dim=args.pca_dim, whiten=not args.no_whiten,
-                    dtype='float16' if args.float16 else 'float32', crop=args.crop, source=source,
-                    overwrite=args.overwrite, store_bevs=not args.no_bevs, camera_mount=seq.mount, pca=pca)
+    if args.engine == 'ray':
+        from ..ray_build import ray_build_map
+
+        if args.shards is not None and args.shards < 1:
+            msg = f'--shards must be >= 1, got {args.shards}'
+            raise ConfigError(msg)
+        out = ray_build_map(args.kitti_root, seq.sequence, list(frames), describer, args.out, views=views,
+                            crop=args.crop, address=args.address, shards=args.shards, batch_size=args.batch_size,
+                            store_bevs=not args.no_bevs, pca_dim=args.pca_dim, whiten=not args.no_whiten,
+                            dtype='float16' if args.float16 else 'float32', source=source,
+                            overwrite=args.overwrite, camera_mount=seq.mount, pca=pca)
+    else:
+        out = build_map(tqdm(scans, total=len(frames) * len(views), desc='build-map', unit='view', disable=None),
+                        describer,
+                        args.out, batch_size=args.batch_size, pca_dim=args.pca_dim, whiten=not args.no_whiten,
+                        dtype='float16' if args.float16 else 'float32', crop=args.crop, source=source,
+                        overwrite=args.overwrite, store_bevs=not args.no_bevs, camera_mount=seq.mount, pca=pca)
     dt = time.perf_counter() - t0
     dim = args.pca_dim or (pca.dim_out if pca is not None else describer.dim)
     skipped = json.loads((out / 'schema.json').read_text()).get('scans_skipped') or {}
@@ -120,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
         print(f'i2p-rec build-map: warning: {n} {what} left out: {reason}', file=sys.stderr)
     frame_ids = np.load(out / 'frame_ids.npy')
     rows = f' ({len(frame_ids)} rows: {len(views)} views)' if len(views) > 1 else ''
-    print(f'built {out}: {len(np.unique(frame_ids))} scans{rows}, {describer.kind} '
+    engine = ' (ray)' if args.engine == 'ray' else ''
+    print(f'built {out}{engine}: {len(np.unique(frame_ids))} scans{rows}, {describer.kind} '
           f'descriptor, dim {dim}, {dt:.2f} s, {len(frames) / dt:.1f} scans/s')
     return 0

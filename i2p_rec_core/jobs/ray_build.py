@@ -1,0 +1,101 @@
+"""``build-map --engine ray``: the map's scans described in shards by Ray tasks, the map written as the serial
+build writes it.
+
+The frames are cut into contiguous shards; one Ray actor a CPU (holding the describer and the sequence reader)
+reads each of its shards' LiDAR scans, projects their views and describes them
+(:func:`~i2p_rec_core.mapping.describe_scans`, one torch thread an actor); the driver puts the shards'
+rows back in frame order and writes the map with :func:`~i2p_rec_core.mapping.write_scan_rows`, the writer of the
+serial build (PCA, views, BEVs, skipped scans alike). Without ``address`` Ray starts on this machine with its
+cores, on the loopback address, no dashboard; with one (``ray://HOST:10001`` or ``HOST:6379``) the tasks run on
+that cluster, whose machines must see the dataset at the same path. The describer travels to the workers
+in Ray's object store, so no model file need be copied.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ConfigError
+
+__all__ = ['ray_build_map', 'shard_frames']
+
+
+def shard_frames(frames: list[int], shards: int) -> list[list[int]]:
+    """``frames`` cut into ``shards`` contiguous, near-equal, non-empty pieces (fewer when there are fewer frames)."""
+    if shards < 1:
+        msg = f'shards must be >= 1, got {shards}'
+        raise ConfigError(msg)
+    return [list(map(int, s)) for s in np.array_split(np.asarray(frames, dtype=np.int64), min(shards, len(frames)))
+            if len(s)]
+
+
+class _ShardWorker:
+    """One Ray actor a core: holds the describer and the sequence reader, describes the shards it is given."""
+
+    def __init__(self, root: str, sequence: str, describer, views, crop: str, batch_size: int,
+                 store_bevs: bool) -> None:
+        import torch
+
+        from ..datasets.kitti import KittiOdometry
+
+        torch.set_num_threads(1)  # one actor a core
+        self.seq = KittiOdometry(root, sequence)
+        self.describer, self.views, self.crop = describer, views, crop
+        self.batch_size, self.store_bevs = batch_size, store_bevs
+
+    def describe(self, frames: list[int]):
+        from ..mapping import describe_scans, kitti_map_scans
+
+        scans = kitti_map_scans(self.seq, frames, self.describer.bev_config, self.crop, workers=1, views=self.views)
+        return describe_scans(scans, self.describer, batch_size=self.batch_size, store_bevs=self.store_bevs)
+
+
+def ray_build_map(
+    root: str | Path, sequence: str, frames: list[int], describer, out_dir: str | Path, *, views,
+    crop: str = 'frustum', address: str | None = None, shards: int | None = None, batch_size: int = 32,
+    store_bevs: bool = True, progress: bool = True, **write_options,
+) -> Path:
+    """Build a map of ``frames`` of a KITTI-format sequence with Ray; ``write_options`` go to
+    :func:`~i2p_rec_core.mapping.write_scan_rows` (pca_dim, pca, dtype, source, overwrite, camera_mount, ...).
+
+    Args:
+        address: a Ray cluster to run on; None = start Ray on this machine (stopped again after).
+        shards: pieces the frames are cut into (default: 2 per CPU Ray reports); one actor a CPU describes them.
+    """
+    import ray
+    from tqdm import tqdm
+
+    from ..mapping import write_scan_rows
+
+    started = False
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=os.cpu_count() or 1, include_dashboard=False, _node_ip_address='127.0.0.1',
+                     log_to_driver=False, configure_logging=False)
+        started = True
+    try:
+        cpus = max(1, int(ray.cluster_resources().get('CPU', 1)))
+        pieces = shard_frames(frames, shards or 2 * cpus)
+        actor = ray.remote(num_cpus=1)(_ShardWorker)
+        describer_ref = ray.put(describer)
+        workers = [actor.remote(str(root), sequence, describer_ref, views, str(crop), batch_size, store_bevs)
+                   for _ in range(min(cpus, len(pieces)))]
+        refs = [workers[i % len(workers)].describe.remote(piece) for i, piece in enumerate(pieces)]
+        order = {ref: i for i, ref in enumerate(refs)}
+        parts: list = [None] * len(refs)
+        pending = list(refs)
+        with tqdm(total=len(frames), desc='build-map (ray)', unit='scan', disable=not progress) as bar:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                i = order[done[0]]
+                parts[i] = ray.get(done[0])
+                bar.update(len(pieces[i]))
+    finally:
+        if started:
+            ray.shutdown()
+    return write_scan_rows(parts, describer.identity(), out_dir, crop=crop, **write_options)
