@@ -821,6 +821,10 @@ def merge_maps(inputs: list[str | Path], out_dir: str | Path, *, overwrite: bool
 
     Each row keeps where it came from: the output's ``sources.npy`` / schema ``sources`` (a merged input's
     own sources are carried over). The output has no index (``map-index`` builds one for the whole).
+
+    Poses: maps that declare a common frame (``source.common_frame``: the drives of one synthetic town, each
+    posed from its own first frame) are brought into the first map's frame through it, and must all declare
+    the same one; maps that declare none are taken as posed in one map frame already.
     """
     if len(inputs) < 2:
         msg = f'map-merge needs at least two maps, got {len(inputs)}'
@@ -851,6 +855,7 @@ def merge_maps(inputs: list[str | Path], out_dir: str | Path, *, overwrite: bool
             if why is not None:
                 msg = f'{db.path}: cannot merge into {first.path}: another {what} ({why})'
                 raise DatabaseError(msg)
+    poses = _poses_in_first_frame(dbs)
     records, row_source = [], []
     for db in dbs:
         if db.sources is not None:
@@ -861,14 +866,43 @@ def merge_maps(inputs: list[str | Path], out_dir: str | Path, *, overwrite: bool
             records.append({**db.schema.get('source', {}), 'map': db.path.name, 'rows': len(db)})
     cat = functools.partial(np.concatenate, axis=0)
     return write_map(
-        out, cat([np.asarray(db.descriptors, np.float32) for db in dbs]), cat([db.poses for db in dbs]),
+        out, cat([np.asarray(db.descriptors, np.float32) for db in dbs]), cat(poses),
         cat([db.stamps for db in dbs]), cat([db.frame_ids for db in dbs]), first.describer_identity,
-        crop=first.schema['crop'], source={'merged': [str(db.path) for db in dbs]}, pca=first.pca,
+        crop=first.schema['crop'], pca=first.pca,
+        source={'merged': [str(db.path) for db in dbs],
+                **({'common_frame': first.schema['source']['common_frame']} if _frame_of(first) else {})},
         dtype=first.schema['dtype'], overwrite=overwrite,
         bevs=None if first.bevs is None else cat([db.bevs for db in dbs]), camera_mount=first.camera_mount,
         view_yaw=cat([db.view_yaw for db in dbs]), views=first.schema.get('views'),
         sources=(records, cat(row_source)),
     )
+
+
+def _frame_of(db: MapDatabase):
+    from .datasets.kitti import CommonFrame
+    from .errors import DataError
+
+    d = (db.schema.get('source') or {}).get('common_frame')
+    if d is None:
+        return None
+    try:
+        return CommonFrame.from_dict(d, f'{db.path}/schema.json source.common_frame')
+    except DataError as err:
+        raise DatabaseError(str(err)) from None
+
+
+def _poses_in_first_frame(dbs: list[MapDatabase]) -> list[np.ndarray]:
+    frames = [_frame_of(db) for db in dbs]
+    if all(f is None for f in frames):
+        return [db.poses for db in dbs]
+    for db, f in zip(dbs, frames):
+        if f is None or f.name != frames[0].name:
+            what = 'declares no common frame' if f is None else f'is of "{f.name}"'
+            msg = (f'{db.path}: cannot merge into {dbs[0].path} (of "{frames[0].name}"): it {what}, so the poses '
+                   'are not in one frame')
+            raise DatabaseError(msg)
+    to_first = [np.linalg.inv(frames[0].T_common_base0) @ f.T_common_base0 for f in frames]
+    return [T @ db.poses for T, db in zip(to_first, dbs)]
 
 
 def _same_pca(a: PcaWhitening | None, b: PcaWhitening | None) -> bool:

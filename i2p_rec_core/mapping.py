@@ -121,6 +121,18 @@ class ScanRows:
     bevs: np.ndarray | None  # uint8 [n, rows, cols], or None without BEVs
     skipped: dict[str, int]
 
+    @classmethod
+    def concat(cls, parts: Sequence[ScanRows]) -> ScanRows:
+        """One ScanRows of several, in order (a sequence's shards)."""
+        skipped: dict[str, int] = {}
+        for p in parts:
+            for k, v in p.skipped.items():
+                skipped[k] = skipped.get(k, 0) + v
+        return cls(np.concatenate([p.descriptors for p in parts]), np.concatenate([p.poses for p in parts]),
+                   np.concatenate([p.stamps for p in parts]), np.concatenate([p.frames for p in parts]),
+                   [v for p in parts for v in p.views],
+                   None if parts[0].bevs is None else np.concatenate([p.bevs for p in parts]), skipped)
+
 
 def describe_scans(scans: Iterable[MapScan], describer: Describer, *, batch_size: int = 32,
                    store_bevs: bool = True) -> ScanRows:
@@ -159,13 +171,20 @@ def write_scan_rows(
     parts: Sequence[ScanRows], identity: dict, out_dir: str | Path, *, pca_dim: int | None = None,
     whiten: bool = True, dtype: str = 'float32', crop: CropMode | str = CropMode.FRUSTUM,
     source: dict | None = None, overwrite: bool = False, camera_mount: CameraMount | None = None,
-    pca: PcaWhitening | None = None,
+    pca: PcaWhitening | None = None, sources: list[dict] | None = None,
 ) -> Path:
-    """Write the map of described scans (the parts in order; see :func:`build_map` for the options)."""
+    """Write the map of described scans (the parts in order; see :func:`build_map` for the options).
+
+    ``sources``: one record per part (a map of several drives): each row keeps which part it came from
+    (the map's ``sources``, as :func:`~i2p_rec_core.map.merge_maps` writes them)."""
     skipped: dict[str, int] = {}
     for part in parts:
         for k, v in part.skipped.items():
             skipped[k] = skipped.get(k, 0) + v
+    if sources is not None and len(sources) != len(parts):
+        msg = f'{len(sources)} source records for {len(parts)} parts'
+        raise ConfigError(msg)
+    row_source = np.concatenate([np.full(len(p.descriptors), i) for i, p in enumerate(parts)]) if parts else None
     parts = [p for p in parts if len(p.descriptors)]
     if not parts:
         why = f' ({skipped["empty BEV"]} scans with an empty BEV were left out)' if skipped else ''
@@ -186,7 +205,8 @@ def write_scan_rows(
                      identity, crop=crop, source=source, pca=pca, dtype=dtype, overwrite=overwrite,
                      bevs=np.concatenate([p.bevs for p in parts]) if store_bevs else None,
                      camera_mount=camera_mount, skipped=skipped, view_yaw=np.array([v.yaw for v in yaws]),
-                     views=[v.to_list() for v in dict.fromkeys(yaws)])
+                     views=[v.to_list() for v in dict.fromkeys(yaws)],
+                     sources=None if sources is None else (sources, row_source))
 
 
 #: the views a map keeps of each scan by default: the camera's own, and the rear seen from one lane to the

@@ -184,6 +184,35 @@ def test_merge_keeps_every_row_and_its_source(tmp_path, big_map):
     assert np.array_equal(m.search(q, 5)[0], search(q, np.concatenate([a.descriptors, b.descriptors]), 5)[0])
 
 
+def test_merge_brings_the_drives_of_a_town_into_one_frame(tmp_path):
+    from i2p_rec_core.datasets.kitti import CommonFrame
+
+    desc, poses, stamps, frames = _rows(40, 32)
+    T_a, T_b = np.eye(4), np.eye(4)
+    T_a[:3, 3] = [10.0, 0.0, 0.0]
+    T_b[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]  # drive b starts turned 90 deg, 50 m north
+    T_b[:3, 3] = [0.0, 50.0, 0.0]
+
+    def drive(name, T, rows):
+        src = {'common_frame': CommonFrame('town 77', T).to_dict()}
+        return write_map(tmp_path / name, desc[rows], np.linalg.inv(T) @ poses[rows], stamps[rows], frames[rows],
+                         IDENTITY, source=src)
+
+    a, b = drive('a', T_a, slice(0, 20)), drive('b', T_b, slice(20, 40))
+    m = MapDatabase.load(merge_maps([a, b], tmp_path / 'ab'))
+    # Poses in drive a's frame: the town poses seen from a's start.
+    want = np.linalg.inv(T_a) @ poses
+    assert np.allclose(m.poses, want, atol=1e-9)
+    assert m.schema['source']['common_frame'] == json.loads((a / 'schema.json').read_text())['source']['common_frame']
+    other = write_map(tmp_path / 'c', desc[:5], poses[:5], stamps[:5], frames[:5], IDENTITY,
+                      source={'common_frame': CommonFrame('town 12', T_a).to_dict()})
+    with pytest.raises(DatabaseError, match='c: cannot merge .*is of "town 12"'):
+        merge_maps([a, other], tmp_path / 'ac')
+    plain = write_map(tmp_path / 'p', desc[:5], poses[:5], stamps[:5], frames[:5], IDENTITY)
+    with pytest.raises(DatabaseError, match='declares no common frame'):
+        merge_maps([a, plain], tmp_path / 'ap')
+
+
 def test_merge_refuses_other_describers_and_pcas(tmp_path, big_map):
     grid16 = TrainingFreeDescriptor(TrainingFreeConfig(size=16)).identity()
     other = write_map(tmp_path / 'g', *_rows(100, 32, seed=1), grid16)
@@ -239,7 +268,10 @@ def test_cli_localize_index_flag(kitti_dir, tmp_path):
     base = ['localize', '--map', m, '--kitti-root', kitti_dir, '--sequence', '04', '--frame', '10', '--top-k', '3']
     r = _cli(*base, '--index', 'faiss', '--json', tmp_path / 'a.json')
     assert r.returncode == 2 and 'no persisted faiss index' in r.stderr and r.stderr.count('\n') == 1
-    assert _cli('map-index', '--map', m, '--kind', 'flat').returncode == 0
+    r = _cli('build-map', '--kitti-root', kitti_dir, '--sequence', '04', '--frames', '0:51:5', '--descriptor',
+             'training-free', '--views', '1', '--out', m, '--overwrite', '--index', 'flat')
+    assert r.returncode == 0 and 'flat index' in r.stdout, r.stderr
+    assert MapDatabase.load(m).index.kind == 'flat'
     results = []
     for how in ('faiss', 'exact'):
         r = _cli(*base, '--index', how, '--json', tmp_path / f'{how}.json')

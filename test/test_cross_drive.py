@@ -345,3 +345,33 @@ def test_train_cli_with_views(tiny_town, tmp_path):
                  '--views', DEFAULT_VIEWS]) == 0
     _, meta = load_checkpoint(out / 'model.pt')
     assert json.dumps(meta).count(DEFAULT_VIEWS) >= 1  # the run's config is recorded with its views
+
+
+def test_one_map_of_several_drives_of_a_town(drives, tmp_path):
+    """build-map --sequence 10,11: one map of two drives, posed in the first's frame through the town's frame;
+    each row keeps its drive; map-merge of the two maps built apart gives the same map."""
+    from i2p_rec_core.jobs.cli import main
+    from i2p_rec_core.map import MapDatabase
+
+    common = ['build-map', '--kitti-root', str(drives), '--descriptor', 'training-free', '--views', '1']
+    assert main([*common, '--sequence', '10,11', '--out', str(tmp_path / 'both')]) == 0
+    for s in ('10', '11'):
+        assert main([*common, '--sequence', s, '--out', str(tmp_path / s)]) == 0
+    both, a, b = (MapDatabase.load(tmp_path / n) for n in ('both', '10', '11'))
+    assert len(both) == len(a) + len(b) == 360
+    assert both.sources.tolist() == [0] * 300 + [1] * 60
+    assert [s['sequence'] for s in both.schema['sources']] == ['10', '11']
+    assert np.array_equal(both.descriptors, np.concatenate([a.descriptors, b.descriptors]))
+    # Drive 11 re-drives the start of 10's route: in 10's frame its first pose lies at 10's start.
+    assert np.linalg.norm(both.positions[300] - both.positions[0]) < 5.0
+    assert np.linalg.norm(b.positions[0]) < 1e-9  # alone, 11 is posed from its own first frame
+    merged = MapDatabase.load(merge_maps_cli(tmp_path, a, b))
+    assert np.allclose(merged.poses, both.poses, atol=1e-9)
+    assert main([*common, '--sequence', '10,11', '--frames', '0:10', '--out', str(tmp_path / 'x')]) == 2
+
+
+def merge_maps_cli(tmp_path, a, b):
+    from i2p_rec_core.jobs.cli import main
+
+    assert main(['map-merge', str(a.path), str(b.path), '--out', str(tmp_path / 'merged')]) == 0
+    return tmp_path / 'merged'

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import ConfigError
 
-__all__ = ['ray_build_map', 'shard_frames']
+__all__ = ['ray_build_map', 'ray_describe', 'shard_frames']
 
 
 def shard_frames(frames: list[int], shards: int) -> list[list[int]]:
@@ -65,10 +65,22 @@ def ray_build_map(
         address: a Ray cluster to run on; None = start Ray on this machine (stopped again after).
         shards: pieces the frames are cut into (default: 2 per CPU Ray reports); one actor a CPU describes them.
     """
+    from ..mapping import write_scan_rows
+
+    parts = ray_describe(root, sequence, frames, describer, views=views, crop=crop, address=address, shards=shards,
+                         batch_size=batch_size, store_bevs=store_bevs, progress=progress)
+    return write_scan_rows(parts, describer.identity(), out_dir, crop=crop, **write_options)
+
+
+def ray_describe(
+    root: str | Path, sequence: str, frames: list[int], describer, *, views, crop: str = 'frustum',
+    address: str | None = None, shards: int | None = None, batch_size: int = 32, store_bevs: bool = True,
+    progress: bool = True,
+) -> list:
+    """The described scans of ``frames`` (:class:`~i2p_rec_core.mapping.ScanRows`, one per shard, in frame
+    order), computed by Ray actors (see :func:`ray_build_map`)."""
     import ray
     from tqdm import tqdm
-
-    from ..mapping import write_scan_rows
 
     started = False
     if not ray.is_initialized():
@@ -89,7 +101,7 @@ def ray_build_map(
         order = {ref: i for i, ref in enumerate(refs)}
         parts: list = [None] * len(refs)
         pending = list(refs)
-        with tqdm(total=len(frames), desc='build-map (ray)', unit='scan', disable=not progress) as bar:
+        with tqdm(total=len(frames), desc=f'build-map {sequence} (ray)', unit='scan', disable=not progress) as bar:
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
                 i = order[done[0]]
@@ -98,4 +110,4 @@ def ray_build_map(
     finally:
         if started:
             ray.shutdown()
-    return write_scan_rows(parts, describer.identity(), out_dir, crop=crop, **write_options)
+    return parts

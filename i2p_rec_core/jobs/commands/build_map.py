@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from .common import add_kitti_arguments
@@ -39,6 +40,10 @@ address with the machine's cores, stopped after), or on a cluster with --address
 HOST:6379; every machine must see --kitti-root at the same path; the describer is shipped to the
 workers by Ray). Maps of several sequences: build each (--pca-from the first when using PCA) and join
 them with i2p-rec map-merge.
+
+--index: a map of 50,000 rows or more gets a persisted FAISS index (i2p-rec map-index; auto), searched
+by localize, evaluate, replay and place_node; below that the exact search is the fastest and none is
+stored. For such maps make the rows compact first: --pca-dim 256 (9216-D rows are 36 kB each).
 """
 
 
@@ -54,9 +59,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--batch-size', type=int, default=32, help='BEVs described per batch (default: %(default)s)')
     p.add_argument('--workers', type=int, default=2,
                    help='threads computing scan BEVs ahead of the describer (default: %(default)s)')
-    p.add_argument('--pca-dim', type=int, default=None,
-                   help='fit PCA-whitening on the map descriptors down to this dimension (default: none)')
+    p.add_argument('--pca-dim', default='auto',
+                   help='fit PCA-whitening on the map descriptors down to this dimension; auto = 256 for a map of '
+                        f'{AUTO_PCA_ROWS:,} rows or more (compact rows for a large map), none below; none = never '
+                        '(default: %(default)s)')
     p.add_argument('--no-whiten', action='store_true', help='with --pca-dim: plain PCA, no whitening')
+    p.add_argument('--index', default='auto', choices=('auto', 'none', 'flat', 'ivf', 'ivfsq', 'hnsw'),
+                   help='the persisted FAISS index built after the map (as i2p-rec map-index --kind; auto = none '
+                        'below 50,000 rows, ivfsq above; none = no index; default: %(default)s)')
     p.add_argument('--engine', default='serial', choices=('serial', 'ray'),
                    help='serial: this process (--workers threads project scans); ray: Ray tasks, locally or on '
                         '--address (default: %(default)s)')
@@ -80,8 +90,51 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         'traffic)')
 
 
+#: from this many rows build-map --pca-dim auto makes the rows compact (256-D), as a large map needs
+AUTO_PCA_ROWS = 50_000
+AUTO_PCA_DIM = 256
+
+
+def auto_pca_dim(spec: str | int | None, rows: int, dim: int, pca_from: bool = False) -> int | None:
+    """--pca-dim: an integer, ``none``, or ``auto`` (:data:`AUTO_PCA_DIM` for :data:`AUTO_PCA_ROWS` rows or more
+    of a wider describer, else none; none when ``--pca-from`` gives the PCA)."""
+    from ...errors import ConfigError
+
+    text = 'none' if spec is None else str(spec).strip().lower()
+    if text == 'none':
+        return None
+    if text == 'auto':
+        return AUTO_PCA_DIM if rows >= AUTO_PCA_ROWS and dim > AUTO_PCA_DIM and not pca_from else None
+    if not text.isdigit() or int(text) < 1:
+        msg = f'--pca-dim: a positive integer, auto or none, got {spec!r}'
+        raise ConfigError(msg)
+    return int(text)
+
+
+def _poses_into_first(seqs) -> list:
+    """Per sequence, the transform of its poses into the first's frame: identity for one sequence; through the
+    common frame they all declare (a town's drives) for several, else DatabaseError (not one map frame)."""
+    import numpy as np
+
+    from ...errors import DatabaseError
+
+    if len(seqs) == 1:
+        return [np.eye(4)]
+    frames = [s.common_frame for s in seqs]
+    for s, f in zip(seqs, frames):
+        if f is None or f.name != (frames[0].name if frames[0] else None):
+            msg = (f'--sequence {",".join(x.sequence for x in seqs)}: {s.seq_dir} declares '
+                   f'{"no common frame" if f is None else repr(f.name)}, so the sequences\' poses are not in one '
+                   'map frame (build one map each; sequences of one synthetic town share theirs)')
+            raise DatabaseError(msg)
+    mounts = {json.dumps(None if s.mount is None else s.mount.to_dict(), sort_keys=True) for s in seqs}
+    if len(mounts) > 1:
+        msg = f'--sequence {",".join(x.sequence for x in seqs)}: the sequences\' camera mounts differ'
+        raise DatabaseError(msg)
+    return [np.linalg.inv(frames[0].T_common_base0) @ f.T_common_base0 for f in frames]
+
+
 def run(args: argparse.Namespace) -> int:
-    import json
     import sys
     import time
 
@@ -91,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
     from ...datasets.kitti import KittiOdometry, parse_frames
     from ...errors import ConfigError, DatabaseError
     from ...map import MapDatabase, is_map_dir
-    from ...mapping import DEFAULT_VIEWS, build_map, kitti_map_scans, parse_views
+    from ...mapping import DEFAULT_VIEWS, ScanRows, describe_scans, kitti_map_scans, parse_views, write_scan_rows
     from ...model.checkpoint import load_describer
 
     if args.out.exists() and not args.overwrite:
@@ -100,18 +153,30 @@ def run(args: argparse.Namespace) -> int:
     if args.out.exists() and not is_map_dir(args.out):  # checked before the work; write_map checks again
         msg = f'{args.out}: exists and is not a map: --overwrite replaces only a map directory'
         raise DatabaseError(msg)
-    seq = KittiOdometry(args.kitti_root, args.sequence)
-    frames = parse_frames(args.frames, len(seq))
+    names = [s.strip() for s in str(args.sequence).split(',') if s.strip()]
+    if not names or len(set(names)) != len(names):
+        msg = f'--sequence: one sequence or a comma-separated list of distinct ones, got {args.sequence!r}'
+        raise ConfigError(msg)
+    seqs = [KittiOdometry(args.kitti_root, s) for s in names]
+    if len(seqs) > 1 and args.frames:
+        msg = '--frames applies to one sequence: with several, each is taken whole'
+        raise ConfigError(msg)
+    frame_lists = [list(parse_frames(args.frames, len(s))) for s in seqs]
+    to_first = _poses_into_first(seqs)
+    seq = seqs[0]
     describer = load_describer(args.model if args.model is not None else args.descriptor)
     views = parse_views(DEFAULT_VIEWS if args.views is None else args.views)
-    scans = kitti_map_scans(seq, frames, describer.bev_config, args.crop, workers=args.workers, views=views)
-    source = {'dataset': 'kitti_odometry', 'root': str(args.kitti_root), 'sequence': seq.sequence,
-              'frames': args.frames or ':'}
+    total = sum(len(f) for f in frame_lists)
+    records = [{'dataset': 'kitti_odometry', 'root': str(args.kitti_root), 'sequence': s.sequence,
+                'frames': args.frames or ':'} for s in seqs]
+    source = dict(records[0]) if len(seqs) == 1 else {'dataset': 'kitti_odometry', 'root': str(args.kitti_root),
+                                                      'sequences': [s.sequence for s in seqs]}
     if seq.common_frame is not None:  # a town's drives share it: cross-drive evaluation needs it
         source['common_frame'] = seq.common_frame.to_dict()
     pca = None
+    pca_dim = auto_pca_dim(args.pca_dim, total * len(views), describer.dim, args.pca_from is not None)
     if args.pca_from is not None:
-        if args.pca_dim is not None:
+        if pca_dim is not None:
             msg = '--pca-dim and --pca-from exclude each other (fit a PCA, or take one)'
             raise ConfigError(msg)
         other = MapDatabase.load(args.pca_from)
@@ -120,26 +185,37 @@ def run(args: argparse.Namespace) -> int:
             msg = f'{args.pca_from}: has no PCA-whitening to take (--pca-from)'
             raise DatabaseError(msg)
         pca = other.pca
+    if args.shards is not None and args.shards < 1:
+        msg = f'--shards must be >= 1, got {args.shards}'
+        raise ConfigError(msg)
     t0 = time.perf_counter()
-    if args.engine == 'ray':
-        from ..ray_build import ray_build_map
+    parts = []
+    for s, frames, T in zip(seqs, frame_lists, to_first):
+        if args.engine == 'ray':
+            from ..ray_build import ray_describe
 
-        if args.shards is not None and args.shards < 1:
-            msg = f'--shards must be >= 1, got {args.shards}'
-            raise ConfigError(msg)
-        out = ray_build_map(args.kitti_root, seq.sequence, list(frames), describer, args.out, views=views,
-                            crop=args.crop, address=args.address, shards=args.shards, batch_size=args.batch_size,
-                            store_bevs=not args.no_bevs, pca_dim=args.pca_dim, whiten=not args.no_whiten,
-                            dtype='float16' if args.float16 else 'float32', source=source,
-                            overwrite=args.overwrite, camera_mount=seq.mount, pca=pca)
-    else:
-        out = build_map(tqdm(scans, total=len(frames) * len(views), desc='build-map', unit='view', disable=None),
-                        describer,
-                        args.out, batch_size=args.batch_size, pca_dim=args.pca_dim, whiten=not args.no_whiten,
-                        dtype='float16' if args.float16 else 'float32', crop=args.crop, source=source,
-                        overwrite=args.overwrite, store_bevs=not args.no_bevs, camera_mount=seq.mount, pca=pca)
+            rows = ScanRows.concat(ray_describe(
+                args.kitti_root, s.sequence, frames, describer, views=views, crop=args.crop, address=args.address,
+                shards=args.shards, batch_size=args.batch_size, store_bevs=not args.no_bevs))
+        else:
+            scans = kitti_map_scans(s, frames, describer.bev_config, args.crop, workers=args.workers, views=views)
+            rows = describe_scans(tqdm(scans, total=len(frames) * len(views), desc=f'build-map {s.sequence}',
+                                       unit='view', disable=None),
+                                  describer, batch_size=args.batch_size, store_bevs=not args.no_bevs)
+        rows.poses = T @ rows.poses
+        parts.append(rows)
+    sources = records if len(seqs) > 1 else None  # each row keeps its sequence
+    out = write_scan_rows(parts, describer.identity(), args.out, pca_dim=pca_dim, whiten=not args.no_whiten,
+                          dtype='float16' if args.float16 else 'float32', crop=args.crop, source=source,
+                          overwrite=args.overwrite, camera_mount=seq.mount, pca=pca, sources=sources)
+    frames = [f for fl in frame_lists for f in fl]
     dt = time.perf_counter() - t0
-    dim = args.pca_dim or (pca.dim_out if pca is not None else describer.dim)
+    index = None
+    if args.index != 'none':
+        from ...map import add_index
+
+        index = add_index(out, args.index)
+    dim = pca_dim or (pca.dim_out if pca is not None else describer.dim)
     skipped = json.loads((out / 'schema.json').read_text()).get('scans_skipped') or {}
     what = 'scan view(s)' if len(views) > 1 else 'scan(s)'  # with several views, a row is one view of a scan
     for reason, n in skipped.items():
@@ -147,6 +223,7 @@ def run(args: argparse.Namespace) -> int:
     frame_ids = np.load(out / 'frame_ids.npy')
     rows = f' ({len(frame_ids)} rows: {len(views)} views)' if len(views) > 1 else ''
     engine = ' (ray)' if args.engine == 'ray' else ''
-    print(f'built {out}{engine}: {len(np.unique(frame_ids))} scans{rows}, {describer.kind} '
-          f'descriptor, dim {dim}, {dt:.2f} s, {len(frames) / dt:.1f} scans/s')
+    indexed = '' if index is None else f', {index.kind} index'
+    print(f'built {out}{engine}: {len(frame_ids) // len(views)} scans{rows}, {describer.kind} '
+          f'descriptor, dim {dim}{indexed}, {dt:.2f} s, {len(frames) / dt:.1f} scans/s')
     return 0
