@@ -214,7 +214,8 @@ class PlaceNode(Node):
             backlog=p.frame_backlog).start()
         self.create_timer(p.diagnostics_period, self._publish_diagnostics)
         self.get_logger().info(
-            f'ready: mode {p.mode}, map {p.map_dir} ({self._map_size()} places), top_k {p.top_k}, '
+            f'ready: mode {p.mode}, map {p.map_dir} ({self._map_size()} places, {self._search_kind()} search), '
+            f'top_k {p.top_k}, '
             f'initialpose {p.initialpose_policy}, inputs '
             f'{", ".join(self.resolve_topic_name(i.topic) for i in self.inputs if i.role in ("left", "right"))}')
 
@@ -240,6 +241,10 @@ class PlaceNode(Node):
         return Localizer.from_paths(p.map_dir, p.model_path or None, depth=depth if stereo else None,
                                     mono_depth=None if stereo else depth, top_k=p.top_k, verify=check,
                                     sequence=sequence, gate=gate, mount=mount, index=p.index)
+
+    def _search_kind(self) -> str:
+        index = getattr(self.localizer, 'index', None)
+        return 'exact' if index is None else f'{index.kind} index'
 
     def _map_size(self) -> int:
         db = getattr(self.localizer, 'database', None)

@@ -62,11 +62,14 @@ FUSED = DEFAULT_MODEL_PATH.parent / 'i2p_fused_bev.pt'
 MONO_FUSED = DEFAULT_MODEL_PATH.parent / 'i2p_mono_fused_bev.pt'
 
 
-@pytest.mark.parametrize(('path', 'network', 'weight', 'depth', 'hashes'), [
-    (FUSED, SHIPPED, 0.7, 'sgbm', ('8a544159b57e', 'e6b457a0dc5e')),
-    (MONO_FUSED, None, 0.7, 'mono', ('a68b8d8f20df', '31b118644090')),
+# The stereo default v6 was fused at the weight its rule fixed beforehand (v4's, 0.7); its network is not shipped
+# alone (i2p_synth_bev.pt stays the v4 network it was fine-tuned from).
+@pytest.mark.parametrize(('path', 'network', 'weight', 'depth', 'hashes', 'tried'), [
+    (FUSED, None, 0.7, 'sgbm', ('798f516a169d', '980553cbb821'), [0.7]),
+    (MONO_FUSED, None, 0.7, 'mono', ('a68b8d8f20df', '31b118644090'), [0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]),
 ])
-def test_shipped_fused_models_are_their_networks_with_the_validated_grid(path, network, weight, depth, hashes):
+def test_shipped_fused_models_are_their_networks_with_the_validated_grid(path, network, weight, depth, hashes,
+                                                                        tried):
     """The fused describers (MODEL_CARD.md, DEPTH_MODEL_CARD.md): a trained network and the training-free grid,
     the weight chosen by fuse-grid on the validation town; maps built with them find them by weights hash."""
     import numpy as np
@@ -83,7 +86,7 @@ def test_shipped_fused_models_are_their_networks_with_the_validated_grid(path, n
     assert weights_hash(model).startswith(hashes[0]) and fuse['from_hash'].startswith(hashes[1])
     assert fuse['chosen'] == weight == max(fuse['scores'], key=lambda s: (s['score'], -s['grid_weight']))['grid_weight']
     assert fuse['depth'] == depth == extra['training']['config']['depth'] and fuse['val_exclude_s'] == 10
-    assert [s['grid_weight'] for s in fuse['scores']] == [0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]
+    assert [s['grid_weight'] for s in fuse['scores']] == tried
     if network is not None and network.is_file():  # the stereo one holds exactly the shipped plain network
         plain, _ = load_checkpoint(network)
         assert fuse['from_hash'] == weights_hash(plain)
@@ -123,7 +126,7 @@ def test_the_default_describer_is_the_fused_model():
 
     assert DEFAULT_MODEL_PATH == FUSED and default_describer_name() == str(FUSED)
     model = load_describer('default')
-    assert model.kind == 'netvlad' and weights_hash(model).startswith('8a544159b57e')
+    assert model.kind == 'netvlad' and weights_hash(model).startswith('798f516a169d')
     assert model.config.grid == 32 and model.config.grid_weight == 0.7
 
 
