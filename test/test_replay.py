@@ -237,3 +237,20 @@ def test_static_transform_chain():
     assert np.allclose(static_transform([tf], 'cam', 'velo'), np.linalg.inv(a) @ b)
     with pytest.raises(Exception, match='does not connect'):
         static_transform([tf], 'cam', 'lidar')
+
+
+def test_build_map_from_several_bags(sample, tmp_path):
+    """build-map --bag B --bag B2: one map of two bags (here the same drive twice, as two recordings in one map
+    frame), each row keeping its bag; the one-bag map equals replay --build-map-from-bag's."""
+    root, bag, kitti_map = sample
+    one, two = tmp_path / 'one', tmp_path / 'two'
+    assert cli_main(['build-map', '--bag', str(bag), '--descriptor', 'training-free', '--out', str(one)]) == 0
+    assert cli_main(['build-map', '--bag', str(bag), '--bag', str(bag), '--descriptor', 'training-free',
+                     '--out', str(two)]) == 0
+    a, m, k = MapDatabase.load(one), MapDatabase.load(two), MapDatabase.load(kitti_map)
+    assert np.allclose(a.descriptors, k.descriptors, atol=1e-3) and np.allclose(a.poses, k.poses, atol=1e-6)
+    assert len(m) == 2 * len(a) and m.sources.tolist() == [0] * len(a) + [1] * len(a)
+    assert np.array_equal(m.descriptors, np.concatenate([a.descriptors, a.descriptors]))
+    assert [s['dataset'] for s in m.schema['sources']] == ['rosbag2', 'rosbag2']
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['one', 'two']  # no partial maps left behind
+    assert cli_main(['build-map', '--bag', str(bag), '--kitti-root', str(root), '--out', str(tmp_path / 'x')]) == 2

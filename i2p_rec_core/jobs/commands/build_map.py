@@ -48,7 +48,11 @@ stored. For such maps make the rows compact first: --pca-dim 256 (9216-D rows ar
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_kitti_arguments(p)
+    add_kitti_arguments(p, required=False)
+    p.add_argument('--bag', action='append', type=Path, default=None, metavar='BAG',
+                   help='instead of --kitti-root: a rosbag2 with LiDAR scans, ground-truth poses, /tf_static and the '
+                        'left CameraInfo (as kitti2bag writes, or a robot records); repeat it for one map of several '
+                        "bags, whose poses must be in one map frame (each row keeps its bag)")
     which = p.add_mutually_exclusive_group()
     which.add_argument('--model', type=Path, help='descriptor checkpoint (.pt)')
     which.add_argument('--descriptor', default='default', choices=['default', 'training-free'],
@@ -134,6 +138,49 @@ def _poses_into_first(seqs) -> list:
     return [np.linalg.inv(frames[0].T_common_base0) @ f.T_common_base0 for f in frames]
 
 
+def _run_bags(args: argparse.Namespace) -> int:
+    """build-map --bag B [--bag B2 ...]: each bag's map (replay --build-map-from-bag's builder) into a hidden
+    directory beside --out, then one bag's map renamed, or several merged (map-merge) into --out."""
+    import shutil
+    import time
+
+    from msg_tools.replay import build_map_from_bag
+
+    from ...errors import ConfigError
+    from ...io import partial_dir
+    from ...map import add_index, merge_maps
+    from ...mapping import DEFAULT_VIEWS
+    from ...model.checkpoint import load_describer
+
+    if args.engine != 'serial' or args.pca_from is not None or str(args.pca_dim).lower() not in ('auto', 'none'):
+        msg = ('--bag builds with the serial engine and no PCA (--engine, --pca-dim N and --pca-from are for '
+               '--kitti-root)')
+        raise ConfigError(msg)
+    describer = load_describer(args.model if args.model is not None else args.descriptor)
+    views = DEFAULT_VIEWS if args.views is None else args.views
+    t0 = time.perf_counter()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    if len(args.bag) == 1:
+        out, _ = build_map_from_bag(args.bag[0], args.out, describer, crop=args.crop, views=views,
+                                    overwrite=args.overwrite)
+    else:
+        work = partial_dir(args.out, 'bags')
+        try:
+            parts = [build_map_from_bag(bag, work / f'{i:03d}', describer, crop=args.crop, views=views)[0]
+                     for i, bag in enumerate(args.bag)]
+            out = merge_maps(parts, args.out, overwrite=args.overwrite)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)  # the bags' maps this command made
+    index = None if args.index == 'none' else add_index(out, args.index)
+    from ...map import MapDatabase
+
+    db = MapDatabase.load(out)
+    indexed = '' if index is None else f', {index.kind} index'
+    print(f'built {out}: {len(db)} rows from {len(args.bag)} bag(s), {describer.kind} descriptor, dim {db.dim}'
+          f'{indexed}, {time.perf_counter() - t0:.2f} s')
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     import sys
     import time
@@ -153,6 +200,11 @@ def run(args: argparse.Namespace) -> int:
     if args.out.exists() and not is_map_dir(args.out):  # checked before the work; write_map checks again
         msg = f'{args.out}: exists and is not a map: --overwrite replaces only a map directory'
         raise DatabaseError(msg)
+    if (args.bag is None) == (args.kitti_root is None):
+        msg = 'give --kitti-root (a KITTI-format sequence) or --bag (one or more rosbag2 files), not both'
+        raise ConfigError(msg)
+    if args.bag is not None:
+        return _run_bags(args)
     names = [s.strip() for s in str(args.sequence).split(',') if s.strip()]
     if not names or len(set(names)) != len(names):
         msg = f'--sequence: one sequence or a comma-separated list of distinct ones, got {args.sequence!r}'

@@ -13,8 +13,9 @@ __all__ = ['add_check_arguments', 'add_gate_arguments', 'add_index_argument', 'a
            'gate_config', 'write_json']
 
 
-def add_kitti_arguments(parser: argparse.ArgumentParser, frames_default: str | None = None) -> None:
-    parser.add_argument('--kitti-root', required=True, type=Path,
+def add_kitti_arguments(parser: argparse.ArgumentParser, frames_default: str | None = None,
+                        required: bool = True) -> None:
+    parser.add_argument('--kitti-root', required=required, type=Path,
                         help='KITTI odometry root (holds sequences/ and poses/)')
     parser.add_argument('--sequence', default='04', help='sequence number (default: %(default)s)')
     parser.add_argument('--frames', default=frames_default,
