@@ -489,3 +489,26 @@ def test_fine_tuning_starts_from_the_init_weights_and_resumes_without_the_file(t
     wide = DepthTrainConfig(**{**cfg.__dict__, 'init': str(tmp_path / 'wide.pt')})
     with pytest.raises(ConfigError, match='--init model config'):
         train_depth([dense], [], tmp_path / 'x', wide, **quiet)
+
+
+def test_build_map_query_mono_makes_a_mono_map(kitti_dir, tmp_path):
+    """build-map --query mono: one flag for a map the mono path answers (the shipped mono describer); evaluate
+    --depth mono then finds its describer from the map alone."""
+    from i2p_rec_core.map import MapDatabase
+    from i2p_rec_core.model.checkpoint import DEFAULT_MODEL_PATH, load_describer
+
+    mono = DEFAULT_MODEL_PATH.parent / 'i2p_mono_fused_bev.pt'
+    if not mono.is_file():
+        pytest.skip(f'{mono} is not shipped in this checkout')
+    out = tmp_path / 'mono_map'
+    assert main(['build-map', '--kitti-root', str(kitti_dir), '--frames', '0:51:10', '--query', 'mono',
+                 '--views', '1', '--out', str(out)]) == 0
+    assert MapDatabase.load(out).describer_identity == load_describer(mono).identity()
+    js = tmp_path / 'ev.json'
+    assert main(['evaluate', '--map', str(out), '--kitti-root', str(kitti_dir), '--frames', '0:51:10',
+                 '--depth', 'mono', '--json', str(js)]) == 0
+    assert json.loads(js.read_text())['queries'] == 6
+    with pytest.raises(SystemExit) as e:  # argparse: --query and --descriptor/--model exclude each other
+        main(['build-map', '--kitti-root', str(kitti_dir), '--query', 'mono', '--descriptor', 'training-free',
+              '--out', str(tmp_path / 'x')])
+    assert e.value.code == 2 and not (tmp_path / 'x').exists()

@@ -57,6 +57,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     which.add_argument('--model', type=Path, help='descriptor checkpoint (.pt)')
     which.add_argument('--descriptor', default='default', choices=['default', 'training-free'],
                        help='named describer when --model is not given (default: %(default)s)')
+    which.add_argument('--query', choices=['stereo', 'mono'], default=None,
+                       help="the queries the map will answer: stereo = the default describer; mono = the shipped "
+                            "describer for mono-depth queries (i2p_mono_fused_bev.pt, DEPTH_MODEL_CARD.md), to be "
+                            'queried with evaluate/localize --depth mono or place_node mode mono')
     p.add_argument('--out', required=True, type=Path, help='map directory to write')
     p.add_argument('--crop', default='frustum', choices=['frustum', 'window'],
                    help='LiDAR crop (default: %(default)s; queries are camera clouds, so frustum matches them)')
@@ -138,6 +142,17 @@ def _poses_into_first(seqs) -> list:
     return [np.linalg.inv(frames[0].T_common_base0) @ f.T_common_base0 for f in frames]
 
 
+def _describer_spec(args: argparse.Namespace):
+    """--model, --query mono (the shipped mono describer) or --descriptor."""
+    if args.model is not None:
+        return args.model
+    if args.query == 'mono':
+        from ...model.checkpoint import DEFAULT_MODEL_PATH
+
+        return DEFAULT_MODEL_PATH.parent / 'i2p_mono_fused_bev.pt'
+    return args.descriptor
+
+
 def _run_bags(args: argparse.Namespace) -> int:
     """build-map --bag B [--bag B2 ...]: each bag's map (replay --build-map-from-bag's builder) into a hidden
     directory beside --out, then one bag's map renamed, or several merged (map-merge) into --out."""
@@ -156,7 +171,7 @@ def _run_bags(args: argparse.Namespace) -> int:
         msg = ('--bag builds with the serial engine and no PCA (--engine, --pca-dim N and --pca-from are for '
                '--kitti-root)')
         raise ConfigError(msg)
-    describer = load_describer(args.model if args.model is not None else args.descriptor)
+    describer = load_describer(_describer_spec(args))
     views = DEFAULT_VIEWS if args.views is None else args.views
     t0 = time.perf_counter()
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -216,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
     frame_lists = [list(parse_frames(args.frames, len(s))) for s in seqs]
     to_first = _poses_into_first(seqs)
     seq = seqs[0]
-    describer = load_describer(args.model if args.model is not None else args.descriptor)
+    describer = load_describer(_describer_spec(args))
     views = parse_views(DEFAULT_VIEWS if args.views is None else args.views)
     total = sum(len(f) for f in frame_lists)
     records = [{'dataset': 'kitti_odometry', 'root': str(args.kitti_root), 'sequence': s.sequence,
