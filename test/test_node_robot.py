@@ -253,8 +253,10 @@ def test_blank_frames_are_refused_and_a_real_one_answered(robot, fused_map, bag)
     t0 = time.time_ns()
     for i in range(5):
         _publish(pubs, black, t0 + i * 200_000_000)
-        time.sleep(0.25)
-    assert r.client.wait_for(lambda: r.values().get('frames refused (featureless image)') == '5', 20), r.values()
+        # One at a time: on a loaded machine the first frames (a cold SGBM and describer) would otherwise queue
+        # past frame_backlog, and a pushed-out frame is counted as dropped, not refused.
+        assert r.client.wait_for(lambda n=str(i + 1): r.values().get('frames refused (featureless image)') == n,
+                                 20), r.values()
     assert not r.cands and not r.best and not r.initial
     real = t0 + 5 * 200_000_000
     _publish(pubs, msgs, real)
