@@ -57,6 +57,7 @@ from .model.base import Describer, identity_mismatch
 from .retrieval.search import (
     PcaWhitening,
     SearchIndex,
+    auto_index_kind,
     build_index,
     read_index,
     search,
@@ -219,13 +220,15 @@ class MapDatabase:
         return search(queries, self.descriptors, k, database_sq=self.squared_norms)
 
     @classmethod
-    def load(cls, path: str | Path, verify: VerifyMode | bool = 'quick') -> MapDatabase:
+    def load(cls, path: str | Path, verify: VerifyMode | bool = 'quick', with_index: bool = True) -> MapDatabase:
         """Load and validate a map directory.
 
         Args:
             verify: ``quick`` (default): every file's size, the cheap checksum (module docstring) and the rows'
                 content (in full, or a sample for large maps); ``full`` (or True): every byte's sha256 and
                 every row (:func:`verify_map`); ``sizes`` (or False): sizes and the sampled rows only.
+            with_index: read the map's persisted index (or connect to its Milvus collection); False leaves
+                :attr:`index` None, for work on the rows alone (re-indexing, merging).
 
         Raises:
             DatabaseError: missing/unreadable files, another format version, truncated or corrupted
@@ -295,7 +298,7 @@ class MapDatabase:
                        f'got {sources.dtype} {list(sources.shape)}')
                 raise DatabaseError(msg)
         index = None
-        meta = schema.get('index')
+        meta = schema.get('index') if with_index else None
         if meta and meta['backend'] == 'faiss':
             index = read_index(path / meta['file'], meta['kind'], dim, n, meta.get('params'), meta.get('rerank', 0))
         elif meta:  # milvus: the rows are on the server; connecting checks that it holds this map's
@@ -730,23 +733,21 @@ def add_index(map_dir: str | Path, kind: str = 'auto', *, rerank: int | None = N
             ``auto`` = FLAT), named ``collection`` (default ``i2p_rec_`` and the first 16 hex digits of the
             descriptors' sha256), which ``overwrite`` allows to replace; the schema records the URI.
     """
-    from .retrieval.search import auto_index_kind
-
     path = Path(map_dir)
-    db = MapDatabase.load(path)
-    if backend == 'milvus':
-        return _add_milvus(path, db, 'FLAT' if kind == 'auto' else kind, uri, collection, overwrite)
-    if backend != 'faiss':
+    if backend not in ('faiss', 'milvus'):
         msg = f'index backend must be faiss or milvus, got {backend!r}'
         raise ConfigError(msg)
-    if kind == 'auto' and auto_index_kind(len(db)) == 'exact':
-        remove_index(path)
-        return None
-    index = build_index(db.descriptors, kind, **options)
-    index.rerank = int(rerank if rerank is not None else (100 if index.kind == 'ivfsq' else 0))
-    if index.rerank < 0:
+    if rerank is not None and rerank < 0:
         msg = f'rerank must be >= 0, got {rerank}'
         raise ConfigError(msg)
+    if backend == 'faiss' and kind == 'auto' and auto_index_kind(int(_read_schema(path)['count'])) == 'exact':
+        remove_index(path)
+        return None
+    db = MapDatabase.load(path, with_index=False)  # the index it had is replaced, never read
+    if backend == 'milvus':
+        return _add_milvus(path, db, 'FLAT' if kind == 'auto' else kind, uri, collection, overwrite)
+    index = build_index(db.descriptors, kind, **options)
+    index.rerank = int(rerank if rerank is not None else (100 if index.kind == 'ivfsq' else 0))
     schema = dict(db.schema)
     old = (schema.get('index') or {}).get('file')
     tmp = path / f'.index-{os.getpid()}.faiss.tmp'
@@ -830,7 +831,7 @@ def merge_maps(inputs: list[str | Path], out_dir: str | Path, *, overwrite: bool
         msg = f'map-merge needs at least two maps, got {len(inputs)}'
         raise ConfigError(msg)
     out = Path(out_dir)
-    dbs = [MapDatabase.load(p) for p in inputs]
+    dbs = [MapDatabase.load(p, with_index=False) for p in inputs]  # the output gets no index
     if any(db.path.resolve() == out.resolve() for db in dbs):
         msg = f'{out}: the output is one of the inputs (write the merge to a new directory)'
         raise DatabaseError(msg)
@@ -901,8 +902,7 @@ def _poses_in_first_frame(dbs: list[MapDatabase]) -> list[np.ndarray]:
             msg = (f'{db.path}: cannot merge into {dbs[0].path} (of "{frames[0].name}"): it {what}, so the poses '
                    'are not in one frame')
             raise DatabaseError(msg)
-    to_first = [np.linalg.inv(frames[0].T_common_base0) @ f.T_common_base0 for f in frames]
-    return [T @ db.poses for T, db in zip(to_first, dbs)]
+    return [f.into(frames[0]) @ db.poses for f, db in zip(frames, dbs)]
 
 
 def _same_pca(a: PcaWhitening | None, b: PcaWhitening | None) -> bool:

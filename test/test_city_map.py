@@ -261,22 +261,33 @@ def test_cli_map_index_verify_merge(tmp_path, big_map):
     assert r.returncode == 2 and 'poses.npy' in r.stderr and r.stderr.count('\n') == 1
 
 
+def _small_map(kitti_dir, out, *extra):
+    """build-map of every 5th KITTI sample frame (11 scans, one view, training-free)."""
+    return _cli('build-map', '--kitti-root', kitti_dir, '--sequence', '04', '--frames', '0:51:5', '--descriptor',
+                'training-free', '--views', '1', '--out', out, *extra)
+
+
+def _localize(kitti_dir, m, frame: int, k: int, how: str, js):
+    """``localize --index how`` of one frame: the completed process, and the candidates' map rows (or None)."""
+    r = _cli('localize', '--map', m, '--kitti-root', kitti_dir, '--sequence', '04', '--frame', frame, '--top-k', k,
+             '--index', how, '--json', js)
+    rows = [c['index'] for c in json.loads(js.read_text())['candidates']] if r.returncode == 0 else None
+    return r, rows
+
+
 def test_cli_localize_index_flag(kitti_dir, tmp_path):
     m = tmp_path / 'map'
-    assert _cli('build-map', '--kitti-root', kitti_dir, '--sequence', '04', '--frames', '0:51:5', '--descriptor',
-                'training-free', '--views', '1', '--out', m).returncode == 0
-    base = ['localize', '--map', m, '--kitti-root', kitti_dir, '--sequence', '04', '--frame', '10', '--top-k', '3']
-    r = _cli(*base, '--index', 'faiss', '--json', tmp_path / 'a.json')
+    assert _small_map(kitti_dir, m).returncode == 0
+    r, _ = _localize(kitti_dir, m, 10, 3, 'faiss', tmp_path / 'a.json')
     assert r.returncode == 2 and 'no persisted faiss index' in r.stderr and r.stderr.count('\n') == 1
-    r = _cli('build-map', '--kitti-root', kitti_dir, '--sequence', '04', '--frames', '0:51:5', '--descriptor',
-             'training-free', '--views', '1', '--out', m, '--overwrite', '--index', 'flat')
+    r = _small_map(kitti_dir, m, '--overwrite', '--index', 'flat')
     assert r.returncode == 0 and 'flat index' in r.stdout, r.stderr
     assert MapDatabase.load(m).index.kind == 'flat'
     results = []
     for how in ('faiss', 'exact'):
-        r = _cli(*base, '--index', how, '--json', tmp_path / f'{how}.json')
+        r, rows = _localize(kitti_dir, m, 10, 3, how, tmp_path / f'{how}.json')
         assert r.returncode == 0, r.stderr
-        results.append([c['index'] for c in json.loads((tmp_path / f'{how}.json').read_text())['candidates']])
+        results.append(rows)
     assert results[0] == results[1]
 
 
@@ -318,19 +329,17 @@ def test_milvus_lite_serves_the_map_with_the_exact_top5(kitti_seq, tmp_path):
 
 def test_cli_milvus_index(kitti_dir, tmp_path):
     m = tmp_path / 'map'
-    assert _cli('build-map', '--kitti-root', kitti_dir, '--sequence', '04', '--frames', '0:51:5', '--descriptor',
-                'training-free', '--views', '1', '--out', m).returncode == 0
+    assert _small_map(kitti_dir, m).returncode == 0
     r = _cli('map-index', '--map', m, '--backend', 'milvus')
     assert r.returncode == 2 and '--uri' in r.stderr
     r = _cli('map-index', '--map', m, '--backend', 'milvus', '--uri', tmp_path / 'fleet.db')
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)['kind'] == 'milvus' and json.loads(r.stdout)['rows'] == 11
-    base = ['localize', '--map', m, '--kitti-root', kitti_dir, '--sequence', '04', '--frame', '20', '--top-k', '5']
     got = []
     for how in ('milvus', 'exact'):
-        r = _cli(*base, '--index', how, '--json', tmp_path / f'{how}.json')
+        r, rows = _localize(kitti_dir, m, 20, 5, how, tmp_path / f'{how}.json')
         assert r.returncode == 0, r.stderr
-        got.append([c['index'] for c in json.loads((tmp_path / f'{how}.json').read_text())['candidates']])
+        got.append(rows)
     assert got[0] == got[1]
 
 

@@ -177,6 +177,11 @@ class CommonFrame:
     def to_dict(self) -> dict:
         return {'name': self.name, 'T_common_base0': [float(v) for v in self.T_common_base0[:3].ravel()]}
 
+    def into(self, other: CommonFrame) -> np.ndarray:
+        """float64 [4, 4] this drive's frame -> ``other``'s (both in the same common frame; the caller checks the
+        names): ``into(other) @ pose`` is a pose of this drive in the other's frame."""
+        return np.linalg.inv(other.T_common_base0) @ self.T_common_base0
+
     @classmethod
     def from_dict(cls, d: dict, where: str = 'common_frame') -> CommonFrame:
         values = d.get('T_common_base0') if isinstance(d, dict) else None

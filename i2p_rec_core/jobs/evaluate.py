@@ -344,7 +344,7 @@ def cross_drive_transform(map_frame, query_frame, map_where: str, query_where: s
         msg = (f'cross-drive: the map is of "{map_frame.name}" ({map_where}), the queries of '
                f'"{query_frame.name}" ({query_where}): not the same place')
         raise DataError(msg)
-    return np.linalg.inv(map_frame.T_common_base0) @ query_frame.T_common_base0
+    return query_frame.into(map_frame)
 
 
 def rank_with_mask(

@@ -131,10 +131,10 @@ class SearchIndex:
                database_sq: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         q = _check_matrix(queries, 'queries', self.dim)
         k = _check_k(k, self.count)
-        deep = min(self.count, max(k, self.rerank)) if database is not None and self.rerank else k
-        d2, idx = self.index.search(q, deep)
+        rerank = database is not None and self.rerank > 0
+        d2, idx = self.index.search(q, min(self.count, max(k, self.rerank)) if rerank else k)
         idx = idx.astype(np.int64)
-        if deep > k or (database is not None and self.rerank):  # re-ranked: exact distances of the candidates
+        if rerank:  # the candidates' exact distances
             d2 = _exact_rows(q, database, idx, database_sq)
         idx, d2 = _sort_rows(idx, d2)
         idx, d2 = idx[:, :k], d2[:, :k]
@@ -176,7 +176,7 @@ def _exact_rows(q: np.ndarray, database: np.ndarray, idx: np.ndarray,
     d2 = np.full(idx.shape, np.inf, dtype=np.float32)
     for r in range(len(q)):
         ok = idx[r] >= 0
-        rows = np.sort(np.unique(idx[r][ok]))
+        rows = np.unique(idx[r][ok])  # sorted
         x = take_rows(database, rows).astype(np.float32, copy=False)
         xsq = np.einsum('ij,ij->i', x, x) if database_sq is None else database_sq[rows]
         dr = np.maximum(float(q[r] @ q[r]) + xsq - 2.0 * (x @ q[r]), 0.0)

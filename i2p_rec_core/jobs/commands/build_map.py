@@ -139,7 +139,7 @@ def _poses_into_first(seqs) -> list:
     if len(mounts) > 1:
         msg = f'--sequence {",".join(x.sequence for x in seqs)}: the sequences\' camera mounts differ'
         raise DatabaseError(msg)
-    return [np.linalg.inv(frames[0].T_common_base0) @ f.T_common_base0 for f in frames]
+    return [f.into(frames[0]) for f in frames]
 
 
 def _describer_spec(args: argparse.Namespace):
