@@ -16,6 +16,7 @@
     frame_id: map                       # frame_id of the published poses (the map frame).
     camera_mount: ''                    # Where the camera sits on the robot; '' = as the mapping camera did (level at base_link: the poses published are the map scans').
     base_frame: base_link               # The robot frame of camera_mount 'tf' (and of the published poses).
+    odom_topic: odom                    # Mode mono: the robot's nav_msgs/Odometry (its base_frame in an odometry frame, at 10 Hz or more), the baseline of motion stereo; the camera's place on the robot is camera_mount's ('' there: the camera at base_frame).
     qos: auto                           # Input QoS: 'auto', 'sensor_data' (best effort) or 'reliable'.
     image_transport: raw                # Image topics: 'raw' (sensor_msgs/Image on the image topics) or 'compressed' (sensor_msgs/CompressedImage, JPEG or PNG, on <image topic>/compressed, as image_transport publishes it).
     sync_slop: 0.01                     # Largest left/right stamp difference [s] accepted as one stereo pair.

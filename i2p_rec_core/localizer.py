@@ -43,7 +43,8 @@ class Query:
     """One frame to localize; make it with a constructor, which says what the frame gives:
 
     * :meth:`stereo` - rectified uint8 left/right images ([H, W] or [H, W, 3]) of ``camera``;
-    * :meth:`mono` - one uint8 image (through the mono depth back-end);
+    * :meth:`mono` - one uint8 image (through the mono depth back-end), with the camera's odometry pose
+      ``T_odom_cam`` (float [4, 4], optical frame -> a fixed odometry frame) for motion stereo;
     * :meth:`from_depth` - a float [H, W] metric depth map of ``camera`` (0 = none), e.g. the LiDAR oracle;
     * :meth:`from_cloud` - float [N, >=3] points already in the BEV frame (x right, y forward, z up);
     * :meth:`from_bev` - a ready float32 [rows, cols] BEV image (describe + search only).
@@ -56,14 +57,15 @@ class Query:
     depth: np.ndarray | None = None
     points: np.ndarray | None = None
     bev: np.ndarray | None = None
+    pose: np.ndarray | None = None
 
     @classmethod
     def stereo(cls, left: np.ndarray, right: np.ndarray, camera: CameraModel) -> Query:
         return cls('stereo', camera, left=left, right=right)
 
     @classmethod
-    def mono(cls, image: np.ndarray, camera: CameraModel) -> Query:
-        return cls('mono', camera, left=image)
+    def mono(cls, image: np.ndarray, camera: CameraModel, pose: np.ndarray | None = None) -> Query:
+        return cls('mono', camera, left=image, pose=None if pose is None else np.asarray(pose, dtype=np.float64))
 
     @classmethod
     def from_depth(cls, depth: np.ndarray, camera: CameraModel) -> Query:
@@ -378,7 +380,10 @@ class Localizer:
                 msg = ('no mono depth backend configured: a mono query needs a monocular depth estimator '
                        '(pass mono_depth=...); localize a stereo pair meanwhile')
                 raise DepthError(msg)
-            depth = estimator.estimate(query.left, query.right, camera)
+            if getattr(estimator, 'needs_motion', False):  # motion stereo: the frame's pose and time too
+                depth = estimator.estimate(query.left, None, camera, pose=query.pose, stamp=stamp)
+            else:
+                depth = estimator.estimate(query.left, query.right, camera)
             t1 = self.clock()
         # pipeline.depth_bev, stage by stage
         x, y = depth_window_xy(depth, camera, self.bev_config)

@@ -57,8 +57,10 @@ PARAMETERS: dict[str, Param] = {
                   "camera_info).", ('stereo', 'mono')),
     'depth_backend': Param('', 'string', "Depth back-end; '' = sgbm-fast in mode stereo, mono in mode mono. One of "
                            "sgbm, sgbm-fast (SGBM at half resolution, fast enough for a 10 Hz camera on 2 cores), "
-                           "mono (the shipped network), mono:PATH, torchscript:PATH or onnx:PATH "
-                           "(docs/depth_backends.md); `i2p-rec replay` has the same default."),
+                           "mono (motion stereo from the camera's past frames and odom_topic; the shipped network "
+                           "for a frame without odometry or motion), mono:PATH, mono-net (the network alone), "
+                           "mono-net:PATH, motion, torchscript:PATH or onnx:PATH (docs/depth_backends.md); "
+                           "`i2p-rec replay` has the same default."),
     'top_k': Param(10, 'integer', 'Number of ranked candidates published per frame.', (1, 1000)),
     'index': Param('map', 'string', "How the map is searched: 'map' = through the map's persisted index when it "
                    "has one (`i2p-rec map-index`: FAISS in the map, or a Milvus collection a fleet shares), else "
@@ -80,6 +82,10 @@ PARAMETERS: dict[str, Param] = {
                           "once from /tf_static: base_frame -> the CameraInfo's frame): the BEV is then "
                           "gravity-aligned and the poses published are the robot's base_frame in the map."),
     'base_frame': Param('base_link', 'string', "The robot frame of camera_mount 'tf' (and of the published poses)."),
+    'odom_topic': Param('odom', 'string', "Mode mono: the robot's nav_msgs/Odometry (its base_frame in an odometry "
+                        "frame, at 10 Hz or more), the baseline of motion stereo; the camera's place on the robot "
+                        "is camera_mount's ('' there: the camera at base_frame). '' = no odometry (the network "
+                        "answers every frame)."),
     'qos': Param('auto', 'string', "Input QoS: 'auto', 'sensor_data' (best effort) or 'reliable'. 'auto' matches "
                  "the publishers' reliability as rosbag2 does (a topic is subscribed once it has publishers: reliable "
                  "when every publisher is reliable, else best effort; re-checked twice a second); all keep the "
@@ -142,6 +148,7 @@ class NodeParams:
     frame_id: str
     camera_mount: str
     base_frame: str
+    odom_topic: str
     qos: str
     image_transport: str
     sync_slop: float

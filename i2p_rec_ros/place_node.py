@@ -31,6 +31,7 @@ Run: ``ros2 run i2p_rec_ros place_node --ros-args --params-file place_node.yaml 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import sys
 import threading
@@ -47,11 +48,12 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_policy_name_from_kind
 
-from i2p_rec_core.calib import CameraMount
+from i2p_rec_core.calib import OPTICAL_TO_FLU, CameraMount
 from i2p_rec_core.errors import ConfigError, FrameRefused, I2PRecError
 from msg_tools import RclpyTypes, StampWatch, StereoSynchronizer, stamp_to_ns, static_transform
 from msg_tools.frame import FrameInput, OutputConfig, answer_frame
 from msg_tools.handoff import HandOff, HandOffConfig
+from msg_tools.odometry import OdometryBuffer
 
 from .diagnostics import NodeStats, diagnostic_array
 from .params import PARAMETERS, NodeParams, Param, usage
@@ -187,6 +189,16 @@ class PlaceNode(Node):
             latched = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
                                  durability=DurabilityPolicy.TRANSIENT_LOCAL)
             self.create_subscription(TFMessage, '/tf_static', self._on_tf_static, latched)
+        # mode mono with motion stereo: the robot's odometry, for the camera's pose at each image's stamp
+        self.odometry = OdometryBuffer()
+        self._odometry_lock = threading.Lock()
+        self._wants_odometry = (p.mode == 'mono' and bool(p.odom_topic.strip())
+                                and getattr(self.localizer.mono_depth, 'needs_motion', False))
+        if self._wants_odometry:
+            from nav_msgs.msg import Odometry
+
+            self.create_subscription(Odometry, p.odom_topic.strip(), self._on_odometry,
+                                     QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT))
         self._epoch = 0  # bumped by stamp jumps and relocalize; the worker follows it
         self._worker_epoch = 0
         self._infos: dict[str, Any] = {}
@@ -361,6 +373,22 @@ class PlaceNode(Node):
         self.worker.submit(_Frame(frame, time.perf_counter(), self._epoch))
 
     @_guarded
+    def _on_odometry(self, msg: Any) -> None:
+        with self._odometry_lock:
+            self.odometry.add_message(msg)
+
+    def _camera_pose(self, stamp_ns: int):
+        """T_odom_cam at an image's stamp (the odometry's base_frame through the camera's mount), None without."""
+        with self._odometry_lock:
+            T_odom_base = self.odometry.at(stamp_ns)
+        if T_odom_base is None:
+            self._warn('no odometry', f'no odometry on {self.resolve_topic_name(self.params.odom_topic.strip())} '
+                                      f'at {stamp_ns / 1e9:.6f}: the mono network answers this frame')
+            return None
+        mount = self.localizer.mount
+        return T_odom_base @ (mount.T_base_cam if mount is not None else OPTICAL_TO_FLU)
+
+    @_guarded
     def _on_tf_static(self, msg: Any) -> None:
         self._tf_static.append(msg)
 
@@ -394,13 +422,19 @@ class PlaceNode(Node):
         if frame.epoch != self._worker_epoch:
             self._worker_epoch = frame.epoch
             self.localizer.reset_sequence()
+            reset = getattr(self.localizer.mono_depth, 'reset', None)
+            if reset is not None:  # motion stereo: the past frames are not this stream's any more
+                reset()
         if self._mount_pending:
             waiting = self._resolve_mount(frame.input)
             if waiting is not None:
                 self._skip(frame.input.stamp_ns, waiting, key='camera mount')
                 return
+        inp = frame.input
+        if self._wants_odometry:  # resolved here, not on arrival: the odometry of the image's instant may trail it
+            inp = dataclasses.replace(inp, camera_pose=self._camera_pose(inp.stamp_ns))
         try:
-            answer = answer_frame(self.localizer, frame.input, self.output, self.types, self.handoff)
+            answer = answer_frame(self.localizer, inp, self.output, self.types, self.handoff)
         except FrameRefused as err:
             self.stats.frame_refused(err.reason)
             self._warn(f'refused:{err.reason}', f'frame {frame.input.stamp_ns / 1e9:.6f} refused: {err}')

@@ -56,6 +56,8 @@ class FrameInput:
         stamp_ns: the frame's stamp (the left image's), nanoseconds.
         left, left_info: the (left, or mono) sensor_msgs/Image and its CameraInfo.
         right, right_info: the right Image and CameraInfo of a stereo frame; None for mono.
+        camera_pose: float64 [4, 4] T_odom_cam, the (mono) camera's optical frame in the odometry frame at
+            ``stamp_ns``, for motion stereo; None without odometry.
     """
 
     stamp_ns: int
@@ -63,6 +65,7 @@ class FrameInput:
     left_info: Any
     right: Any | None = None
     right_info: Any | None = None
+    camera_pose: np.ndarray | None = None
 
     @property
     def stereo(self) -> bool:
@@ -134,7 +137,7 @@ def answer_frame(localizer: Localizer, frame: FrameInput, config: OutputConfig, 
     camera = camera_info_to_camera(frame.left_info, frame.right_info if frame.stereo else None)
     left = camera_image_to_numpy(frame.left)
     query = (Query.stereo(left, camera_image_to_numpy(frame.right), camera) if frame.stereo
-             else Query.mono(left, camera))
+             else Query.mono(left, camera, pose=frame.camera_pose))
     t1, c1 = time.perf_counter(), time.thread_time()
     k = int(config.top_k or localizer.top_k)
     try:

@@ -268,6 +268,14 @@ class KittiOdometry:
         return CameraMount(self._T_base_cam0 @ raw.T_cam0_cam)
 
     @cached_property
+    def T_base_cam(self) -> np.ndarray:
+        """float64 [4, 4]: the left colour camera's optical frame -> base_link (the frames' poses are base_link's,
+        so ``frame.pose @ T_base_cam`` is the camera's pose, e.g. the odometry of motion stereo)."""
+        B = self._T_base_cam0 if self._T_base_cam0 is not None else OPTICAL_TO_FLU
+        raw = read_kitti_odometry_calib(self.seq_dir / 'calib.txt', self.image_size)
+        return B @ raw.T_cam0_cam
+
+    @cached_property
     def common_frame(self) -> CommonFrame | None:
         """The frame this sequence shares with other drives of the same place, when it declares one: a
         synthetic town's (synth.json ``T_town_base0``, the first frame's base_link in the town). None otherwise

@@ -4,8 +4,14 @@ Names (``spec``)::
 
     sgbm                 OpenCV semi-global matching on the stereo pair (needs the right image)
     sgbm-fast            the same at half resolution: ~5x faster, a little less accurate far away
-    mono                 the shipped monocular network (i2p_rec_core/data/default_depth.pt)
-    mono:PATH            a monocular network trained with ``i2p-rec train-depth``
+    mono                 the mono path: motion stereo over the camera's past frames and its odometry
+                         (depth/motion.py; the frame's pose comes with the query); a frame with no usable past
+                         frame (the first, standing still, no odometry) goes to the shipped mono network
+    mono:PATH            the same, falling back to the mono network PATH (from ``i2p-rec train-depth``)
+    mono-net             the shipped monocular network alone, one frame at a time (i2p_rec_core/data/default_depth.pt;
+                         what ``mono`` was before 2026-12-17: on real images 25-40 % off, docs/depth_backends.md)
+    mono-net:PATH        a monocular network trained with ``i2p-rec train-depth``, alone
+    motion               motion stereo alone: a frame with no usable past frame gets no depth (and is refused)
     torchscript:PATH     a user's TorchScript model + its sidecar (docs/depth_backends.md)
     onnx:PATH            a user's ONNX model + its sidecar (needs onnxruntime)
 
@@ -24,10 +30,12 @@ __all__ = ['DEPTH_SPEC_HELP', 'build_depth', 'default_backend', 'depth_fingerpri
            'parse_depth_spec']
 
 DEPTH_SPEC_HELP = ('depth back-end: sgbm or sgbm-fast (stereo; -fast matches at half resolution), '
-                   'mono (shipped network), mono:PATH (own checkpoint), '
+                   'mono (motion stereo from the camera\'s past frames and odometry, the shipped network where '
+                   'there is none), mono:PATH (the same with an own network), mono-net or mono-net:PATH (a network '
+                   'alone, frame by frame), motion (motion stereo alone), '
                    'torchscript:PATH or onnx:PATH (model + sidecar, see docs/depth_backends.md)')
 
-_KINDS = ('sgbm', 'sgbm-fast', 'mono', 'torchscript', 'onnx')
+_KINDS = ('sgbm', 'sgbm-fast', 'mono', 'mono-net', 'motion', 'torchscript', 'onnx')
 _SGBM = ('sgbm', 'sgbm-fast')
 
 
@@ -45,7 +53,7 @@ def parse_depth_spec(spec: str) -> tuple[str, Path | None]:
     if kind not in _KINDS:
         msg = f'unknown depth back-end {spec!r}; {DEPTH_SPEC_HELP}'
         raise ConfigError(msg)
-    if kind in _SGBM:
+    if kind in (*_SGBM, 'motion'):
         if sep:
             msg = f'depth back-end {kind} takes no path, got {spec!r}'
             raise ConfigError(msg)
@@ -60,7 +68,7 @@ def default_backend(mode: str) -> str:
     """The back-end of ``place_node`` and ``i2p-rec replay`` when none is named: ``sgbm-fast`` in stereo mode
     (the full-resolution ``sgbm`` takes 80-110 ms per 1226x370 pair on 2 cores, about a 10 Hz camera's
     whole period; the half-resolution one ~17 ms for about a point of recall, see docs/design.md "Stereo depth"),
-    ``mono`` (the shipped network) in mono mode."""
+    ``mono`` (motion stereo when the frames come with odometry, else the shipped network) in mono mode."""
     if mode not in ('stereo', 'mono'):
         msg = f'mode must be stereo or mono, got {mode!r}'
         raise ConfigError(msg)
@@ -96,10 +104,13 @@ def build_depth(
             from .sgbm import SgbmConfig, SgbmDepth
 
             estimator: DepthEstimator = SgbmDepth(SgbmConfig.fast() if kind == 'sgbm-fast' else None)
-        elif kind == 'mono':
+        elif kind in ('mono', 'mono-net', 'motion'):
             from .learned import LearnedMonoDepth
+            from .motion import MotionStereoDepth
 
-            estimator = LearnedMonoDepth.from_file(path, device=device, threads=threads, ground_height=camera_height)
+            net = None if kind == 'motion' else LearnedMonoDepth.from_file(
+                path, device=device, threads=threads, ground_height=camera_height)
+            estimator = net if kind == 'mono-net' else MotionStereoDepth(fallback=net)
         elif kind == 'torchscript':
             from .torchscript import TorchScriptDepth
 
@@ -132,7 +143,9 @@ _CODE = {
     'sgbm': ('base.py', 'sgbm.py'),
     'sgbm-fast': ('base.py', 'sgbm.py'),
     'oracle': ('base.py', 'oracle.py'),
-    'mono': ('base.py', 'learned.py', 'align.py'),
+    'mono': ('base.py', 'motion.py', 'learned.py', 'align.py'),
+    'mono-net': ('base.py', 'learned.py', 'align.py'),
+    'motion': ('base.py', 'motion.py'),
     'torchscript': ('base.py', 'external.py', 'sidecar.py', 'align.py', 'torchscript.py'),
     'onnx': ('base.py', 'external.py', 'sidecar.py', 'align.py', 'onnx.py'),
 }
@@ -147,14 +160,14 @@ def depth_fingerprint(spec: str, sidecar: str | Path | None = None) -> str:
     from .sidecar import find_sidecar
 
     kind = 'oracle' if isinstance(spec, str) and spec.strip().lower() == 'oracle' else parse_depth_spec(spec)[0]
-    path = None if kind in ('oracle', *_SGBM) else parse_depth_spec(spec)[1]
+    path = None if kind in ('oracle', 'motion', *_SGBM) else parse_depth_spec(spec)[1]
     here = Path(__file__).resolve().parent
     h = hashlib.sha256(kind.encode())  # sgbm and sgbm-fast share their code, not their output
     for name in _CODE[kind]:
         h.update(name.encode())
         h.update((here / name).read_bytes())
     files = []
-    if kind == 'mono':
+    if kind in ('mono', 'mono-net'):
         from .learned import DEFAULT_DEPTH_MODEL
 
         files.append(path or DEFAULT_DEPTH_MODEL)

@@ -51,6 +51,7 @@ __all__ = [
     'exclude_by_time',
     'heading_errors',
     'heading_recall',
+    'motion_history',
     'one_percent_n',
     'positives_mask',
     'precision_curve',
@@ -345,6 +346,18 @@ def cross_drive_transform(map_frame, query_frame, map_where: str, query_where: s
                f'"{query_frame.name}" ({query_where}): not the same place')
         raise DataError(msg)
     return query_frame.into(map_frame)
+
+
+def motion_history(queries: Sequence, frames: Sequence, max_age_s: float) -> list[list]:
+    """For each query frame (in order), the frames of the sequence a live camera showed a motion-stereo estimator
+    since the previous query and within ``max_age_s`` before it (objects with ``index`` and ``time``)."""
+    out, seen = [], -1
+    for q in queries:
+        if q.index <= seen:  # queries out of order: the estimator's past restarts
+            seen = -1
+        out.append([f for f in frames[seen + 1:q.index] if q.time - max_age_s <= f.time < q.time])
+        seen = q.index
+    return out
 
 
 def rank_with_mask(

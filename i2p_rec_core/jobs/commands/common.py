@@ -9,8 +9,8 @@ from pathlib import Path
 
 from ...io import atomic_write_bytes
 
-__all__ = ['add_check_arguments', 'add_gate_arguments', 'add_index_argument', 'add_kitti_arguments', 'check_config',
-           'gate_config', 'write_json']
+__all__ = ['add_check_arguments', 'add_gate_arguments', 'add_index_argument', 'add_kitti_arguments',
+           'add_odometry_noise_argument', 'camera_odometry', 'check_config', 'gate_config', 'write_json']
 
 
 def add_kitti_arguments(parser: argparse.ArgumentParser, frames_default: str | None = None,
@@ -20,6 +20,36 @@ def add_kitti_arguments(parser: argparse.ArgumentParser, frames_default: str | N
     parser.add_argument('--sequence', default='04', help='sequence number (default: %(default)s)')
     parser.add_argument('--frames', default=frames_default,
                         help='frame range a:b[:s] (Python slice; default: %(default)s = all)')
+
+
+def _odometry_noise(text: str):
+    from ...depth import OdometryNoise
+    from ...errors import ConfigError
+
+    try:
+        return OdometryNoise.parse(text)
+    except ConfigError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def add_odometry_noise_argument(parser: argparse.ArgumentParser) -> None:
+    """--odometry-noise: the error added to the sequence's poses where they stand in for a robot's odometry."""
+    parser.add_argument('--odometry-noise', default='default', type=_odometry_noise,
+                        help='mono depth (motion stereo): the sequence\'s poses are the camera\'s odometry, each frame '
+                             'step off by this noise: default (2 %% of the step\'s length, 2 cm and 0.1 deg per axis, '
+                             '1 sigma, i2p_rec_core/depth/motion.py OdometryNoise), none, or '
+                             'scale=S,translation_m=M,rotation_deg=D[,seed=N] (default: %(default)s)')
+
+
+def camera_odometry(seq, noise):
+    """float [N, 4, 4]: a KITTI-format sequence's left-camera poses as an odometry with ``noise`` would give them."""
+    from ...depth import noisy_odometry
+    from ...errors import DataError
+
+    if seq.poses is None:
+        msg = f'{seq.root}/poses/{seq.sequence}.txt: motion stereo needs the sequence\'s poses (its odometry)'
+        raise DataError(msg)
+    return noisy_odometry(seq.poses @ seq.T_base_cam, noise)
 
 
 def add_check_arguments(parser: argparse.ArgumentParser) -> None:

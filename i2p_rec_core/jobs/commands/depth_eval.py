@@ -4,23 +4,27 @@ from __future__ import annotations
 
 import argparse
 
-from .common import add_kitti_arguments, write_json
+from .common import add_kitti_arguments, add_odometry_noise_argument, write_json
 
 HELP = 'measure depth accuracy against LiDAR points projected into the left camera'
 DESCRIPTION = """\
 Runs a depth source on the left/right images of KITTI-format frames and compares it with the
 frame's Velodyne points projected into the left camera (KITTI cam2).
 
---depth takes every back-end of the depth factory: sgbm (stereo), mono (the shipped monocular
-network), mono:PATH (a network from `i2p-rec train-depth`), torchscript:PATH / onnx:PATH (a model
-of your own with its sidecar, docs/depth_backends.md), or oracle (the LiDAR itself, a sanity check).
+--depth takes every back-end of the depth factory: sgbm (stereo), mono (motion stereo: the
+sequence's poses stand in for odometry, with --odometry-noise, and the frames within 1 s before
+each measured frame are its past; the shipped network where none is usable), mono-net (the
+network alone), mono:PATH / mono-net:PATH (a network from `i2p-rec train-depth`), motion,
+torchscript:PATH / onnx:PATH (a model of your own with its sidecar, docs/depth_backends.md), or
+oracle (the LiDAR itself, a sanity check).
 
 Output JSON:
-  {"frames": n, "depth": "sgbm", "depth_ms": t, "valid_fraction": f,
+  {"frames": n, "depth": "sgbm", "depth_ms": t, "valid_fraction": f, "sources": {...},
    "bands": {"0-10": {"median_absrel": x, "absrel": x, "rmse": x, "delta1": x, "n": k},
              "10-25": {...}, "25-50": {...}}}
 valid_fraction is the share of projected LiDAR points where the source gave a depth; depth_ms
-the median time of one estimate.
+the median time of one estimate; sources (mono, motion) how many frames each way got their depth
+(motion, fallback, none).
 """
 
 
@@ -32,6 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f'{DEPTH_SPEC_HELP}, or oracle (LiDAR itself, a sanity check); default: %(default)s')
     p.add_argument('--camera-height', type=float, default=None,
                    help='metres above the road, for relative models with ground alignment (default: the sidecar\'s)')
+    add_odometry_noise_argument(p)
     p.add_argument('--json', default='-', help="output path, or - for stdout (default: %(default)s)")
 
 
@@ -45,6 +50,8 @@ def run(args: argparse.Namespace) -> int:
     from ...datasets.kitti import KittiOdometry
     from ...depth import OracleDepth, build_depth, project_points
     from ..depth_eval import depth_errors, summarise
+    from ..evaluate import motion_history
+    from .common import camera_odometry
 
     seq = KittiOdometry(args.kitti_root, args.sequence)
     calib = seq.calib
@@ -52,13 +59,24 @@ def run(args: argparse.Namespace) -> int:
     frames = seq.select(args.frames)
     # Built before reading any frame: a bad back-end name or model file fails at once.
     built = None if args.depth == 'oracle' else build_depth(args.depth, camera_height=args.camera_height)
-    ests, truths, n_truth, times = [], [], 0, []
-    for frame in tqdm(frames, desc='depth-eval', unit='frame', disable=None):
+    motion = getattr(built, 'needs_motion', False)
+    if motion:  # a live camera's stream: its odometry, and the frames it saw before each measured one
+        odometry = camera_odometry(seq, args.odometry_noise)
+        past = motion_history(frames, seq.frames, built.config.max_age_s)
+    ests, truths, n_truth, times, sources = [], [], 0, [], {}
+    for i, frame in enumerate(tqdm(frames, desc='depth-eval', unit='frame', disable=None)):
         left, right = seq.read_pair(frame)
         points_cam = transform(calib.T_cam_velo, frame.read_scan()[:, :3].astype(np.float64))
         estimator = built or OracleDepth(points_cam)
+        if motion:
+            for f in past[i]:
+                built.observe(f.read_left(), camera, odometry[f.index], f.time)
         t0 = time.perf_counter()
-        depth = estimator.estimate(left, right, camera)
+        if motion:
+            depth = built.estimate(left, None, camera, pose=odometry[frame.index], stamp=frame.time)
+            sources[built.last_source] = sources.get(built.last_source, 0) + 1
+        else:
+            depth = estimator.estimate(left, right, camera)
         times.append(time.perf_counter() - t0)
         u, v, z = project_points(points_cam, camera)
         e, g, n = depth_errors(depth, u, v, z)
@@ -66,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
         truths.append(g)
         n_truth += n
     result = {'frames': len(frames), 'depth': args.depth, 'depth_ms': float(np.median(times) * 1000),
+              'sources': sources or None, 'odometry_noise': args.odometry_noise.describe() if motion else None,
               **summarise(np.concatenate(ests), np.concatenate(truths), n_truth)}
     write_json(result, args.json)
     return 0

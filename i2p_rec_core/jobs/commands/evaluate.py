@@ -5,7 +5,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import add_check_arguments, add_gate_arguments, add_index_argument, add_kitti_arguments
+from .common import (
+    add_check_arguments,
+    add_gate_arguments,
+    add_index_argument,
+    add_kitti_arguments,
+    add_odometry_noise_argument,
+)
 
 HELP = 'evaluate place recognition: image queries of a sequence against a map (recall@N, plots)'
 DESCRIPTION = """\
@@ -55,9 +61,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--model', default=None,
                    help="describer: checkpoint path or 'training-free' (default: the map's own)")
     p.add_argument('--depth', default='sgbm',
-                   help='query depth: sgbm (stereo), oracle (the LiDAR projected into the image), mono (the '
-                        'shipped monocular network: queries use the left image only), mono:PATH, '
+                   help='query depth: sgbm (stereo), oracle (the LiDAR projected into the image), mono, mono:PATH: '
+                        'mono: motion stereo from the left images, the sequence\'s poses standing in for odometry '
+                        '(--odometry-noise; the frames within 1 s before a query are its past), the shipped network '
+                        'where no past frame is usable; mono-net: the network alone, frame by frame; '
                         'torchscript:PATH or onnx:PATH (docs/depth_backends.md); default: %(default)s')
+    add_odometry_noise_argument(p)
     p.add_argument('--protocol', default='same-time', choices=['same-time', 'revisit', 'cross-drive'],
                    help='evaluation protocol (default: %(default)s)')
     p.add_argument('--threshold', type=float, default=10.0, help='positive radius in metres (default: %(default)s)')
@@ -116,8 +125,8 @@ def run(args: argparse.Namespace) -> int:
     from ...geometry import yaw
     from ...localizer import Localizer, Query
     from ...retrieval.sequence import SequenceConfig
-    from ..evaluate import TOP_N, evaluate_retrieval, exclude_by_time, save_evaluation_plot
-    from .common import check_config, gate_config, write_json
+    from ..evaluate import TOP_N, evaluate_retrieval, exclude_by_time, motion_history, save_evaluation_plot
+    from .common import camera_odometry, check_config, gate_config, write_json
 
     seq = KittiOdometry(args.kitti_root, args.sequence)
     if seq.poses is None:
@@ -127,6 +136,7 @@ def run(args: argparse.Namespace) -> int:
     check = check_config(args)
     estimator = None if args.depth == 'oracle' else build_depth(args.depth)
     mono = estimator is not None and not estimator.needs_right
+    motion = getattr(estimator, 'needs_motion', False)
     # A rig that declares its camera mount (calib.txt T_base_cam0) gets gravity-aligned BEVs and base_link
     # answers; --no-mount takes its camera as level, as a node without camera_mount would.
     mount = None if args.no_mount else seq.mount
@@ -145,6 +155,11 @@ def run(args: argparse.Namespace) -> int:
     query_poses = np.stack([f.pose for f in frames])
     if args.protocol == 'cross-drive':
         query_poses = cross_drive_poses(db.schema, seq, query_poses, same_seq, args.map)
+    odometry = past = None
+    if motion:  # the camera's poses as an odometry would give them, and the frames a live camera saw before each
+        noise = args.odometry_noise  # an OdometryNoise (argparse parses the default too)
+        odometry = camera_odometry(seq, noise)
+        past = motion_history(frames, seq.frames, estimator.config.max_age_s)
     k = max(TOP_N)
     ranked = np.full((len(frames), k), -1, dtype=np.int64)
     confidence = np.full(len(frames), np.nan)
@@ -153,7 +168,11 @@ def run(args: argparse.Namespace) -> int:
     refused: dict[str, int] = {}
     t0 = time.perf_counter()
     for i, frame in enumerate(tqdm(frames, desc='evaluate', unit='query', disable=None)):
-        if mono:
+        if motion:
+            for f in past[i]:
+                estimator.observe(f.read_left(), calib.camera, odometry[f.index], f.time)
+            query = Query.mono(frame.read_left(), camera, pose=odometry[frame.index])
+        elif mono:
             query = Query.mono(frame.read_left(), camera)
         elif args.depth == 'oracle':
             left = frame.read_left()
@@ -192,6 +211,7 @@ def run(args: argparse.Namespace) -> int:
                   'radius_m': check.radius_m if np.isfinite(check.radius_m) else None,  # None: unlimited
                   'shift_m': check.shift_m},
         'sequence_length': args.sequence_length,
+        'odometry_noise': noise.describe() if motion else None,
         'camera_mount': None if seq.mount is None else ('ignored' if args.no_mount else seq.mount.to_dict()),
         **ev.report,
         'queries_refused': refused,
