@@ -9,6 +9,9 @@ Per frame (topics and frames in :mod:`msg_tools.topics`):
   where the cameras sit relative to cam0 and the Velodyne goes to ``/tf_static``.
 * ``/kitti/velodyne/points``: PointCloud2 x, y, z, intensity (float32), frame ``velodyne``.
 * ``/kitti/ground_truth/pose``: PoseStamped of ``base_link`` in ``map`` (when poses exist).
+* ``/odom``: nav_msgs/Odometry of ``base_link`` in ``odom``: the ground truth as a robot's odometry would give it,
+  each frame step off by :class:`~i2p_rec_core.depth.OdometryNoise` (default: 2 % of its length, 2 cm and 0.1 deg
+  per axis), starting at the first frame; what mono motion stereo takes its baseline from.
 
 Once, at the first stamp: ``/tf_static`` (tf2_msgs/TFMessage, latched QoS) with
 ``base_link -> camera_left_optical_frame``, ``-> camera_right_optical_frame`` and ``-> velodyne``.
@@ -27,17 +30,20 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from i2p_rec_core.calib import StereoCalib
 from i2p_rec_core.datasets.kitti import OPTICAL_TO_FLU, KittiOdometry, read_image, read_velodyne
+from i2p_rec_core.depth.motion import OdometryNoise
 from i2p_rec_core.errors import DataError, run_command
 
 from . import topics as T
 from .bag import BagWriter, latched_qos
 from .camera_info import camera_to_camera_info
 from .image import numpy_to_image
+from .odometry import matrix_to_odometry
 from .pointcloud import numpy_to_pointcloud2
 from .poses import matrix_to_pose_stamped, matrix_to_transform_stamped
 from .types import RosbagsTypes
@@ -55,6 +61,9 @@ __all__ = [
     'sensor_transforms',
     'write_kitti_bag',
 ]
+
+#: /odom's error unless told otherwise: the noise evaluations add (i2p_rec_core.depth.OdometryNoise)
+_DEFAULT_NOISE = OdometryNoise()
 
 
 @dataclass(frozen=True)
@@ -104,15 +113,28 @@ def sensor_transforms(calib: StereoCalib) -> dict[str, np.ndarray]:
     }
 
 
+def _odometry(frames: Sequence[BagFrame], noise: Any) -> dict[int, np.ndarray] | None:
+    """frame index -> T_odom_base: the frames' ground truth from the first frame on, with ``noise`` per step."""
+    if noise is None or any(f.pose is None for f in frames):
+        return None
+    from i2p_rec_core.depth import noisy_odometry
+
+    poses = np.stack([f.pose for f in frames])
+    return dict(zip((f.index for f in frames), noisy_odometry(np.linalg.inv(poses[0]) @ poses, noise)))
+
+
 def _size(path: Path) -> int:
     return sum(f.stat().st_size for f in path.rglob('*') if f.is_file())
 
 
 def write_kitti_bag(
     frames: Sequence[BagFrame], calib: StereoCalib, out: str | Path, storage: str = 'mcap',
-    source: str = 'kitti', progress: bool = True,
+    source: str = 'kitti', progress: bool = True, odometry_noise: Any = _DEFAULT_NOISE,
 ) -> ConversionResult:
-    """Write the frames as a rosbag2 at ``out`` (refused if it exists; atomic)."""
+    """Write the frames as a rosbag2 at ``out`` (refused if it exists; atomic).
+
+    ``odometry_noise``: an :class:`~i2p_rec_core.depth.OdometryNoise` for ``/odom`` (None: no ``/odom``).
+    """
     from tqdm import tqdm
 
     if not frames:
@@ -132,6 +154,9 @@ def write_kitti_bag(
         bag.add_topic(T.TF_STATIC_TOPIC, 'tf2_msgs/msg/TFMessage', qos=latched_qos())
         bag.write(T.TF_STATIC_TOPIC, tf, first)
         camera = calib.camera
+        odometry = _odometry(frames, odometry_noise)
+        if odometry is not None:
+            bag.add_topic(T.ODOM_TOPIC, 'nav_msgs/msg/Odometry')
         for f in tqdm(frames, desc=f'kitti2bag {out.name}', unit='frame', disable=not progress, file=sys.stderr):
             left, right = read_image(f.left), read_image(f.right)
             for img, path in ((left, f.left), (right, f.right)):
@@ -149,6 +174,8 @@ def write_kitti_bag(
             bag.write(T.VELODYNE_TOPIC, numpy_to_pointcloud2(read_velodyne(f.velodyne), v, T.VELODYNE_FRAME, types), v)
             if f.pose is not None:
                 bag.write(T.GROUND_TRUTH_TOPIC, matrix_to_pose_stamped(f.pose, s, T.MAP_FRAME, types), s)
+            if odometry is not None:
+                bag.write(T.ODOM_TOPIC, matrix_to_odometry(odometry[f.index], s, T.ODOM_FRAME, T.BASE_FRAME, types), s)
         messages = bag.message_count
     seconds = time.perf_counter() - t0
     return ConversionResult(out, len(frames), messages, _size(out), seconds)
@@ -156,7 +183,7 @@ def write_kitti_bag(
 
 def convert_odometry(
     kitti_root: str | Path, sequence: str, out: str | Path, frames: str | None = None, storage: str = 'mcap',
-    progress: bool = True,
+    progress: bool = True, odometry_noise: Any = _DEFAULT_NOISE,
 ) -> ConversionResult:
     """A KITTI odometry sequence (frame range ``a:b[:s]``) -> rosbag2."""
     seq = KittiOdometry(kitti_root, sequence)
@@ -165,11 +192,13 @@ def convert_odometry(
         for f in seq.select(frames)
         for stamp in [T.ODOMETRY_EPOCH_NS + round(f.time * 1e9)]
     ]
-    return write_kitti_bag(selected, seq.calib, out, storage, f'kitti_odometry:{seq.sequence}', progress)
+    return write_kitti_bag(selected, seq.calib, out, storage, f'kitti_odometry:{seq.sequence}', progress,
+                           odometry_noise)
 
 
 def convert_raw(
     drive: str | Path, out: str | Path, frames: str | None = None, storage: str = 'mcap', progress: bool = True,
+    odometry_noise: Any = _DEFAULT_NOISE,
 ) -> ConversionResult:
     """A KITTI raw synced drive (frame range ``a:b[:s]``) -> rosbag2."""
     from .kitti_raw import read_kitti_raw_drive
@@ -177,7 +206,7 @@ def convert_raw(
     raw, calib = read_kitti_raw_drive(drive, frames)
     selected = [BagFrame(f.index, f.left, f.right, f.velodyne, f.camera_stamp, f.velodyne_stamp, f.pose)
                 for f in raw]
-    return write_kitti_bag(selected, calib, out, storage, f'kitti_raw:{Path(drive).name}', progress)
+    return write_kitti_bag(selected, calib, out, storage, f'kitti_raw:{Path(drive).name}', progress, odometry_noise)
 
 
 # The command line (``i2p-rec kitti2bag`` registers this module as its subcommand) ------------------------
@@ -191,6 +220,8 @@ Writes a rosbag2 (format version 9, as Jazzy's `ros2 bag` writes) with, per fram
   /kitti/camera_right/camera_info  sensor_msgs/CameraInfo (P = [K | (-fx*baseline, 0, 0)])
   /kitti/velodyne/points           sensor_msgs/PointCloud2 x, y, z, intensity (frame velodyne)
   /kitti/ground_truth/pose         geometry_msgs/PoseStamped of base_link in map (if poses exist)
+  /odom                            nav_msgs/Odometry of base_link in odom (if poses exist): the ground
+                                   truth with an odometry's error per frame step (--odometry-noise)
 and once /tf_static (base_link -> camera_left_optical_frame, camera_right_optical_frame, velodyne).
 Odometry stamps are times.txt seconds + 1317000000 s (a fixed epoch, so no stamp is 0); raw
 drives keep their own timestamps. The output must not exist; the bag is written under a
@@ -212,16 +243,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--out', required=True, type=Path, help='output bag directory (must not exist)')
     p.add_argument('--storage', default='mcap', choices=['mcap', 'sqlite3'],
                    help='rosbag2 storage plugin (default: %(default)s)')
+    p.add_argument('--odometry-noise', default='default', type=_noise,
+                   help='error of /odom per frame step: default (2 %% of the step\'s length, 2 cm and 0.1 deg per '
+                        'axis, 1 sigma), none, scale=S,translation_m=M,rotation_deg=D[,seed=N], or off (no /odom) '
+                        '(default: %(default)s)')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
+
+
+def _noise(text: str):
+    from i2p_rec_core.depth import OdometryNoise
+    from i2p_rec_core.errors import ConfigError
+
+    if text.strip().lower() == 'off':
+        return None
+    try:
+        return OdometryNoise.parse(text)
+    except ConfigError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def run(args: argparse.Namespace) -> int:
     """``i2p-rec kitti2bag`` / ``python -m msg_tools.kitti2bag``: convert, then print what was written."""
     if args.raw_drive is not None:
-        res = convert_raw(args.raw_drive, args.out, args.frames, args.storage, progress=not args.no_progress)
+        res = convert_raw(args.raw_drive, args.out, args.frames, args.storage, progress=not args.no_progress,
+                          odometry_noise=args.odometry_noise)
     else:
         res = convert_odometry(args.kitti_root, args.sequence, args.out, args.frames, args.storage,
-                               progress=not args.no_progress)
+                               progress=not args.no_progress, odometry_noise=args.odometry_noise)
     print(f'wrote {res.path}: {res.frames} frames, {res.messages} messages, {res.bytes / 1e6:.1f} MB '
           f'in {res.seconds:.1f} s ({res.messages_per_second:.0f} msgs/s, {res.bytes / 1e6 / res.seconds:.0f} MB/s)')
     return 0

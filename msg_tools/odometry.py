@@ -1,4 +1,4 @@
-"""nav_msgs/Odometry -> the camera's pose at an image's stamp, for mono motion stereo.
+"""nav_msgs/Odometry <-> poses, and the camera's pose at an image's stamp, for mono motion stereo.
 
 :class:`OdometryBuffer` keeps the last second of a robot's odometry (``T_odom_base``, float64 [4, 4]) and gives
 the pose at any stamp inside it: the translation interpolated linearly, the rotation spherically between the
@@ -16,10 +16,11 @@ import numpy as np
 from i2p_rec_core.geometry import matrix_to_quaternion, pose_from_position_quaternion
 
 from .errors import MessageError
-from .header import stamp_to_ns
-from .poses import pose_to_matrix
+from .header import Stamp, make_header, stamp_to_ns
+from .poses import matrix_to_pose, pose_to_matrix
+from .types import MessageTypes
 
-__all__ = ['OdometryBuffer', 'odometry_to_matrix']
+__all__ = ['OdometryBuffer', 'matrix_to_odometry', 'odometry_to_matrix']
 
 
 def odometry_to_matrix(msg: Any) -> tuple[int, np.ndarray]:
@@ -29,6 +30,18 @@ def odometry_to_matrix(msg: Any) -> tuple[int, np.ndarray]:
         msg_ = 'odometry pose holds NaN or inf'
         raise MessageError(msg_)
     return stamp_to_ns(msg.header.stamp), T
+
+
+def matrix_to_odometry(T_odom_base: np.ndarray, stamp: Stamp, frame_id: str, child_frame_id: str,
+                       types: MessageTypes) -> Any:
+    """nav_msgs/Odometry of ``types``: ``child_frame_id``'s pose in ``frame_id`` (no twist, covariances 0)."""
+    zeros = types.array(np.zeros(36), np.float64)
+    vec = types.cls('Vector3')
+    twist = types.cls('Twist')(linear=vec(x=0.0, y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=0.0))
+    return types.cls('Odometry')(
+        header=make_header(stamp, frame_id, types), child_frame_id=child_frame_id,
+        pose=types.cls('PoseWithCovariance')(pose=matrix_to_pose(T_odom_base, types), covariance=zeros),
+        twist=types.cls('TwistWithCovariance')(twist=twist, covariance=types.array(np.zeros(36), np.float64)))
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:

@@ -34,6 +34,7 @@ with the LiDAR -> camera transform from ``/tf_static`` and the left CameraInfo.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -53,6 +54,7 @@ from .camera_info import camera_info_to_camera
 from .errors import BagError
 from .handoff import HandOff, HandOffConfig
 from .header import stamp_to_ns
+from .odometry import OdometryBuffer
 from .pointcloud import pointcloud2_to_numpy
 from .poses import pose_to_matrix, static_transform
 from .types import RosbagsTypes
@@ -83,6 +85,8 @@ class ReplayTopics:
     ground_truth: str = T.GROUND_TRUTH_TOPIC
     cloud: str = T.VELODYNE_TOPIC
     tf_static: str = T.TF_STATIC_TOPIC
+    #: mono with motion stereo: the robot's nav_msgs/Odometry (place_node's odom_topic)
+    odometry: str = T.ODOM_TOPIC
 
 
 @dataclass(frozen=True)
@@ -324,6 +328,20 @@ class _Pending:
     ready_at: int  # receive time [ns] after which the pair is processed (CameraInfo of its stamp has arrived)
 
 
+def _camera_in_base(localizer: Any, tf_msgs: list[Any], camera_frame: str) -> np.ndarray:
+    """T_base_cam of the replayed camera: the Localizer's mount, else the bag's /tf_static base_link -> the
+    camera's frame, else the camera at base_link (optical axes to forward-left-up)."""
+    from i2p_rec_core.calib import OPTICAL_TO_FLU
+
+    mount = getattr(localizer, 'mount', None)
+    if mount is not None:
+        return mount.T_base_cam
+    try:
+        return static_transform(tf_msgs, T.BASE_FRAME, camera_frame)
+    except I2PRecError:
+        return OPTICAL_TO_FLU.copy()
+
+
 def replay_bag(
     bag: str | Path, localizer: Any, out: str | Path, *, mode: str = 'stereo', top_k: int | None = None,
     topics: ReplayTopics = ReplayTopics(), sync_slop_s: float = 0.01, sync_queue_size: int = 5,
@@ -374,7 +392,16 @@ def replay_bag(
         reader.close()
         raise
     has_gt = topics.ground_truth in have
-    wanted = [*needed, *([topics.ground_truth] if has_gt else [])]
+    # mono motion stereo takes the camera's pose from the bag's odometry, as the node from odom_topic
+    motion = not stereo and getattr(localizer.mono_depth, 'needs_motion', False) and topics.odometry in have
+    wanted = [*needed, *([topics.ground_truth] if has_gt else []), *([topics.odometry] if motion else [])]
+    odometry = OdometryBuffer()
+    base_cam: list[np.ndarray] = []  # the camera's optical frame -> base_link, found at the first frame
+    tf_msgs = _read_small(bag, topics, (topics.tf_static,))[0][topics.tf_static] if motion else []
+    if motion:
+        reset = getattr(localizer.mono_depth, 'reset', None)
+        if reset is not None:
+            reset()
     types = RosbagsTypes()
     sync = StereoSynchronizer(sync_slop_s, sync_queue_size)
     defer_ns = max(round(sync_slop_s * 1e9), 1)
@@ -394,6 +421,14 @@ def replay_bag(
             skipped[f'no CameraInfo yet on {", ".join(getattr(topics, s + "_info") for s in missing)}'] += 1
             return
         frame = FrameInput(p.stamp_ns, p.left, infos['left'], p.right, infos.get('right') if stereo else None)
+        if motion:
+            T_odom_base = odometry.at(p.stamp_ns)
+            if T_odom_base is None:
+                skipped['no odometry at the image (the mono network answered)'] += 1
+            else:
+                if not base_cam:
+                    base_cam.append(_camera_in_base(localizer, tf_msgs, str(infos['left'].header.frame_id)))
+                frame = dataclasses.replace(frame, camera_pose=T_odom_base @ base_cam[0])
         try:
             answer = answer_frame(localizer, frame, output, types, hand)
         except FrameRefused as err:  # counted by reason: the message holds this frame's numbers
@@ -417,6 +452,9 @@ def replay_bag(
         if jump is not None:
             hand.reset()
             localizer.reset_sequence()
+            reset = getattr(localizer.mono_depth, 'reset', None)
+            if reset is not None:
+                reset()
 
     with BagWriter(out, storage, types) as writer:
         off = {'best_pose': not publish_best_pose, 'initialpose': hand.config.policy == 'never',
@@ -442,6 +480,12 @@ def replay_bag(
                     infos['right'] = msg
                 elif topic == topics.ground_truth:
                     gt_msgs.append(msg)
+                elif motion and topic == topics.odometry:
+                    try:
+                        odometry.add_message(msg)
+                    except I2PRecError as err:
+                        skipped[f'bad odometry message: {err}'] += 1
+                    continue
                 if topic in (topics.left_image, topics.right_image):
                     restart(watch.check(stamp_to_ns(msg)))
                 if topic == topics.left_image:

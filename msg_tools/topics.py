@@ -3,6 +3,7 @@
 Frames (REP-103 / REP-105):
 
 * ``map`` - world frame of the ground truth and of map poses: the first frame's ``base_link``.
+* ``odom`` - frame of the odometry (``/odom``): starts at the first frame's ``base_link`` and drifts from ``map``.
 * ``base_link`` - the vehicle, at KITTI's cam0, x forward, y left, z up.
 * ``camera_left_optical_frame`` / ``camera_right_optical_frame`` - KITTI cam2 / cam3
   (rectified colour cameras), x right, y down, z forward.
@@ -27,6 +28,8 @@ __all__ = [
     'LEFT_INFO_TOPIC',
     'MAP_FRAME',
     'ODOMETRY_EPOCH_NS',
+    'ODOM_FRAME',
+    'ODOM_TOPIC',
     'OUTPUT_TOPICS',
     'RIGHT_FRAME',
     'RIGHT_IMAGE_TOPIC',
@@ -38,6 +41,7 @@ __all__ = [
 ]
 
 MAP_FRAME = 'map'
+ODOM_FRAME = 'odom'
 BASE_FRAME = 'base_link'
 LEFT_FRAME = 'camera_left_optical_frame'
 RIGHT_FRAME = 'camera_right_optical_frame'
@@ -50,6 +54,8 @@ RIGHT_IMAGE_TOPIC = '/kitti/camera_right/image_rect'
 RIGHT_INFO_TOPIC = '/kitti/camera_right/camera_info'
 VELODYNE_TOPIC = '/kitti/velodyne/points'
 GROUND_TRUTH_TOPIC = '/kitti/ground_truth/pose'
+#: nav_msgs/Odometry of base_link in odom: the ground truth with an odometry's error (kitti2bag --odometry-noise)
+ODOM_TOPIC = '/odom'
 TF_STATIC_TOPIC = '/tf_static'
 
 # Output topics of the node / the replay (node-relative names, resolved at the root).

@@ -49,6 +49,9 @@ MESSAGE_TYPES: dict[str, str] = {
     'Transform': 'geometry_msgs/msg/Transform',
     'TransformStamped': 'geometry_msgs/msg/TransformStamped',
     'TFMessage': 'tf2_msgs/msg/TFMessage',
+    'Twist': 'geometry_msgs/msg/Twist',
+    'TwistWithCovariance': 'geometry_msgs/msg/TwistWithCovariance',
+    'Odometry': 'nav_msgs/msg/Odometry',
 }
 
 

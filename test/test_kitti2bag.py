@@ -65,7 +65,7 @@ def test_sample_bag_equals_the_files(kitti_dir, sample_bag):
     stamps = [T.ODOMETRY_EPOCH_NS + round(t * 1e9) for t in times]
     n = len(times)
     expected = {T.LEFT_IMAGE_TOPIC, T.LEFT_INFO_TOPIC, T.RIGHT_IMAGE_TOPIC, T.RIGHT_INFO_TOPIC, T.VELODYNE_TOPIC,
-                T.GROUND_TRUTH_TOPIC}
+                T.GROUND_TRUTH_TOPIC, T.ODOM_TOPIC}
     assert set(msgs) == expected | {T.TF_STATIC_TOPIC}
     assert all(len(msgs[t]) == n for t in expected) and len(msgs[T.TF_STATIC_TOPIC]) == 1
     for i in range(n):
@@ -109,11 +109,26 @@ def test_sample_bag_equals_the_files(kitti_dir, sample_bag):
         assert recv == stamps[i] and pose.header.frame_id == T.MAP_FRAME
         assert np.allclose(pose_to_matrix(pose), OPTICAL_TO_FLU @ kitti @ OPTICAL_TO_FLU.T, atol=1e-6)
 
+    # /odom: base_link in odom, the ground truth from frame 0 on with the default noise per step (1.38 m steps:
+    # 2 % of their length and 2 cm per axis, 0.1 deg per axis), so each step is near the truth's, never equal.
+    gt = np.stack([pose_to_matrix(p) for _, p in msgs[T.GROUND_TRUTH_TOPIC]])
+    odo = []
+    for i in range(n):
+        recv, od = msgs[T.ODOM_TOPIC][i]
+        assert recv == stamps[i] and od.header.frame_id == T.ODOM_FRAME and od.child_frame_id == T.BASE_FRAME
+        odo.append(pose_to_matrix(od.pose.pose))
+    odo = np.stack(odo)
+    assert np.allclose(odo[0], np.eye(4), atol=1e-9)
+    step_gt = np.linalg.inv(gt[:-1]) @ gt[1:]
+    step_odo = np.linalg.inv(odo[:-1]) @ odo[1:]
+    err = np.linalg.norm(step_odo[:, :3, 3] - step_gt[:, :3, 3], axis=1)
+    assert 0.01 < np.median(err) < 0.1, np.median(err)
+
 
 def test_frame_range_sqlite_and_refusals(kitti_dir, tmp_path, sample_bag):
     out = tmp_path / 'sub'
     res = convert_odometry(kitti_dir, '04', out, frames='10:20:5', storage='sqlite3', progress=False)
-    assert res.frames == 2 and res.messages == 1 + 2 * 6 and (out / 'metadata.yaml').is_file()
+    assert res.frames == 2 and res.messages == 1 + 2 * 7 and (out / 'metadata.yaml').is_file()  # 7 topics a frame
     assert list(out.glob('*.db3'))
     msgs, custom = read_bag(out)
     times = np.loadtxt(kitti_dir / 'sequences/04/times.txt')

@@ -46,8 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="descriptor checkpoint (default: the describer the map's schema names)")
     p.add_argument('--mode', default='stereo', choices=['stereo', 'mono'], help='input images (default: %(default)s)')
     p.add_argument('--depth-backend', default='',
-                   help="depth back-end: '' = the node's default, sgbm-fast (stereo) / mono (mono); or sgbm | "
-                        'sgbm-fast | mono[:PATH] | torchscript:PATH | onnx:PATH')
+                   help="depth back-end: '' = the node's default, sgbm-fast (stereo) / mono (mono: motion stereo on "
+                        "the bag's --odom-topic, the shipped network for frames without); or sgbm | sgbm-fast | "
+                        'mono[:PATH] | mono-net[:PATH] | motion | torchscript:PATH | onnx:PATH')
     p.add_argument('--top-k', type=int, default=10, help='candidates per frame (default: %(default)s)')
     p.add_argument('--out', required=True, type=Path, help='results bag directory to write (must not exist)')
     p.add_argument('--json', default=None, help='also write the summary + per-frame candidates as JSON (- = stdout)')
@@ -85,6 +86,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--right-info-topic', default='/kitti/camera_right/camera_info', help='right CameraInfo topic')
     p.add_argument('--gt-topic', default='/kitti/ground_truth/pose', help='ground-truth PoseStamped topic')
     p.add_argument('--cloud-topic', default='/kitti/velodyne/points', help='LiDAR PointCloud2 topic (map building)')
+    p.add_argument('--odom-topic', default='/odom',
+                   help='mono: the robot\'s nav_msgs/Odometry, the baseline of motion stereo (kitti2bag writes it)')
     p.add_argument('--no-progress', action='store_true', help='no progress bars')
     p.add_argument('--camera-mount', default='',
                    help="where the camera sits on the robot, as place_node's camera_mount: '' = level at base_link "
@@ -119,7 +122,8 @@ def run(args: argparse.Namespace) -> int:
     sequence = SequenceConfig(length=args.sequence_length)
     gate = gate_config(args)
     topics = ReplayTopics(left_image=args.left_topic, left_info=args.left_info_topic, right_image=args.right_topic,
-                          right_info=args.right_info_topic, ground_truth=args.gt_topic, cloud=args.cloud_topic)
+                          right_info=args.right_info_topic, ground_truth=args.gt_topic, cloud=args.cloud_topic,
+                          odometry=args.odom_topic)
     progress = not args.no_progress
     mount_spec = args.camera_mount.strip()
     fixed_mount = None if mount_spec in ('', 'tf') else CameraMount.parse(mount_spec)
