@@ -328,18 +328,13 @@ class _Pending:
     ready_at: int  # receive time [ns] after which the pair is processed (CameraInfo of its stamp has arrived)
 
 
-def _camera_in_base(localizer: Any, tf_msgs: list[Any], camera_frame: str) -> np.ndarray:
-    """T_base_cam of the replayed camera: the Localizer's mount, else the bag's /tf_static base_link -> the
-    camera's frame, else the camera at base_link (optical axes to forward-left-up)."""
+def _camera_in_base(localizer: Any) -> np.ndarray:
+    """T_base_cam of the replayed camera, as place_node takes it: the Localizer's mount (camera_mount), else the
+    camera at base_link (optical axes to forward-left-up)."""
     from i2p_rec_core.calib import OPTICAL_TO_FLU
 
     mount = getattr(localizer, 'mount', None)
-    if mount is not None:
-        return mount.T_base_cam
-    try:
-        return static_transform(tf_msgs, T.BASE_FRAME, camera_frame)
-    except I2PRecError:
-        return OPTICAL_TO_FLU.copy()
+    return OPTICAL_TO_FLU.copy() if mount is None else mount.T_base_cam
 
 
 def replay_bag(
@@ -396,8 +391,7 @@ def replay_bag(
     motion = not stereo and getattr(localizer.mono_depth, 'needs_motion', False) and topics.odometry in have
     wanted = [*needed, *([topics.ground_truth] if has_gt else []), *([topics.odometry] if motion else [])]
     odometry = OdometryBuffer()
-    base_cam: list[np.ndarray] = []  # the camera's optical frame -> base_link, found at the first frame
-    tf_msgs = _read_small(bag, topics, (topics.tf_static,))[0][topics.tf_static] if motion else []
+    base_cam: list[np.ndarray] = []  # the camera's optical frame -> base_link, taken at the first frame
     if motion:
         reset = getattr(localizer.mono_depth, 'reset', None)
         if reset is not None:
@@ -427,7 +421,7 @@ def replay_bag(
                 skipped['no odometry at the image (the mono network answered)'] += 1
             else:
                 if not base_cam:
-                    base_cam.append(_camera_in_base(localizer, tf_msgs, str(infos['left'].header.frame_id)))
+                    base_cam.append(_camera_in_base(localizer))
                 frame = dataclasses.replace(frame, camera_pose=T_odom_base @ base_cam[0])
         try:
             answer = answer_frame(localizer, frame, output, types, hand)

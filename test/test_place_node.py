@@ -201,8 +201,11 @@ def offline(kitti_bag, kitti_map, tmp_path_factory):
     def get(mode: str) -> dict[int, dict]:
         if mode not in cache:
             out = tmp_path_factory.mktemp(f'offline_{mode}')
+            # mono: without odometry (a topic the bag lacks), as the node below: each frame's answer is its own,
+            # whichever frames the node drops (motion stereo with odometry: the test after)
+            no_odom = ['--odom-topic', '/no_odom'] if mode == 'mono' else []
             run_cli(['replay', '--bag', kitti_bag, '--map', kitti_map, '--mode', mode, '--top-k', TOP_K,
-                     '--out', out / 'results', '--json', out / 'replay.json', '--no-progress'])
+                     '--out', out / 'results', '--json', out / 'replay.json', '--no-progress', *no_odom])
             data = json.loads((out / 'replay.json').read_text())
             cache[mode] = {int(f['stamp_ns']): f for f in data['frames']}
         return cache[mode]
@@ -242,8 +245,9 @@ def test_replayed_bag_gives_offline_replay_top1(session_factory, kitti_bag, kitt
     # initialpose only for the frames above it; best_pose for every answer.
     conf = sorted(r['confidence'] for r in reference.values())
     gate = (conf[len(conf) // 2 - 1] + conf[len(conf) // 2]) / 2
+    extra = {'odom_topic': 'no_odom'} if mode == 'mono' else {}
     s = session_factory(domain, map_dir=kitti_map, mode=mode, top_k=TOP_K, diagnostics_period=0.25,
-                        min_confidence=gate, initialpose_policy='always', consistency_frames=1)
+                        min_confidence=gate, initialpose_policy='always', consistency_frames=1, **extra)
     cands, scores, best, initial, diags = _replay(s, frames, 10.0, MODE_KEYS[mode])
     sent = {f.stamp_ns for f in frames}
     values = _settled(s.client, diags, len(frames), 60)
@@ -308,6 +312,62 @@ def test_sequence_matching_in_the_node_equals_offline_replay(session_factory, ki
     s.client.wait_for(lambda: len(scores) >= len(frames), 10)
     assert s.close() == 0, s.node.log()
     assert values['frames answered'] == str(len(frames)) and values['frames dropped'] == '0', values
+    for c, sc in zip(cands, scores, strict=True):
+        ref = reference[stamp_ns(c.msg)]['candidates']
+        np.testing.assert_allclose(_position(c.msg.poses[0]), ref[0]['position'], atol=1e-6)
+        np.testing.assert_allclose(_distances(sc.msg), [r['distance'] for r in ref], atol=1e-5)
+
+
+@pytest.mark.skipif(not MONO_MODEL.exists(), reason=f'no shipped mono depth model ({MONO_MODEL.name}) in this checkout')
+def test_mono_node_takes_odometry_for_motion_stereo_as_offline_replay(session_factory, kitti_bag, kitti_map,
+                                                                      tmp_path):
+    # The bag's /odom (kitti2bag: the ground truth with the documented noise) reaches the node on odom_topic; its
+    # mono depth is then motion stereo over the frames before, as in offline replay. At 3 Hz nothing is dropped,
+    # so the node's stream is the bag's and its answers must be offline replay's.
+    from nav_msgs.msg import Odometry
+
+    from msg_tools import topics as T
+    from msg_tools.bag import open_reader, read_messages
+
+    def offline(*extra):
+        out = tmp_path / f'offline{len(extra)}'
+        run_cli(['replay', '--bag', kitti_bag, '--map', kitti_map, '--mode', 'mono', '--top-k', TOP_K,
+                 '--out', out / 'results', '--json', out / 'replay.json', '--no-progress', *extra])
+        data = json.loads((out / 'replay.json').read_text())
+        return data, {int(f['stamp_ns']): f for f in data['frames']}
+
+    data, reference = offline()
+    assert not any('odometry' in why for why in data['skipped']), data['skipped']
+    _, network = offline('--odom-topic', '/no_odom')
+    # the odometry matters: motion stereo answers differ from the network's
+    assert sum(reference[st]['candidates'][0]['position'] != network[st]['candidates'][0]['position']
+               for st in reference) >= 3
+    frames = bag_frames(kitti_bag)
+    reader = open_reader(kitti_bag)
+    try:
+        odom = [bytes(raw) for _, _, _, raw in read_messages(reader, {T.ODOM_TOPIC})]
+    finally:
+        reader.close()
+    assert len(odom) == len(frames)
+    s = session_factory(98, map_dir=kitti_map, mode='mono', top_k=TOP_K, diagnostics_period=0.25, warn_period=0.0)
+    cands, scores, _, _, diags = _outputs(s.client)
+    pubs = {k: p for k, p in stereo_publishers(s.client).items() if k in MODE_KEYS['mono']}
+    odom_pub = s.client.publisher(Odometry, T.ODOM_TOPIC)
+    assert s.node.wait_log(r'\bready\b', 120), s.node.log()
+    assert s.client.wait_matched([*pubs.values(), odom_pub]), 'the node never subscribed to its inputs'
+    pubs['left_info'].publish(frames[0].raw['left_info'])
+    time.sleep(0.3)
+    t0 = time.monotonic()
+    for i, frame in enumerate(frames):
+        time.sleep(max(0.0, t0 + i / 3.0 - time.monotonic()))
+        odom_pub.publish(odom[i])
+        publish_frame(pubs, frame, MODE_KEYS['mono'])
+    values = _settled(s.client, diags, len(frames), 60)
+    s.client.wait_for(lambda: len(scores) >= len(frames), 10)
+    log = s.node.log()
+    assert s.close() == 0, log
+    assert values['frames answered'] == str(len(frames)) and values['frames dropped'] == '0', values
+    assert 'no odometry' not in log, log
     for c, sc in zip(cands, scores, strict=True):
         ref = reference[stamp_ns(c.msg)]['candidates']
         np.testing.assert_allclose(_position(c.msg.poses[0]), ref[0]['position'], atol=1e-6)
