@@ -157,6 +157,19 @@ def test_tiny_town_frames_dense_and_lidar(tiny_town, tiny_frames, tmp_path):
     assert np.median(rel) < 0.05
 
 
+def test_motion_supervision_targets_are_the_rendered_depth(tiny_town, tiny_frames):
+    # --supervision motion: each frame's targets are its motion-stereo depth from the frames before it and the
+    # sequence's poses; where it has a value it agrees with the rendered depth_2 (no LiDAR, stereo or labels used).
+    dense, mc = tiny_frames
+    motion = load_depth_frames(DataSpec(tiny_town, '00', '0:30:3'), 'motion', mc, 1.35, None, progress=False)
+    assert not motion.dense.any() and motion.targets
+    assert not motion.depth[0].any()  # the first frame has no past
+    covered = (motion.depth[1:] > 0).mean()
+    both = (motion.depth > 0) & (dense.depth > 0)
+    rel = np.abs(motion.depth[both].astype(np.float32) - dense.depth[both]) / dense.depth[both]
+    assert covered > 0.2 and np.median(rel) < 0.05, (covered, np.median(rel))
+
+
 def test_a_few_steps_fit_a_batch(tiny_frames):
     from i2p_rec_core.jobs.train_depth import _batch, _loss, _sample
 

@@ -242,7 +242,7 @@ class MotionStereoDepth:
         tmp = np.empty((h, w), np.uint8)
         warped = np.empty((h, w), np.uint8)
         best = np.full((h, w), np.iinfo(np.uint16).max, np.uint16)
-        best_i = np.zeros((h, w), np.int32)
+        best_i = np.zeros((h, w), np.uint8)  # planes <= 256
         better = np.empty((h, w), np.uint8)
         for p, q in enumerate(inv):
             for k, (grey, A, B) in enumerate(terms):
@@ -253,29 +253,26 @@ class MotionStereoDepth:
                 cv2.min(tmp, cap, dst=tmp if k else acc)
                 if k:
                     cv2.add(acc, tmp, dst=acc)
-            cv2.boxFilter(acc, cv2.CV_16U, (cfg.window, cfg.window), dst=cost[p], normalize=False)
+            c = cost[p]
+            cv2.boxFilter(acc, cv2.CV_16U, (cfg.window, cfg.window), dst=c, normalize=False)
             if p:
-                cv2.min(below[p - 1], cost[p], dst=below[p])
+                cv2.min(below[p - 1], c, dst=below[p])
+                cv2.compare(c, best, cv2.CMP_LT, dst=better)  # 255 where plane p is the best so far
+                cv2.min(best, c, dst=best)
+                best_i[better > 0] = p
             else:
-                below[0] = cost[0]
-            cv2.compare(cost[p], best, cv2.CMP_LT, dst=better)
-            m = better > 0
-            np.copyto(best, cost[p], where=m)
-            np.putmask(best_i, m, p)
-        # the least cost 3 or more planes away from the best, below it (from `below`) and above it (walking down)
+                below[0] = c
+                best[...] = c
+        # above[p] = min(cost[p:]), walked down
+        above = below  # below is no longer needed above the best: reuse its memory after taking what is needed
         band = 3
         flat = np.arange(h * w)
-        bi = best_i.reshape(-1)
+        bi = best_i.reshape(-1).astype(np.int64)
         lower = np.where(bi >= band, below.reshape(n_p, -1)[np.clip(bi - band, 0, None), flat], np.inf)
-        upper = np.full(h * w, np.inf)
-        above = cost[-1].reshape(-1).copy()
-        order = np.argsort(bi, kind='stable')
-        starts = np.searchsorted(bi[order], np.arange(n_p + 1))
-        for p in range(n_p - 1, band - 1, -1):  # above = min(cost[p:]); pixels whose best is p - band take it
-            if p < n_p - 1:
-                np.minimum(above, cost[p].reshape(-1), out=above)
-            sel = order[starts[p - band]:starts[p - band + 1]]
-            upper[sel] = above[sel]
+        above[-1] = cost[-1]
+        for p in range(n_p - 2, -1, -1):
+            cv2.min(above[p + 1], cost[p], dst=above[p])
+        upper = np.where(bi + band < n_p, above.reshape(n_p, -1)[np.clip(bi + band, None, n_p - 1), flat], np.inf)
         second = np.minimum(lower, upper)
         # sub-plane refinement: the parabola through the best plane and its neighbours
         cf = cost.reshape(n_p, -1)
@@ -301,7 +298,7 @@ class MotionStereoDepth:
         """
         cfg = self.config
         length = float(np.linalg.norm(T_src_ref[:3, 3]))
-        lk = {'winSize': (15, 15), 'maxLevel': 3,
+        lk = {'winSize': (11, 11), 'maxLevel': 3,
               'criteria': (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)}
         there, ok1, _ = cv2.calcOpticalFlowPyrLK(ref, src, corners, None, **lk)
         back, ok2, _ = cv2.calcOpticalFlowPyrLK(src, ref, there, None, **lk)
@@ -344,45 +341,58 @@ class MotionStereoDepth:
 
 
 def _skew(t: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    """float [..., 3, 3] cross-product matrices of float [..., 3] vectors."""
+    z = np.zeros(t.shape[:-1])
+    return np.stack([np.stack([z, -t[..., 2], t[..., 1]], -1), np.stack([t[..., 2], z, -t[..., 0]], -1),
+                     np.stack([-t[..., 1], t[..., 0], z], -1)], -2)
 
 
-def _sampson(R: np.ndarray, t: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Sampson distances (normalised image units) of correspondences a -> b (float [N, 3], z = 1) under b = R a + t."""
-    E = _skew(t) @ R
-    Ea, Etb = a @ E.T, b @ E
-    num = np.sum(b * Ea, axis=1)
-    return num / np.sqrt(Ea[:, 0] ** 2 + Ea[:, 1] ** 2 + Etb[:, 0] ** 2 + Etb[:, 1] ** 2 + 1e-18)
+def _sampson(E: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """float [K, N] Sampson distances (normalised image units) of correspondences a -> b (float [N, 3], z = 1)
+    under each of the essential matrices float [K, 3, 3] (b^T E a = 0)."""
+    Ea = np.einsum('kij,nj->kni', E, a)
+    Etb = np.einsum('kji,nj->kni', E, b)
+    num = np.einsum('nj,knj->kn', b, Ea)
+    return num / np.sqrt(Ea[..., 0] ** 2 + Ea[..., 1] ** 2 + Etb[..., 0] ** 2 + Etb[..., 1] ** 2 + 1e-18)
+
+
+def _rotations(r: np.ndarray) -> np.ndarray:
+    """float [K, 3, 3] rotation matrices of float [K, 3] rotation vectors (Rodrigues)."""
+    theta = np.linalg.norm(r, axis=1)[:, None, None]
+    K = _skew(r / np.maximum(theta[:, :, 0], 1e-300))
+    return np.eye(3) + np.sin(theta) * K + (1.0 - np.cos(theta)) * (K @ K)
 
 
 def _refine_epipolar(a: np.ndarray, b: np.ndarray, R0: np.ndarray, t0: np.ndarray, focal: float,
                      scale_px: float = 0.5, iterations: int = 6) -> tuple[np.ndarray, np.ndarray]:
     """(R, unit t) of least Cauchy-weighted Sampson distance (in pixels of ``focal``), from (R0, t0):
-    5 parameters (a rotation increment, t moved in its tangent plane), iteratively re-weighted Gauss-Newton."""
+    5 parameters (a rotation increment, t moved in its tangent plane), iteratively re-weighted Gauss-Newton
+    (forward-difference Jacobian, the 6 motions of an iteration evaluated together)."""
     t0 = t0 / max(np.linalg.norm(t0), 1e-12)
     u = np.cross(t0, [1.0, 0.0, 0.0] if abs(t0[0]) < 0.9 else [0.0, 1.0, 0.0])
     u /= np.linalg.norm(u)
     v = np.cross(t0, u)
+    eps = 1e-6
+    probes = np.vstack([np.zeros(5), np.eye(5) * eps])
 
-    def motion(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        t = t0 + x[3] * u + x[4] * v
-        return cv2.Rodrigues(x[:3])[0] @ R0, t / np.linalg.norm(t)
+    def motions(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        R = _rotations(x[:, :3]) @ R0
+        t = t0 + x[:, 3:4] * u + x[:, 4:5] * v
+        return R, t / np.linalg.norm(t, axis=1, keepdims=True)
 
     x = np.zeros(5)
-    eps = 1e-6
     for _ in range(iterations):
-        r = _sampson(*motion(x), a, b) * focal
-        J = np.empty((len(r), 5))
-        for k in range(5):
-            dx = np.zeros(5)
-            dx[k] = eps
-            J[:, k] = (_sampson(*motion(x + dx), a, b) * focal - r) / eps
+        R, t = motions(x + probes)
+        r_all = _sampson(_skew(t) @ R, a, b) * focal
+        r = r_all[0]
+        J = ((r_all[1:] - r) / eps).T
         w = np.sqrt(1.0 / (1.0 + (r / scale_px) ** 2))
         step = np.linalg.lstsq(J * w[:, None], -r * w, rcond=None)[0]
         x = x + step
         if np.linalg.norm(step) < 1e-9:
             break
-    return motion(x)
+    R, t = motions(x[None])
+    return R[0], t[0]
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,10 @@ Supervision, per frame:
 * ``lidar``: the frame's Velodyne scan projected into the left camera (sparse, as on KITTI);
   the validity head is not trained on such frames (an empty pixel there means "not measured");
 * ``auto`` (default): dense where ``depth_2`` exists, LiDAR otherwise;
-* ``none``: no depth targets at all (pure stereo self-supervision; needs ``photometric_weight > 0``).
+* ``none``: no depth targets at all (pure stereo self-supervision; needs ``photometric_weight > 0``);
+* ``motion``: the frame's motion-stereo depth (:mod:`i2p_rec_core.depth.motion`) from the frames before it and
+  the sequence's poses (the robot's odometry, taken as given): a mono camera that drives teaches the network
+  without LiDAR, stereo or labels (sparse targets, as ``lidar``: the validity head is not trained on them).
 
 Loss: the scale-invariant log loss (Eigen et al. 2014, with lambda = 0.85 as in BTS, which keeps 15 % of
 the mean log error so the metric scale is learned) of the canonical depth at all four output scales, each
@@ -77,7 +80,7 @@ __all__ = [
 
 _CACHE_VERSION = 1
 _STATE_FORMAT = 1
-SUPERVISION = ('auto', 'dense', 'lidar', 'none')
+SUPERVISION = ('auto', 'dense', 'lidar', 'none', 'motion')
 # Settings added after the first runs, with the values those runs trained with: a resumed old run whose
 # saved config lacks them compares as if it had recorded these (so --resume of old runs keeps working).
 _LATER_DEFAULTS = {'photometric_weight': 0.0, 'smoothness_weight': 1e-3, 'photometric_automask': True, 'init': ''}
@@ -213,7 +216,12 @@ def load_depth_frames(
         msg = f'{seq.seq_dir}: --supervision dense needs depth_2/ ground truth for every frame'
         raise DataError(msg)
     targets = supervision != 'none'
-    dense = targets and has_dense and supervision != 'lidar'
+    dense = targets and has_dense and supervision not in ('lidar', 'motion')
+    motion = supervision == 'motion'
+    if motion and seq.poses is None:
+        msg = (f'{seq.seq_dir}: --supervision motion needs the sequence\'s poses '
+               f'(poses/{seq.sequence}.txt: its odometry)')
+        raise DataError(msg)
     baseline = float(camera.baseline)
     with_right = stereo and baseline > 0 and all(f.right.is_file() for f in frames)
     if supervision == 'none' and not with_right:
@@ -231,6 +239,10 @@ def load_depth_frames(
         key_fields['right'] = True
     if not targets:
         key_fields['targets'] = 'none'
+    if motion:
+        from ..depth import depth_fingerprint
+
+        key_fields['targets'] = 'motion:' + depth_fingerprint('motion')
     key = hashlib.sha256(json.dumps(key_fields, sort_keys=True).encode()).hexdigest()[:20]
     path = Path(cache_dir) / f'depth_{seq.sequence}_{key}.npz' if cache_dir is not None else None
     if path is not None and path.is_file():
@@ -247,6 +259,13 @@ def load_depth_frames(
     images = np.zeros((len(frames), h, w, 3), np.uint8)
     depth = np.zeros((len(frames), h, w), np.float16)
     right = np.zeros((len(frames), h, w, 3), np.uint8) if with_right else None
+    if motion:  # each frame's targets from the frames a live camera showed before it, the poses as odometry
+        from ..depth import MotionStereoDepth
+        from .evaluate import motion_history
+
+        sweeper = MotionStereoDepth()
+        odometry = seq.poses @ seq.T_base_cam
+        past = motion_history(frames, seq.frames, sweeper.config.max_age_s)
     for i, frame in enumerate(tqdm(frames, desc=f'read {spec}', unit='frame', disable=not progress or None)):
         img = frame.read_left()
         if img.ndim == 2:
@@ -263,6 +282,11 @@ def load_depth_frames(
             right[i] = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
         if not targets:
             pass  # pure self-supervision: the depth stays 0 (no target anywhere)
+        elif motion:
+            for f in past[i]:
+                sweeper.observe(f.read_left(), camera, odometry[f.index], f.time)
+            d = sweeper.estimate(frame.read_left(), None, camera, pose=odometry[frame.index], stamp=frame.time)
+            depth[i] = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST)  # 0 = no target (no past, no match)
         elif dense:
             d = read_depth_png(frame.depth)
             if d.shape != (camera.height, camera.width):

@@ -14,7 +14,9 @@ i2p_rec_core/depth/learned.py) on one or more KITTI-format sequences.
 Data specs: ROOT:SEQUENCE[:a:b[:s]], e.g. --train towns:00 --train towns:01:0:300 --val towns:02.
 Supervision (--supervision): dense = the sequence's depth_2/ ground truth (synthetic towns from
 `i2p-rec synth`), lidar = the Velodyne scan projected into the left camera (KITTI), auto (default)
-= dense where depth_2/ exists, else LiDAR. Loss: scale-invariant log loss (lambda 0.85) at all
+= dense where depth_2/ exists, else LiDAR, motion = motion stereo from each frame's past frames and the
+sequence's poses (poses/SEQ.txt: your robot's odometry; no LiDAR, stereo or labels needed: the recipe to
+adapt the network to your own mono camera, docs/depth_backends.md). Loss: scale-invariant log loss (lambda 0.85) at all
 scales, pixels off the road plane weighted by --structure-weight, + validity BCE; augmentation:
 random zoom crops (focal-length change), flips, photometric jitter. Frames are read once into
 --cache-dir (npz).
