@@ -51,7 +51,7 @@ class MotionStereoConfig:
     #: per-pixel cost cap (grey levels): occlusions and out-of-view pixels cost this much, not more
     truncate: float = 30.0
     #: best cost / best cost 3+ planes away must be below this for a pixel to keep its depth
-    uniqueness: float = 0.9
+    uniqueness: float = 0.8
     #: past frames matched against (nearest first among those usable)
     sources: int = 2
     #: a past frame is usable when the camera moved between min_ and max_baseline_m since it
