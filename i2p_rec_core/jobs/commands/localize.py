@@ -13,8 +13,9 @@ Input, either a KITTI-format frame (--kitti-root DIR --sequence 04 --frame i) or
 (--left L.png --right R.png --calib calib.txt, a KITTI odometry calib with P2, P3, Tr).
 The pair goes through stereo depth (SGBM), back-projection, the BEV image and the map's describer
 (or --model), and the map is searched for the --top-k nearest scans. With --mode mono only the
-left image is used (--right is not needed), through a monocular depth back-end (default: the
-shipped network, `mono`).
+left image is used (--right is not needed), through a monocular depth back-end (default: `mono`;
+one image has no past frames to match against, so `mono` answers it with the shipped network:
+motion stereo needs a stream with odometry, as in evaluate, replay and place_node).
 
 Output JSON (--json PATH, or - for stdout):
   {"candidates": [{"rank": 1, "index": i, "frame": f, "distance": d, "check": c,
@@ -41,8 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--mode', default='stereo', choices=['stereo', 'mono'],
                    help='stereo pair or single left image (default: %(default)s)')
     p.add_argument('--depth', default=None,
-                   help='depth back-end: sgbm, or mono / mono:PATH / torchscript:PATH / onnx:PATH '
-                        '(see docs/depth_backends.md; default: sgbm in stereo mode, mono in mono mode)')
+                   help='depth back-end: sgbm, or mono / mono:PATH / mono-net / mono-net:PATH / torchscript:PATH / '
+                        'onnx:PATH (see docs/depth_backends.md; default: sgbm in stereo mode, mono in mono mode)')
     p.add_argument('--json', default='-', help='output path, or - for stdout (default: %(default)s)')
     add_check_arguments(p)
     add_index_argument(p)
