@@ -181,3 +181,15 @@ def test_kitti_sample_mono_is_motion_stereo_with_noisy_odometry(kitti_dir, tmp_p
     assert d['sources'] == {'fallback': 1, 'motion': 10}  # frame 0 has no past
     # Step 11's depth target, AbsRel <= 0.10 at 0-25 m against the Velodyne (measured: 0.066 / 0.070)
     assert d['bands']['0-10']['absrel'] <= 0.10 and d['bands']['10-25']['absrel'] <= 0.10, d['bands']
+
+
+def test_training_and_paper_table_frames_use_motion_stereo(tiny_town):
+    # train --depth mono / paper-table --depth mono: each frame's anchor BEV from motion stereo over the frames
+    # before it; the first frame has none, so the network (mono-net) gives it, as in evaluate.
+    from i2p_rec_core.jobs.train import DataSpec, load_frame_set
+
+    spec = DataSpec(tiny_town, '00', '0:30:3')
+    motion, net = load_frame_set(spec, 'mono', progress=False), load_frame_set(spec, 'mono-net', progress=False)
+    assert np.array_equal(motion.anchor_bev[0], net.anchor_bev[0])
+    assert all(not np.array_equal(motion.anchor_bev[i], net.anchor_bev[i]) for i in range(1, len(motion.frames)))
+    assert np.array_equal(motion.lidar_bev, net.lidar_bev)

@@ -269,6 +269,13 @@ def load_frame_set(
     calib = seq.calib
     camera = calib.camera
     built = None if depth == 'oracle' else build_depth(depth)  # sgbm, or a mono back-end (left image only)
+    motion = getattr(built, 'needs_motion', False)
+    if motion:  # mono motion stereo: the poses as odometry with evaluate's default noise, the frames before as past
+        from ..depth import OdometryNoise, noisy_odometry
+        from .evaluate import motion_history
+
+        odometry = noisy_odometry(seq.poses @ seq.T_base_cam, OdometryNoise())
+        past = motion_history(frames, seq.frames, built.config.max_age_s)
     n, (rows, cols) = len(frames), bev_config.shape
     anchor_bev = np.zeros((n, rows, cols), np.float32)
     lidar = np.zeros((n, rows, cols), np.float32)
@@ -279,7 +286,13 @@ def load_frame_set(
         left, right = seq.read_pair(frame)
         estimator = built or OracleDepth(transform(calib.T_cam_velo, scan[:, :3].astype(np.float64)))
         # The clouds of pipeline.depth_bev / pipeline.lidar_bev, computed once for the BEV and the point set.
-        cam_pts = crop_window(depth_to_points(estimator.estimate(left, right, camera), camera), bev_config)
+        if motion:
+            for f in past[i]:
+                built.observe(f.read_left(), camera, odometry[f.index], f.time)
+            depth_image = built.estimate(left, None, camera, pose=odometry[frame.index], stamp=frame.time)
+        else:
+            depth_image = estimator.estimate(left, right, camera)
+        cam_pts = crop_window(depth_to_points(depth_image, camera), bev_config)
         lid_pts = lidar_points(scan, calib.T_bev_velo, bev_config, camera, crop)
         anchor_bev[i] = bev_image(cam_pts, bev_config)
         lidar[i] = bev_image(lid_pts, bev_config)

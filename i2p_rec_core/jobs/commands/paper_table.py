@@ -52,9 +52,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--points-model', type=Path, default=None,
                    help='PointNetVLAD checkpoint (from train --representation points)')
     p.add_argument('--depth', nargs='+', default=['sgbm', 'oracle'],
-                   help='query depth sources: sgbm, oracle, and mono back-ends (mono = the shipped network, '
-                        'mono:PATH, torchscript:PATH, onnx:PATH) for the mono-I2P / mono-Points rows '
-                        '(default: sgbm oracle)')
+                   help='query depth sources: sgbm, oracle, and mono back-ends (mono = motion stereo, the '
+                        'sequence\'s poses as odometry with evaluate\'s default noise and the frames before each '
+                        'as its past; mono-net = the shipped network alone; mono:PATH, mono-net:PATH, '
+                        'torchscript:PATH, onnx:PATH) for the mono-I2P / mono-Points rows (default: sgbm oracle)')
     p.add_argument('--threshold', type=float, default=10.0, help='positive radius in metres (default: %(default)s)')
     p.add_argument('--exclude-seconds', type=float, default=30.0, help='single-sequence revisit exclusion (s)')
     p.add_argument('--cache-dir', type=Path, default=Path('.i2p_rec_cache'), help='frame cache (default: %(default)s)')

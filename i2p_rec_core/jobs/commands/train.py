@@ -40,8 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--representation', default=d.representation, choices=['bev', 'points'],
                    help='bev = I2P-Rec (default), points = PointNetVLAD baseline')
     p.add_argument('--depth', default=d.depth,
-                   help='depth source of the anchors: sgbm, oracle, or a mono back-end (mono, mono:PATH, '
-                        'torchscript:PATH, onnx:PATH; docs/depth_backends.md) for a mono-I2P model '
+                   help='depth source of the anchors: sgbm, oracle, or a mono back-end (mono: motion stereo, the '
+                        'poses as odometry with evaluate\'s default noise; mono-net: the network alone; mono:PATH, '
+                        'mono-net:PATH, torchscript:PATH, onnx:PATH; docs/depth_backends.md) for a mono-I2P model '
                         '(default: %(default)s)')
     p.add_argument('--epochs', type=int, default=d.epochs, help='epochs (default: %(default)s)')
     p.add_argument('--batch-size', type=int, default=d.batch_size, help='anchors per step (default: %(default)s)')
