@@ -8,8 +8,9 @@ profile or none) the test gives, so the node under test meets a publisher it did
 
 Waits until the node subscribes to every topic and, from place_node's /diagnostics (``matched <topic>``),
 until the node's side of DDS has matched every publisher too (discovery finishes on the two sides at different
-times, and a frame sent in between is not delivered), and one heartbeat period more. Then it publishes each
-frame's CameraInfos and images, and prints one JSON line with the stamps it sent.
+times, and a frame sent in between is not delivered), and one heartbeat period more, publishing the CameraInfos
+meanwhile as a running driver does. Then it publishes each frame's CameraInfos and images, and prints one JSON
+line with the stamps it sent.
 """
 
 from __future__ import annotations
@@ -72,10 +73,17 @@ def main() -> int:
         rclpy.spin_once(node, timeout_sec=0.05)
     matched = all_matched()
     # Even matched, a reliable writer's first samples to a new reader can wait a heartbeat period (3 s in Fast DDS)
-    # when the machine is loaded (measured with one core busy: the first right CameraInfos came 6 s late and
-    # frames were skipped for want of them). A driver that publishes all along never meets that; wait it out.
-    t_end = time.monotonic() + 3.0
+    # (measured: the first right CameraInfos came 3-6 s late, in about half the runs even on an idle machine, and
+    # frames were skipped for want of them). A camera driver publishes its CameraInfo all along, so the node has
+    # it before the first frame that matters: so does this one, at 5 Hz through the wait, stamped before frame 0.
+    warm = frames[0].stamp_ns + offset - 10**9
+    t_end, next_info = time.monotonic() + 3.0, 0.0
     while time.monotonic() < t_end:
+        if time.monotonic() >= next_info:
+            for key in ('left_info', 'right_info'):
+                msgs[0][key].header.stamp = Time(sec=warm // 10**9, nanosec=warm % 10**9)
+                pubs[key].publish(msgs[0][key])
+            next_info = time.monotonic() + 0.2
         rclpy.spin_once(node, timeout_sec=0.05)
     sent = []
     t0 = time.monotonic()
