@@ -58,8 +58,8 @@ PARAMETERS: dict[str, Param] = {
     'depth_backend': Param('', 'string', "Depth back-end; '' = sgbm-fast in mode stereo, mono in mode mono. One of "
                            "sgbm, sgbm-fast (SGBM at half resolution, fast enough for a 10 Hz camera on 2 cores), "
                            "mono (motion stereo from the camera's past frames and odom_topic, the shipped network "
-                           "for a frame without odometry or motion; real KITTI sample recall@1 0.86), mono:PATH, "
-                           "mono-net (the network alone; 0.53 there), "
+                           "for a frame without odometry or motion; real KITTI sample recall@1 0.90), mono:PATH, "
+                           "mono-net (the network alone; 0.41 there), "
                            "mono-net:PATH, motion, torchscript:PATH or onnx:PATH (docs/depth_backends.md); "
                            "`i2p-rec replay` has the same default."),
     'top_k': Param(10, 'integer', 'Number of ranked candidates published per frame.', (1, 1000)),

@@ -162,9 +162,9 @@ def test_odometry_buffer_interpolates_and_resets():
 
 def test_kitti_sample_mono_is_motion_stereo_with_noisy_odometry(kitti_dir, tmp_path):
     # The real sample, the shipped mono describer's map and the default mono path with the documented noise.
-    # Measured 2026-12-17: recall@1 0.863 (the network alone 0.529, random 0.257), at 3 m 0.824; Step 11's
-    # targets are 0.90 (not met) and 0.75 (met). The floors below guard that level, not the targets: the
-    # targets and what reached them are in docs/depth_backends.md, "Motion stereo".
+    # Measured 2026-12-17: recall@1 0.902 = 46/51 (the network alone 0.412, random 0.257), at 3 m 0.824; Step 11's
+    # targets are 0.90 and 0.75, both met, 0.90 by no margin. The floors below guard that level two queries down
+    # (the targets and the figures are in docs/depth_backends.md, "Motion stereo").
     mp = tmp_path / 'map'
     assert main(['build-map', '--kitti-root', str(kitti_dir), '--sequence', '04', '--query', 'mono',
                  '--out', str(mp)]) == 0
@@ -173,7 +173,7 @@ def test_kitti_sample_mono_is_motion_stereo_with_noisy_odometry(kitti_dir, tmp_p
                  '--depth', 'mono', '--json', str(out)]) == 0
     report = json.loads(out.read_text())
     assert report['odometry_noise'] == OdometryNoise().describe()
-    assert report['recall@1'] >= 0.80 and report['recall@1_at_3m'] >= 0.75, report['recall@1']
+    assert report['recall@1'] >= 0.86 and report['recall@1_at_3m'] >= 0.75, report['recall@1']
     depth = tmp_path / 'depth.json'
     assert main(['depth-eval', '--kitti-root', str(kitti_dir), '--frames', '0:51:5', '--depth', 'mono',
                  '--json', str(depth)]) == 0

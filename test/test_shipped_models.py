@@ -62,11 +62,12 @@ FUSED = DEFAULT_MODEL_PATH.parent / 'i2p_fused_bev.pt'
 MONO_FUSED = DEFAULT_MODEL_PATH.parent / 'i2p_mono_fused_bev.pt'
 
 
-# The stereo default v6 was fused at the weight its rule fixed beforehand (v4's, 0.7); its network is not shipped
-# alone (i2p_synth_bev.pt stays the v4 network it was fine-tuned from).
+# The stereo default v6 and the mono describer v4 (trained on motion-stereo BEVs) were fused at the weight their
+# rules fixed beforehand (0.7); their networks are not shipped alone (i2p_synth_bev.pt stays the v4 network both
+# were fine-tuned from).
 @pytest.mark.parametrize(('path', 'network', 'weight', 'depth', 'hashes', 'tried'), [
     (FUSED, None, 0.7, 'sgbm', ('798f516a169d', '980553cbb821'), [0.7]),
-    (MONO_FUSED, None, 0.7, 'mono', ('a68b8d8f20df', '31b118644090'), [0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]),
+    (MONO_FUSED, None, 0.7, 'mono', ('d8ebe9bdb179', '5d6b820449e5'), [0.7]),
 ])
 def test_shipped_fused_models_are_their_networks_with_the_validated_grid(path, network, weight, depth, hashes,
                                                                         tried):

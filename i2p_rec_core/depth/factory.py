@@ -31,8 +31,8 @@ __all__ = ['DEPTH_SPEC_HELP', 'build_depth', 'default_backend', 'depth_fingerpri
 
 DEPTH_SPEC_HELP = ('depth back-end: sgbm or sgbm-fast (stereo; -fast matches at half resolution), '
                    'mono (motion stereo from the camera\'s past frames and odometry, the shipped network where '
-                   'there is none; real KITTI sample recall@1 0.86), mono:PATH (the same with an own network), '
-                   'mono-net or mono-net:PATH (a network alone, frame by frame; the shipped one: 0.53 on that '
+                   'there is none; real KITTI sample recall@1 0.90), mono:PATH (the same with an own network), '
+                   'mono-net or mono-net:PATH (a network alone, frame by frame; the shipped one: 0.41 on that '
                    'sample), motion (motion stereo alone), '
                    'torchscript:PATH or onnx:PATH (model + sidecar, see docs/depth_backends.md)')
 
