@@ -31,6 +31,7 @@ Run: ``ros2 run i2p_rec_ros place_node --ros-args --params-file place_node.yaml 
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import sys
@@ -50,7 +51,15 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from i2p_rec_core.calib import OPTICAL_TO_FLU, CameraMount
 from i2p_rec_core.errors import ConfigError, FrameRefused, I2PRecError
-from msg_tools import RclpyTypes, StampWatch, StereoSynchronizer, stamp_to_ns, static_transform
+from msg_tools import (
+    RclpyTypes,
+    StampWatch,
+    StereoSynchronizer,
+    camera_image_to_numpy,
+    camera_info_to_camera,
+    stamp_to_ns,
+    static_transform,
+)
 from msg_tools.frame import FrameInput, OutputConfig, answer_frame
 from msg_tools.handoff import HandOff, HandOffConfig
 from msg_tools.odometry import OdometryBuffer
@@ -194,6 +203,10 @@ class PlaceNode(Node):
         self._odometry_lock = threading.Lock()
         self._wants_odometry = (p.mode == 'mono' and bool(p.odom_topic.strip())
                                 and getattr(self.localizer.mono_depth, 'needs_motion', False))
+        # the mono frames that reached the node, so that motion stereo also sees those the worker drops
+        self._passed: collections.deque[tuple[int, FrameInput]] = collections.deque(maxlen=64)
+        self._passed_lock = threading.Lock()
+        self._last_motion_ns: int | None = None
         if self._wants_odometry:
             from nav_msgs.msg import Odometry
 
@@ -370,6 +383,9 @@ class PlaceNode(Node):
             return
         self._last_complete = time.monotonic()
         frame = FrameInput(stamp_ns, left, self._infos['left_info'], right, self._infos.get('right_info'))
+        if self._wants_odometry:
+            with self._passed_lock:
+                self._passed.append((self._epoch, frame))
         self.worker.submit(_Frame(frame, time.perf_counter(), self._epoch))
 
     @_guarded
@@ -377,11 +393,35 @@ class PlaceNode(Node):
         with self._odometry_lock:
             self.odometry.add_message(msg)
 
-    def _camera_pose(self, stamp_ns: int):
+    def _observe_passed(self, epoch: int, stamp_ns: int) -> None:
+        """Show motion stereo the frames of this stream that came since the last one processed, before ``stamp_ns``
+        (those the worker dropped for newer ones): its past is then the camera's, as in offline replay."""
+        with self._passed_lock:
+            passed = [f for e, f in self._passed if e == epoch and f.stamp_ns < stamp_ns]
+            kept = [(e, f) for e, f in self._passed if e == epoch and f.stamp_ns > stamp_ns]
+            self._passed.clear()
+            self._passed.extend(kept)
+        estimator = self.localizer.mono_depth
+        for f in passed:
+            if self._last_motion_ns is not None and f.stamp_ns <= self._last_motion_ns:
+                continue
+            pose = self._camera_pose(f.stamp_ns, warn=False)
+            if pose is None:
+                continue
+            try:
+                estimator.observe(camera_image_to_numpy(f.left), camera_info_to_camera(f.left_info), pose,
+                                  f.stamp_ns * 1e-9)
+            except I2PRecError:
+                continue  # a bad dropped frame: its own turn would have skipped it too
+            self._last_motion_ns = f.stamp_ns
+
+    def _camera_pose(self, stamp_ns: int, warn: bool = True):
         """T_odom_cam at an image's stamp (the odometry's base_frame through the camera's mount), None without."""
         with self._odometry_lock:
             T_odom_base = self.odometry.at(stamp_ns)
         if T_odom_base is None:
+            if not warn:
+                return None
             self._warn('no odometry', f'no odometry on {self.resolve_topic_name(self.params.odom_topic.strip())} '
                                       f'at {stamp_ns / 1e9:.6f}: the mono network answers this frame')
             return None
@@ -425,6 +465,7 @@ class PlaceNode(Node):
             reset = getattr(self.localizer.mono_depth, 'reset', None)
             if reset is not None:  # motion stereo: the past frames are not this stream's any more
                 reset()
+                self._last_motion_ns = None
         if self._mount_pending:
             waiting = self._resolve_mount(frame.input)
             if waiting is not None:
@@ -432,7 +473,9 @@ class PlaceNode(Node):
                 return
         inp = frame.input
         if self._wants_odometry:  # resolved here, not on arrival: the odometry of the image's instant may trail it
+            self._observe_passed(frame.epoch, inp.stamp_ns)
             inp = dataclasses.replace(inp, camera_pose=self._camera_pose(inp.stamp_ns))
+            self._last_motion_ns = inp.stamp_ns
         try:
             answer = answer_frame(self.localizer, inp, self.output, self.types, self.handoff)
         except FrameRefused as err:

@@ -201,11 +201,10 @@ def offline(kitti_bag, kitti_map, tmp_path_factory):
     def get(mode: str) -> dict[int, dict]:
         if mode not in cache:
             out = tmp_path_factory.mktemp(f'offline_{mode}')
-            # mono: without odometry (a topic the bag lacks), as the node below: each frame's answer is its own,
-            # whichever frames the node drops (motion stereo with odometry: the test after)
-            no_odom = ['--odom-topic', '/no_odom'] if mode == 'mono' else []
+            # mono: motion stereo on the bag's /odom (the node below gets it too, and shows motion stereo the frames
+            # it drops, so its answers are still these)
             run_cli(['replay', '--bag', kitti_bag, '--map', kitti_map, '--mode', mode, '--top-k', TOP_K,
-                     '--out', out / 'results', '--json', out / 'replay.json', '--no-progress', *no_odom])
+                     '--out', out / 'results', '--json', out / 'replay.json', '--no-progress'])
             data = json.loads((out / 'replay.json').read_text())
             cache[mode] = {int(f['stamp_ns']): f for f in data['frames']}
         return cache[mode]
@@ -213,12 +212,29 @@ def offline(kitti_bag, kitti_map, tmp_path_factory):
     return get
 
 
-def _replay(session: Session, frames, rate_hz: float, keys: tuple[str, ...]):
-    """Publish the frames' raw CDR at ``rate_hz``; gives (candidates, scored, best, initialpose, diagnostics)."""
+def _bag_odometry(bag: Path) -> list[bytes]:
+    """The raw CDR of the bag's /odom messages, in order (one per frame, kitti2bag)."""
+    from msg_tools import topics as T
+    from msg_tools.bag import open_reader, read_messages
+
+    reader = open_reader(bag)
+    try:
+        return [bytes(raw) for _, _, _, raw in read_messages(reader, {T.ODOM_TOPIC})]
+    finally:
+        reader.close()
+
+
+def _replay(session: Session, frames, rate_hz: float, keys: tuple[str, ...], odometry: list[bytes] | None = None):
+    """Publish the frames' raw CDR at ``rate_hz`` (each frame's odometry first, when given); gives (candidates,
+    scored, best, initialpose, diagnostics)."""
+    from nav_msgs.msg import Odometry
+
     cands, scores, best, initial, diags = _outputs(session.client)
     pubs = {k: p for k, p in stereo_publishers(session.client).items() if k in keys}
+    odom_pub = session.client.publisher(Odometry, '/odom') if odometry is not None else None
     assert session.node.wait_log(r'\bready\b', 120), f'node did not come up:\n{session.node.log()}'
-    assert session.client.wait_matched(list(pubs.values())), 'the node never subscribed to the camera topics'
+    assert session.client.wait_matched(list(pubs.values()) + ([odom_pub] if odom_pub else [])), \
+        'the node never subscribed to its inputs'
     # Calibration first, as a camera driver that has been running a while would have sent it.
     for key in keys:
         if key.endswith('info'):
@@ -228,6 +244,8 @@ def _replay(session: Session, frames, rate_hz: float, keys: tuple[str, ...]):
     t0 = time.monotonic()
     for i, frame in enumerate(frames):
         time.sleep(max(0.0, t0 + i * period - time.monotonic()))
+        if odom_pub is not None:
+            odom_pub.publish(odometry[i])
         publish_frame(pubs, frame, keys)
     return cands, scores, best, initial, diags
 
@@ -245,10 +263,10 @@ def test_replayed_bag_gives_offline_replay_top1(session_factory, kitti_bag, kitt
     # initialpose only for the frames above it; best_pose for every answer.
     conf = sorted(r['confidence'] for r in reference.values())
     gate = (conf[len(conf) // 2 - 1] + conf[len(conf) // 2]) / 2
-    extra = {'odom_topic': 'no_odom'} if mode == 'mono' else {}
     s = session_factory(domain, map_dir=kitti_map, mode=mode, top_k=TOP_K, diagnostics_period=0.25,
-                        min_confidence=gate, initialpose_policy='always', consistency_frames=1, **extra)
-    cands, scores, best, initial, diags = _replay(s, frames, 10.0, MODE_KEYS[mode])
+                        min_confidence=gate, initialpose_policy='always', consistency_frames=1)
+    odometry = _bag_odometry(kitti_bag) if mode == 'mono' else None
+    cands, scores, best, initial, diags = _replay(s, frames, 10.0, MODE_KEYS[mode], odometry)
     sent = {f.stamp_ns for f in frames}
     values = _settled(s.client, diags, len(frames), 60)
     answered = int(values.get('frames answered', -1))
@@ -312,6 +330,27 @@ def test_sequence_matching_in_the_node_equals_offline_replay(session_factory, ki
     s.client.wait_for(lambda: len(scores) >= len(frames), 10)
     assert s.close() == 0, s.node.log()
     assert values['frames answered'] == str(len(frames)) and values['frames dropped'] == '0', values
+    for c, sc in zip(cands, scores, strict=True):
+        ref = reference[stamp_ns(c.msg)]['candidates']
+        np.testing.assert_allclose(_position(c.msg.poses[0]), ref[0]['position'], atol=1e-6)
+        np.testing.assert_allclose(_distances(sc.msg), [r['distance'] for r in ref], atol=1e-5)
+
+
+@pytest.mark.skipif(not MONO_MODEL.exists(), reason=f'no shipped mono depth model ({MONO_MODEL.name}) in this checkout')
+def test_mono_node_dropping_frames_still_matches_against_them(session_factory, kitti_bag, kitti_map, offline):
+    # max_rate 3 Hz against a 10 Hz camera: the worker drops most frames for newer ones, yet motion stereo is shown
+    # them (with their odometry), so every answer is offline replay's, which saw every frame.
+    reference = offline('mono')
+    frames = bag_frames(kitti_bag)
+    s = session_factory(99, map_dir=kitti_map, mode='mono', top_k=TOP_K, diagnostics_period=0.25, max_rate=3.0)
+    cands, scores, _, _, diags = _replay(s, frames, 10.0, MODE_KEYS['mono'], _bag_odometry(kitti_bag))
+    values = _settled(s.client, diags, len(frames), 60)
+    answered = int(values['frames answered'])
+    s.client.wait_for(lambda: len(scores) >= answered, 10)
+    log = s.node.log()
+    assert s.close() == 0, log
+    assert int(values['frames dropped']) >= 3 and answered + int(values['frames dropped']) == len(frames), values
+    assert 'no odometry' not in log, log
     for c, sc in zip(cands, scores, strict=True):
         ref = reference[stamp_ns(c.msg)]['candidates']
         np.testing.assert_allclose(_position(c.msg.poses[0]), ref[0]['position'], atol=1e-6)
