@@ -51,16 +51,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from i2p_rec_core.calib import OPTICAL_TO_FLU, CameraMount
 from i2p_rec_core.errors import ConfigError, FrameRefused, I2PRecError
-from msg_tools import (
-    RclpyTypes,
-    StampWatch,
-    StereoSynchronizer,
-    camera_image_to_numpy,
-    camera_info_to_camera,
-    stamp_to_ns,
-    static_transform,
-)
-from msg_tools.frame import FrameInput, OutputConfig, answer_frame
+from msg_tools import RclpyTypes, StampWatch, StereoSynchronizer, stamp_to_ns, static_transform
+from msg_tools.frame import FrameInput, OutputConfig, answer_frame, observe_frame
 from msg_tools.handoff import HandOff, HandOffConfig
 from msg_tools.odometry import OdometryBuffer
 
@@ -401,7 +393,6 @@ class PlaceNode(Node):
             kept = [(e, f) for e, f in self._passed if e == epoch and f.stamp_ns > stamp_ns]
             self._passed.clear()
             self._passed.extend(kept)
-        estimator = self.localizer.mono_depth
         for f in passed:
             if self._last_motion_ns is not None and f.stamp_ns <= self._last_motion_ns:
                 continue
@@ -409,8 +400,7 @@ class PlaceNode(Node):
             if pose is None:
                 continue
             try:
-                estimator.observe(camera_image_to_numpy(f.left), camera_info_to_camera(f.left_info), pose,
-                                  f.stamp_ns * 1e-9)
+                observe_frame(self.localizer, dataclasses.replace(f, camera_pose=pose))
             except I2PRecError:
                 continue  # a bad dropped frame: its own turn would have skipped it too
             self._last_motion_ns = f.stamp_ns

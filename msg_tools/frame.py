@@ -36,7 +36,7 @@ from .handoff import HandOff
 from .image import camera_image_to_numpy, numpy_to_image
 from .types import MessageTypes
 
-__all__ = ['OUTPUTS', 'OUTPUT_TYPES', 'FrameAnswer', 'FrameInput', 'OutputConfig', 'answer_frame']
+__all__ = ['OUTPUTS', 'OUTPUT_TYPES', 'FrameAnswer', 'FrameInput', 'OutputConfig', 'answer_frame', 'observe_frame']
 
 #: the output names, in publication order
 OUTPUTS: tuple[str, ...] = ('candidates', 'scored_candidates', 'best_pose', 'initialpose', 'bev')
@@ -164,3 +164,19 @@ def answer_frame(localizer: Localizer, frame: FrameInput, config: OutputConfig, 
     t3, c3 = time.perf_counter(), time.thread_time()
     return FrameAnswer(result, cands, messages, handed_off, (t1 - t0) * 1e3, (t3 - t2) * 1e3,
                        ((c1 - c0) + (c3 - c2)) * 1e3)
+
+
+def observe_frame(localizer: Localizer, frame: FrameInput) -> bool:
+    """Show the Localizer's mono depth a frame it will not answer (one the node drops for a newer one), so that
+    motion stereo keeps the camera's past; True when it was taken (a motion-stereo back-end and the frame's
+    ``camera_pose``), False otherwise.
+
+    Raises:
+        I2PRecError: the frame's messages cannot be read (bad CameraInfo, undecodable image).
+    """
+    estimator = localizer.mono_depth
+    if frame.stereo or frame.camera_pose is None or not getattr(estimator, 'needs_motion', False):
+        return False
+    estimator.observe(camera_image_to_numpy(frame.left), camera_info_to_camera(frame.left_info), frame.camera_pose,
+                      frame.stamp_ns * 1e-9)
+    return True
