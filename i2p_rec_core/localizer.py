@@ -428,8 +428,12 @@ class Localizer:
                          position=position, orientation=orientation, check=None if np.isnan(check) else float(check))
 
     def reset_sequence(self) -> None:
-        """Forget the query history of sequence matching (a new stream starts)."""
+        """A new stream starts: forget the query history of sequence matching, and the past frames of a mono depth
+        back-end that keeps them (motion stereo)."""
         self._matcher.reset()
+        reset = getattr(self.mono_depth, 'reset', None)
+        if reset is not None:
+            reset()
 
     def _search(self, query: np.ndarray, n: int, stamp: float | None,
                 allowed: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:

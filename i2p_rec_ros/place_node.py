@@ -451,11 +451,8 @@ class PlaceNode(Node):
     def _process(self, frame: _Frame) -> None:
         if frame.epoch != self._worker_epoch:
             self._worker_epoch = frame.epoch
-            self.localizer.reset_sequence()
-            reset = getattr(self.localizer.mono_depth, 'reset', None)
-            if reset is not None:  # motion stereo: the past frames are not this stream's any more
-                reset()
-                self._last_motion_ns = None
+            self.localizer.reset_sequence()  # and motion stereo's past frames: not this stream's any more
+            self._last_motion_ns = None
         if self._mount_pending:
             waiting = self._resolve_mount(frame.input)
             if waiting is not None:

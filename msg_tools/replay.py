@@ -391,11 +391,8 @@ def replay_bag(
     motion = not stereo and getattr(localizer.mono_depth, 'needs_motion', False) and topics.odometry in have
     wanted = [*needed, *([topics.ground_truth] if has_gt else []), *([topics.odometry] if motion else [])]
     odometry = OdometryBuffer()
-    base_cam: list[np.ndarray] = []  # the camera's optical frame -> base_link, taken at the first frame
     if motion:
-        reset = getattr(localizer.mono_depth, 'reset', None)
-        if reset is not None:
-            reset()
+        localizer.mono_depth.reset()  # the bag is a stream of its own
     types = RosbagsTypes()
     sync = StereoSynchronizer(sync_slop_s, sync_queue_size)
     defer_ns = max(round(sync_slop_s * 1e9), 1)
@@ -420,9 +417,7 @@ def replay_bag(
             if T_odom_base is None:
                 skipped['no odometry at the image (the mono network answered)'] += 1
             else:
-                if not base_cam:
-                    base_cam.append(_camera_in_base(localizer))
-                frame = dataclasses.replace(frame, camera_pose=T_odom_base @ base_cam[0])
+                frame = dataclasses.replace(frame, camera_pose=T_odom_base @ _camera_in_base(localizer))
         try:
             answer = answer_frame(localizer, frame, output, types, hand)
         except FrameRefused as err:  # counted by reason: the message holds this frame's numbers
@@ -446,9 +441,6 @@ def replay_bag(
         if jump is not None:
             hand.reset()
             localizer.reset_sequence()
-            reset = getattr(localizer.mono_depth, 'reset', None)
-            if reset is not None:
-                reset()
 
     with BagWriter(out, storage, types) as writer:
         off = {'best_pose': not publish_best_pose, 'initialpose': hand.config.policy == 'never',

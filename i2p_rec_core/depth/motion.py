@@ -157,9 +157,9 @@ class MotionStereoDepth:
         grey = self._prepare(left, camera)
         sources = self._sources(T, stamp)
         if sources:
-            depth = self._sweep(grey, T, sources, camera)
+            depth = self._sweep(grey, sources, camera)
             self.last_source = 'motion'
-            self.last_baselines_m = tuple(float(np.linalg.norm((np.linalg.inv(p.pose) @ T)[:3, 3])) for p in sources)
+            self.last_baselines_m = tuple(float(np.linalg.norm(T_src_ref[:3, 3])) for _, T_src_ref in sources)
         else:
             depth = self._fall_back(left, camera)
         self._remember(grey, T, stamp)
@@ -202,21 +202,22 @@ class MotionStereoDepth:
         while self._past and stamp - self._past[0].stamp > self.config.max_age_s:
             self._past.popleft()
 
-    def _sources(self, T: np.ndarray, stamp: float) -> list[_Past]:
+    def _sources(self, T: np.ndarray, stamp: float) -> list[tuple[_Past, np.ndarray]]:
+        """The past frames to match against, nearest first, each with its odometry motion T_src_ref."""
         cfg = self.config
         chosen = []
         for past in reversed(self._past):
             age = stamp - past.stamp
             if age <= 0 or age > cfg.max_age_s:
                 continue
-            baseline = float(np.linalg.norm((np.linalg.inv(past.pose) @ T)[:3, 3]))
-            if cfg.min_baseline_m <= baseline <= cfg.max_baseline_m:
-                chosen.append(past)
+            T_src_ref = np.linalg.inv(past.pose) @ T
+            if cfg.min_baseline_m <= np.linalg.norm(T_src_ref[:3, 3]) <= cfg.max_baseline_m:
+                chosen.append((past, T_src_ref))
                 if len(chosen) == cfg.sources:
                     break
         return chosen
 
-    def _sweep(self, ref: np.ndarray, T: np.ndarray, sources: list[_Past], camera: CameraModel) -> np.ndarray:
+    def _sweep(self, ref: np.ndarray, sources: list[tuple[_Past, np.ndarray]], camera: CameraModel) -> np.ndarray:
         cfg = self.config
         h, w = ref.shape
         K = self._K
@@ -227,8 +228,7 @@ class MotionStereoDepth:
         terms = []
         corners = cv2.goodFeaturesToTrack(ref, maxCorners=600, qualityLevel=0.01, minDistance=8, blockSize=5) \
             if cfg.refine else None
-        for past in sources:
-            T_src_ref = np.linalg.inv(past.pose) @ T
+        for past, T_src_ref in sources:
             if corners is not None and len(corners) >= 40:
                 T_src_ref = self._refine(ref, corners, past.grey, T_src_ref)
             A = K @ T_src_ref[:3, :3] @ Kinv
@@ -440,10 +440,6 @@ class OdometryNoise:
                 'seed': self.seed}
 
 
-def _rotation(rx: float, ry: float, rz: float) -> np.ndarray:
-    return cv2.Rodrigues(np.array([rx, ry, rz], dtype=np.float64))[0]
-
-
 def noisy_odometry(poses: np.ndarray, noise: OdometryNoise) -> np.ndarray:
     """float [N, 4, 4] poses -> an odometry of them: each step's motion perturbed by ``noise``, chained.
 
@@ -463,7 +459,7 @@ def noisy_odometry(poses: np.ndarray, noise: OdometryNoise) -> np.ndarray:
     for i in range(1, len(poses)):
         step = np.linalg.inv(poses[i - 1]) @ poses[i]
         bad = np.eye(4)
-        bad[:3, :3] = _rotation(*rng.normal(0.0, sigma_r, 3)) @ step[:3, :3]
+        bad[:3, :3] = _rotations(rng.normal(0.0, sigma_r, (1, 3)))[0] @ step[:3, :3]
         bad[:3, 3] = step[:3, 3] * (1.0 + rng.normal(0.0, noise.scale)) + rng.normal(0.0, noise.translation_m, 3)
         out[i] = out[i - 1] @ bad
     return out

@@ -42,6 +42,7 @@ __all__ = [
     'THRESHOLDS',
     'TOP_N',
     'Evaluation',
+    'MotionFeed',
     'confidence_metrics',
     'cross_drive_transform',
     'direction_recall',
@@ -358,6 +359,33 @@ def motion_history(queries: Sequence, frames: Sequence, max_age_s: float) -> lis
         out.append([f for f in frames[seen + 1:q.index] if q.time - max_age_s <= f.time < q.time])
         seen = q.index
     return out
+
+
+class MotionFeed:
+    """A KITTI-format sequence fed to a motion-stereo estimator as a live camera would feed it: the camera's poses
+    as the odometry (with ``noise``; None = the poses as given), and before each query the frames since the previous
+    one within the estimator's ``max_age_s`` (:func:`motion_history`). ``queries``: the frames to be estimated, in
+    order; :meth:`pose` of query ``i`` shows the estimator its past and gives the pose to estimate it with."""
+
+    def __init__(self, estimator, seq, queries: Sequence, noise=None) -> None:
+        from ..depth import noisy_odometry
+        from ..errors import DataError
+
+        if seq.poses is None:
+            msg = f'{seq.root}/poses/{seq.sequence}.txt: motion stereo needs the sequence\'s poses (its odometry)'
+            raise DataError(msg)
+        poses = seq.poses @ seq.T_base_cam
+        self.estimator = estimator
+        self.odometry = poses if noise is None else noisy_odometry(poses, noise)
+        self._queries = list(queries)
+        self._past = motion_history(self._queries, seq.frames, estimator.config.max_age_s)
+        self._camera = seq.calib.camera
+
+    def pose(self, i: int) -> np.ndarray:
+        """float [4, 4] T_odom_cam of query ``i``, after its past frames went to the estimator."""
+        for f in self._past[i]:
+            self.estimator.observe(f.read_left(), self._camera, self.odometry[f.index], f.time)
+        return self.odometry[self._queries[i].index]
 
 
 def rank_with_mask(

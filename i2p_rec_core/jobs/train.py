@@ -271,11 +271,10 @@ def load_frame_set(
     built = None if depth == 'oracle' else build_depth(depth)  # sgbm, or a mono back-end (left image only)
     motion = getattr(built, 'needs_motion', False)
     if motion:  # mono motion stereo: the poses as odometry with evaluate's default noise, the frames before as past
-        from ..depth import OdometryNoise, noisy_odometry
-        from .evaluate import motion_history
+        from ..depth import OdometryNoise
+        from .evaluate import MotionFeed
 
-        odometry = noisy_odometry(seq.poses @ seq.T_base_cam, OdometryNoise())
-        past = motion_history(frames, seq.frames, built.config.max_age_s)
+        feed = MotionFeed(built, seq, frames, OdometryNoise())
     n, (rows, cols) = len(frames), bev_config.shape
     anchor_bev = np.zeros((n, rows, cols), np.float32)
     lidar = np.zeros((n, rows, cols), np.float32)
@@ -287,9 +286,7 @@ def load_frame_set(
         estimator = built or OracleDepth(transform(calib.T_cam_velo, scan[:, :3].astype(np.float64)))
         # The clouds of pipeline.depth_bev / pipeline.lidar_bev, computed once for the BEV and the point set.
         if motion:
-            for f in past[i]:
-                built.observe(f.read_left(), camera, odometry[f.index], f.time)
-            depth_image = built.estimate(left, None, camera, pose=odometry[frame.index], stamp=frame.time)
+            depth_image = built.estimate(left, None, camera, pose=feed.pose(i), stamp=frame.time)
         else:
             depth_image = estimator.estimate(left, right, camera)
         cam_pts = crop_window(depth_to_points(depth_image, camera), bev_config)

@@ -218,10 +218,6 @@ def load_depth_frames(
     targets = supervision != 'none'
     dense = targets and has_dense and supervision not in ('lidar', 'motion')
     motion = supervision == 'motion'
-    if motion and seq.poses is None:
-        msg = (f'{seq.seq_dir}: --supervision motion needs the sequence\'s poses '
-               f'(poses/{seq.sequence}.txt: its odometry)')
-        raise DataError(msg)
     baseline = float(camera.baseline)
     with_right = stereo and baseline > 0 and all(f.right.is_file() for f in frames)
     if supervision == 'none' and not with_right:
@@ -261,11 +257,10 @@ def load_depth_frames(
     right = np.zeros((len(frames), h, w, 3), np.uint8) if with_right else None
     if motion:  # each frame's targets from the frames a live camera showed before it, the poses as odometry
         from ..depth import MotionStereoDepth
-        from .evaluate import motion_history
+        from .evaluate import MotionFeed
 
         sweeper = MotionStereoDepth()
-        odometry = seq.poses @ seq.T_base_cam
-        past = motion_history(frames, seq.frames, sweeper.config.max_age_s)
+        feed = MotionFeed(sweeper, seq, frames)
     for i, frame in enumerate(tqdm(frames, desc=f'read {spec}', unit='frame', disable=not progress or None)):
         img = frame.read_left()
         if img.ndim == 2:
@@ -283,9 +278,7 @@ def load_depth_frames(
         if not targets:
             pass  # pure self-supervision: the depth stays 0 (no target anywhere)
         elif motion:
-            for f in past[i]:
-                sweeper.observe(f.read_left(), camera, odometry[f.index], f.time)
-            d = sweeper.estimate(frame.read_left(), None, camera, pose=odometry[frame.index], stamp=frame.time)
+            d = sweeper.estimate(frame.read_left(), None, camera, pose=feed.pose(i), stamp=frame.time)
             depth[i] = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST)  # 0 = no target (no past, no match)
         elif dense:
             d = read_depth_png(frame.depth)

@@ -10,7 +10,7 @@ from pathlib import Path
 from ...io import atomic_write_bytes
 
 __all__ = ['add_check_arguments', 'add_gate_arguments', 'add_index_argument', 'add_kitti_arguments',
-           'add_odometry_noise_argument', 'camera_odometry', 'check_config', 'gate_config', 'write_json']
+           'add_odometry_noise_argument', 'check_config', 'gate_config', 'write_json']
 
 
 def add_kitti_arguments(parser: argparse.ArgumentParser, frames_default: str | None = None,
@@ -39,17 +39,6 @@ def add_odometry_noise_argument(parser: argparse.ArgumentParser) -> None:
                              'step off by this noise: default (2 %% of the step\'s length, 2 cm and 0.1 deg per axis, '
                              '1 sigma, i2p_rec_core/depth/motion.py OdometryNoise), none, or '
                              'scale=S,translation_m=M,rotation_deg=D[,seed=N] (default: %(default)s)')
-
-
-def camera_odometry(seq, noise):
-    """float [N, 4, 4]: a KITTI-format sequence's left-camera poses as an odometry with ``noise`` would give them."""
-    from ...depth import noisy_odometry
-    from ...errors import DataError
-
-    if seq.poses is None:
-        msg = f'{seq.root}/poses/{seq.sequence}.txt: motion stereo needs the sequence\'s poses (its odometry)'
-        raise DataError(msg)
-    return noisy_odometry(seq.poses @ seq.T_base_cam, noise)
 
 
 def add_check_arguments(parser: argparse.ArgumentParser) -> None:

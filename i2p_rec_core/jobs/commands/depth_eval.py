@@ -50,8 +50,7 @@ def run(args: argparse.Namespace) -> int:
     from ...datasets.kitti import KittiOdometry
     from ...depth import OracleDepth, build_depth, project_points
     from ..depth_eval import depth_errors, summarise
-    from ..evaluate import motion_history
-    from .common import camera_odometry
+    from ..evaluate import MotionFeed
 
     seq = KittiOdometry(args.kitti_root, args.sequence)
     calib = seq.calib
@@ -60,20 +59,16 @@ def run(args: argparse.Namespace) -> int:
     # Built before reading any frame: a bad back-end name or model file fails at once.
     built = None if args.depth == 'oracle' else build_depth(args.depth, camera_height=args.camera_height)
     motion = getattr(built, 'needs_motion', False)
-    if motion:  # a live camera's stream: its odometry, and the frames it saw before each measured one
-        odometry = camera_odometry(seq, args.odometry_noise)
-        past = motion_history(frames, seq.frames, built.config.max_age_s)
+    feed = MotionFeed(built, seq, frames, args.odometry_noise) if motion else None  # a live camera's stream
     ests, truths, n_truth, times, sources = [], [], 0, [], {}
     for i, frame in enumerate(tqdm(frames, desc='depth-eval', unit='frame', disable=None)):
         left, right = seq.read_pair(frame)
         points_cam = transform(calib.T_cam_velo, frame.read_scan()[:, :3].astype(np.float64))
         estimator = built or OracleDepth(points_cam)
-        if motion:
-            for f in past[i]:
-                built.observe(f.read_left(), camera, odometry[f.index], f.time)
+        pose = feed.pose(i) if motion else None
         t0 = time.perf_counter()
         if motion:
-            depth = built.estimate(left, None, camera, pose=odometry[frame.index], stamp=frame.time)
+            depth = built.estimate(left, None, camera, pose=pose, stamp=frame.time)
             sources[built.last_source] = sources.get(built.last_source, 0) + 1
         else:
             depth = estimator.estimate(left, right, camera)

@@ -125,8 +125,8 @@ def run(args: argparse.Namespace) -> int:
     from ...geometry import yaw
     from ...localizer import Localizer, Query
     from ...retrieval.sequence import SequenceConfig
-    from ..evaluate import TOP_N, evaluate_retrieval, exclude_by_time, motion_history, save_evaluation_plot
-    from .common import camera_odometry, check_config, gate_config, write_json
+    from ..evaluate import TOP_N, MotionFeed, evaluate_retrieval, exclude_by_time, save_evaluation_plot
+    from .common import check_config, gate_config, write_json
 
     seq = KittiOdometry(args.kitti_root, args.sequence)
     if seq.poses is None:
@@ -155,11 +155,8 @@ def run(args: argparse.Namespace) -> int:
     query_poses = np.stack([f.pose for f in frames])
     if args.protocol == 'cross-drive':
         query_poses = cross_drive_poses(db.schema, seq, query_poses, same_seq, args.map)
-    odometry = past = None
-    if motion:  # the camera's poses as an odometry would give them, and the frames a live camera saw before each
-        noise = args.odometry_noise  # an OdometryNoise (argparse parses the default too)
-        odometry = camera_odometry(seq, noise)
-        past = motion_history(frames, seq.frames, estimator.config.max_age_s)
+    # motion stereo: the poses as an odometry with --odometry-noise (argparse parses the default too)
+    feed = MotionFeed(estimator, seq, frames, args.odometry_noise) if motion else None
     k = max(TOP_N)
     ranked = np.full((len(frames), k), -1, dtype=np.int64)
     confidence = np.full(len(frames), np.nan)
@@ -169,9 +166,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     for i, frame in enumerate(tqdm(frames, desc='evaluate', unit='query', disable=None)):
         if motion:
-            for f in past[i]:
-                estimator.observe(f.read_left(), calib.camera, odometry[f.index], f.time)
-            query = Query.mono(frame.read_left(), camera, pose=odometry[frame.index])
+            query = Query.mono(frame.read_left(), camera, pose=feed.pose(i))
         elif mono:
             query = Query.mono(frame.read_left(), camera)
         elif args.depth == 'oracle':
@@ -211,7 +206,7 @@ def run(args: argparse.Namespace) -> int:
                   'radius_m': check.radius_m if np.isfinite(check.radius_m) else None,  # None: unlimited
                   'shift_m': check.shift_m},
         'sequence_length': args.sequence_length,
-        'odometry_noise': noise.describe() if motion else None,
+        'odometry_noise': args.odometry_noise.describe() if motion else None,
         'camera_mount': None if seq.mount is None else ('ignored' if args.no_mount else seq.mount.to_dict()),
         **ev.report,
         'queries_refused': refused,
