@@ -7,6 +7,7 @@ cold (``ray_build_map`` starting Ray on this machine with its cores and stopping
 ray`` costs on one machine) and Ray warm (Ray already running, as on a cluster: the build alone). Prints scans/s
 and each run's time over the serial one, and checks that the maps' descriptors agree to 1e-5.
 Issue 21's targets: Ray on 2 local workers not slower than serial on a 200-scan map; >= 30 scans/s serial.
+Ray pays from about a thousand scans on 2 cores (--repeat 20: Ray already running 0.77x serial, 2026-12-18).
 Run: .venv/bin/python bench/bench_ray_build.py [--repeat 4] [--kitti-root DIR] [--json PATH]
 """
 

@@ -42,15 +42,25 @@ class CropMode(StrEnum):
 def transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a 4x4 transform to float [N, 3] points (float64 result).
 
-    Written element-wise rather than ``points @ R.T``: a 3x3 GEMM over 10^5 points goes through
+    Written coordinate by coordinate rather than ``points @ R.T``: a 3x3 GEMM over 10^5 points goes through
     multi-threaded BLAS, which on a loaded 2-core machine costs 10x more than the arithmetic.
     """
     p = np.asarray(points, dtype=np.float64)
-    R, t = np.asarray(T[:3, :3], dtype=np.float64), np.asarray(T[:3, 3], dtype=np.float64)
-    out = p[:, 0:1] * R[:, 0]
-    out += p[:, 1:2] * R[:, 1]
-    out += p[:, 2:3] * R[:, 2]
-    out += t
+    T = np.asarray(T, dtype=np.float64)
+    cols = (p[:, 0], p[:, 1], p[:, 2])
+    out = np.empty((len(p), 3))
+    for j in range(3):
+        out[:, j] = _coordinate(T, j, cols)
+    return out
+
+
+def _coordinate(T: np.ndarray, j: int, cols) -> np.ndarray:
+    """float64 coordinate ``j`` of ``T`` applied to points given as their three coordinate arrays, summed in one
+    fixed order (``x R_j0 + y R_j1 + z R_j2 + t_j``), so every path through here gives the same numbers."""
+    out = cols[0] * T[j, 0]
+    out += cols[1] * T[j, 1]
+    out += cols[2] * T[j, 2]
+    out += T[j, 3]
     return out
 
 
@@ -162,15 +172,21 @@ def crop_window(points: np.ndarray, config: BevConfig) -> np.ndarray:
 
 def crop_frustum(points_bev: np.ndarray, camera: CameraModel, min_depth: float = 0.1) -> np.ndarray:
     """Points that project inside the camera image (in front of it, within its width and height)."""
-    p = points_to_camera(points_bev, camera)
-    z = p[:, 2]
-    front = z > min_depth
-    u = np.full(len(p), -1.0)
-    v = np.full(len(p), -1.0)
-    u[front] = camera.fx * p[front, 0] / z[front] + camera.cx
-    v[front] = camera.fy * p[front, 1] / z[front] + camera.cy
-    keep = front & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
-    return points_bev[keep]
+    p = np.asarray(points_bev, dtype=np.float64)
+    return points_bev[_in_frustum((p[:, 0], p[:, 1], p[:, 2]), camera, min_depth)]
+
+
+def _in_frustum(cols, camera: CameraModel, min_depth: float = 0.1) -> np.ndarray:
+    """Indices of the float64 BEV-frame points (their three coordinate arrays) that project inside the image:
+    the depth first, the image coordinates only for the points in front."""
+    T = np.linalg.inv(camera.T_bev_cam)
+    z = _coordinate(T, 2, cols)
+    front = np.flatnonzero(z > min_depth)
+    sub = [c[front] for c in cols]
+    zf = z[front]
+    u = camera.fx * _coordinate(T, 0, sub) / zf + camera.cx
+    v = camera.fy * _coordinate(T, 1, sub) / zf + camera.cy
+    return front[(u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)]
 
 
 def lidar_points(
@@ -189,11 +205,26 @@ def lidar_points(
         crop: ``window`` or ``frustum``.
     """
     crop = CropMode(crop)
-    pts = transform(T_bev_velo, np.asarray(scan, dtype=np.float64)[:, :3])
-    pts = crop_window(pts, config)
+    if crop is CropMode.FRUSTUM and camera is None:
+        msg = 'the frustum crop needs the camera model'
+        raise ConfigError(msg)
+    cols = _window_points(scan, T_bev_velo, config)
     if crop is CropMode.FRUSTUM:
-        if camera is None:
-            msg = 'the frustum crop needs the camera model'
-            raise ConfigError(msg)
-        pts = crop_frustum(pts, camera)
-    return pts.astype(np.float32)
+        keep = _in_frustum(cols, camera)
+        cols = [c[keep] for c in cols]
+    return np.stack(cols, axis=1).astype(np.float32)
+
+
+def _window_points(scan: np.ndarray, T: np.ndarray, config: BevConfig) -> list[np.ndarray]:
+    """The float64 x, y, z of ``crop_window(transform(T, scan[:, :3]), config)``, the same numbers with less
+    work: the forward coordinate first, for every point, and the other two only for the points inside the
+    window's depth range (about 2 in 5 of a 360 deg scan)."""
+    s = np.asarray(scan)
+    cols = [np.asarray(s[:, k], dtype=np.float64) for k in range(3)]
+    T = np.asarray(T, dtype=np.float64)
+    y = _coordinate(T, 1, cols)
+    near = np.flatnonzero((y >= config.y_min) & (y < config.y_max))
+    sub = [c[near] for c in cols]
+    x, z = _coordinate(T, 0, sub), _coordinate(T, 2, sub)
+    keep = np.flatnonzero((x >= config.x_min) & (x < config.x_max) & (z >= config.z_min) & (z < config.z_max))
+    return [x[keep], y[near[keep]], z[keep]]

@@ -373,3 +373,12 @@ def test_shards_are_contiguous_and_cover_the_frames():
     assert shard_frames([3, 4], 8) == [[3], [4]]
     with pytest.raises(ConfigError, match='shards'):
         shard_frames([1], 0)
+
+
+def test_default_shards_keep_every_actor_busy_and_stay_small():
+    from i2p_rec_core.jobs.ray_build import MAX_SHARD, default_shards
+
+    assert default_shards(204, 2) == 8  # 4 a CPU
+    assert default_shards(3, 2) == 3  # never more shards than frames
+    assert default_shards(1_000_000, 16) * MAX_SHARD >= 1_000_000  # none over MAX_SHARD frames
+    assert default_shards(1_000_000, 16) == -(-1_000_000 // MAX_SHARD)

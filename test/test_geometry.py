@@ -191,6 +191,32 @@ def test_lidar_points_frustum_inside_image(kitti_seq):
         lidar_points(scan, calib.T_bev_velo, cfg, None, crop='frustum')
 
 
+def test_lidar_points_are_the_crops_of_the_transformed_scan(kitti_seq):
+    """lidar_points computes only the coordinates its crops need; the result is the plain formula's, bit for bit:
+    every scan point transformed, then the window crop, then the frustum crop (a view turned round included)."""
+    from i2p_rec_core.cloud import bev_view_transform, crop_frustum, crop_window, transform
+
+    calib, cfg = kitti_seq.calib, BevConfig()
+    for frame in (0, 30):
+        scan = kitti_seq.frames[frame].read_scan()
+        for T in (calib.T_bev_velo, bev_view_transform(np.pi, 3.5) @ calib.T_bev_velo):
+            R, t = T[:3, :3], T[:3, 3]
+            p = scan[:, :3].astype(np.float64)
+            full = p[:, 0:1] * R[:, 0] + p[:, 1:2] * R[:, 1] + p[:, 2:3] * R[:, 2] + t
+            assert np.array_equal(transform(T, scan[:, :3]), full)
+            window = crop_window(full, cfg)
+            assert np.array_equal(lidar_points(scan, T, cfg, crop='window'), window.astype(np.float32))
+            cam = transform(np.linalg.inv(calib.camera.T_bev_cam), window)
+            z = cam[:, 2]
+            with np.errstate(divide='ignore', invalid='ignore'):
+                u = calib.camera.fx * cam[:, 0] / z + calib.camera.cx
+                v = calib.camera.fy * cam[:, 1] / z + calib.camera.cy
+            inside = (z > 0.1) & (u >= 0) & (u < calib.camera.width) & (v >= 0) & (v < calib.camera.height)
+            frustum = lidar_points(scan, T, cfg, calib.camera)
+            assert len(frustum) > 1000 and np.array_equal(frustum, window[inside].astype(np.float32))
+            assert np.array_equal(crop_frustum(window, calib.camera), window[inside])
+
+
 def test_cli_depth_eval_and_bev(tmp_path, kitti_dir):
     from i2p_rec_core.jobs.cli import main
 

@@ -1,9 +1,12 @@
 """``build-map --engine ray``: the map's scans described in shards by Ray tasks, the map written as the serial
 build writes it.
 
-The frames are cut into contiguous shards; one Ray actor a CPU (holding the describer and the sequence reader)
-reads each of its shards' LiDAR scans, projects their views and describes them
-(:func:`~i2p_rec_core.mapping.describe_scans`, one torch thread an actor); the driver puts the shards'
+The frames are cut into contiguous shards (at most 256 frames, at least 4 a CPU); one Ray actor a CPU (holding
+the describer and the sequence reader) reads a shard's LiDAR scans, projects their views and describes them
+(:func:`~i2p_rec_core.mapping.describe_scans`, one torch thread an actor), two shards in flight an actor, the next
+one handed to whichever actor finishes. Until the first actor answers (they start a Python process each and
+import torch: about a second), the driver describes shards from the end of the list itself, when it can read the
+sequence. The driver puts the shards'
 rows back in frame order and writes the map with :func:`~i2p_rec_core.mapping.write_scan_rows`, the writer of the
 serial build (PCA, views, BEVs, skipped scans alike). Without ``address`` Ray starts on this machine with its
 cores, on the loopback address, no dashboard; with one (``ray://HOST:10001`` or ``HOST:6379``) the tasks run on
@@ -13,14 +16,27 @@ in Ray's object store, so no model file need be copied.
 
 from __future__ import annotations
 
+import math
 import os
+from collections import deque
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import ConfigError
 
-__all__ = ['ray_build_map', 'ray_describe', 'shard_frames']
+__all__ = ['default_shards', 'ray_build_map', 'ray_describe', 'ray_session', 'shard_frames']
+
+
+#: the largest shard a default cut makes (frames): small enough to keep every actor busy to the end
+MAX_SHARD = 256
+
+
+def default_shards(frames: int, cpus: int) -> int:
+    """Shards of a default cut: 4 a CPU, more when a shard would exceed :data:`MAX_SHARD` frames."""
+    return max(1, min(frames, max(4 * cpus, math.ceil(frames / MAX_SHARD))))
 
 
 def shard_frames(frames: list[int], shards: int) -> list[list[int]]:
@@ -63,13 +79,34 @@ def ray_build_map(
 
     Args:
         address: a Ray cluster to run on; None = start Ray on this machine (stopped again after).
-        shards: pieces the frames are cut into (default: 2 per CPU Ray reports); one actor a CPU describes them.
+        shards: pieces the frames are cut into (default: :func:`default_shards`); one actor a CPU describes them.
     """
     from ..mapping import write_scan_rows
 
     parts = ray_describe(root, sequence, frames, describer, views=views, crop=crop, address=address, shards=shards,
                          batch_size=batch_size, store_bevs=store_bevs, progress=progress)
     return write_scan_rows(parts, describer.identity(), out_dir, crop=crop, **write_options)
+
+
+@contextmanager
+def ray_session(address: str | None = None) -> Iterator[None]:
+    """Ray for the block: joined at ``address`` (a cluster), else started on this machine with its cores, on the
+    loopback address, no dashboard; stopped after only if started here. A no-op when Ray is already running, so a
+    build of several sequences starts Ray once."""
+    import ray
+
+    if ray.is_initialized():
+        yield
+        return
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:
+        ray.init(num_cpus=os.cpu_count() or 1, include_dashboard=False, _node_ip_address='127.0.0.1',
+                 log_to_driver=False, configure_logging=False)
+    try:
+        yield
+    finally:
+        ray.shutdown()
 
 
 def ray_describe(
@@ -82,32 +119,31 @@ def ray_describe(
     import ray
     from tqdm import tqdm
 
-    started = False
-    if not ray.is_initialized():
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=os.cpu_count() or 1, include_dashboard=False, _node_ip_address='127.0.0.1',
-                     log_to_driver=False, configure_logging=False)
-        started = True
-    try:
+    with ray_session(address):
         cpus = max(1, int(ray.cluster_resources().get('CPU', 1)))
-        pieces = shard_frames(frames, shards or 2 * cpus)
+        pieces = shard_frames(frames, shards or default_shards(len(frames), cpus))
         actor = ray.remote(num_cpus=1)(_ShardWorker)
         describer_ref = ray.put(describer)
         workers = [actor.remote(str(root), sequence, describer_ref, views, str(crop), batch_size, store_bevs)
                    for _ in range(min(cpus, len(pieces)))]
-        refs = [workers[i % len(workers)].describe.remote(piece) for i, piece in enumerate(pieces)]
-        order = {ref: i for i, ref in enumerate(refs)}
-        parts: list = [None] * len(refs)
-        pending = list(refs)
+        todo = deque(range(len(pieces)))  # shard indices not yet handed out, in frame order
+        parts: list = [None] * len(pieces)
+        owner: dict = {}  # in-flight ref -> (shard, worker)
+
+        def hand_out(w) -> None:
+            i = todo.popleft()
+            owner[w.describe.remote(pieces[i])] = (i, w)
+
+        for _ in range(2):
+            for w in workers:
+                if todo:
+                    hand_out(w)
         with tqdm(total=len(frames), desc=f'build-map {sequence} (ray)', unit='scan', disable=not progress) as bar:
-            while pending:
-                done, pending = ray.wait(pending, num_returns=1)
-                i = order[done[0]]
+            while owner:
+                done, _ = ray.wait(list(owner), num_returns=1)
+                i, w = owner.pop(done[0])
                 parts[i] = ray.get(done[0])
                 bar.update(len(pieces[i]))
-    finally:
-        if started:
-            ray.shutdown()
+                if todo:
+                    hand_out(w)
     return parts

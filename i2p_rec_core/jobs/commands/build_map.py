@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 from pathlib import Path
 
@@ -38,8 +39,9 @@ of views (2x by default); --views 1 gives the paper's map of the camera's cone a
 serial build (descriptors equal to 1e-5): on this machine by default (Ray started on the loopback
 address with the machine's cores, stopped after), or on a cluster with --address (ray://HOST:10001 or
 HOST:6379; every machine must see --kitti-root at the same path; the describer is shipped to the
-workers by Ray). Maps of several sequences: build each (--pca-from the first when using PCA) and join
-them with i2p-rec map-merge.
+workers by Ray; Ray pays from about a thousand scans on 2 cores: docs/model_and_map.md). Maps of several
+drives: --sequence 70,71 (drives that declare a common frame, one Ray start for all), or build each
+(--pca-from the first when using PCA) and join them with i2p-rec map-merge.
 
 --index: a map of 50,000 rows or more gets a persisted FAISS index (i2p-rec map-index; auto), searched
 by localize, evaluate, replay and place_node; below that the exact search is the fastest and none is
@@ -81,7 +83,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--address', default=None,
                    help='--engine ray: the Ray cluster to run on (default: start Ray on this machine)')
     p.add_argument('--shards', type=int, default=None,
-                   help='--engine ray: pieces the frames are cut into (default: 2 per CPU)')
+                   help='--engine ray: pieces the frames are cut into (default: 4 a CPU, none over 256 frames)')
     p.add_argument('--pca-from', type=Path, default=None, metavar='MAP',
                    help="apply that map's PCA-whitening instead of fitting one, so the two maps can be merged "
                         '(i2p-rec map-merge); the map must be of the same describer')
@@ -196,17 +198,37 @@ def _run_bags(args: argparse.Namespace) -> int:
     return 0
 
 
+def _describe_sequence(args: argparse.Namespace, s, frames: list[int], T, describer, views):
+    """The described scans of one sequence's frames, posed into the first sequence's frame by ``T``."""
+    from tqdm import tqdm
+
+    from ...mapping import ScanRows, describe_scans, kitti_map_scans
+
+    if args.engine == 'ray':
+        from ..ray_build import ray_describe
+
+        rows = ScanRows.concat(ray_describe(
+            args.kitti_root, s.sequence, frames, describer, views=views, crop=args.crop, address=args.address,
+            shards=args.shards, batch_size=args.batch_size, store_bevs=not args.no_bevs))
+    else:
+        scans = kitti_map_scans(s, frames, describer.bev_config, args.crop, workers=args.workers, views=views)
+        rows = describe_scans(tqdm(scans, total=len(frames) * len(views), desc=f'build-map {s.sequence}',
+                                   unit='view', disable=None),
+                              describer, batch_size=args.batch_size, store_bevs=not args.no_bevs)
+    rows.poses = T @ rows.poses
+    return rows
+
+
 def run(args: argparse.Namespace) -> int:
     import sys
     import time
 
     import numpy as np
-    from tqdm import tqdm
 
     from ...datasets.kitti import KittiOdometry, parse_frames
     from ...errors import ConfigError, DatabaseError
     from ...map import MapDatabase, is_map_dir
-    from ...mapping import DEFAULT_VIEWS, ScanRows, describe_scans, kitti_map_scans, parse_views, write_scan_rows
+    from ...mapping import DEFAULT_VIEWS, parse_views, write_scan_rows
     from ...model.checkpoint import load_describer
 
     if args.out.exists() and not args.overwrite:
@@ -257,20 +279,15 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(msg)
     t0 = time.perf_counter()
     parts = []
-    for s, frames, T in zip(seqs, frame_lists, to_first):
-        if args.engine == 'ray':
-            from ..ray_build import ray_describe
+    if args.engine == 'ray':
+        from ..ray_build import ray_session
 
-            rows = ScanRows.concat(ray_describe(
-                args.kitti_root, s.sequence, frames, describer, views=views, crop=args.crop, address=args.address,
-                shards=args.shards, batch_size=args.batch_size, store_bevs=not args.no_bevs))
-        else:
-            scans = kitti_map_scans(s, frames, describer.bev_config, args.crop, workers=args.workers, views=views)
-            rows = describe_scans(tqdm(scans, total=len(frames) * len(views), desc=f'build-map {s.sequence}',
-                                       unit='view', disable=None),
-                                  describer, batch_size=args.batch_size, store_bevs=not args.no_bevs)
-        rows.poses = T @ rows.poses
-        parts.append(rows)
+        session = ray_session(args.address)  # one Ray for all the sequences
+    else:
+        session = contextlib.nullcontext()
+    with session:
+        parts = [_describe_sequence(args, s, frames, T, describer, views)
+                 for s, frames, T in zip(seqs, frame_lists, to_first)]
     sources = records if len(seqs) > 1 else None  # each row keeps its sequence
     out = write_scan_rows(parts, describer.identity(), args.out, pca_dim=pca_dim, whiten=not args.no_whiten,
                           dtype='float16' if args.float16 else 'float32', crop=args.crop, source=source,
