@@ -100,6 +100,7 @@ class DepthTrainConfig:
     zoom_max: float = 1.35
     flip: bool = True
     jitter: float = 1.0  # 0 = no photometric augmentation, 1 = the documented ranges
+    augment: str = 'default'  # 'heavy' adds heavy_augment (exposure, shadows, blur, JPEG, ...) after the jitter
     silog_lambda: float = 0.85
     structure_weight: float = 1.0  # loss weight of pixels off the road plane (walls, cars, trees) vs road ones
     camera_height: float = 1.65  # metres above the road (KITTI, and the synthetic towns): finds the road pixels
@@ -113,6 +114,9 @@ class DepthTrainConfig:
     init: str = ''  # mono depth checkpoint to start from (fine-tuning); '' = a fresh network
 
     def __post_init__(self) -> None:
+        if self.augment not in AUGMENT:
+            msg = f'augment must be one of {AUGMENT}, got {self.augment!r}'
+            raise ConfigError(msg)
         if self.supervision not in SUPERVISION:
             msg = f'supervision must be one of {SUPERVISION}, got {self.supervision!r}'
             raise ConfigError(msg)
@@ -332,8 +336,9 @@ def depth_metrics(est: np.ndarray, truth: np.ndarray) -> dict:
 # --------------------------------------------------------------------------- batches
 
 
-def _jitter(img: np.ndarray, rng: np.random.Generator, strength: float) -> np.ndarray:
-    """Photometric augmentation of uint8 [h, w, 3] -> float32 [h, w, 3] in [0, 1]."""
+def _jitter(img: np.ndarray, rng: np.random.Generator, strength: float, heavy: bool = False) -> np.ndarray:
+    """Photometric augmentation of uint8 [h, w, 3] -> float32 [h, w, 3] in [0, 1]; ``heavy`` adds
+    :func:`heavy_augment` after it (drawing from ``rng`` only then, so a default run's draws are unchanged)."""
     x = img.astype(np.float32) / 255.0
     if strength <= 0:
         return x
@@ -348,7 +353,48 @@ def _jitter(img: np.ndarray, rng: np.random.Generator, strength: float) -> np.nd
     if rng.random() < 0.5 * s:
         x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.3, 1.0)))
     x = x + rng.normal(0, 0.02 * s, x.shape).astype(np.float32)  # sensor noise
-    return np.clip(x, 0.0, 1.0)
+    x = np.clip(x, 0.0, 1.0)
+    return heavy_augment(x, rng) if heavy else x
+
+
+#: the kinds of ``DepthTrainConfig.augment``
+AUGMENT = ('default', 'heavy')
+
+
+def heavy_augment(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """What a real camera does to an image and the renderer does not, on float32 [h, w, 3] in [0, 1]: exposure
+    (a stop either way), colour temperature, vignetting, a cast shadow (a dark soft-edged band across the lower
+    image), motion blur, signal-dependent noise and JPEG compression, each drawn from ``rng``."""
+    h, w = x.shape[:2]
+    x = x * np.float32(2.0 ** rng.uniform(-1.0, 1.0))  # exposure
+    t = rng.uniform(-0.15, 0.15)
+    x = x * np.asarray([1 + t, 1.0, 1 - t], np.float32)  # colour temperature (RGB)
+    if rng.random() < 0.5:  # vignetting
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
+        x = x * (1 - np.float32(rng.uniform(0.1, 0.4)) * r2 / 2)[..., None]
+    if rng.random() < 0.5:  # a cast shadow: the band between two random lines across the lower half
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        top = rng.uniform(0.4, 1.0, 2) * h  # the upper edge's rows at the left and right borders
+        bottom = top + rng.uniform(0.05, 0.3, 2) * h
+        inside = (yy >= top[0] + (top[1] - top[0]) * xx / w) & (yy <= bottom[0] + (bottom[1] - bottom[0]) * xx / w)
+        shade = cv2.GaussianBlur(inside.astype(np.float32), (0, 0), float(rng.uniform(1.0, 4.0)))
+        x = x * (1 - np.float32(rng.uniform(0.3, 0.6)) * shade)[..., None]
+    if rng.random() < 0.3:  # motion blur along a random direction
+        n = int(rng.integers(3, 8))
+        k = np.zeros((n, n), np.float32)
+        k[n // 2] = 1.0 / n
+        rot = cv2.getRotationMatrix2D(((n - 1) / 2, (n - 1) / 2), float(rng.uniform(0, 180)), 1.0)
+        k = cv2.warpAffine(k, rot, (n, n))
+        x = cv2.filter2D(x, -1, k / max(float(k.sum()), 1e-6))
+    x = np.clip(x, 0.0, 1.0)
+    x = x + np.sqrt(x * np.float32(rng.uniform(0.0, 0.004)) + 1e-6) * rng.standard_normal(x.shape).astype(np.float32)
+    x = np.clip(x, 0.0, 1.0)
+    if rng.random() < 0.5:  # JPEG (OpenCV's codec takes BGR)
+        bgr = cv2.cvtColor((x * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR)
+        buf = cv2.imencode('.jpg', bgr, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(20, 90))])[1]
+        x = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+    return x
 
 
 def _sample(fr: DepthFrames, i: int, config: DepthTrainConfig, model_config, rng: np.random.Generator | None):
@@ -399,7 +445,8 @@ def _sample(fr: DepthFrames, i: int, config: DepthTrainConfig, model_config, rng
         offset = x0 * sx  # left crop column u' <-> band column u' + offset (pixel centres, same scale)
     img = cv2.resize(img, (out_w, rows), interpolation=cv2.INTER_AREA)
     dep = cv2.resize(dep, (out_w, rows), interpolation=cv2.INTER_NEAREST)
-    x = _jitter(img, rng, config.jitter) if rng is not None else img.astype(np.float32) / 255.0
+    x = (_jitter(img, rng, config.jitter, config.augment == 'heavy') if rng is not None
+         else img.astype(np.float32) / 255.0)
     rays = ray_planes(crop_cam, out_w, rows, flip=flip)
     weight = np.ones((1, rows, out_w), np.float32)
     if config.structure_weight != 1.0:

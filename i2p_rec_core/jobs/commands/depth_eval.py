@@ -36,6 +36,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f'{DEPTH_SPEC_HELP}, or oracle (LiDAR itself, a sanity check); default: %(default)s')
     p.add_argument('--camera-height', type=float, default=None,
                    help='metres above the road, for relative models with ground alignment (default: the sidecar\'s)')
+    p.add_argument('--perturb', type=int, default=None, metavar='SEED',
+                   help='degrade each left image as train-depth --augment heavy does (drawn from SEED and the '
+                        'frame index, so runs compare): how a depth source holds up under camera effects the '
+                        'renderer lacks (default: the images as they are)')
     add_odometry_noise_argument(p)
     p.add_argument('--json', default='-', help="output path, or - for stdout (default: %(default)s)")
 
@@ -51,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
     from ...depth import OracleDepth, build_depth, project_points
     from ..depth_eval import depth_errors, summarise
     from ..evaluate import MotionFeed
+    from ..train_depth import _jitter
 
     seq = KittiOdometry(args.kitti_root, args.sequence)
     calib = seq.calib
@@ -63,6 +68,9 @@ def run(args: argparse.Namespace) -> int:
     ests, truths, n_truth, times, sources = [], [], 0, [], {}
     for i, frame in enumerate(tqdm(frames, desc='depth-eval', unit='frame', disable=None)):
         left, right = seq.read_pair(frame)
+        if args.perturb is not None:
+            rng = np.random.default_rng([args.perturb, frame.index])
+            left = (_jitter(left, rng, 1.0, heavy=True) * 255 + 0.5).astype(np.uint8)
         points_cam = transform(calib.T_cam_velo, frame.read_scan()[:, :3].astype(np.float64))
         estimator = built or OracleDepth(points_cam)
         pose = feed.pose(i) if motion else None
@@ -79,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
         truths.append(g)
         n_truth += n
     result = {'frames': len(frames), 'depth': args.depth, 'depth_ms': float(np.median(times) * 1000),
-              'sources': sources or None, 'odometry_noise': args.odometry_noise.describe() if motion else None,
+              'sources': sources or None, 'perturb': args.perturb,
+              'odometry_noise': args.odometry_noise.describe() if motion else None,
               **summarise(np.concatenate(ests), np.concatenate(truths), n_truth)}
     write_json(result, args.json)
     return 0

@@ -69,6 +69,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='largest random zoom (focal-length augmentation; default: %(default)s)')
     p.add_argument('--jitter', type=float, default=d.jitter,
                    help='photometric augmentation strength, 0 = off (default: %(default)s)')
+    p.add_argument('--augment', default=d.augment, choices=('default', 'heavy'),
+                   help='heavy: after the jitter, what real cameras do and the renderer does not (exposure, colour '
+                        'temperature, vignetting, cast shadows, motion blur, signal-dependent noise, JPEG), for a '
+                        'network meant for real images (default: %(default)s)')
     p.add_argument('--no-flip', action='store_true', help='no horizontal flips')
     p.add_argument('--structure-weight', type=float, default=d.structure_weight,
                    help='loss weight of pixels off the road plane (walls, cars, trees; default: %(default)s)')
@@ -138,7 +142,8 @@ def run(args: argparse.Namespace) -> int:
     config = DepthTrainConfig(
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_final=args.lr_final, seed=args.seed,
         supervision=args.supervision, crop_width=args.crop_width, zoom_max=args.zoom_max, flip=not args.no_flip,
-        jitter=args.jitter, samples_per_epoch=args.samples_per_epoch, val_frames=args.val_frames, model=model,
+        jitter=args.jitter, augment=args.augment, samples_per_epoch=args.samples_per_epoch,
+        val_frames=args.val_frames, model=model,
         structure_weight=args.structure_weight, camera_height=args.camera_height,
         photometric_weight=args.photometric_weight, smoothness_weight=args.smoothness_weight,
         photometric_automask=not args.no_automask, init=str(args.init) if args.init is not None else '',
