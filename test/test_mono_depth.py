@@ -250,6 +250,39 @@ def test_train_depth_and_depth_eval_commands(tiny_town, tmp_path, capsys):
     assert f'| training-free | {spec} |' in (tmp_path / 'table.md').read_text()
 
 
+def test_heavy_augmentation_degrades_like_a_camera_and_leaves_default_runs_alone(tiny_town):
+    """--augment heavy adds camera effects after the jitter; a default run draws exactly what it drew before."""
+    from i2p_rec_core.datasets.kitti import KittiOdometry
+    from i2p_rec_core.jobs.train_depth import DepthTrainConfig, _jitter, heavy_augment
+
+    img = KittiOdometry(tiny_town, '00').read_pair(KittiOdometry(tiny_town, '00').frames[3])[0]
+    rng = np.random.default_rng(4)
+    a = _jitter(img, rng, 1.0)
+    # heavy = the default draws, then the camera effects from the same generator
+    assert np.array_equal(_jitter(img, np.random.default_rng(4), 1.0, heavy=True), heavy_augment(a, rng))
+    outs = [heavy_augment(a, np.random.default_rng(k)) for k in range(6)]
+    for o in outs:
+        assert o.shape == a.shape and o.dtype == np.float32 and 0.0 <= o.min() and o.max() <= 1.0
+        assert np.abs(o - a).mean() > 0.005  # every draw changes the image (exposure and noise at least)
+    assert np.array_equal(heavy_augment(a, np.random.default_rng(2)), outs[2])  # reproducible from the seed
+    assert len({round(float(o.mean()), 3) for o in outs}) == 6  # and different draw to draw
+    with pytest.raises(ConfigError, match='augment'):
+        DepthTrainConfig(augment='strong')
+
+
+def test_depth_eval_perturb_is_reproducible_and_changes_the_input(kitti_dir, capsys):
+    """depth-eval --perturb SEED degrades the left images frame by frame from the seed: the same seed gives the
+    same figures, the images as they are give others."""
+    args = ['depth-eval', '--kitti-root', str(kitti_dir), '--frames', '0:51:25', '--depth', 'mono-net']
+    figures = []
+    for extra in ([], ['--perturb', '3'], ['--perturb', '3']):
+        assert main([*args, *extra]) == 0
+        r = json.loads(capsys.readouterr().out)
+        figures.append((r['perturb'], r['bands']['10-25']['absrel'], r['valid_fraction']))
+    assert figures[0][0] is None and figures[1] == figures[2] and figures[1][0] == 3
+    assert figures[0][1:] != figures[1][1:]
+
+
 @pytest.mark.skipif(not DEFAULT_DEPTH_MODEL.is_file(), reason='the shipped mono depth model is not built yet')
 def test_shipped_default_loads_and_runs_on_real_kitti(kitti_seq):
     assert DEFAULT_DEPTH_MODEL.stat().st_size <= 20 * 1024 * 1024
