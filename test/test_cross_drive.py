@@ -375,3 +375,49 @@ def merge_maps_cli(tmp_path, a, b):
 
     assert main(['map-merge', str(a.path), str(b.path), '--out', str(tmp_path / 'merged')]) == 0
     return tmp_path / 'merged'
+
+
+def test_cross_drive_pairs_train_the_other_way_against_the_rear_views(drives, kitti_dir, tmp_path):
+    """train --cross-drive QUERIES,MAP: the reverse drive's images are anchors against drive 10's LiDAR views,
+    posed through the town frame; every anchor with a positive gets its positives among the rear views of the
+    map drive; a pair without a common frame is refused by name; the run records its pairs."""
+    from i2p_rec_core.datasets.kitti import KittiOdometry
+    from i2p_rec_core.jobs.cli import main
+    from i2p_rec_core.jobs.train import (
+        DataSpec,
+        TrainConfig,
+        _pool,
+        cross_drive_set,
+        load_frame_set,
+        map_views,
+        triplet_candidates,
+    )
+    from i2p_rec_core.model.checkpoint import load_checkpoint
+
+    q_spec, m_spec = DataSpec.parse(f'{drives}:12:0:300:10'), DataSpec.parse(f'{drives}:10:0:300:5')
+    q = load_frame_set(q_spec, 'oracle', progress=False)
+    m = load_frame_set(m_spec, 'oracle', progress=False)
+    posed = cross_drive_set(q, q_spec, m_spec)
+    seqs = KittiOdometry(drives, '12'), KittiOdometry(drives, '10')
+    assert np.allclose(seqs[1].common_frame.T_common_base0 @ posed.poses,
+                       seqs[0].common_frame.T_common_base0 @ q.poses)  # the same places in the town
+    config = TrainConfig(views=DEFAULT_VIEWS, pos_radius=4.0, neg_radius=15.0)
+    side = map_views(m, m_spec, DEFAULT_VIEWS, progress=False)
+    pos, _ = triplet_candidates(posed, config, side)
+    with_pos = [p for p in pos if len(p)]
+    assert len(with_pos) >= len(pos) // 2  # the route driven back: most frames near a mapped place
+    assert all(np.all(side.view_yaw[p] == np.pi) for p in with_pos)  # heading the other way: the rear views
+    pool = _pool([], config, [(posed, m)])
+    assert len(pool.anchors) == len(with_pos) and pool.revisit_anchors == len(with_pos)
+    assert len(pool.lidar) == len(side.lidar_bev)
+
+    with pytest.raises(ConfigError, match='no common frame'):  # a KITTI drive: its poses start at its own frame
+        cross_drive_set(q, q_spec, DataSpec(kitti_dir, '04'))
+    out = tmp_path / 'run'
+    assert main(['train', '--train', f'{drives}:10:0:300:5', '--cross-drive', f'{q_spec},{m_spec}', '--out', str(out),
+                 '--epochs', '1', '--batch-size', '4', '--triplets-per-epoch', '8', '--pos-radius', '4',
+                 '--neg-radius', '15', '--threads', '2', '--views', DEFAULT_VIEWS, '--depth', 'oracle']) == 0
+    _, meta = load_checkpoint(out / 'model.pt')
+    assert meta['training']['cross_drive'] == [[str(q_spec), str(m_spec)]]
+    assert main(['train', '--train', f'{drives}:10', '--cross-drive', f'{q_spec}', '--out', str(tmp_path / 'bad'),
+                 '--epochs', '1']) == 2

@@ -50,6 +50,7 @@ __all__ = [
     'MapViews',
     'TrainConfig',
     'build_model',
+    'cross_drive_set',
     'describe_frames',
     'lazy_triplet_loss',
     'load_frame_set',
@@ -149,6 +150,8 @@ class TrainConfig:
     #: the LiDAR side's views of each scan (:func:`~i2p_rec_core.mapping.parse_views`), as the map keeps them:
     #: with a rear view, a later pass the other way finds its positive in an earlier pass's rear view
     views: str = '1'
+    #: cross-drive pairs (:func:`cross_drive_set`), recorded as ``QUERIES,MAP`` specs joined by ``;``
+    cross_drive: str = ''
 
     def __post_init__(self) -> None:
         if self.representation not in REPRESENTATIONS:
@@ -511,32 +514,56 @@ class _Pool:
     revisit_anchors: int = 0
 
 
-def _pool(sets: Sequence[FrameSet], config: TrainConfig) -> _Pool:
+def _pool(sets: Sequence[FrameSet], config: TrainConfig,
+          pairs: Sequence[tuple[FrameSet, FrameSet]] = ()) -> _Pool:
+    """The triplet pool: each set's anchors against its own LiDAR (views), then each cross-drive pair's query
+    anchors against its map drive's LiDAR views (anchors without a positive there are left out)."""
     rep = config.representation
     anchors, lidar, pos_all, neg_all, a_offset, offset, revisits = [], [], [], [], 0, 0, 0
-    for fs in sets:
-        side = None if config.views == '1' else map_views(fs, DataSpec.parse(fs.name), config.views,
-                                                          crop=config.crop, num_points=config.num_points)
-        times = fs.times if side is None else side.times
-        pos, neg = triplet_candidates(fs, config, side)
+    sources = [(fs, fs) for fs in sets] + list(pairs)
+    for q, m in sources:
+        own = q is m
+        side = None if own and config.views == '1' else map_views(m, DataSpec.parse(m.name), config.views,
+                                                                    crop=config.crop, num_points=config.num_points)
+        times = m.times if side is None else side.times
+        pos, neg = triplet_candidates(q, config, side)
         for i, (p, n) in enumerate(zip(pos, neg)):
-            if len(n) < config.negatives:
-                continue  # too few far frames to form this anchor's triplet
-            revisits += bool(np.any(np.abs(times[p] - fs.times[i]) > config.val_exclude_s))
+            if len(n) < config.negatives or not len(p):
+                continue  # too few far frames to form this anchor's triplet, or (another drive) no positive
+            # a positive from another pass: a revisit, or any positive of another drive
+            revisits += bool(not own or np.any(np.abs(times[p] - q.times[i]) > config.val_exclude_s))
             anchors.append(a_offset + i)
             pos_all.append(offset + p)
             neg_all.append(offset + n)
-        lidar.append(fs.lidar(rep) if side is None else side.lidar(rep))
+        lidar.append(m.lidar(rep) if side is None else side.lidar(rep))
         offset += len(lidar[-1])
-        a_offset += len(fs)
+        a_offset += len(q)
     if not anchors:
         msg = (f'no anchor has {config.negatives} negatives beyond {config.neg_radius} m: '
                'the training sequences are too short')
         raise DataError(msg)
-    all_anchor_data = np.concatenate([fs.anchors(rep) for fs in sets])
+    all_anchor_data = np.concatenate([q.anchors(rep) for q, _ in sources])
     idx = np.array(anchors)
     return _Pool(anchors=all_anchor_data[idx], lidar=np.concatenate(lidar), positives=pos_all, negatives=neg_all,
                  revisit_anchors=revisits)
+
+
+def cross_drive_set(queries: FrameSet, query_spec: DataSpec, map_spec: DataSpec) -> FrameSet:
+    """``queries`` (a frame set of ``query_spec``) with its poses in the frame of the drive ``map_spec``, through
+    the common frame both sequences declare (a synthetic town's); ConfigError when they declare none or
+    different ones."""
+    from dataclasses import replace
+
+    from ..datasets.kitti import KittiOdometry
+
+    a, b = KittiOdometry(query_spec.root, query_spec.sequence), KittiOdometry(map_spec.root, map_spec.sequence)
+    fa, fb = a.common_frame, b.common_frame
+    if fa is None or fb is None or fa.name != fb.name:
+        names = (None if fa is None else fa.name, None if fb is None else fb.name)
+        msg = (f'--cross-drive {query_spec},{map_spec}: the two drives share no common frame (theirs: {names[0]!r}, '
+               f'{names[1]!r}); pairs need two drives of one place, e.g. synth --route-seed')
+        raise ConfigError(msg)
+    return replace(queries, poses=fa.into(fb) @ queries.poses)
 
 
 def _batch_negatives(idx: np.ndarray, pos: list[np.ndarray], pool: _Pool, config: TrainConfig,
@@ -608,9 +635,12 @@ def train(
     resume: bool = False,
     log: Callable[[str], None] = print,
     progress: bool = True,
+    cross_pairs: Sequence[tuple[FrameSet, FrameSet]] = (),
 ) -> Path:
     """Train, checkpointing every epoch; returns the path of ``model.pt``.
 
+    ``cross_pairs``: (queries, map) frame sets of two drives of one place, the queries posed in the map drive's
+    frame (:func:`cross_drive_set`): the queries' images are anchors against the map drive's LiDAR views.
     ``resume`` continues from ``out_dir/train_state.pt`` exactly (model, optimizer, RNG states, history):
     a run of E epochs and a run of k epochs resumed to E give the same weights.
     """
@@ -621,7 +651,7 @@ def train(
     out_dir.mkdir(parents=True, exist_ok=True)
     state_path = out_dir / 'train_state.pt'
     rep = config.representation
-    pool = _pool(train_sets, config)
+    pool = _pool(train_sets, config, cross_pairs)
     rng = np.random.default_rng(config.seed)
     history: list[dict] = []
     best = -1.0
@@ -631,7 +661,7 @@ def train(
             msg = f'{state_path}: nothing to resume (no training state in {out_dir})'
             raise ModelError(msg)
         st = _load_state(state_path)
-        saved = {'views': '1', **st['config']}  # a run started before views existed had one view
+        saved = {'views': '1', 'cross_drive': '', **st['config']}  # runs from before these options
         if saved != config.run_key():
             diff = {k: (saved.get(k), v) for k, v in config.run_key().items() if saved.get(k) != v}
             msg = f'{state_path}: the run was started with other settings (saved vs now): {diff}'
@@ -717,6 +747,7 @@ def train(
         }
         history.append(record)
         extra = {'training': {'config': asdict(config), 'epoch': epoch + 1, 'data': [fs.name for fs in train_sets],
+                              'cross_drive': [[q.name, m.name] for q, m in cross_pairs],
                               'val': record['val_recall@1'], 'val_revisit': record['val_revisit_recall@1'],
                               'init_hash': init_hash}}
         is_best = not math.isnan(score) and score > best

@@ -50,6 +50,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--margin', type=float, default=d.margin, help='triplet margin m (default: %(default)s)')
     p.add_argument('--pos-radius', type=float, default=d.pos_radius, help='positive radius m (default: %(default)s)')
     p.add_argument('--neg-radius', type=float, default=d.neg_radius, help='negative radius m (default: %(default)s)')
+    p.add_argument('--cross-drive', action='append', default=[], metavar='QUERIES,MAP',
+                   help='a pair of data specs of two drives of one place (a synthetic town: synth --route-seed, '
+                        '--reverse): the first drive\'s images are anchors against the second\'s LiDAR (with '
+                        '--views), positives by their poses in the town frame; other parked cars, and a drive the '
+                        'other way meets the rear views at every frame (repeatable)')
     p.add_argument('--views', default=d.views,
                    help="the LiDAR side's views of each scan, as build-map --views (1 = the camera's view only, "
                         "as before; 0,180:3.5 = the map's default: a later pass the other way is trained against an "
@@ -90,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from ...errors import ConfigError
-    from ..train import DataSpec, TrainConfig, load_frame_set, train
+    from ..train import DataSpec, TrainConfig, cross_drive_set, load_frame_set, train
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -101,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
         lr=args.lr, margin=args.margin, pos_radius=args.pos_radius, neg_radius=args.neg_radius,
         hard_after=args.hard_after, triplets_per_epoch=args.triplets_per_epoch, seed=args.seed,
         num_points=args.num_points, init=str(args.init) if args.init else '',
-        val_exclude_s=args.val_exclude_seconds, views=str(args.views),
+        val_exclude_s=args.val_exclude_seconds, views=str(args.views), cross_drive=';'.join(args.cross_drive),
     )
     model_config = {}
     if args.coords:
@@ -120,7 +125,17 @@ def run(args: argparse.Namespace) -> int:
                                  cache_dir=cache) for s in args.train]
     val_sets = [load_frame_set(DataSpec.parse(s), config.depth, crop=config.crop, num_points=config.num_points,
                                cache_dir=cache) for s in args.val]
+    pairs = []
+    for spec in args.cross_drive:
+        parts = spec.split(',')
+        if len(parts) != 2:
+            msg = f'--cross-drive {spec!r}: expected QUERIES,MAP (two data specs)'
+            raise ConfigError(msg)
+        q_spec, m_spec = DataSpec.parse(parts[0]), DataSpec.parse(parts[1])
+        q, m = (load_frame_set(x, config.depth, crop=config.crop, num_points=config.num_points, cache_dir=cache)
+                for x in (q_spec, m_spec))
+        pairs.append((cross_drive_set(q, q_spec, m_spec), m))
     path = train(train_sets, val_sets, args.out, config, model_config=model_config or None,
-                 resume=args.resume)
+                 resume=args.resume, cross_pairs=pairs)
     print(f'wrote {path}')
     return 0
