@@ -4,10 +4,8 @@ build writes it.
 The frames are cut into contiguous shards (at most 256 frames, at least 4 a CPU); one Ray actor a CPU (holding
 the describer and the sequence reader) reads a shard's LiDAR scans, projects their views and describes them
 (:func:`~i2p_rec_core.mapping.describe_scans`, one torch thread an actor), two shards in flight an actor, the next
-one handed to whichever actor finishes. Until the first actor answers (they start a Python process each and
-import torch: about a second), the driver describes shards from the end of the list itself, when it can read the
-sequence. The driver puts the shards'
-rows back in frame order and writes the map with :func:`~i2p_rec_core.mapping.write_scan_rows`, the writer of the
+one handed to whichever actor finishes (a slow machine holds up no one). The driver puts the shards' rows back
+in frame order and writes the map with :func:`~i2p_rec_core.mapping.write_scan_rows`, the writer of the
 serial build (PCA, views, BEVs, skipped scans alike). Without ``address`` Ray starts on this machine with its
 cores, on the loopback address, no dashboard; with one (``ray://HOST:10001`` or ``HOST:6379``) the tasks run on
 that cluster, whose machines must see the dataset at the same path. The describer travels to the workers
