@@ -98,7 +98,7 @@ def test_shipped_files_load_and_keep_their_weights_hashes(tmp_path):
     model, extra = load_checkpoint(DEFAULT_MODEL_PATH)
     save_checkpoint(tmp_path / 'again.pt', model, extra)
     again, _ = load_checkpoint(tmp_path / 'again.pt')
-    assert weights_hash(again) == weights_hash(model) and weights_hash(model).startswith('798f516a169d')
+    assert weights_hash(again) == weights_hash(model) and weights_hash(model).startswith('751dff4035f2')
     depth, extra = load_mono_depth(DEFAULT_DEPTH_MODEL)
     save_mono_depth(tmp_path / 'depth.pt', depth, extra)
     assert mono_weights_hash(load_mono_depth(tmp_path / 'depth.pt')[0]) == mono_weights_hash(depth)

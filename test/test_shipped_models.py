@@ -62,11 +62,11 @@ FUSED = DEFAULT_MODEL_PATH.parent / 'i2p_fused_bev.pt'
 MONO_FUSED = DEFAULT_MODEL_PATH.parent / 'i2p_mono_fused_bev.pt'
 
 
-# The stereo default v6 and the mono describer v4 (trained on motion-stereo BEVs) were fused at the weight their
+# The stereo default v7 and the mono describer v4 (trained on motion-stereo BEVs) were fused at the weight their
 # rules fixed beforehand (0.7); their networks are not shipped alone (i2p_synth_bev.pt stays the v4 network both
 # were fine-tuned from).
 @pytest.mark.parametrize(('path', 'network', 'weight', 'depth', 'hashes', 'tried'), [
-    (FUSED, None, 0.7, 'sgbm', ('798f516a169d', '980553cbb821'), [0.7]),
+    (FUSED, None, 0.7, 'sgbm', ('751dff4035f2', '731946a5f84d'), [0.7]),
     (MONO_FUSED, None, 0.7, 'mono', ('d8ebe9bdb179', '5d6b820449e5'), [0.7]),
 ])
 def test_shipped_fused_models_are_their_networks_with_the_validated_grid(path, network, weight, depth, hashes,
@@ -127,7 +127,7 @@ def test_the_default_describer_is_the_fused_model():
 
     assert DEFAULT_MODEL_PATH == FUSED and default_describer_name() == str(FUSED)
     model = load_describer('default')
-    assert model.kind == 'netvlad' and weights_hash(model).startswith('798f516a169d')
+    assert model.kind == 'netvlad' and weights_hash(model).startswith('751dff4035f2')
     assert model.config.grid == 32 and model.config.grid_weight == 0.7
 
 

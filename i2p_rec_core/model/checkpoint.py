@@ -27,7 +27,7 @@ __all__ = [
     'save_checkpoint',
 ]
 
-#: the default describer: the fused v6 network (MODEL_CARD.md); were the file missing (a stripped
+#: the default describer: the fused v7 network (MODEL_CARD.md); were the file missing (a stripped
 #: install), the default would fall back to the training-free describer
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent.parent / 'data' / 'i2p_fused_bev.pt'
 TRAINING_FREE = 'training-free'
