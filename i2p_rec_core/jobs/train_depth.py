@@ -29,7 +29,8 @@ Augmentation teaches the focal-length handling and narrows the sim-to-real gap: 
 (``zoom``: a crop of 1/s of the image resized to the working size is what a camera with an s-times
 longer focal length sees, and its target is rescaled to the canonical focal length), horizontal flips
 (the ray planes flip with the image), and photometric jitter (brightness, contrast, saturation, gamma,
-per-channel gain, noise). Training crops are ``crop_width`` columns of the working resolution (the
+per-channel gain, noise); ``augment='heavy'`` adds :func:`heavy_augment` after it. Training crops are
+``crop_width`` columns of the working resolution (the
 network is fully convolutional; the ray planes tell it where the crop lies).
 
 Optional stereo photometric self-supervision (``photometric_weight > 0``, off by default): for every

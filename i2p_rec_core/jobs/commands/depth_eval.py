@@ -19,10 +19,11 @@ torchscript:PATH / onnx:PATH (a model of your own with its sidecar, docs/depth_b
 oracle (the LiDAR itself, a sanity check).
 
 Output JSON:
-  {"frames": n, "depth": "sgbm", "depth_ms": t, "valid_fraction": f, "sources": {...},
+  {"frames": n, "depth": "sgbm", "depth_ms": t, "valid_fraction": f, "sources": {...}, "perturb": null,
    "bands": {"0-10": {"median_absrel": x, "absrel": x, "rmse": x, "delta1": x, "n": k},
              "10-25": {...}, "25-50": {...}}}
-valid_fraction is the share of projected LiDAR points where the source gave a depth; depth_ms
+perturb is --perturb's seed (null: the images as they are); valid_fraction is the share of
+projected LiDAR points where the source gave a depth; depth_ms
 the median time of one estimate; sources (mono, motion) how many frames each way got their depth
 (motion, fallback, none).
 """

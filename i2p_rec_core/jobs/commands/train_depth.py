@@ -18,8 +18,9 @@ Supervision (--supervision): dense = the sequence's depth_2/ ground truth (synth
 sequence's poses (poses/SEQ.txt: your robot's odometry; no LiDAR, stereo or labels needed: the recipe to
 adapt the network to your own mono camera, docs/depth_backends.md). Loss: scale-invariant log loss (lambda 0.85) at all
 scales, pixels off the road plane weighted by --structure-weight, + validity BCE; augmentation:
-random zoom crops (focal-length change), flips, photometric jitter. Frames are read once into
---cache-dir (npz).
+random zoom crops (focal-length change), flips, photometric jitter, and with --augment heavy the
+effects of a real camera the renderer lacks (exposure, colour temperature, vignetting, cast shadows,
+motion blur, noise, JPEG; measured: DEPTH_MODEL_CARD.md). Frames are read once into --cache-dir (npz).
 
 Stereo photometric self-supervision (off by default): --photometric-weight W > 0 also reads the
 right images (image_3/, KITTI layout) of every training sequence that has them, warps the right
