@@ -4,6 +4,8 @@ views per 360 deg scan (a street driven the other way is recognised, and the ans
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -368,8 +370,11 @@ def test_one_map_of_several_drives_of_a_town(drives, tmp_path):
     merged = MapDatabase.load(merge_maps_cli(tmp_path, a, b))
     assert np.allclose(merged.poses, both.poses, atol=1e-9)
     assert main([*common, '--sequence', '10,11', '--frames', '0:10', '--out', str(tmp_path / 'x')]) == 2
-    # The Ray engine writes the same map of the two drives.
-    assert main([*common, '--sequence', '10,11', '--engine', 'ray', '--out', str(tmp_path / 'ray')]) == 0
+    # The Ray engine writes the same map of the two drives (in a process of its own, as test_city_map runs Ray).
+    r = subprocess.run([sys.executable, '-m', 'i2p_rec_core.jobs.cli', *common, '--sequence',
+                        '10,11', '--engine', 'ray', '--out', str(tmp_path / 'ray')], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
     ray_map = MapDatabase.load(tmp_path / 'ray')
     assert np.abs(np.asarray(ray_map.descriptors) - np.asarray(both.descriptors)).max() <= 1e-5
     assert np.array_equal(ray_map.poses, both.poses) and np.array_equal(ray_map.sources, both.sources)
