@@ -218,7 +218,7 @@ def lidar_points(
 def _window_points(scan: np.ndarray, T: np.ndarray, config: BevConfig) -> list[np.ndarray]:
     """The float64 x, y, z of ``crop_window(transform(T, scan[:, :3]), config)``, the same numbers with less
     work: the forward coordinate first, for every point, and the other two only for the points inside the
-    window's depth range (about 2 in 5 of a 360 deg scan)."""
+    window's depth range (about half of a 360 deg scan)."""
     s = np.asarray(scan)
     cols = [np.asarray(s[:, k], dtype=np.float64) for k in range(3)]
     T = np.asarray(T, dtype=np.float64)

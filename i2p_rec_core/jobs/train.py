@@ -521,10 +521,15 @@ def _pool(sets: Sequence[FrameSet], config: TrainConfig,
     rep = config.representation
     anchors, lidar, pos_all, neg_all, a_offset, offset, revisits = [], [], [], [], 0, 0, 0
     sources = [(fs, fs) for fs in sets] + list(pairs)
+    sides: dict[str, MapViews] = {}  # each map drive's views projected once, however many pairs it is in
     for q, m in sources:
         own = q is m
-        side = None if own and config.views == '1' else map_views(m, DataSpec.parse(m.name), config.views,
-                                                                    crop=config.crop, num_points=config.num_points)
+        side = None
+        if not own or config.views != '1':
+            if m.name not in sides:
+                sides[m.name] = map_views(m, DataSpec.parse(m.name), config.views, crop=config.crop,
+                                          num_points=config.num_points)
+            side = sides[m.name]
         times = m.times if side is None else side.times
         pos, neg = triplet_candidates(q, config, side)
         for i, (p, n) in enumerate(zip(pos, neg)):

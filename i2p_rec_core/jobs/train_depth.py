@@ -72,7 +72,9 @@ if TYPE_CHECKING:
 __all__ = [
     'DepthFrames',
     'DepthTrainConfig',
+    'degrade',
     'depth_metrics',
+    'heavy_augment',
     'load_depth_frames',
     'silog_loss',
     'train_depth',
@@ -358,6 +360,12 @@ def _jitter(img: np.ndarray, rng: np.random.Generator, strength: float, heavy: b
     return heavy_augment(x, rng) if heavy else x
 
 
+def degrade(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """uint8 [h, w, 3] -> uint8: the image as a heavy-augmentation training sample sees it (the default jitter, then
+    :func:`heavy_augment`); ``depth-eval --perturb``."""
+    return (_jitter(img, rng, 1.0, heavy=True) * 255 + 0.5).astype(np.uint8)
+
+
 #: the kinds of ``DepthTrainConfig.augment``
 AUGMENT = ('default', 'heavy')
 
@@ -367,15 +375,14 @@ def heavy_augment(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     (a stop either way), colour temperature, vignetting, a cast shadow (a dark soft-edged band across the lower
     image), motion blur, signal-dependent noise and JPEG compression, each drawn from ``rng``."""
     h, w = x.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     x = x * np.float32(2.0 ** rng.uniform(-1.0, 1.0))  # exposure
     t = rng.uniform(-0.15, 0.15)
     x = x * np.asarray([1 + t, 1.0, 1 - t], np.float32)  # colour temperature (RGB)
     if rng.random() < 0.5:  # vignetting
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
         x = x * (1 - np.float32(rng.uniform(0.1, 0.4)) * r2 / 2)[..., None]
     if rng.random() < 0.5:  # a cast shadow: the band between two random lines across the lower half
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         top = rng.uniform(0.4, 1.0, 2) * h  # the upper edge's rows at the left and right borders
         bottom = top + rng.uniform(0.05, 0.3, 2) * h
         inside = (yy >= top[0] + (top[1] - top[0]) * xx / w) & (yy <= bottom[0] + (bottom[1] - bottom[0]) * xx / w)

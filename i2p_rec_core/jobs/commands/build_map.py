@@ -278,7 +278,6 @@ def run(args: argparse.Namespace) -> int:
         msg = f'--shards must be >= 1, got {args.shards}'
         raise ConfigError(msg)
     t0 = time.perf_counter()
-    parts = []
     if args.engine == 'ray':
         from ..ray_build import ray_session
 

@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     from ...depth import OracleDepth, build_depth, project_points
     from ..depth_eval import depth_errors, summarise
     from ..evaluate import MotionFeed
-    from ..train_depth import _jitter
+    from ..train_depth import degrade
 
     seq = KittiOdometry(args.kitti_root, args.sequence)
     calib = seq.calib
@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         left, right = seq.read_pair(frame)
         if args.perturb is not None:
             rng = np.random.default_rng([args.perturb, frame.index])
-            left = (_jitter(left, rng, 1.0, heavy=True) * 255 + 0.5).astype(np.uint8)
+            left = degrade(left, rng)
         points_cam = transform(calib.T_cam_velo, frame.read_scan()[:, :3].astype(np.float64))
         estimator = built or OracleDepth(points_cam)
         pose = feed.pose(i) if motion else None
