@@ -420,6 +420,11 @@ def test_cross_drive_pairs_train_the_other_way_against_the_rear_views(drives, ki
     pool = _pool([], config, [(posed, m)])
     assert len(pool.anchors) == len(with_pos) and pool.revisit_anchors == len(with_pos)
     assert len(pool.lidar) == len(side.lidar_bev)
+    # the map drive as its own training set and twice as a pair's map: one block of rows, shared by all three
+    both = _pool([m], config, [(posed, m), (posed, m)])
+    assert len(both.lidar) == len(side.lidar_bev) and np.array_equal(both.lidar, pool.lidar)
+    pair_rows = both.positives[-2 * len(with_pos):]
+    assert all(np.array_equal(a, b) for a, b in zip(pair_rows, list(pool.positives) * 2))
 
     with pytest.raises(ConfigError, match='no common frame'):  # a KITTI drive: its poses start at its own frame
         cross_drive_set(q, q_spec, DataSpec(kitti_dir, '04'))

@@ -517,11 +517,14 @@ class _Pool:
 def _pool(sets: Sequence[FrameSet], config: TrainConfig,
           pairs: Sequence[tuple[FrameSet, FrameSet]] = ()) -> _Pool:
     """The triplet pool: each set's anchors against its own LiDAR (views), then each cross-drive pair's query
-    anchors against its map drive's LiDAR views (anchors without a positive there are left out)."""
+    anchors against its map drive's LiDAR views (anchors without a positive there are left out). A map drive
+    named by several sources (its own set and its pairs) is one block of LiDAR rows, not a copy each: the
+    hard-negative mining describes each row once, and a batch's shared negatives hold no duplicates."""
     rep = config.representation
     anchors, lidar, pos_all, neg_all, a_offset, offset, revisits = [], [], [], [], 0, 0, 0
     sources = [(fs, fs) for fs in sets] + list(pairs)
     sides: dict[str, MapViews] = {}  # each map drive's views projected once, however many pairs it is in
+    blocks: dict[tuple[str, bool], int] = {}  # and held once in the pool: its rows' offset there
     for q, m in sources:
         own = q is m
         side = None
@@ -532,16 +535,22 @@ def _pool(sets: Sequence[FrameSet], config: TrainConfig,
             side = sides[m.name]
         times = m.times if side is None else side.times
         pos, neg = triplet_candidates(q, config, side)
+        key = (m.name, side is None)
+        fresh = key not in blocks
+        if fresh:
+            blocks[key] = offset
+        base = blocks[key]
         for i, (p, n) in enumerate(zip(pos, neg)):
             if len(n) < config.negatives or not len(p):
                 continue  # too few far frames to form this anchor's triplet, or (another drive) no positive
             # a positive from another pass: a revisit, or any positive of another drive
             revisits += bool(not own or np.any(np.abs(times[p] - q.times[i]) > config.val_exclude_s))
             anchors.append(a_offset + i)
-            pos_all.append(offset + p)
-            neg_all.append(offset + n)
-        lidar.append(m.lidar(rep) if side is None else side.lidar(rep))
-        offset += len(lidar[-1])
+            pos_all.append(base + p)
+            neg_all.append(base + n)
+        if fresh:
+            lidar.append(m.lidar(rep) if side is None else side.lidar(rep))
+            offset += len(lidar[-1])
         a_offset += len(q)
     if not anchors:
         msg = (f'no anchor has {config.negatives} negatives beyond {config.neg_radius} m: '
