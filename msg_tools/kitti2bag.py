@@ -43,6 +43,7 @@ from . import topics as T
 from .bag import BagWriter, latched_qos
 from .camera_info import camera_to_camera_info
 from .image import numpy_to_image
+from .kitti_raw import RawFrame, read_kitti_raw_drive
 from .odometry import matrix_to_odometry
 from .pointcloud import numpy_to_pointcloud2
 from .poses import matrix_to_pose_stamped, matrix_to_transform_stamped
@@ -66,17 +67,9 @@ __all__ = [
 _DEFAULT_NOISE = OdometryNoise()
 
 
-@dataclass(frozen=True)
-class BagFrame:
-    """What one frame contributes to the bag (files, stamps [ns], base_link -> map pose or None)."""
-
-    index: int
-    left: Path
-    right: Path
-    velodyne: Path
-    camera_stamp: int
-    velodyne_stamp: int
-    pose: np.ndarray | None
+#: one frame the bag gets (files, stamps [ns], base_link -> map pose or None): a raw drive's frame type, which an
+#: odometry sequence's frames are made into too
+BagFrame = RawFrame
 
 
 @dataclass(frozen=True)
@@ -201,12 +194,8 @@ def convert_raw(
     odometry_noise: Any = _DEFAULT_NOISE,
 ) -> ConversionResult:
     """A KITTI raw synced drive (frame range ``a:b[:s]``) -> rosbag2."""
-    from .kitti_raw import read_kitti_raw_drive
-
     raw, calib = read_kitti_raw_drive(drive, frames)
-    selected = [BagFrame(f.index, f.left, f.right, f.velodyne, f.camera_stamp, f.velodyne_stamp, f.pose)
-                for f in raw]
-    return write_kitti_bag(selected, calib, out, storage, f'kitti_raw:{Path(drive).name}', progress, odometry_noise)
+    return write_kitti_bag(raw, calib, out, storage, f'kitti_raw:{Path(drive).name}', progress, odometry_noise)
 
 
 # The command line (``i2p-rec kitti2bag`` registers this module as its subcommand) ------------------------
