@@ -6,7 +6,9 @@ content) and random uint8 BEVs for the BEV check. Each query goes through ``Loca
 default describer with random weights: the same speed as the trained one) with the exact search and the check, so
 the table is describe + search + check; the stereo depth step in front of it (about 100 ms for SGBM,
 docs/design.md) does not depend on the map. The last column adds that figure to compare whole queries.
-Issue 19's targets: query time <= 1.5x the one-view map's at the same scan count; rows <= 4x.
+Issue 19's targets: query time <= 1.5x the one-view map's at the same scan count; rows <= 4x. The last rows
+time the re-ranking by local-feature matches (``--rerank-k``, random int8 local features in the map; counted in
+the check column) on the default two-view map.
 Run: .venv/bin/python bench/bench_views.py [--scans 4541] [--repeats 15] [--depth-ms 100]
 """
 
@@ -22,9 +24,10 @@ from i2p_rec_core.bev import BevConfig
 from i2p_rec_core.localizer import Localizer, Query
 from i2p_rec_core.map import MapDatabase
 from i2p_rec_core.model.checkpoint import load_describer
+from i2p_rec_core.retrieval.check import VerifyConfig
 
 
-def random_map(scans: int, views: int, describer, rng: np.random.Generator) -> MapDatabase:
+def random_map(scans: int, views: int, describer, rng: np.random.Generator, local: bool = False) -> MapDatabase:
     n = scans * views
     desc = rng.normal(size=(n, describer.dim)).astype(np.float32)
     desc /= np.linalg.norm(desc, axis=1, keepdims=True)
@@ -33,7 +36,8 @@ def random_map(scans: int, views: int, describer, rng: np.random.Generator) -> M
     bevs = (rng.random((n, *BevConfig().shape)) ** 8 * 255).astype(np.uint8)
     return MapDatabase(desc, poses, np.repeat(np.arange(scans) * 0.1, views), np.repeat(np.arange(scans), views),
                        {'descriptor': describer.identity(), 'views': [[360.0 * k / views, 0.0] for k in range(views)]},
-                       bevs=bevs, view_yaw=np.tile(np.arange(views) * 2 * np.pi / views, scans))
+                       bevs=bevs, view_yaw=np.tile(np.arange(views) * 2 * np.pi / views, scans),
+                       local=rng.integers(-127, 128, size=(n, 256, 128), dtype=np.int8) if local else None)
 
 
 def main() -> None:
@@ -50,9 +54,9 @@ def main() -> None:
     print(f'  {"views":>5} {"rows":>7} {"MB":>6} {"describe":>9} {"search":>7} {"check":>6} {"total":>6} '
           f'{"ratio":>6} {"with depth":>11} {"ratio":>6}')
     base = None
-    for views in (1, 2, 4):
-        db = random_map(args.scans, views, describer, rng)
-        loc = Localizer(db, describer, top_k=10)
+    for views, rerank in ((1, 0), (2, 0), (4, 0), (2, 10), (2, 20)):
+        db = random_map(args.scans, views, describer, rng, local=rerank > 0)
+        loc = Localizer(db, describer, top_k=10, verify=VerifyConfig(rerank_k=rerank))
         stages: dict[str, list[float]] = {}
         for r in range(args.repeats + 2):
             t = time.perf_counter()
@@ -64,9 +68,10 @@ def main() -> None:
                 stages.setdefault('total', []).append(total)
         med = {k: float(np.median(v)) for k, v in stages.items()}
         base = base or med['total']
-        mb = (db.descriptors.nbytes + db.bevs.nbytes) / 2**20
+        mb = (db.descriptors.nbytes + db.bevs.nbytes + (0 if db.local is None else db.local.nbytes)) / 2**20
         with_depth = med['total'] + args.depth_ms
-        print(f'  {views:>5} {len(db):>7} {mb:>6.0f} {med["descriptor"]:>9.1f} {med["search"]:>7.1f} '
+        label = f'{views}' if not rerank else f'{views}+r{rerank}'
+        print(f'  {label:>5} {len(db):>7} {mb:>6.0f} {med["descriptor"]:>9.1f} {med["search"]:>7.1f} '
               f'{med["check"]:>6.1f} {med["total"]:>6.1f} {med["total"] / base:>6.2f} {with_depth:>11.1f} '
               f'{with_depth / (base + args.depth_ms):>6.2f}', flush=True)
 

@@ -26,6 +26,7 @@ from .map import MapDatabase
 from .model.base import Describer
 from .retrieval.check import VerifyConfig, verify_ranking
 from .retrieval.confidence import CONFIDENCE_ROWS, place_confidence
+from .retrieval.rerank import rerank_by_matches
 from .retrieval.search import SearchIndex, squared_distances
 from .retrieval.sequence import SequenceConfig, SequenceMatcher
 
@@ -234,7 +235,10 @@ class Localizer:
             ``ivfsq``, ``hnsw``) = that index built in memory now; or a :class:`SearchIndex` (or
             :class:`~i2p_rec_core.retrieval.milvus.MilvusIndex`) over the map.
         verify: the BEV check of the first candidates (default ``VerifyConfig()``: top 10 within 5 m);
-            it runs when the map stores BEVs and ``verify.k > 1``.
+            it runs when the map stores BEVs and ``verify.k > 1``. Before it, with ``verify.rerank_k > 1``, the
+            re-ranking by local-feature matches picks the top-1 among the first ``rerank_k``
+            (:mod:`i2p_rec_core.retrieval.rerank`), when the map stores local features and the describer has
+            them (a network); the two count as the ``check`` stage of ``timing_ms``.
         sequence: sequence matching over the last queries (:mod:`i2p_rec_core.retrieval.sequence`; default
             off).
             When on, the Localizer keeps the stream's history: give each query its ``stamp``, one
@@ -293,6 +297,13 @@ class Localizer:
     def checks(self) -> bool:
         """Whether queries get the BEV check (the map stores BEVs and ``verify.k > 1``)."""
         return self.verify.enabled and self.database.bevs is not None
+
+    @property
+    def reranks(self) -> bool:
+        """Whether queries get the re-ranking by local-feature matches (``verify.rerank_k > 1``, the map stores
+        local features and the describer computes them)."""
+        return (self.verify.rerank_k > 1 and self.database.local is not None
+                and callable(getattr(self.describer, 'describe_local', None)))
 
     def __repr__(self) -> str:
         return (f'Localizer(map={self.database!r}, describer={self.describer!r}, '
@@ -463,11 +474,17 @@ class Localizer:
     def _describe_and_search(self, bev: np.ndarray, top_k, timing: dict, t0: float, stamp: float | None,
                              allowed: np.ndarray | None) -> LocalizeResult:
         t3 = self.clock()
-        query = self.database.project_queries(self.describer.describe(bev[None]))
+        local = None
+        if self.reranks:
+            desc, local = self.describer.describe_local(bev[None])
+        else:
+            desc = self.describer.describe(bev[None])
+        query = self.database.project_queries(desc)
         t4 = self.clock()
         k = self.top_k if top_k is None else int(top_k)
         db = self.database
-        n = max(k, self.verify.k if self.checks else 1, CONFIDENCE_ROWS)
+        n = max(k, self.verify.k if self.checks else 1, self.verify.rerank_k if local is not None else 1,
+                CONFIDENCE_ROWS)
         idx, dist = self._search(query, n, stamp, allowed)
         t5 = self.clock()
         check = np.full(len(idx), np.nan, dtype=np.float32)
@@ -475,6 +492,12 @@ class Localizer:
         # deep the caller asked, so the node and an offline replay (which asks deeper) agree.
         conf_rows, conf_dist = idx[:CONFIDENCE_ROWS], dist[:CONFIDENCE_ROWS]
         t6 = t5  # a check that does not run takes no time
+        if local is not None:
+            new, _ = rerank_by_matches(idx, local[0], db.local, self.verify.rerank_k)
+            where = {int(i): j for j, i in enumerate(idx)}
+            dist = dist[[where[int(i)] for i in new]]
+            idx = new
+            t6 = self.clock()
         if self.checks:
             new, check = verify_ranking(idx[None], bev[None], db.bevs, db.positions, self.verify,
                                         self.bev_config.cell)

@@ -14,6 +14,10 @@ Layout of a map directory (format version 1)::
                        declared one (its BEVs are then gravity-aligned by it); absent or null: level at base_link
     bevs.npy           uint8 [N, rows, cols] the scans' BEVs (1/255 steps), for the BEV check
                        (:mod:`i2p_rec_core.retrieval.check`); optional (schema ``bevs``), about 15 kB a scan
+    local.npy          int8 [N, cells, channels] each row's local features (the describer network's backbone
+                       map, cells unit-normalised, x 127), for the re-ranking by local-feature matches
+                       (:mod:`i2p_rec_core.retrieval.rerank`); optional (schema ``local``: [cells, channels]),
+                       32 kB a row with the default network
     index-XXXX.faiss   a persisted FAISS index over the descriptors (schema ``index``: backend, kind, params,
                        rerank, file), written by :func:`add_index` (``i2p-rec map-index``); optional
     sources.npy        int32 [N] for a merged map (schema ``sources``: the merged maps' ``source`` records):
@@ -86,6 +90,7 @@ _ARRAYS = ('descriptors', 'poses', 'stamps', 'frame_ids')
 _PCA_ARRAYS = ('pca_mean', 'pca_projection')
 _BEVS = 'bevs.npy'
 _VIEW_YAW = 'view_yaw'
+_LOCAL = 'local'
 _SOURCES = 'sources'
 #: files up to this size get their whole sha256 checked at every load; larger ones a sample's
 _FULL_HASH_BYTES = 64 << 20
@@ -110,6 +115,7 @@ class MapDatabase:
         pca: the map's PCA-whitening (queries go through it), or None.
         bevs: uint8 [N, rows, cols] the scans' BEVs (memory-mapped), or None for a map built without them.
         view_yaw: float64 [N] each row's view turn (radians; zeros for a map of one view per scan).
+        local: int8 [N, cells, channels] the rows' local features (memory-mapped), or None.
         index: the map's persisted FAISS index (schema ``index``), or None: searches are exact.
         sources: int32 [N] which merged map each row came from (schema ``sources``), or None.
         path: the directory it was loaded from (None when built in memory).
@@ -130,6 +136,7 @@ class MapDatabase:
     view_yaw: np.ndarray | None = field(default=None, repr=False)
     index: SearchIndex | None = field(default=None, repr=False)
     sources: np.ndarray | None = field(default=None, repr=False)
+    local: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.positions is None or self.orientations is None:
@@ -282,6 +289,7 @@ class MapDatabase:
             raise DatabaseError(msg)
         pca = _load_pca(path, schema)
         bevs = _load_bevs(path, schema)
+        local = _load_local(path, schema)
         view_yaw = None
         if f'{_VIEW_YAW}.npy' in files:
             view_yaw = _load_array(path / f'{_VIEW_YAW}.npy')
@@ -308,7 +316,7 @@ class MapDatabase:
         # Positions and quaternions are handed out exactly as stored; the 4x4 poses are rebuilt from them.
         return cls(desc, pose_from_position_quaternion(xyzq[:, :3], xyzq[:, 3:]), arrays['stamps'],
                    arrays['frame_ids'], schema, pca, path, xyzq[:, :3].copy(), xyzq[:, 3:].copy(), bevs, view_yaw,
-                   index, sources)
+                   index, sources, local)
 
 
 def _row_norms(desc: np.ndarray, rows) -> np.ndarray:
@@ -352,6 +360,8 @@ def _read_schema(path: Path) -> dict:
         names.add(_BEVS)
     if schema.get('view_yaw'):
         names.add(f'{_VIEW_YAW}.npy')
+    if schema.get(_LOCAL):
+        names.add(f'{_LOCAL}.npy')
     if schema.get(_SOURCES):
         names.add(f'{_SOURCES}.npy')
     if schema.get('index') and schema['index']['backend'] == 'faiss':
@@ -400,6 +410,9 @@ def _check_schema_types(schema: dict, file: Path) -> None:
         raise bad('views', 'a list of [yaw_deg, left_m] pairs')
     if not isinstance(schema.get('view_yaw', False), bool):
         raise bad('view_yaw', 'true or false')
+    loc = schema.get(_LOCAL)
+    if loc is not None and not (isinstance(loc, list) and len(loc) == 2 and all(_is_int(v, 1) for v in loc)):
+        raise bad(_LOCAL, 'null or [cells, channels] (integers >= 1)')
     if not isinstance(schema.get('source', {}), dict):
         raise bad('source', 'an object')
     if schema.get('camera_mount') is not None and not isinstance(schema['camera_mount'], dict):
@@ -515,6 +528,22 @@ def _load_bevs(path: Path, schema: dict) -> np.ndarray | None:
     return bevs
 
 
+def _load_local(path: Path, schema: dict) -> np.ndarray | None:
+    if not schema.get(_LOCAL):
+        return None
+    file = path / f'{_LOCAL}.npy'
+    try:
+        local = np.load(file, mmap_mode='r', allow_pickle=False)
+    except (OSError, ValueError, EOFError) as err:
+        msg = f'{file}: not a readable .npy array ({err})'
+        raise DatabaseError(msg) from None
+    want = (int(schema['count']), *schema[_LOCAL])
+    if local.dtype != np.int8 or local.shape != want:
+        msg = f'{file}: expected int8 {list(want)}, got {local.dtype} {list(local.shape)}'
+        raise DatabaseError(msg)
+    return local
+
+
 def is_map_dir(path: str | Path) -> bool:
     """Whether ``path`` is a map directory (its schema.json names the map format), loadable or not."""
     file = Path(path) / _SCHEMA
@@ -556,6 +585,7 @@ def write_map(
     view_yaw: np.ndarray | None = None,
     views: list | None = None,
     sources: tuple[list[dict], np.ndarray] | None = None,
+    local: np.ndarray | None = None,
 ) -> Path:
     """Write a map directory atomically; returns its path.
 
@@ -577,6 +607,8 @@ def write_map(
         views: the distinct views, ``[[yaw_deg, left_m], ...]`` (:class:`~i2p_rec_core.mapping.View`), recorded
             as the schema's ``views`` when a row is not the camera's own view.
         sources: for a merged map, (the merged maps' source records, int [N] each row's record).
+        local: int8 [N, cells, channels] the rows' local features
+            (:meth:`~i2p_rec_core.model.descriptor.DescriptorNet.describe_local`), stored for the re-ranking.
     """
     out = Path(out_dir)
     if dtype not in ('float32', 'float16'):
@@ -639,6 +671,12 @@ def write_map(
             msg = f'map BEVs are {list(np.shape(bevs))}, want [{n}, {shape[0]}, {shape[1]}] (one per scan)'
             raise DatabaseError(msg)
         arrays['bevs'] = bevs if np.asarray(bevs).dtype == np.uint8 else quantize_bevs(bevs)
+    if local is not None:
+        if np.asarray(local).dtype != np.int8 or np.ndim(local) != 3 or len(local) != n or 0 in np.shape(local):
+            msg = f'map local features must be int8 [{n}, cells, channels], got {np.asarray(local).dtype} ' \
+                  f'{list(np.shape(local))}'
+            raise DatabaseError(msg)
+        arrays[_LOCAL] = np.asarray(local)
     schema = {
         'format': MAP_FORMAT,
         'version': MAP_VERSION,
@@ -663,6 +701,8 @@ def write_map(
         schema['scans_skipped'] = {str(k): int(v) for k, v in skipped.items()}
     if sources is not None:
         schema[_SOURCES] = [dict(s) for s in sources[0]]
+    if local is not None:
+        schema[_LOCAL] = [int(v) for v in np.shape(local)[1:]]
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = partial_dir(out, 'tmp')
     try:
@@ -850,6 +890,8 @@ def merge_maps(inputs: list[str | Path], out_dir: str | Path, *, overwrite: bool
             ('views', None if db.schema.get('views') == first.schema.get('views') else
              f'{first.schema.get("views")} vs {db.schema.get("views")}'),
             ('BEVs kept', None if (db.bevs is None) == (first.bevs is None) else 'one keeps BEVs, the other not'),
+            ('local features', None if db.schema.get(_LOCAL) == first.schema.get(_LOCAL) else
+             f'{first.schema.get(_LOCAL)} vs {db.schema.get(_LOCAL)} ([cells, channels] or none)'),
             ('PCA', None if _same_pca(first.pca, db.pca) else 'another PCA-whitening (fit one PCA for all)'),
         ]
         for what, why in checks:
@@ -875,7 +917,7 @@ def merge_maps(inputs: list[str | Path], out_dir: str | Path, *, overwrite: bool
         dtype=first.schema['dtype'], overwrite=overwrite,
         bevs=None if first.bevs is None else cat([db.bevs for db in dbs]), camera_mount=first.camera_mount,
         view_yaw=cat([db.view_yaw for db in dbs]), views=first.schema.get('views'),
-        sources=(records, cat(row_source)),
+        sources=(records, cat(row_source)), local=None if first.local is None else cat([db.local for db in dbs]),
     )
 
 

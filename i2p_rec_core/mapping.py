@@ -85,6 +85,7 @@ def build_map(
     source: dict | None = None,
     overwrite: bool = False,
     store_bevs: bool = True,
+    store_local: bool = False,
     camera_mount: CameraMount | None = None,
     pca: PcaWhitening | None = None,
 ) -> Path:
@@ -100,10 +101,13 @@ def build_map(
         pca: apply this PCA-whitening instead of fitting one (another map's, so that the two can be merged).
         store_bevs: keep each scan's BEV (uint8) in the map for the BEV check
             (:mod:`i2p_rec_core.retrieval.check`).
+        store_local: also keep each scan's local features (int8, 32 kB a row with the default network) for the
+            re-ranking by local-feature matches (:mod:`i2p_rec_core.retrieval.rerank`); needs ``store_bevs``
+            and a network describer.
         camera_mount: the mapping camera's mount, when the scans' BEVs were gravity-aligned by it (recorded
             in the schema; :func:`kitti_map_scans` uses the sequence's).
     """
-    rows = describe_scans(scans, describer, batch_size=batch_size, store_bevs=store_bevs)
+    rows = describe_scans(scans, describer, batch_size=batch_size, store_bevs=store_bevs, store_local=store_local)
     return write_scan_rows([rows], describer.identity(), out_dir, pca_dim=pca_dim, whiten=whiten, dtype=dtype,
                            crop=crop, source=source, overwrite=overwrite, camera_mount=camera_mount, pca=pca)
 
@@ -120,6 +124,7 @@ class ScanRows:
     views: list  # [n] View
     bevs: np.ndarray | None  # uint8 [n, rows, cols], or None without BEVs
     skipped: dict[str, int]
+    local: np.ndarray | None = None  # int8 [n, cells, channels] local features, or None
 
     @classmethod
     def concat(cls, parts: Sequence[ScanRows]) -> ScanRows:
@@ -131,16 +136,26 @@ class ScanRows:
         return cls(np.concatenate([p.descriptors for p in parts]), np.concatenate([p.poses for p in parts]),
                    np.concatenate([p.stamps for p in parts]), np.concatenate([p.frames for p in parts]),
                    [v for p in parts for v in p.views],
-                   None if parts[0].bevs is None else np.concatenate([p.bevs for p in parts]), skipped)
+                   None if parts[0].bevs is None else np.concatenate([p.bevs for p in parts]), skipped,
+                   None if parts[0].local is None else np.concatenate([p.local for p in parts]))
 
 
 def describe_scans(scans: Iterable[MapScan], describer: Describer, *, batch_size: int = 32,
-                   store_bevs: bool = True) -> ScanRows:
-    """Describe map scans in batches; a scan whose BEV is empty is left out and counted (``skipped``)."""
+                   store_bevs: bool = True, store_local: bool = False) -> ScanRows:
+    """Describe map scans in batches; a scan whose BEV is empty is left out and counted (``skipped``).
+
+    With ``store_bevs`` the rows also keep their BEVs (for the BEV check); with ``store_local`` too their local
+    features (``describe_local``, a network describer's; for the re-ranking by local-feature matches,
+    :mod:`i2p_rec_core.retrieval.rerank`), from the same pass as the descriptors."""
     if batch_size < 1:
         msg = f'batch size must be >= 1, got {batch_size}'
         raise ConfigError(msg)
-    desc, poses, stamps, frames, bevs, yaws = [], [], [], [], [], []
+    desc, poses, stamps, frames, bevs, yaws, local = [], [], [], [], [], [], []
+    with_local = bool(store_local)
+    if with_local and not (store_bevs and callable(getattr(describer, 'describe_local', None))):
+        msg = (f'local features need a network describer and the BEVs stored (describer {describer.kind!r}, '
+               f'BEVs {"stored" if store_bevs else "not stored"})')
+        raise ConfigError(msg)
     skipped: dict[str, int] = {}
 
     def placed(scan: MapScan) -> bool:
@@ -152,7 +167,12 @@ def describe_scans(scans: Iterable[MapScan], describer: Describer, *, batch_size
 
     for batch in _batches((s for s in scans if placed(s)), batch_size):
         stack = np.stack([s.bev for s in batch])
-        desc.append(describer.describe(stack))
+        if with_local:
+            d, lf = describer.describe_local(stack)
+            desc.append(d)
+            local.append(lf)
+        else:
+            desc.append(describer.describe(stack))
         if store_bevs:
             bevs.append(quantize_bevs(stack))
         poses.extend(np.asarray(s.pose, dtype=np.float64) for s in batch)
@@ -164,7 +184,8 @@ def describe_scans(scans: Iterable[MapScan], describer: Describer, *, batch_size
         np.concatenate(desc).astype(np.float32) if desc else np.zeros((0, describer.dim), np.float32),
         np.stack(poses) if poses else np.zeros((0, 4, 4)), np.array(stamps, dtype=np.float64),
         np.array(frames, dtype=np.int64), yaws,
-        (np.concatenate(bevs) if bevs else np.zeros((0, *shape), np.uint8)) if store_bevs else None, skipped)
+        (np.concatenate(bevs) if bevs else np.zeros((0, *shape), np.uint8)) if store_bevs else None, skipped,
+        np.concatenate(local) if local else None)
 
 
 def write_scan_rows(
@@ -200,13 +221,15 @@ def write_scan_rows(
         descriptors = pca.apply(descriptors)
     yaws = [v for p in parts for v in p.views]
     store_bevs = parts[0].bevs is not None
+    with_local = all(p.local is not None for p in parts)
     return write_map(out_dir, descriptors, np.concatenate([p.poses for p in parts]),
                      np.concatenate([p.stamps for p in parts]), np.concatenate([p.frames for p in parts]),
                      identity, crop=crop, source=source, pca=pca, dtype=dtype, overwrite=overwrite,
                      bevs=np.concatenate([p.bevs for p in parts]) if store_bevs else None,
                      camera_mount=camera_mount, skipped=skipped, view_yaw=np.array([v.yaw for v in yaws]),
                      views=[v.to_list() for v in dict.fromkeys(yaws)],
-                     sources=None if sources is None else (sources, row_source))
+                     sources=None if sources is None else (sources, row_source),
+                     local=np.concatenate([p.local for p in parts]) if with_local else None)
 
 
 #: the views a map keeps of each scan by default: the camera's own, and the rear seen from one lane to the

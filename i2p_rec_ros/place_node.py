@@ -244,7 +244,7 @@ class PlaceNode(Node):
         from i2p_rec_core.retrieval.check import VerifyConfig
         from i2p_rec_core.retrieval.sequence import SequenceConfig
 
-        check = VerifyConfig(p.check_k, p.check_radius)
+        check = VerifyConfig(p.check_k, p.check_radius, rerank_k=p.rerank_k)
         sequence = SequenceConfig(length=p.sequence_length)
         gate = FrameGate(min_bev_cells=p.min_bev_cells)
         spec = p.depth_backend or default_backend(p.mode)

@@ -50,7 +50,7 @@ class _ShardWorker:
     """One Ray actor a core: holds the describer and the sequence reader, describes the shards it is given."""
 
     def __init__(self, root: str, sequence: str, describer, views, crop: str, batch_size: int,
-                 store_bevs: bool) -> None:
+                 store_bevs: bool, store_local: bool = False) -> None:
         import torch
 
         from ..datasets.kitti import KittiOdometry
@@ -58,19 +58,20 @@ class _ShardWorker:
         torch.set_num_threads(1)  # one actor a core
         self.seq = KittiOdometry(root, sequence)
         self.describer, self.views, self.crop = describer, views, crop
-        self.batch_size, self.store_bevs = batch_size, store_bevs
+        self.batch_size, self.store_bevs, self.store_local = batch_size, store_bevs, store_local
 
     def describe(self, frames: list[int]):
         from ..mapping import describe_scans, kitti_map_scans
 
         scans = kitti_map_scans(self.seq, frames, self.describer.bev_config, self.crop, workers=1, views=self.views)
-        return describe_scans(scans, self.describer, batch_size=self.batch_size, store_bevs=self.store_bevs)
+        return describe_scans(scans, self.describer, batch_size=self.batch_size, store_bevs=self.store_bevs,
+                              store_local=self.store_local)
 
 
 def ray_build_map(
     root: str | Path, sequence: str, frames: list[int], describer, out_dir: str | Path, *, views,
     crop: str = 'frustum', address: str | None = None, shards: int | None = None, batch_size: int = 32,
-    store_bevs: bool = True, progress: bool = True, **write_options,
+    store_bevs: bool = True, store_local: bool = False, progress: bool = True, **write_options,
 ) -> Path:
     """Build a map of ``frames`` of a KITTI-format sequence with Ray; ``write_options`` go to
     :func:`~i2p_rec_core.mapping.write_scan_rows` (pca_dim, pca, dtype, source, overwrite, camera_mount, ...).
@@ -82,7 +83,7 @@ def ray_build_map(
     from ..mapping import write_scan_rows
 
     parts = ray_describe(root, sequence, frames, describer, views=views, crop=crop, address=address, shards=shards,
-                         batch_size=batch_size, store_bevs=store_bevs, progress=progress)
+                         batch_size=batch_size, store_bevs=store_bevs, store_local=store_local, progress=progress)
     return write_scan_rows(parts, describer.identity(), out_dir, crop=crop, **write_options)
 
 
@@ -110,7 +111,7 @@ def ray_session(address: str | None = None) -> Iterator[None]:
 def ray_describe(
     root: str | Path, sequence: str, frames: list[int], describer, *, views, crop: str = 'frustum',
     address: str | None = None, shards: int | None = None, batch_size: int = 32, store_bevs: bool = True,
-    progress: bool = True,
+    store_local: bool = False, progress: bool = True,
 ) -> list:
     """The described scans of ``frames`` (:class:`~i2p_rec_core.mapping.ScanRows`, one per shard, in frame
     order), computed by Ray actors (see :func:`ray_build_map`)."""
@@ -122,8 +123,8 @@ def ray_describe(
         pieces = shard_frames(frames, shards or default_shards(len(frames), cpus))
         actor = ray.remote(num_cpus=1)(_ShardWorker)
         describer_ref = ray.put(describer)
-        workers = [actor.remote(str(root), sequence, describer_ref, views, str(crop), batch_size, store_bevs)
-                   for _ in range(min(cpus, len(pieces)))]
+        workers = [actor.remote(str(root), sequence, describer_ref, views, str(crop), batch_size, store_bevs,
+                                store_local) for _ in range(min(cpus, len(pieces)))]
         todo = deque(range(len(pieces)))  # shard indices not yet handed out, in frame order
         parts: list = [None] * len(pieces)
         owner: dict = {}  # in-flight ref -> (shard, worker)

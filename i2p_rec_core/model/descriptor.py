@@ -33,7 +33,8 @@ from .base import check_bevs
 from .netvlad import NetVLAD
 from .resnet import STAGES, resnet34
 
-__all__ = ['BACKBONES', 'DescriptorNet', 'ModelConfig', 'area_matrix', 'coordinate_planes', 'weights_hash']
+__all__ = ['BACKBONES', 'LOCAL_SCALE', 'DescriptorNet', 'ModelConfig', 'area_matrix', 'coordinate_planes',
+           'quantize_local', 'weights_hash']
 
 BACKBONES: tuple[str, ...] = ('resnet34',)
 
@@ -158,6 +159,17 @@ def weights_hash(model: nn.Module) -> str:
     return h.hexdigest()
 
 
+#: int8 steps of a unit-normalised local feature (:func:`quantize_local`)
+LOCAL_SCALE = 127
+
+
+def quantize_local(features: torch.Tensor) -> np.ndarray:
+    """int8 [B, cells, C] of a backbone map [B, C, rows, cols]: each cell unit-normalised, times
+    :data:`LOCAL_SCALE`, rounded (a cosine of two stored cells is off by about 1e-3 at most)."""
+    f = torch.nn.functional.normalize(features.float(), dim=1).flatten(2).transpose(1, 2)
+    return torch.round(f * LOCAL_SCALE).clamp_(-LOCAL_SCALE, LOCAL_SCALE).to(torch.int8).numpy()
+
+
 class DescriptorNet(nn.Module):
     """forward: float32 [B, 1, H, W] BEV -> float32 [B, dim] L2-normalised (``dim = num_clusters * C``).
 
@@ -226,7 +238,10 @@ class DescriptorNet(nn.Module):
         self.load_state_dict(src, strict=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        v = self.netvlad(self.local_features(x))
+        return self._describe(x, self.local_features(x))
+
+    def _describe(self, x: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        v = self.netvlad(features)
         if not self.config.grid:
             return v
         w = self.config.grid_weight
@@ -266,6 +281,27 @@ class DescriptorNet(nn.Module):
         finally:
             self.train(was_training)
         return torch.cat(out).numpy().astype(np.float32, copy=False)
+
+    @torch.inference_mode()
+    def describe_local(self, bevs: np.ndarray, batch_size: int = 64) -> tuple[np.ndarray, np.ndarray]:
+        """(float32 [B, dim] descriptors, int8 [B, cells, channels] local features) of float32 [B, rows, cols]
+        BEVs, from one pass: the descriptors equal :meth:`describe`'s; the local features are the backbone's
+        map (``cells`` = its rows x cols), each cell unit-normalised and stored as ``round(127 x)``
+        (:func:`quantize_local`), for the re-ranking by local-feature matches
+        (:mod:`i2p_rec_core.retrieval.rerank`)."""
+        b = torch.from_numpy(np.ascontiguousarray(check_bevs(bevs, self.bev_config)))
+        was_training = self.training
+        self.eval()
+        desc, local = [], []
+        try:
+            for s in range(0, len(b), batch_size):
+                x = b[s:s + batch_size, None]
+                f = self.local_features(x)
+                desc.append(self._describe(x, f))
+                local.append(quantize_local(f))
+        finally:
+            self.train(was_training)
+        return torch.cat(desc).numpy().astype(np.float32, copy=False), np.concatenate(local)
 
     def identity(self) -> dict:
         return {

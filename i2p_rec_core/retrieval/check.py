@@ -28,13 +28,17 @@ __all__ = ['VerifyConfig', 'bev_features', 'shifted_cosines', 'verify_ranking']
 @dataclass(frozen=True)
 class VerifyConfig:
     """``k``: how many of the retrieved scans are checked (0 or 1 = no check); ``radius_m``: only those
-    within this distance of the top-1's map position can take its place."""
+    within this distance of the top-1's map position can take its place; ``rerank_k``: the re-ranking by
+    local-feature matches that runs before the check."""
 
     k: int = 10
     radius_m: float = 5.0
     #: also try the query BEV shifted by up to this many metres in x and y (0 = aligned only): the score is
     #: the best cosine over the shifts, found by FFT cross-correlation
     shift_m: float = 0.0
+    #: before the check, the top-1 is chosen among the first ``rerank_k`` by local-feature matches
+    #: (:mod:`i2p_rec_core.retrieval.rerank`; 0 or 1 = off)
+    rerank_k: int = 0
 
     def __post_init__(self) -> None:
         if not isinstance(self.k, int) or isinstance(self.k, bool) or self.k < 0:
@@ -42,6 +46,9 @@ class VerifyConfig:
             raise ConfigError(msg)
         if not (self.radius_m >= 0):  # inf: every checked candidate may take the top-1's place
             msg = f'BEV check radius must be a number of metres >= 0 (inf allowed), got {self.radius_m!r}'
+            raise ConfigError(msg)
+        if not isinstance(self.rerank_k, int) or isinstance(self.rerank_k, bool) or not 0 <= self.rerank_k <= 100:
+            msg = f're-ranking k must be an integer 0 to 100, got {self.rerank_k!r}'
             raise ConfigError(msg)
         if not np.isfinite(self.shift_m) or not 0 <= self.shift_m <= 20:
             msg = f'BEV check shift must be 0 to 20 m, got {self.shift_m!r}'

@@ -22,6 +22,8 @@ the BEVs in batches and writes a map directory:
   OUT/stamps.npy, OUT/frame_ids.npy
   OUT/bevs.npy         uint8 [N, 125, 125] the scans' BEVs, for the BEV check of queries
                        (about 15 kB a scan; --no-bevs leaves them out)
+  OUT/local.npy        int8 [N, 256, 128] with --local-features: the rows' local features, for the
+                       re-ranking by local-feature matches (--rerank-k; 32 kB a row)
 
 The directory is written beside OUT under a hidden name and renamed into place when complete:
 an interrupted build leaves no map. Descriptor: --model PATH (a checkpoint), or --descriptor
@@ -92,6 +94,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='replace an existing map at --out (only a map directory: anything else is refused)')
     p.add_argument('--no-bevs', action='store_true',
                    help='do not store the scans\' BEVs (smaller map; queries then get no BEV check)')
+    p.add_argument('--local-features', action='store_true',
+                   help='also store each scan\'s local features (int8, 32 kB a row with the default network) for '
+                        'the re-ranking by local-feature matches of queries (--rerank-k of localize / evaluate / '
+                        'replay, place_node rerank_k); needs the BEVs and a network describer')
     p.add_argument('--views', default=None,
                    help='views of each 360 deg scan: a count (1 = the camera\'s cone only, the paper\'s map; 2 = '
                         'and the rear; 4 = every 90 deg) or YAW[:LEFT],... in degrees and metres to the left '
@@ -209,12 +215,14 @@ def _describe_sequence(args: argparse.Namespace, s, frames: list[int], T, descri
 
         rows = ScanRows.concat(ray_describe(
             args.kitti_root, s.sequence, frames, describer, views=views, crop=args.crop, address=args.address,
-            shards=args.shards, batch_size=args.batch_size, store_bevs=not args.no_bevs))
+            shards=args.shards, batch_size=args.batch_size, store_bevs=not args.no_bevs,
+            store_local=args.local_features))
     else:
         scans = kitti_map_scans(s, frames, describer.bev_config, args.crop, workers=args.workers, views=views)
         rows = describe_scans(tqdm(scans, total=len(frames) * len(views), desc=f'build-map {s.sequence}',
                                    unit='view', disable=None),
-                              describer, batch_size=args.batch_size, store_bevs=not args.no_bevs)
+                              describer, batch_size=args.batch_size, store_bevs=not args.no_bevs,
+                              store_local=args.local_features)
     rows.poses = T @ rows.poses
     return rows
 

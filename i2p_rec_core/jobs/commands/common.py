@@ -41,8 +41,9 @@ def add_odometry_noise_argument(parser: argparse.ArgumentParser) -> None:
                              'scale=S,translation_m=M,rotation_deg=D[,seed=N] (default: %(default)s)')
 
 
-def add_check_arguments(parser: argparse.ArgumentParser) -> None:
-    """--check-k / --check-radius: the BEV check of the first candidates (i2p_rec_core.retrieval.check)."""
+def add_check_arguments(parser: argparse.ArgumentParser, rerank: bool = True) -> None:
+    """--check-k / --check-radius / --check-shift: the BEV check of the first candidates
+    (i2p_rec_core.retrieval.check); with ``rerank``, --rerank-k: the re-ranking by local-feature matches."""
     parser.add_argument('--check-k', type=int, default=10,
                         help='BEV check: re-rank the first K retrieved scans lying within --check-radius of the '
                              'top-1 by full-resolution BEV similarity (needs a map that stores BEVs; '
@@ -53,6 +54,15 @@ def add_check_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--check-shift', type=float, default=0.0,
                         help='BEV check: also try the query BEV shifted by up to this many metres, scoring each '
                              'candidate by its best shift (0 = aligned only; default: %(default)s)')
+    if not rerank:
+        return
+    from ...retrieval.check import VerifyConfig
+
+    parser.add_argument('--rerank-k', type=int, default=VerifyConfig().rerank_k,
+                        help='before the BEV check, make the top-1 the one of the first K retrieved scans whose '
+                             'local features have the most mutual nearest neighbours with the query\'s '
+                             '(i2p_rec_core.retrieval.rerank; needs a map that stores local features and a '
+                             'network describer; 0 = off; default: %(default)s)')
 
 
 def add_index_argument(parser: argparse.ArgumentParser) -> None:
@@ -82,10 +92,11 @@ def gate_config(args: argparse.Namespace):
 
 
 def check_config(args: argparse.Namespace):
-    """The VerifyConfig of --check-k / --check-radius."""
+    """The VerifyConfig of --check-k / --check-radius / --check-shift / --rerank-k."""
     from ...retrieval.check import VerifyConfig
 
-    return VerifyConfig(int(args.check_k), float(args.check_radius), float(getattr(args, 'check_shift', 0.0)))
+    return VerifyConfig(int(args.check_k), float(args.check_radius), float(getattr(args, 'check_shift', 0.0)),
+                        int(getattr(args, 'rerank_k', VerifyConfig().rerank_k)))
 
 
 def write_json(obj: object, path: str | Path) -> None:

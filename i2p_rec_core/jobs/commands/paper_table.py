@@ -61,7 +61,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--cache-dir', type=Path, default=Path('.i2p_rec_cache'), help='frame cache (default: %(default)s)')
     p.add_argument('--out', type=Path, required=True, help='Markdown table to write')
     p.add_argument('--json', type=Path, default=None, help='all metrics as JSON')
-    add_check_arguments(p)
+    add_check_arguments(p, rerank=False)
 
 
 def _label(spec, query=None) -> str:

@@ -1,0 +1,161 @@
+"""Re-ranking by local-feature matches (i2p_rec_core.retrieval.rerank): the score, the map's local features
+(written, loaded, merged, refused when bad) and the Localizer's use of them, with the shipped network on the
+real KITTI sample."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from i2p_rec_core.errors import ConfigError, DatabaseError
+from i2p_rec_core.map import MapDatabase, merge_maps, write_map
+from i2p_rec_core.retrieval.check import VerifyConfig
+from i2p_rec_core.retrieval.rerank import mutual_matches, rerank_by_matches
+
+pytestmark = pytest.mark.usefixtures('one_torch_thread')
+
+
+def _cells(n: int, p: int = 16, c: int = 8, seed: int = 0) -> np.ndarray:
+    x = np.random.default_rng(seed).normal(size=(n, p, c)).astype(np.float32)
+    return np.round(127 * x / np.linalg.norm(x, axis=2, keepdims=True)).astype(np.int8)
+
+
+def test_mutual_matches_count_cells_that_are_each_others_nearest():
+    q = _cells(1, p=64, c=64, seed=1)[0]
+    others = _cells(2, p=64, c=64, seed=2)
+    same = q[np.random.default_rng(3).permutation(len(q))]  # the query's cells in another order
+    half = others[0].copy()
+    half[:32] = q[:32]
+    scores = mutual_matches(q, np.stack([others[1], same, half]))
+    assert scores[1] == len(q)  # every cell finds itself, wherever it lies
+    assert scores[2] >= 32  # the shared half matches
+    assert scores[0] < scores[2] < scores[1]
+    assert mutual_matches(q, np.zeros((0, 64, 64), np.int8)).shape == (0,)
+    with pytest.raises(ConfigError, match='do not fit'):
+        mutual_matches(q, others[:, :, :4])
+
+
+def test_rerank_moves_the_best_matched_to_the_front_and_keeps_the_rest_in_order():
+    local = _cells(6, p=64, c=64, seed=4)
+    q = local[4].copy()
+    out, scores = rerank_by_matches(np.array([0, 1, 4, 2, -1]), q, local, k=4)
+    assert out.tolist() == [4, 0, 1, 2, -1] and scores.argmax() == 2 and len(scores) == 4
+    # Beyond k a row cannot compete; k < 2 changes nothing.
+    beyond = rerank_by_matches(np.array([0, 1, 2, 4]), q, local, k=3)[0]
+    assert beyond[3] == 4 and sorted(beyond[:3]) == [0, 1, 2]
+    assert rerank_by_matches(np.array([0, 4]), q, local, k=1)[0].tolist() == [0, 4]
+    # Ties go to the descriptor's order: two copies of the query's features, the earlier one wins.
+    twin = np.concatenate([local, local[4:5]])
+    assert rerank_by_matches(np.array([6, 4, 0]), q, twin, k=3)[0].tolist() == [6, 4, 0]
+    with pytest.raises(ConfigError, match='one row'):
+        rerank_by_matches(np.zeros((2, 3), int), q, local, k=3)
+
+
+def test_config_validates_rerank_k():
+    assert VerifyConfig().rerank_k == 0 and VerifyConfig(rerank_k=20).rerank_k == 20
+    for bad in (-1, 2.5, True, 101):
+        with pytest.raises(ConfigError, match='re-ranking k'):
+            VerifyConfig(rerank_k=bad)
+
+
+@pytest.fixture(scope='module')
+def network():
+    from i2p_rec_core.model.checkpoint import DEFAULT_MODEL_PATH, load_checkpoint
+
+    if not DEFAULT_MODEL_PATH.is_file():
+        pytest.skip('the shipped describer is not installed')
+    return load_checkpoint(DEFAULT_MODEL_PATH)[0]
+
+
+@pytest.fixture(scope='module')
+def local_maps(kitti_seq, network, tmp_path_factory):
+    """Maps of the real sample's first 12 and last 12 frames, with local features, and one without."""
+    from i2p_rec_core.mapping import build_map, kitti_map_scans
+
+    root = tmp_path_factory.mktemp('local_maps')
+    n = len(kitti_seq)
+    a = build_map(kitti_map_scans(kitti_seq, range(12), network.bev_config), network, root / 'a', store_local=True)
+    b = build_map(kitti_map_scans(kitti_seq, range(n - 12, n), network.bev_config), network, root / 'b',
+                  store_local=True)
+    plain = build_map(kitti_map_scans(kitti_seq, range(n - 12, n), network.bev_config), network, root / 'plain')
+    return a, b, plain
+
+
+def test_describe_local_is_the_descriptors_pass(network):
+    bevs = (np.random.default_rng(5).random((3, 125, 125)) ** 6).astype(np.float32)
+    desc, local = network.describe_local(bevs)
+    assert np.array_equal(desc, network.describe(bevs))
+    assert local.dtype == np.int8 and local.shape == (3, 256, 128)
+    norms = np.linalg.norm(local.astype(np.float32), axis=2)
+    assert np.allclose(norms, 127, atol=6)
+
+
+def test_map_keeps_merges_and_checks_local_features(local_maps, network, tmp_path):
+    a, b, plain = local_maps
+    da, db = MapDatabase.load(a), MapDatabase.load(b)
+    assert da.schema['local'] == [256, 128] and da.local.dtype == np.int8 and da.local.shape == (len(da), 256, 128)
+    # The stored features are those of the stored BEVs (the same pass as the descriptors).
+    _, again = network.describe_local(np.asarray(da.bevs[:4], np.float32) / 255)
+    assert np.mean(np.abs(again.astype(int) - da.local[:4].astype(int)) <= 1) > 0.99
+    merged = MapDatabase.load(merge_maps([a, b], tmp_path / 'ab'))
+    assert np.array_equal(merged.local, np.concatenate([da.local, db.local]))
+    assert MapDatabase.load(plain).local is None and 'local.npy' not in MapDatabase.load(plain).schema['files']
+    with pytest.raises(DatabaseError, match='another local features'):
+        merge_maps([a, plain], tmp_path / 'a_plain')
+    with pytest.raises(DatabaseError, match=r'local features must be int8 \[2, cells, channels\]'):
+        write_map(tmp_path / 'bad', da.descriptors[:2], da.poses[:2], da.stamps[:2], da.frame_ids[:2],
+                  da.describer_identity, local=np.zeros((2, 256, 128), np.float32))
+
+
+def test_bad_local_file_is_named(local_maps, tmp_path):
+    import shutil
+
+    out = tmp_path / 'm'
+    shutil.copytree(local_maps[0], out)
+    n = json.loads((out / 'schema.json').read_text())['count']
+    # A float file with a matching checksum still is not the int8 array the schema promises.
+    np.save(out / 'local.npy', np.zeros((n, 256, 128), np.float16))
+    schema = json.loads((out / 'schema.json').read_text())
+    raw = (out / 'local.npy').read_bytes()
+    schema['files']['local.npy'] = {'bytes': len(raw), 'sha256': hashlib.sha256(raw).hexdigest()}
+    (out / 'schema.json').write_text(json.dumps(schema))
+    with pytest.raises(DatabaseError, match=rf'local\.npy: expected int8 \[{n}, 256, 128\], got float16'):
+        MapDatabase.load(out)
+    schema['local'] = [256]
+    (out / 'schema.json').write_text(json.dumps(schema))
+    with pytest.raises(DatabaseError, match="schema field 'local'"):
+        MapDatabase.load(out)
+
+
+def test_local_features_need_a_network_and_bevs(kitti_seq, network, tmp_path):
+    from i2p_rec_core.mapping import build_map, kitti_map_scans
+    from i2p_rec_core.model import TrainingFreeDescriptor
+
+    scans = list(kitti_map_scans(kitti_seq, range(3), network.bev_config))
+    with pytest.raises(ConfigError, match="need a network describer.*'training-free'"):
+        build_map(scans, TrainingFreeDescriptor(), tmp_path / 'tf', store_local=True)
+    with pytest.raises(ConfigError, match='BEVs not stored'):
+        build_map(scans, network, tmp_path / 'nobev', store_local=True, store_bevs=False)
+    assert not (tmp_path / 'tf').exists() and not (tmp_path / 'nobev').exists()
+
+
+def test_localizer_reranks_real_queries(kitti_seq, network, local_maps):
+    from i2p_rec_core.localizer import Localizer, Query
+
+    db = MapDatabase.load(local_maps[0])
+    on = Localizer(db, network, verify=VerifyConfig(rerank_k=10))
+    off = Localizer(db, network)
+    assert on.reranks and not off.reranks
+    assert not Localizer(MapDatabase.load(local_maps[2]), network, verify=VerifyConfig(rerank_k=10)).reranks
+    cam = kitti_seq.calib.camera
+    for i in (2, 7):
+        frame = kitti_seq.frames[i]
+        query = Query.stereo(*kitti_seq.read_pair(frame), cam)
+        r_on, r_off = on.localize(query), off.localize(query, top_k=10)
+        # The re-ranked answer is one of the descriptor's first 10, and the real frame's own place.
+        assert r_on.candidates[0].index in {c.index for c in r_off.candidates}
+        assert abs(r_on.candidates[0].frame - frame.index) <= 2 and abs(r_off.candidates[0].frame - frame.index) <= 2
+        assert set(r_on.timing_ms) == set(r_off.timing_ms) and r_on.confidence is not None
