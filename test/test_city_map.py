@@ -348,8 +348,9 @@ def test_cli_milvus_index(kitti_dir, tmp_path):
 
 def test_ray_build_writes_the_serial_map(kitti_dir, tmp_path):
     """build-map --engine ray (Ray started here on the loopback address, 2 workers, stopped after) writes the
-    map the serial build writes: the same rows in the same order, descriptors equal to 1e-5."""
-    common = ['build-map', '--kitti-root', kitti_dir, '--sequence', '04', '--frames', '0:51:2']
+    map the serial build writes: the same rows in the same order, descriptors equal to 1e-5, local features to
+    one int8 step."""
+    common = ['build-map', '--kitti-root', kitti_dir, '--sequence', '04', '--frames', '0:51:2', '--local-features']
     r = _cli(*common, '--out', tmp_path / 'serial')
     assert r.returncode == 0, r.stderr
     r = _cli(*common, '--out', tmp_path / 'ray', '--engine', 'ray', '--shards', '5')
@@ -360,6 +361,8 @@ def test_ray_build_writes_the_serial_map(kitti_dir, tmp_path):
     assert np.abs(np.asarray(a.descriptors) - np.asarray(b.descriptors)).max() <= 1e-5
     assert np.array_equal(a.frame_ids, b.frame_ids) and np.array_equal(a.poses, b.poses)
     assert np.array_equal(a.view_yaw, b.view_yaw) and np.array_equal(a.bevs, b.bevs)
+    assert a.local.shape == b.local.shape == (52, 256, 128)
+    assert np.abs(a.local.astype(np.int16) - b.local.astype(np.int16)).max() <= 1
     assert a.describer_identity == b.describer_identity and a.schema['views'] == b.schema['views']
     r = _cli(*common, '--out', tmp_path / 'bad', '--engine', 'ray', '--shards', '0')
     assert r.returncode == 2 and '--shards must be >= 1' in r.stderr
