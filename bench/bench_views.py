@@ -37,7 +37,7 @@ def random_map(scans: int, views: int, describer, rng: np.random.Generator, loca
     return MapDatabase(desc, poses, np.repeat(np.arange(scans) * 0.1, views), np.repeat(np.arange(scans), views),
                        {'descriptor': describer.identity(), 'views': [[360.0 * k / views, 0.0] for k in range(views)]},
                        bevs=bevs, view_yaw=np.tile(np.arange(views) * 2 * np.pi / views, scans),
-                       local=rng.integers(-127, 128, size=(n, 256, 128), dtype=np.int8) if local else None)
+                       local=rng.integers(-127, 128, size=(n, 16, 16, 128), dtype=np.int8) if local else None)
 
 
 def main() -> None:

@@ -14,9 +14,9 @@ Layout of a map directory (format version 1)::
                        declared one (its BEVs are then gravity-aligned by it); absent or null: level at base_link
     bevs.npy           uint8 [N, rows, cols] the scans' BEVs (1/255 steps), for the BEV check
                        (:mod:`i2p_rec_core.retrieval.check`); optional (schema ``bevs``), about 15 kB a scan
-    local.npy          int8 [N, cells, channels] each row's local features (the describer network's backbone
+    local.npy          int8 [N, h, w, channels] each row's local features (the describer network's backbone
                        map, cells unit-normalised, x 127), for the re-ranking by local-feature matches
-                       (:mod:`i2p_rec_core.retrieval.rerank`); optional (schema ``local``: [cells, channels]),
+                       (:mod:`i2p_rec_core.retrieval.rerank`); optional (schema ``local``: [h, w, channels]),
                        32 kB a row with the default network
     index-XXXX.faiss   a persisted FAISS index over the descriptors (schema ``index``: backend, kind, params,
                        rerank, file), written by :func:`add_index` (``i2p-rec map-index``); optional
@@ -115,7 +115,7 @@ class MapDatabase:
         pca: the map's PCA-whitening (queries go through it), or None.
         bevs: uint8 [N, rows, cols] the scans' BEVs (memory-mapped), or None for a map built without them.
         view_yaw: float64 [N] each row's view turn (radians; zeros for a map of one view per scan).
-        local: int8 [N, cells, channels] the rows' local features (memory-mapped), or None.
+        local: int8 [N, h, w, channels] the rows' local features (memory-mapped), or None.
         index: the map's persisted FAISS index (schema ``index``), or None: searches are exact.
         sources: int32 [N] which merged map each row came from (schema ``sources``), or None.
         path: the directory it was loaded from (None when built in memory).
@@ -411,8 +411,8 @@ def _check_schema_types(schema: dict, file: Path) -> None:
     if not isinstance(schema.get('view_yaw', False), bool):
         raise bad('view_yaw', 'true or false')
     loc = schema.get(_LOCAL)
-    if loc is not None and not (isinstance(loc, list) and len(loc) == 2 and all(_is_int(v, 1) for v in loc)):
-        raise bad(_LOCAL, 'null or [cells, channels] (integers >= 1)')
+    if loc is not None and not (isinstance(loc, list) and len(loc) == 3 and all(_is_int(v, 1) for v in loc)):
+        raise bad(_LOCAL, 'null or [h, w, channels] (integers >= 1)')
     if not isinstance(schema.get('source', {}), dict):
         raise bad('source', 'an object')
     if schema.get('camera_mount') is not None and not isinstance(schema['camera_mount'], dict):
@@ -607,7 +607,7 @@ def write_map(
         views: the distinct views, ``[[yaw_deg, left_m], ...]`` (:class:`~i2p_rec_core.mapping.View`), recorded
             as the schema's ``views`` when a row is not the camera's own view.
         sources: for a merged map, (the merged maps' source records, int [N] each row's record).
-        local: int8 [N, cells, channels] the rows' local features
+        local: int8 [N, h, w, channels] the rows' local features
             (:meth:`~i2p_rec_core.model.descriptor.DescriptorNet.describe_local`), stored for the re-ranking.
     """
     out = Path(out_dir)
@@ -672,8 +672,8 @@ def write_map(
             raise DatabaseError(msg)
         arrays['bevs'] = bevs if np.asarray(bevs).dtype == np.uint8 else quantize_bevs(bevs)
     if local is not None:
-        if np.asarray(local).dtype != np.int8 or np.ndim(local) != 3 or len(local) != n or 0 in np.shape(local):
-            msg = f'map local features must be int8 [{n}, cells, channels], got {np.asarray(local).dtype} ' \
+        if np.asarray(local).dtype != np.int8 or np.ndim(local) != 4 or len(local) != n or 0 in np.shape(local):
+            msg = f'map local features must be int8 [{n}, h, w, channels], got {np.asarray(local).dtype} ' \
                   f'{list(np.shape(local))}'
             raise DatabaseError(msg)
         arrays[_LOCAL] = np.asarray(local)
@@ -891,7 +891,7 @@ def merge_maps(inputs: list[str | Path], out_dir: str | Path, *, overwrite: bool
              f'{first.schema.get("views")} vs {db.schema.get("views")}'),
             ('BEVs kept', None if (db.bevs is None) == (first.bevs is None) else 'one keeps BEVs, the other not'),
             ('local features', None if db.schema.get(_LOCAL) == first.schema.get(_LOCAL) else
-             f'{first.schema.get(_LOCAL)} vs {db.schema.get(_LOCAL)} ([cells, channels] or none)'),
+             f'{first.schema.get(_LOCAL)} vs {db.schema.get(_LOCAL)} ([h, w, channels] or none)'),
             ('PCA', None if _same_pca(first.pca, db.pca) else 'another PCA-whitening (fit one PCA for all)'),
         ]
         for what, why in checks:

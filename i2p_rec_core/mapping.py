@@ -124,7 +124,7 @@ class ScanRows:
     views: list  # [n] View
     bevs: np.ndarray | None  # uint8 [n, rows, cols], or None without BEVs
     skipped: dict[str, int]
-    local: np.ndarray | None = None  # int8 [n, cells, channels] local features, or None
+    local: np.ndarray | None = None  # int8 [n, h, w, channels] local features, or None
 
     @classmethod
     def concat(cls, parts: Sequence[ScanRows]) -> ScanRows:

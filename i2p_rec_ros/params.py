@@ -74,8 +74,9 @@ PARAMETERS: dict[str, Param] = {
                           (0.0, 1000.0)),
     'rerank_k': Param(0, 'integer', 'Re-ranking by local-feature matches before the BEV check: the top-1 becomes the '
                       'one of the first rerank_k retrieved scans whose local features have the most mutual nearest '
-                      'neighbours with the query\'s; 0 = off (the default: on the real KITTI sample it picks worse '
-                      'than the descriptor; maps built with `build-map --local-features`).', (0, 100)),
+                      'neighbours with the query\'s that agree on one shift; 0 = off (the default: on the real KITTI '
+                      'sample it picks worse than the descriptor; maps built with `build-map --local-features`).',
+                      (0, 100)),
     'sequence_length': Param(1, 'integer', 'Sequence matching over the last sequence_length frames; 1 = off. Map '
                              'scans are scored along a line through those frames and the map drive order '
                              '(SeqSLAM-style; frames must arrive in order, at up to twice the map spacing; see '

@@ -361,7 +361,7 @@ def test_ray_build_writes_the_serial_map(kitti_dir, tmp_path):
     assert np.abs(np.asarray(a.descriptors) - np.asarray(b.descriptors)).max() <= 1e-5
     assert np.array_equal(a.frame_ids, b.frame_ids) and np.array_equal(a.poses, b.poses)
     assert np.array_equal(a.view_yaw, b.view_yaw) and np.array_equal(a.bevs, b.bevs)
-    assert a.local.shape == b.local.shape == (52, 256, 128)
+    assert a.local.shape == b.local.shape == (52, 16, 16, 128)
     assert np.abs(a.local.astype(np.int16) - b.local.astype(np.int16)).max() <= 1
     assert a.describer_identity == b.describer_identity and a.schema['views'] == b.schema['views']
     r = _cli(*common, '--out', tmp_path / 'bad', '--engine', 'ray', '--shards', '0')

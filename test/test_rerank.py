@@ -18,28 +18,34 @@ from i2p_rec_core.retrieval.rerank import mutual_matches, rerank_by_matches
 pytestmark = pytest.mark.usefixtures('one_torch_thread')
 
 
-def _cells(n: int, p: int = 16, c: int = 8, seed: int = 0) -> np.ndarray:
-    x = np.random.default_rng(seed).normal(size=(n, p, c)).astype(np.float32)
-    return np.round(127 * x / np.linalg.norm(x, axis=2, keepdims=True)).astype(np.int8)
+def _cells(n: int, side: int = 8, c: int = 64, seed: int = 0) -> np.ndarray:
+    x = np.random.default_rng(seed).normal(size=(n, side, side, c)).astype(np.float32)
+    return np.round(127 * x / np.linalg.norm(x, axis=3, keepdims=True)).astype(np.int8)
 
 
-def test_mutual_matches_count_cells_that_are_each_others_nearest():
-    q = _cells(1, p=64, c=64, seed=1)[0]
-    others = _cells(2, p=64, c=64, seed=2)
-    same = q[np.random.default_rng(3).permutation(len(q))]  # the query's cells in another order
-    half = others[0].copy()
-    half[:32] = q[:32]
-    scores = mutual_matches(q, np.stack([others[1], same, half]))
-    assert scores[1] == len(q)  # every cell finds itself, wherever it lies
-    assert scores[2] >= 32  # the shared half matches
-    assert scores[0] < scores[2] < scores[1]
-    assert mutual_matches(q, np.zeros((0, 64, 64), np.int8)).shape == (0,)
+def test_mutual_matches_count_cells_that_are_each_others_nearest_and_agree_on_a_shift():
+    q = _cells(1, seed=1)[0]
+    other = _cells(1, seed=2)[0]
+    shifted = other.copy()
+    shifted[:, 2:] = q[:, :-2]  # the query seen 2 cells to the side: 48 of 64 cells agree on one shift
+    scrambled = q.reshape(64, -1)[np.random.default_rng(3).permutation(64)].reshape(q.shape)
+    half = other.copy()
+    half[:4] = q[:4]  # the query's near half, unshifted
+    cands = np.stack([other, q, shifted, scrambled, half])
+    plain = mutual_matches(q, cands, tolerance=None)
+    assert plain[1] == plain[3] == 64  # every cell finds itself, wherever it lies
+    agreed = mutual_matches(q, cands)
+    assert agreed[1] == 64 and agreed[2] >= 48 and agreed[4] >= 32
+    # The scrambled copy matches everywhere but on no common shift: it scores far below the shifted view.
+    assert agreed[3] < agreed[4] < agreed[2] and agreed[0] < 10
+    assert np.all(mutual_matches(q, cands, tolerance=0) <= agreed)
+    assert mutual_matches(q, np.zeros((0, 8, 8, 64), np.int8)).shape == (0,)
     with pytest.raises(ConfigError, match='do not fit'):
-        mutual_matches(q, others[:, :, :4])
+        mutual_matches(q, cands[:, :, :, :4])
 
 
 def test_rerank_moves_the_best_matched_to_the_front_and_keeps_the_rest_in_order():
-    local = _cells(6, p=64, c=64, seed=4)
+    local = _cells(6, seed=4)
     q = local[4].copy()
     out, scores = rerank_by_matches(np.array([0, 1, 4, 2, -1]), q, local, k=4)
     assert out.tolist() == [4, 0, 1, 2, -1] and scores.argmax() == 2 and len(scores) == 4
@@ -88,15 +94,16 @@ def test_describe_local_is_the_descriptors_pass(network):
     bevs = (np.random.default_rng(5).random((3, 125, 125)) ** 6).astype(np.float32)
     desc, local = network.describe_local(bevs)
     assert np.array_equal(desc, network.describe(bevs))
-    assert local.dtype == np.int8 and local.shape == (3, 256, 128)
-    norms = np.linalg.norm(local.astype(np.float32), axis=2)
+    assert local.dtype == np.int8 and local.shape == (3, 16, 16, 128)
+    norms = np.linalg.norm(local.astype(np.float32), axis=3)
     assert np.allclose(norms, 127, atol=6)
 
 
 def test_map_keeps_merges_and_checks_local_features(local_maps, network, tmp_path):
     a, b, plain = local_maps
     da, db = MapDatabase.load(a), MapDatabase.load(b)
-    assert da.schema['local'] == [256, 128] and da.local.dtype == np.int8 and da.local.shape == (len(da), 256, 128)
+    assert da.schema['local'] == [16, 16, 128] and da.local.dtype == np.int8
+    assert da.local.shape == (len(da), 16, 16, 128)
     # The stored features are those of the stored BEVs (the same pass as the descriptors).
     _, again = network.describe_local(np.asarray(da.bevs[:4], np.float32) / 255)
     assert np.mean(np.abs(again.astype(int) - da.local[:4].astype(int)) <= 1) > 0.99
@@ -105,9 +112,9 @@ def test_map_keeps_merges_and_checks_local_features(local_maps, network, tmp_pat
     assert MapDatabase.load(plain).local is None and 'local.npy' not in MapDatabase.load(plain).schema['files']
     with pytest.raises(DatabaseError, match='another local features'):
         merge_maps([a, plain], tmp_path / 'a_plain')
-    with pytest.raises(DatabaseError, match=r'local features must be int8 \[2, cells, channels\]'):
+    with pytest.raises(DatabaseError, match=r'local features must be int8 \[2, h, w, channels\]'):
         write_map(tmp_path / 'bad', da.descriptors[:2], da.poses[:2], da.stamps[:2], da.frame_ids[:2],
-                  da.describer_identity, local=np.zeros((2, 256, 128), np.float32))
+                  da.describer_identity, local=np.zeros((2, 16, 16, 128), np.float32))
 
 
 def test_bad_local_file_is_named(local_maps, tmp_path):
@@ -117,14 +124,14 @@ def test_bad_local_file_is_named(local_maps, tmp_path):
     shutil.copytree(local_maps[0], out)
     n = json.loads((out / 'schema.json').read_text())['count']
     # A float file with a matching checksum still is not the int8 array the schema promises.
-    np.save(out / 'local.npy', np.zeros((n, 256, 128), np.float16))
+    np.save(out / 'local.npy', np.zeros((n, 16, 16, 128), np.float16))
     schema = json.loads((out / 'schema.json').read_text())
     raw = (out / 'local.npy').read_bytes()
     schema['files']['local.npy'] = {'bytes': len(raw), 'sha256': hashlib.sha256(raw).hexdigest()}
     (out / 'schema.json').write_text(json.dumps(schema))
-    with pytest.raises(DatabaseError, match=rf'local\.npy: expected int8 \[{n}, 256, 128\], got float16'):
+    with pytest.raises(DatabaseError, match=rf'local\.npy: expected int8 \[{n}, 16, 16, 128\], got float16'):
         MapDatabase.load(out)
-    schema['local'] = [256]
+    schema['local'] = [16, 16]
     (out / 'schema.json').write_text(json.dumps(schema))
     with pytest.raises(DatabaseError, match="schema field 'local'"):
         MapDatabase.load(out)

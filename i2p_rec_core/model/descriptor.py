@@ -164,9 +164,9 @@ LOCAL_SCALE = 127
 
 
 def quantize_local(features: torch.Tensor) -> np.ndarray:
-    """int8 [B, cells, C] of a backbone map [B, C, rows, cols]: each cell unit-normalised, times
+    """int8 [B, rows, cols, C] of a backbone map [B, C, rows, cols]: each cell unit-normalised, times
     :data:`LOCAL_SCALE`, rounded (a cosine of two stored cells is off by about 1e-3 at most)."""
-    f = torch.nn.functional.normalize(features.float(), dim=1).flatten(2).transpose(1, 2)
+    f = torch.nn.functional.normalize(features.float(), dim=1).permute(0, 2, 3, 1)
     return torch.round(f * LOCAL_SCALE).clamp_(-LOCAL_SCALE, LOCAL_SCALE).to(torch.int8).numpy()
 
 
@@ -284,9 +284,9 @@ class DescriptorNet(nn.Module):
 
     @torch.inference_mode()
     def describe_local(self, bevs: np.ndarray, batch_size: int = 64) -> tuple[np.ndarray, np.ndarray]:
-        """(float32 [B, dim] descriptors, int8 [B, cells, channels] local features) of float32 [B, rows, cols]
+        """(float32 [B, dim] descriptors, int8 [B, h, w, channels] local features) of float32 [B, rows, cols]
         BEVs, from one pass: the descriptors equal :meth:`describe`'s; the local features are the backbone's
-        map (``cells`` = its rows x cols), each cell unit-normalised and stored as ``round(127 x)``
+        map (h x w cells, 16 x 16 for a 125 x 125 BEV), each cell unit-normalised and stored as ``round(127 x)``
         (:func:`quantize_local`), for the re-ranking by local-feature matches
         (:mod:`i2p_rec_core.retrieval.rerank`)."""
         b = torch.from_numpy(np.ascontiguousarray(check_bevs(bevs, self.bev_config)))

@@ -5,9 +5,12 @@ The global descriptor finds the right place among its first few candidates far m
 full-resolution BEV cosine is a poor judge between places some metres apart (docs/design.md, "A wider
 BEV check"). The network's own local features are a better one: the query's backbone map (16 x 16
 cells of 128 channels for a 125 x 125 BEV, each about 3.2 m square) against each candidate's, scored
-by the number of mutual nearest neighbours between the two sets of cells, as Patch-NetVLAD re-ranks
-(Hausler et al., CVPR 2021). The candidate with the most mutual matches becomes the top-1; the others
-keep their order, and the BEV check then refines the position around the new top-1.
+by the mutual nearest neighbours between the two sets of cells that agree on one shift between the
+two BEVs (the largest set of matches whose cell offsets lie within :data:`TOLERANCE_CELLS` of a common
+one), as Patch-NetVLAD's spatial scoring re-ranks (Hausler et al., CVPR 2021). Counting every mutual
+match wherever it lies scores a place seen elsewhere in the image as well as the place itself: on the
+real KITTI sample those counts were nearly flat among the first 10. The candidate with the best score
+becomes the top-1; the others keep their order, and the BEV check then refines the position around it.
 
 The map stores each row's local features (int8, :func:`i2p_rec_core.model.descriptor.quantize_local`),
 written from the same pass as its descriptor, and the query's come from its own describe pass: a query
@@ -20,41 +23,64 @@ import numpy as np
 
 from ..errors import ConfigError
 
-__all__ = ['mutual_matches', 'rerank_by_matches']
+__all__ = ['TOLERANCE_CELLS', 'mutual_matches', 'rerank_by_matches']
+
+#: how far (in cells, 3.2 m each for the default network) a match's offset may lie from the common shift
+TOLERANCE_CELLS = 1
 
 
-def mutual_matches(query: np.ndarray, candidates: np.ndarray) -> np.ndarray:
-    """int64 [M]: how many cells of the query and of each candidate are each other's nearest neighbour.
+def mutual_matches(query: np.ndarray, candidates: np.ndarray, tolerance: int | None = TOLERANCE_CELLS
+                   ) -> np.ndarray:
+    """int64 [M]: each candidate's mutual nearest-neighbour cells with the query that agree on one shift.
 
     Args:
-        query: [P, C] local features (int8 or float; each cell a unit vector up to a common scale).
-        candidates: [M, P', C] the candidates' local features, the same scale.
+        query: [h, w, C] local features (int8 or float; each cell a unit vector up to a common scale).
+        candidates: [M, h, w, C] the candidates' local features, the same scale and grid.
+        tolerance: the largest set of mutual matches whose offsets (candidate cell - query cell) lie within
+            this many cells (each axis) of a common offset; None = every mutual match, wherever it lies.
     """
     q = np.asarray(query, dtype=np.float32)
     c = np.asarray(candidates, dtype=np.float32)
-    if q.ndim != 2 or c.ndim != 3 or c.shape[2] != q.shape[1]:
-        msg = f'local features {list(q.shape)} and candidates {list(c.shape)} do not fit ([P, C] and [M, P, C])'
+    if q.ndim != 3 or c.ndim != 4 or c.shape[1:] != q.shape:
+        msg = f'local features {list(q.shape)} and candidates {list(c.shape)} do not fit ([h, w, C] and [M, h, w, C])'
         raise ConfigError(msg)
-    if len(c) == 0 or len(q) == 0:
-        return np.zeros(len(c), dtype=np.int64)
-    sim = c @ q.T  # [M, P', P]: candidate cell x query cell
+    h, w, ch = q.shape
+    m = len(c)
+    if m == 0:
+        return np.zeros(0, dtype=np.int64)
+    qf = q.reshape(h * w, ch)
+    sim = c.reshape(m, h * w, ch) @ qf.T  # [M, candidate cell, query cell]
     best_c = sim.argmax(axis=1)  # [M, P]: each query cell's nearest candidate cell
-    best_q = sim.argmax(axis=2)  # [M, P']: each candidate cell's nearest query cell
-    back = np.take_along_axis(best_q, best_c, axis=1)  # [M, P]
-    return (back == np.arange(len(q))[None]).sum(axis=1).astype(np.int64)
+    best_q = sim.argmax(axis=2)  # [M, P]: each candidate cell's nearest query cell
+    mutual = np.take_along_axis(best_q, best_c, axis=1) == np.arange(h * w)[None]  # [M, P]
+    if tolerance is None:
+        return mutual.sum(axis=1).astype(np.int64)
+    t = int(tolerance)
+    rows, query_cells = np.nonzero(mutual)
+    cand_cells = best_c[rows, query_cells]
+    dy = cand_cells // w - query_cells // w + (h - 1)
+    dx = cand_cells % w - query_cells % w + (w - 1)
+    hist = np.zeros((m, 2 * h - 1 + 2 * t, 2 * w - 1 + 2 * t), dtype=np.int64)
+    np.add.at(hist, (rows, dy + t, dx + t), 1)
+    # Box sums of (2t + 1)^2 offsets around every common offset: the matches within t cells of it.
+    csum = np.pad(hist.cumsum(axis=1).cumsum(axis=2), ((0, 0), (1, 0), (1, 0)))
+    k = 2 * t + 1
+    box = csum[:, k:, k:] - csum[:, :-k, k:] - csum[:, k:, :-k] + csum[:, :-k, :-k]
+    return box.reshape(m, -1).max(axis=1)
 
 
-def rerank_by_matches(ranked: np.ndarray, query_local: np.ndarray, map_local: np.ndarray, k: int
-                      ) -> tuple[np.ndarray, np.ndarray]:
+def rerank_by_matches(ranked: np.ndarray, query_local: np.ndarray, map_local: np.ndarray, k: int,
+                      tolerance: int | None = TOLERANCE_CELLS) -> tuple[np.ndarray, np.ndarray]:
     """One query's ranking with the best-matched of its first ``k`` rows moved to the front.
 
     Args:
         ranked: int [K] map rows best first (-1 pads at the end).
-        query_local: [P, C] the query's local features.  map_local: [N, P, C] the map's (memory-mapped is fine).
-        k: how many of the first rows compete (< 2 = no re-ranking).
+        query_local: [h, w, C] the query's local features.  map_local: [N, h, w, C] the map's (memory-mapped is
+            fine).
+        k: how many of the first rows compete (< 2 = no re-ranking).  tolerance: as :func:`mutual_matches`.
     Returns:
-        (int64 [K] the new ranking, int64 [min(k, valid rows)] the mutual matches of the competing rows, in
-        their old order). Ties go to the earlier row (the descriptor's order).
+        (int64 [K] the new ranking, int64 [min(k, valid rows)] the scores of the competing rows, in their old
+        order). Ties go to the earlier row (the descriptor's order).
     """
     out = np.array(ranked, dtype=np.int64, copy=True)
     if out.ndim != 1:
@@ -64,7 +90,7 @@ def rerank_by_matches(ranked: np.ndarray, query_local: np.ndarray, map_local: np
     top = top[top >= 0]
     if len(top) < 2:
         return out, np.zeros(len(top), dtype=np.int64)
-    scores = mutual_matches(query_local, np.asarray(map_local[top]))
+    scores = mutual_matches(query_local, np.asarray(map_local[top]), tolerance)
     best = int(np.argmax(scores))  # the first of the highest
     if best:
         out[:best + 1] = np.r_[top[best], top[:best]]

@@ -22,7 +22,7 @@ the BEVs in batches and writes a map directory:
   OUT/stamps.npy, OUT/frame_ids.npy
   OUT/bevs.npy         uint8 [N, 125, 125] the scans' BEVs, for the BEV check of queries
                        (about 15 kB a scan; --no-bevs leaves them out)
-  OUT/local.npy        int8 [N, 256, 128] with --local-features: the rows' local features, for the
+  OUT/local.npy        int8 [N, 16, 16, 128] with --local-features: the rows' local features, for the
                        re-ranking by local-feature matches (--rerank-k; 32 kB a row)
 
 The directory is written beside OUT under a hidden name and renamed into place when complete:

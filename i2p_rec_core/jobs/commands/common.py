@@ -60,8 +60,8 @@ def add_check_arguments(parser: argparse.ArgumentParser, rerank: bool = True) ->
 
     parser.add_argument('--rerank-k', type=int, default=VerifyConfig().rerank_k,
                         help='before the BEV check, make the top-1 the one of the first K retrieved scans whose '
-                             'local features have the most mutual nearest neighbours with the query\'s '
-                             '(i2p_rec_core.retrieval.rerank; needs a map that stores local features and a '
+                             'local features have the most mutual nearest neighbours with the query\'s that agree on '
+                             'one shift (i2p_rec_core.retrieval.rerank; needs a map that stores local features and a '
                              'network describer; 0 = off; default: %(default)s)')
 
 
