@@ -256,7 +256,7 @@ def test_blank_frames_are_refused_and_a_real_one_answered(robot, fused_map, bag)
         # One at a time: on a loaded machine the first frames (a cold SGBM and describer) would otherwise queue
         # past frame_backlog, and a pushed-out frame is counted as dropped, not refused.
         assert r.client.wait_for(lambda n=str(i + 1): r.values().get('frames refused (featureless image)') == n,
-                                 20), r.values()
+                                 20), f'frame {i}: {r.values()}\n{r.node.log()[-3000:]}'  # a str: shown whole
     assert not r.cands and not r.best and not r.initial
     real = t0 + 5 * 200_000_000
     _publish(pubs, msgs, real)
