@@ -251,6 +251,10 @@ def test_blank_frames_are_refused_and_a_real_one_answered(robot, fused_map, bag)
         black[key] = Image(header=img.header, height=img.height, width=img.width, encoding=img.encoding,
                            is_bigendian=img.is_bigendian, step=img.step, data=bytes(len(img.data)))
     t0 = time.time_ns()
+    # Calibration first, as from a driver running a while: with all four topics published at once, the first
+    # pair can meet the node before the right CameraInfo does, and is then (rightly) skipped, not refused.
+    _publish(pubs, black, t0 - 200_000_000, keys=('left_info', 'right_info'))
+    time.sleep(0.5)
     for i in range(5):
         _publish(pubs, black, t0 + i * 200_000_000)
         # One at a time: on a loaded machine the first frames (a cold SGBM and describer) would otherwise queue
