@@ -189,6 +189,12 @@ class LocalizeResult:
                 'timing_ms': {k: round(v, 3) for k, v in self.timing_ms.items()}}
 
 
+def _follow(rows: np.ndarray, values: np.ndarray, reordered: np.ndarray) -> np.ndarray:
+    """``values`` (one per row of ``rows``) in the order of ``reordered``, a permutation of ``rows``."""
+    where = {int(i): j for j, i in enumerate(rows)}
+    return values[[where[int(i)] for i in reordered]]
+
+
 def make_depth(spec: str | DepthEstimator | None, require: str | None = 'stereo') -> DepthEstimator | None:
     """An estimator from a back-end name (see :mod:`i2p_rec_core.depth.factory`), an estimator, or None."""
     if spec is None:
@@ -494,16 +500,12 @@ class Localizer:
         t6 = t5  # a check that does not run takes no time
         if local is not None:
             new, _ = rerank_by_matches(idx, local[0], db.local, self.verify.rerank_k)
-            where = {int(i): j for j, i in enumerate(idx)}
-            dist = dist[[where[int(i)] for i in new]]
-            idx = new
+            idx, dist = new, _follow(idx, dist, new)
             t6 = self.clock()
         if self.checks:
             new, check = verify_ranking(idx[None], bev[None], db.bevs, db.positions, self.verify,
                                         self.bev_config.cell)
-            where = {int(i): j for j, i in enumerate(idx)}
-            dist = dist[[where[int(i)] for i in new[0]]]
-            idx, check = new[0], check[0]
+            idx, dist, check = new[0], _follow(idx, dist, new[0]), check[0]
             t6 = self.clock()
         confidence = None  # tens of microseconds: counted in 'total' only
         if len(idx):

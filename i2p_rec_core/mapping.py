@@ -151,8 +151,7 @@ def describe_scans(scans: Iterable[MapScan], describer: Describer, *, batch_size
         msg = f'batch size must be >= 1, got {batch_size}'
         raise ConfigError(msg)
     desc, poses, stamps, frames, bevs, yaws, local = [], [], [], [], [], [], []
-    with_local = bool(store_local)
-    if with_local and not (store_bevs and callable(getattr(describer, 'describe_local', None))):
+    if store_local and not (store_bevs and callable(getattr(describer, 'describe_local', None))):
         msg = (f'local features need a network describer and the BEVs stored (describer {describer.kind!r}, '
                f'BEVs {"stored" if store_bevs else "not stored"})')
         raise ConfigError(msg)
@@ -167,7 +166,7 @@ def describe_scans(scans: Iterable[MapScan], describer: Describer, *, batch_size
 
     for batch in _batches((s for s in scans if placed(s)), batch_size):
         stack = np.stack([s.bev for s in batch])
-        if with_local:
+        if store_local:
             d, lf = describer.describe_local(stack)
             desc.append(d)
             local.append(lf)

@@ -166,3 +166,15 @@ def test_localizer_reranks_real_queries(kitti_seq, network, local_maps):
         assert r_on.candidates[0].index in {c.index for c in r_off.candidates}
         assert abs(r_on.candidates[0].frame - frame.index) <= 2 and abs(r_off.candidates[0].frame - frame.index) <= 2
         assert set(r_on.timing_ms) == set(r_off.timing_ms) and r_on.confidence is not None
+    # With the BEV check off, the answer is exactly the re-ranking of the descriptor's first 10.
+    bare_on = Localizer(db, network, verify=VerifyConfig(k=0, rerank_k=10))
+    bare_off = Localizer(db, network, verify=VerifyConfig(k=0))
+    moved = 0
+    for frame in kitti_seq.frames[:12]:
+        query = Query.stereo(*kitti_seq.read_pair(frame), cam)
+        r_on, r_off = bare_on.localize(query), bare_off.localize(query, top_k=10)
+        ranked = np.array([c.index for c in r_off.candidates])
+        want, _ = rerank_by_matches(ranked, network.describe_local(r_off.bev[None])[1][0], db.local, 10)
+        assert [c.index for c in r_on.candidates] == want.tolist()
+        moved += int(want[0] != ranked[0])
+    assert moved > 0  # the re-ranking changed some answer, so the comparison above is not vacuous

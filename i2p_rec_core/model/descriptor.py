@@ -270,25 +270,20 @@ class DescriptorNet(nn.Module):
             self.train(was_training)
         self.netvlad.init_centroids(np.concatenate(samples), seed=seed)
 
-    @torch.inference_mode()
     def describe(self, bevs: np.ndarray, batch_size: int = 64) -> np.ndarray:
         """float32 [B, dim] of float32 [B, rows, cols] BEVs (eval mode; the train/eval state is restored)."""
-        b = torch.from_numpy(np.ascontiguousarray(check_bevs(bevs, self.bev_config)))
-        was_training = self.training
-        self.eval()
-        try:
-            out = [self(b[s:s + batch_size, None]) for s in range(0, len(b), batch_size)]
-        finally:
-            self.train(was_training)
-        return torch.cat(out).numpy().astype(np.float32, copy=False)
+        return self._batches(bevs, batch_size, with_local=False)[0]
 
-    @torch.inference_mode()
     def describe_local(self, bevs: np.ndarray, batch_size: int = 64) -> tuple[np.ndarray, np.ndarray]:
         """(float32 [B, dim] descriptors, int8 [B, h, w, channels] local features) of float32 [B, rows, cols]
         BEVs, from one pass: the descriptors equal :meth:`describe`'s; the local features are the backbone's
         map (h x w cells, 16 x 16 for a 125 x 125 BEV), each cell unit-normalised and stored as ``round(127 x)``
         (:func:`quantize_local`), for the re-ranking by local-feature matches
         (:mod:`i2p_rec_core.retrieval.rerank`)."""
+        return self._batches(bevs, batch_size, with_local=True)
+
+    @torch.inference_mode()
+    def _batches(self, bevs: np.ndarray, batch_size: int, with_local: bool) -> tuple[np.ndarray, np.ndarray | None]:
         b = torch.from_numpy(np.ascontiguousarray(check_bevs(bevs, self.bev_config)))
         was_training = self.training
         self.eval()
@@ -298,10 +293,11 @@ class DescriptorNet(nn.Module):
                 x = b[s:s + batch_size, None]
                 f = self.local_features(x)
                 desc.append(self._describe(x, f))
-                local.append(quantize_local(f))
+                if with_local:
+                    local.append(quantize_local(f))
         finally:
             self.train(was_training)
-        return torch.cat(desc).numpy().astype(np.float32, copy=False), np.concatenate(local)
+        return torch.cat(desc).numpy().astype(np.float32, copy=False), np.concatenate(local) if with_local else None
 
     def identity(self) -> dict:
         return {

@@ -8,9 +8,10 @@ cells of 128 channels for a 125 x 125 BEV, each about 3.2 m square) against each
 by the mutual nearest neighbours between the two sets of cells that agree on one shift between the
 two BEVs (the largest set of matches whose cell offsets lie within :data:`TOLERANCE_CELLS` of a common
 one), as Patch-NetVLAD's spatial scoring re-ranks (Hausler et al., CVPR 2021). Counting every mutual
-match wherever it lies scores a place seen elsewhere in the image as well as the place itself: on the
-real KITTI sample those counts were nearly flat among the first 10. The candidate with the best score
-becomes the top-1; the others keep their order, and the BEV check then refines the position around it.
+match wherever it lies scores a place seen elsewhere in the image nearly as well as the place itself: on
+the real KITTI sample the best of the first 10 led the next by a median of 2 such matches of about 170.
+The candidate with the best score becomes the top-1; the others keep their order, and the BEV check
+then refines the position around it.
 
 The map stores each row's local features (int8, :func:`i2p_rec_core.model.descriptor.quantize_local`),
 written from the same pass as its descriptor, and the query's come from its own describe pass: a query
