@@ -8,7 +8,9 @@ the table is describe + search + check; the stereo depth step in front of it (ab
 docs/design.md) does not depend on the map. The last column adds that figure to compare whole queries.
 Issue 19's targets: query time <= 1.5x the one-view map's at the same scan count; rows <= 4x. The last rows
 time the re-ranking by local-feature matches (``--rerank-k``, random int8 local features in the map; counted in
-the check column) on the default two-view map.
+the check column) on the default two-view map: ``2+r10`` is the default query since 2026-12-18 (its lead test
+adds nothing to the cost: every one of the first k is scored either way); the rows without ``+r`` are maps
+without local features.
 Run: .venv/bin/python bench/bench_views.py [--scans 4541] [--repeats 15] [--depth-ms 100]
 """
 

@@ -12,7 +12,8 @@
     index: map                          # How the map is searched: 'map' = through the map's persisted index when it has one (`i2p-rec map-index`: FAISS in the map, or a Milvus collection a fleet shares), else exact; 'exact' = every row; 'faiss' / 'milvus' = the persisted index of that backend (the node refuses to start without one).
     check_k: 10                         # BEV check of the first check_k retrieved scans; 0 = off.
     check_radius: 5.0                   # BEV check radius [m]: how far the check may move the answer.
-    rerank_k: 0                         # Re-ranking by local-feature matches before the BEV check: the top-1 becomes the one of the first rerank_k retrieved scans whose local features have the most mutual nearest neighbours with the query's that agree on one shift; 0 = off (the default: on the real KITTI sample it picks worse than the descriptor; maps built with `build-map --local-features`).
+    rerank_k: 10                        # Re-ranking by local-feature matches before the BEV check: the top-1 becomes the one of the first rerank_k retrieved scans whose local features have the most mutual nearest neighbours with the query's that agree on one shift, when it leads by rerank_lead; 0 = off.
+    rerank_lead: 25                     # The re-ranking moves the top-1 only to a scan with at least this many more matches than it (of 256 cells; 0 = on any lead).
     sequence_length: 1                  # Sequence matching over the last sequence_length frames; 1 = off.
     frame_id: map                       # frame_id of the published poses (the map frame).
     camera_mount: ''                    # Where the camera sits on the robot; '' = as the mapping camera did (level at base_link: the poses published are the map scans').

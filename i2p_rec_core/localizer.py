@@ -241,8 +241,9 @@ class Localizer:
             ``ivfsq``, ``hnsw``) = that index built in memory now; or a :class:`SearchIndex` (or
             :class:`~i2p_rec_core.retrieval.milvus.MilvusIndex`) over the map.
         verify: the BEV check of the first candidates (default ``VerifyConfig()``: top 10 within 5 m);
-            it runs when the map stores BEVs and ``verify.k > 1``. Before it, with ``verify.rerank_k > 1``, the
-            re-ranking by local-feature matches picks the top-1 among the first ``rerank_k``
+            it runs when the map stores BEVs and ``verify.k > 1``. Before it, with ``verify.rerank_k > 1`` (the
+            default 10), the re-ranking by local-feature matches makes top-1 the best-matched of the first
+            ``rerank_k`` when it leads the descriptor's by ``verify.rerank_lead`` matches
             (:mod:`i2p_rec_core.retrieval.rerank`), when the map stores local features and the describer has
             them (a network); the two count as the ``check`` stage of ``timing_ms``.
         sequence: sequence matching over the last queries (:mod:`i2p_rec_core.retrieval.sequence`; default
@@ -499,7 +500,8 @@ class Localizer:
         conf_rows, conf_dist = idx[:CONFIDENCE_ROWS], dist[:CONFIDENCE_ROWS]
         t6 = t5  # a check that does not run takes no time
         if local is not None:
-            new, _ = rerank_by_matches(idx, local[0], db.local, self.verify.rerank_k)
+            new, _ = rerank_by_matches(idx, local[0], db.local, self.verify.rerank_k,
+                                       min_lead=self.verify.rerank_lead)
             idx, dist = new, _follow(idx, dist, new)
             t6 = self.clock()
         if self.checks:

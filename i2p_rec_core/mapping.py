@@ -85,7 +85,7 @@ def build_map(
     source: dict | None = None,
     overwrite: bool = False,
     store_bevs: bool = True,
-    store_local: bool = False,
+    store_local: bool | None = None,
     camera_mount: CameraMount | None = None,
     pca: PcaWhitening | None = None,
 ) -> Path:
@@ -102,8 +102,9 @@ def build_map(
         store_bevs: keep each scan's BEV (uint8) in the map for the BEV check
             (:mod:`i2p_rec_core.retrieval.check`).
         store_local: also keep each scan's local features (int8, 32 kB a row with the default network) for the
-            re-ranking by local-feature matches (:mod:`i2p_rec_core.retrieval.rerank`); needs ``store_bevs``
-            and a network describer.
+            re-ranking by local-feature matches (:mod:`i2p_rec_core.retrieval.rerank`): True needs ``store_bevs``
+            and a network describer (a ConfigError otherwise); None (the default) = whenever those are there;
+            False = never (a smaller map whose queries get no re-ranking).
         camera_mount: the mapping camera's mount, when the scans' BEVs were gravity-aligned by it (recorded
             in the schema; :func:`kitti_map_scans` uses the sequence's).
     """
@@ -141,17 +142,21 @@ class ScanRows:
 
 
 def describe_scans(scans: Iterable[MapScan], describer: Describer, *, batch_size: int = 32,
-                   store_bevs: bool = True, store_local: bool = False) -> ScanRows:
+                   store_bevs: bool = True, store_local: bool | None = None) -> ScanRows:
     """Describe map scans in batches; a scan whose BEV is empty is left out and counted (``skipped``).
 
     With ``store_bevs`` the rows also keep their BEVs (for the BEV check); with ``store_local`` too their local
     features (``describe_local``, a network describer's; for the re-ranking by local-feature matches,
-    :mod:`i2p_rec_core.retrieval.rerank`), from the same pass as the descriptors."""
+    :mod:`i2p_rec_core.retrieval.rerank`), from the same pass as the descriptors: True requires them, None keeps
+    them whenever the describer has them and the BEVs are stored, False never."""
     if batch_size < 1:
         msg = f'batch size must be >= 1, got {batch_size}'
         raise ConfigError(msg)
     desc, poses, stamps, frames, bevs, yaws, local = [], [], [], [], [], [], []
-    if store_local and not (store_bevs and callable(getattr(describer, 'describe_local', None))):
+    can_local = store_bevs and callable(getattr(describer, 'describe_local', None))
+    if store_local is None:
+        store_local = can_local
+    if store_local and not can_local:
         msg = (f'local features need a network describer and the BEVs stored (describer {describer.kind!r}, '
                f'BEVs {"stored" if store_bevs else "not stored"})')
         raise ConfigError(msg)

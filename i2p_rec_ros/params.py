@@ -72,11 +72,13 @@ PARAMETERS: dict[str, Param] = {
                      'BEVs, the default of `build-map`).', (0, 1000)),
     'check_radius': Param(5.0, 'double', 'BEV check radius [m]: how far the check may move the answer.',
                           (0.0, 1000.0)),
-    'rerank_k': Param(0, 'integer', 'Re-ranking by local-feature matches before the BEV check: the top-1 becomes the '
-                      'one of the first rerank_k retrieved scans whose local features have the most mutual nearest '
-                      'neighbours with the query\'s that agree on one shift; 0 = off (the default: on the real KITTI '
-                      'sample it picks worse than the descriptor; maps built with `build-map --local-features`).',
-                      (0, 100)),
+    'rerank_k': Param(10, 'integer', 'Re-ranking by local-feature matches before the BEV check: the top-1 becomes '
+                      'the one of the first rerank_k retrieved scans whose local features have the most mutual '
+                      'nearest neighbours with the query\'s that agree on one shift, when it leads by rerank_lead; '
+                      '0 = off. It runs on maps that store local features (`build-map` writes them unless '
+                      '--no-local-features).', (0, 100)),
+    'rerank_lead': Param(25, 'integer', 'The re-ranking moves the top-1 only to a scan with at least this many more '
+                         'matches than it (of 256 cells; 0 = on any lead).', (0, 256)),
     'sequence_length': Param(1, 'integer', 'Sequence matching over the last sequence_length frames; 1 = off. Map '
                              'scans are scored along a line through those frames and the map drive order '
                              '(SeqSLAM-style; frames must arrive in order, at up to twice the map spacing; see '
@@ -151,6 +153,7 @@ class NodeParams:
     check_k: int
     check_radius: float
     rerank_k: int
+    rerank_lead: int
     sequence_length: int
     frame_id: str
     camera_mount: str

@@ -232,11 +232,19 @@ class PlaceNode(Node):
         self.create_timer(p.diagnostics_period, self._publish_diagnostics)
         self.get_logger().info(
             f'ready: mode {p.mode}, map {p.map_dir} ({self._map_size()} places, {self._search_kind()} search), '
-            f'top_k {p.top_k}, '
+            f'top_k {p.top_k}, {self._rerank_text(p)}, '
             f'initialpose {p.initialpose_policy}, inputs '
             f'{", ".join(self.resolve_topic_name(i.topic) for i in self.inputs if i.role in ("left", "right"))}')
 
     # -- start-up ---------------------------------------------------------------------------------
+
+    def _rerank_text(self, p: NodeParams) -> str:
+        """The re-ranking as the ready line says it: on, off, or asked for on a map without local features."""
+        if self.localizer.reranks:
+            return f're-ranking first {p.rerank_k} (lead {p.rerank_lead})'
+        if p.rerank_k > 1:
+            return 're-ranking off (the map stores no local features: rebuild it with build-map to have them)'
+        return 're-ranking off'
 
     def _build_localizer(self, p: NodeParams):
         from i2p_rec_core.depth.factory import build_depth, default_backend
@@ -244,7 +252,7 @@ class PlaceNode(Node):
         from i2p_rec_core.retrieval.check import VerifyConfig
         from i2p_rec_core.retrieval.sequence import SequenceConfig
 
-        check = VerifyConfig(p.check_k, p.check_radius, rerank_k=p.rerank_k)
+        check = VerifyConfig(p.check_k, p.check_radius, rerank_k=p.rerank_k, rerank_lead=p.rerank_lead)
         sequence = SequenceConfig(length=p.sequence_length)
         gate = FrameGate(min_bev_cells=p.min_bev_cells)
         spec = p.depth_backend or default_backend(p.mode)

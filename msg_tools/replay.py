@@ -235,7 +235,7 @@ def build_map_from_bag(
     bag: str | Path, out_map: str | Path, describer: Any, *, topics: ReplayTopics = ReplayTopics(),
     crop: str = 'frustum', pose_slop_s: float = 0.05, overwrite: bool = False, progress: bool = True,
     bev_sink: dict[int, np.ndarray] | None = None, camera_mount: Any = None, base_frame: str = T.BASE_FRAME,
-    views: Any = None,
+    views: Any = None, store_local: bool | None = None,
 ) -> tuple[Path, dict]:
     """A map directory from a bag's LiDAR scans and ground-truth poses; returns (path, report).
 
@@ -248,7 +248,9 @@ def build_map_from_bag(
     the bag's /tf_static, or None = level at base_link): the BEVs are then gravity-aligned, and the mount is
     recorded in the map's schema. ``views``: the views kept of each scan (a
     :func:`~i2p_rec_core.mapping.parse_views` spec or Views; None = the default,
-    :data:`~i2p_rec_core.mapping.DEFAULT_VIEWS`); ``bev_sink`` gets the camera's own view.
+    :data:`~i2p_rec_core.mapping.DEFAULT_VIEWS`); ``bev_sink`` gets the camera's own view. ``store_local``: the
+    rows' local features for the re-ranking, as :func:`~i2p_rec_core.mapping.build_map` (None = whenever the
+    describer has them).
     """
     from tqdm import tqdm
 
@@ -313,7 +315,8 @@ def build_map_from_bag(
     t0 = time.perf_counter()
     it = tqdm(scans(), total=n_clouds * len(views), desc='map from bag', unit='view', disable=not progress,
               file=sys.stderr)
-    out = build_map(it, describer, out_map, crop=crop, source=source, overwrite=overwrite, camera_mount=mount)
+    out = build_map(it, describer, out_map, crop=crop, source=source, overwrite=overwrite, camera_mount=mount,
+                    store_local=store_local)
     report = {'map': str(out), 'scans_in_bag': n_clouds, 'skipped': dict(skipped), 'truncated': stats.truncated,
               'seconds': round(time.perf_counter() - t0, 3)}
     return out, report

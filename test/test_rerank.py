@@ -13,7 +13,7 @@ import pytest
 from i2p_rec_core.errors import ConfigError, DatabaseError
 from i2p_rec_core.map import MapDatabase, merge_maps, write_map
 from i2p_rec_core.retrieval.check import VerifyConfig
-from i2p_rec_core.retrieval.rerank import mutual_matches, rerank_by_matches
+from i2p_rec_core.retrieval.rerank import MIN_LEAD, mutual_matches, rerank_by_matches
 
 pytestmark = pytest.mark.usefixtures('one_torch_thread')
 
@@ -60,11 +60,33 @@ def test_rerank_moves_the_best_matched_to_the_front_and_keeps_the_rest_in_order(
         rerank_by_matches(np.zeros((2, 3), int), q, local, k=3)
 
 
-def test_config_validates_rerank_k():
-    assert VerifyConfig().rerank_k == 0 and VerifyConfig(rerank_k=20).rerank_k == 20
+def test_rerank_moves_only_on_a_clear_lead():
+    local = _cells(3, seed=6)
+    q = local[2].copy()
+    near = q.copy()
+    near[:, :2] = local[0][:, :2]  # the query but for 2 of 8 columns: 48 of 64 cells match
+    local[0] = near
+    ranked = np.array([0, 1, 2])
+    _, scores = rerank_by_matches(ranked, q, local, k=3, min_lead=0)
+    lead = int(scores[2] - scores[0])
+    assert 0 < lead < MIN_LEAD  # the query's own copy leads the near copy by about 16 matches
+    assert rerank_by_matches(ranked, q, local, k=3)[0].tolist() == [0, 1, 2]  # the default lead is not met
+    assert rerank_by_matches(ranked, q, local, k=3, min_lead=lead)[0].tolist() == [2, 0, 1]
+    assert rerank_by_matches(ranked, q, local, k=3, min_lead=lead + 1)[0].tolist() == [0, 1, 2]
+    with pytest.raises(ConfigError, match='lead must be >= 0'):
+        rerank_by_matches(ranked, q, local, k=3, min_lead=-1)
+
+
+def test_config_validates_rerank_k_and_lead():
+    default = VerifyConfig()
+    assert default.rerank_k == 10 and default.rerank_lead == MIN_LEAD == 25
+    assert VerifyConfig(rerank_k=20, rerank_lead=0).rerank_lead == 0
     for bad in (-1, 2.5, True, 101):
         with pytest.raises(ConfigError, match='re-ranking k'):
             VerifyConfig(rerank_k=bad)
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ConfigError, match='re-ranking lead'):
+            VerifyConfig(rerank_lead=bad)
 
 
 @pytest.fixture(scope='module')
@@ -78,15 +100,16 @@ def network():
 
 @pytest.fixture(scope='module')
 def local_maps(kitti_seq, network, tmp_path_factory):
-    """Maps of the real sample's first 12 and last 12 frames, with local features, and one without."""
+    """Maps of the real sample's first 12 and last 12 frames, with local features (a network's map has them by
+    default), and one without."""
     from i2p_rec_core.mapping import build_map, kitti_map_scans
 
     root = tmp_path_factory.mktemp('local_maps')
     n = len(kitti_seq)
     a = build_map(kitti_map_scans(kitti_seq, range(12), network.bev_config), network, root / 'a', store_local=True)
-    b = build_map(kitti_map_scans(kitti_seq, range(n - 12, n), network.bev_config), network, root / 'b',
-                  store_local=True)
-    plain = build_map(kitti_map_scans(kitti_seq, range(n - 12, n), network.bev_config), network, root / 'plain')
+    b = build_map(kitti_map_scans(kitti_seq, range(n - 12, n), network.bev_config), network, root / 'b')
+    plain = build_map(kitti_map_scans(kitti_seq, range(n - 12, n), network.bev_config), network, root / 'plain',
+                      store_local=False)
     return a, b, plain
 
 
@@ -147,16 +170,19 @@ def test_local_features_need_a_network_and_bevs(kitti_seq, network, tmp_path):
     with pytest.raises(ConfigError, match='BEVs not stored'):
         build_map(scans, network, tmp_path / 'nobev', store_local=True, store_bevs=False)
     assert not (tmp_path / 'tf').exists() and not (tmp_path / 'nobev').exists()
+    # By default they are stored only where they can be: no error, and no local features.
+    for name, describer, bevs in (('tf_auto', TrainingFreeDescriptor(), True), ('nobev_auto', network, False)):
+        assert MapDatabase.load(build_map(scans, describer, tmp_path / name, store_bevs=bevs)).local is None
 
 
 def test_localizer_reranks_real_queries(kitti_seq, network, local_maps):
     from i2p_rec_core.localizer import Localizer, Query
 
     db = MapDatabase.load(local_maps[0])
-    on = Localizer(db, network, verify=VerifyConfig(rerank_k=10))
-    off = Localizer(db, network)
+    on = Localizer(db, network)  # the default: the first 10, a lead of 25
+    off = Localizer(db, network, verify=VerifyConfig(rerank_k=0))
     assert on.reranks and not off.reranks
-    assert not Localizer(MapDatabase.load(local_maps[2]), network, verify=VerifyConfig(rerank_k=10)).reranks
+    assert not Localizer(MapDatabase.load(local_maps[2]), network).reranks  # a map without local features
     cam = kitti_seq.calib.camera
     for i in (2, 7):
         frame = kitti_seq.frames[i]
@@ -166,15 +192,18 @@ def test_localizer_reranks_real_queries(kitti_seq, network, local_maps):
         assert r_on.candidates[0].index in {c.index for c in r_off.candidates}
         assert abs(r_on.candidates[0].frame - frame.index) <= 2 and abs(r_off.candidates[0].frame - frame.index) <= 2
         assert set(r_on.timing_ms) == set(r_off.timing_ms) and r_on.confidence is not None
-    # With the BEV check off, the answer is exactly the re-ranking of the descriptor's first 10.
-    bare_on = Localizer(db, network, verify=VerifyConfig(k=0, rerank_k=10))
-    bare_off = Localizer(db, network, verify=VerifyConfig(k=0))
-    moved = 0
-    for frame in kitti_seq.frames[:12]:
-        query = Query.stereo(*kitti_seq.read_pair(frame), cam)
-        r_on, r_off = bare_on.localize(query), bare_off.localize(query, top_k=10)
-        ranked = np.array([c.index for c in r_off.candidates])
-        want, _ = rerank_by_matches(ranked, network.describe_local(r_off.bev[None])[1][0], db.local, 10)
-        assert [c.index for c in r_on.candidates] == want.tolist()
-        moved += int(want[0] != ranked[0])
-    assert moved > 0  # the re-ranking changed some answer, so the comparison above is not vacuous
+    # With the BEV check off, the answer is exactly the re-ranking of the descriptor's first 10, at the default
+    # lead and at none (on any lead, which moves some answers here, so the comparison is not vacuous).
+    bare_off = Localizer(db, network, verify=VerifyConfig(k=0, rerank_k=0))
+    moved = {0: 0, MIN_LEAD: 0}
+    for lead in moved:
+        bare_on = Localizer(db, network, verify=VerifyConfig(k=0, rerank_lead=lead))
+        for frame in kitti_seq.frames[:12]:
+            query = Query.stereo(*kitti_seq.read_pair(frame), cam)
+            r_on, r_off = bare_on.localize(query), bare_off.localize(query, top_k=10)
+            ranked = np.array([c.index for c in r_off.candidates])
+            want, _ = rerank_by_matches(ranked, network.describe_local(r_off.bev[None])[1][0], db.local, 10,
+                                        min_lead=lead)
+            assert [c.index for c in r_on.candidates] == want.tolist()
+            moved[lead] += int(want[0] != ranked[0])
+    assert moved[0] > 0 and moved[MIN_LEAD] <= moved[0]

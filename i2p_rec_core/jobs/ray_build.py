@@ -50,7 +50,7 @@ class _ShardWorker:
     """One Ray actor a core: holds the describer and the sequence reader, describes the shards it is given."""
 
     def __init__(self, root: str, sequence: str, describer, views, crop: str, batch_size: int,
-                 store_bevs: bool, store_local: bool = False) -> None:
+                 store_bevs: bool, store_local: bool | None = None) -> None:
         import torch
 
         from ..datasets.kitti import KittiOdometry
@@ -71,7 +71,7 @@ class _ShardWorker:
 def ray_build_map(
     root: str | Path, sequence: str, frames: list[int], describer, out_dir: str | Path, *, views,
     crop: str = 'frustum', address: str | None = None, shards: int | None = None, batch_size: int = 32,
-    store_bevs: bool = True, store_local: bool = False, progress: bool = True, **write_options,
+    store_bevs: bool = True, store_local: bool | None = None, progress: bool = True, **write_options,
 ) -> Path:
     """Build a map of ``frames`` of a KITTI-format sequence with Ray; ``write_options`` go to
     :func:`~i2p_rec_core.mapping.write_scan_rows` (pca_dim, pca, dtype, source, overwrite, camera_mount, ...).
@@ -111,7 +111,7 @@ def ray_session(address: str | None = None) -> Iterator[None]:
 def ray_describe(
     root: str | Path, sequence: str, frames: list[int], describer, *, views, crop: str = 'frustum',
     address: str | None = None, shards: int | None = None, batch_size: int = 32, store_bevs: bool = True,
-    store_local: bool = False, progress: bool = True,
+    store_local: bool | None = None, progress: bool = True,
 ) -> list:
     """The described scans of ``frames`` (:class:`~i2p_rec_core.mapping.ScanRows`, one per shard, in frame
     order), computed by Ray actors (see :func:`ray_build_map`)."""

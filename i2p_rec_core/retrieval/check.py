@@ -21,6 +21,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..model.training_free import center_and_normalize
+from .rerank import MIN_LEAD
 
 __all__ = ['VerifyConfig', 'bev_features', 'shifted_cosines', 'verify_ranking']
 
@@ -37,8 +38,10 @@ class VerifyConfig:
     #: the best cosine over the shifts, found by FFT cross-correlation
     shift_m: float = 0.0
     #: before the check, the top-1 is chosen among the first ``rerank_k`` by local-feature matches
-    #: (:mod:`i2p_rec_core.retrieval.rerank`; 0 or 1 = off)
-    rerank_k: int = 0
+    #: (:mod:`i2p_rec_core.retrieval.rerank`; 0 or 1 = off; it runs only on maps that store local features)
+    rerank_k: int = 10
+    #: the re-ranking moves the top-1 only to a candidate with at least this many more matches than it
+    rerank_lead: int = MIN_LEAD
 
     def __post_init__(self) -> None:
         if not isinstance(self.k, int) or isinstance(self.k, bool) or self.k < 0:
@@ -49,6 +52,9 @@ class VerifyConfig:
             raise ConfigError(msg)
         if not isinstance(self.rerank_k, int) or isinstance(self.rerank_k, bool) or not 0 <= self.rerank_k <= 100:
             msg = f're-ranking k must be an integer 0 to 100, got {self.rerank_k!r}'
+            raise ConfigError(msg)
+        if not isinstance(self.rerank_lead, int) or isinstance(self.rerank_lead, bool) or self.rerank_lead < 0:
+            msg = f're-ranking lead must be an integer >= 0 matches, got {self.rerank_lead!r}'
             raise ConfigError(msg)
         if not np.isfinite(self.shift_m) or not 0 <= self.shift_m <= 20:
             msg = f'BEV check shift must be 0 to 20 m, got {self.shift_m!r}'

@@ -10,8 +10,8 @@ two BEVs (the largest set of matches whose cell offsets lie within :data:`TOLERA
 one), as Patch-NetVLAD's spatial scoring re-ranks (Hausler et al., CVPR 2021). Counting every mutual
 match wherever it lies scores a place seen elsewhere in the image nearly as well as the place itself: on
 the real KITTI sample the best of the first 10 led the next by a median of 2 such matches of about 170.
-The candidate with the best score becomes the top-1; the others keep their order, and the BEV check
-then refines the position around it.
+The candidate with the best score becomes the top-1 when it leads the descriptor's own top-1 by at least
+:data:`MIN_LEAD` matches; the others keep their order, and the BEV check then refines the position around it.
 
 The map stores each row's local features (int8, :func:`i2p_rec_core.model.descriptor.quantize_local`),
 written from the same pass as its descriptor, and the query's come from its own describe pass: a query
@@ -24,10 +24,14 @@ import numpy as np
 
 from ..errors import ConfigError
 
-__all__ = ['TOLERANCE_CELLS', 'mutual_matches', 'rerank_by_matches']
+__all__ = ['MIN_LEAD', 'TOLERANCE_CELLS', 'mutual_matches', 'rerank_by_matches']
 
 #: how far (in cells, 3.2 m each for the default network) a match's offset may lie from the common shift
 TOLERANCE_CELLS = 1
+#: how many more matches than the descriptor's own top-1 a candidate needs to take its place (docs/design.md,
+#: "Re-ranking that needs a clear lead": chosen on validation; a smaller lead is weak evidence against the
+#: fused descriptor on real BEVs, whose margins between the first candidates are a few matches)
+MIN_LEAD = 25
 
 
 def mutual_matches(query: np.ndarray, candidates: np.ndarray, tolerance: int | None = TOLERANCE_CELLS
@@ -71,14 +75,17 @@ def mutual_matches(query: np.ndarray, candidates: np.ndarray, tolerance: int | N
 
 
 def rerank_by_matches(ranked: np.ndarray, query_local: np.ndarray, map_local: np.ndarray, k: int,
-                      tolerance: int | None = TOLERANCE_CELLS) -> tuple[np.ndarray, np.ndarray]:
-    """One query's ranking with the best-matched of its first ``k`` rows moved to the front.
+                      tolerance: int | None = TOLERANCE_CELLS, min_lead: int = MIN_LEAD
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """One query's ranking with the best-matched of its first ``k`` rows moved to the front, when it leads.
 
     Args:
         ranked: int [K] map rows best first (-1 pads at the end).
         query_local: [h, w, C] the query's local features.  map_local: [N, h, w, C] the map's (memory-mapped is
             fine).
         k: how many of the first rows compete (< 2 = no re-ranking).  tolerance: as :func:`mutual_matches`.
+        min_lead: the best-matched row moves to the front only with at least this many more matches than the
+            first row (0 = whenever it has more).
     Returns:
         (int64 [K] the new ranking, int64 [min(k, valid rows)] the scores of the competing rows, in their old
         order). Ties go to the earlier row (the descriptor's order).
@@ -92,7 +99,10 @@ def rerank_by_matches(ranked: np.ndarray, query_local: np.ndarray, map_local: np
     if len(top) < 2:
         return out, np.zeros(len(top), dtype=np.int64)
     scores = mutual_matches(query_local, np.asarray(map_local[top]), tolerance)
+    if min_lead < 0:
+        msg = f're-ranking lead must be >= 0 matches, got {min_lead!r}'
+        raise ConfigError(msg)
     best = int(np.argmax(scores))  # the first of the highest
-    if best:
+    if best and scores[best] - scores[0] >= min_lead:
         out[:best + 1] = np.r_[top[best], top[:best]]
     return out, scores

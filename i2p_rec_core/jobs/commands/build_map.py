@@ -22,8 +22,9 @@ the BEVs in batches and writes a map directory:
   OUT/stamps.npy, OUT/frame_ids.npy
   OUT/bevs.npy         uint8 [N, 125, 125] the scans' BEVs, for the BEV check of queries
                        (about 15 kB a scan; --no-bevs leaves them out)
-  OUT/local.npy        int8 [N, 16, 16, 128] with --local-features: the rows' local features, for the
-                       re-ranking by local-feature matches (--rerank-k; 32 kB a row)
+  OUT/local.npy        int8 [N, 16, 16, 128] the rows' local features, for the re-ranking by
+                       local-feature matches of queries (32 kB a row; a network describer's, stored
+                       with the BEVs; --no-local-features leaves them out)
 
 The directory is written beside OUT under a hidden name and renamed into place when complete:
 an interrupted build leaves no map. Descriptor: --model PATH (a checkpoint), or --descriptor
@@ -94,10 +95,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='replace an existing map at --out (only a map directory: anything else is refused)')
     p.add_argument('--no-bevs', action='store_true',
                    help='do not store the scans\' BEVs (smaller map; queries then get no BEV check)')
-    p.add_argument('--local-features', action='store_true',
-                   help='also store each scan\'s local features (int8, 32 kB a row with the default network) for '
-                        'the re-ranking by local-feature matches of queries (--rerank-k of localize / evaluate / '
-                        'replay, place_node rerank_k); needs the BEVs and a network describer')
+    local = p.add_mutually_exclusive_group()
+    local.add_argument('--local-features', dest='local_features', action='store_const', const=True, default=None,
+                       help='store each scan\'s local features (int8, 32 kB a row with the default network) for the '
+                            're-ranking by local-feature matches of queries (--rerank-k of localize / evaluate / '
+                            'replay, place_node rerank_k), and fail without the BEVs or a network describer '
+                            '(default: stored whenever those are there)')
+    local.add_argument('--no-local-features', dest='local_features', action='store_const', const=False,
+                       help='do not store them (a smaller map, 32 kB a row less; its queries get no re-ranking)')
     p.add_argument('--views', default=None,
                    help='views of each 360 deg scan: a count (1 = the camera\'s cone only, the paper\'s map; 2 = '
                         'and the rear; 4 = every 90 deg) or YAW[:LEFT],... in degrees and metres to the left '
@@ -185,12 +190,12 @@ def _run_bags(args: argparse.Namespace) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if len(args.bag) == 1:
         out, _ = build_map_from_bag(args.bag[0], args.out, describer, crop=args.crop, views=views,
-                                    overwrite=args.overwrite)
+                                    overwrite=args.overwrite, store_local=args.local_features)
     else:
         work = partial_dir(args.out, 'bags')
         try:
-            parts = [build_map_from_bag(bag, work / f'{i:03d}', describer, crop=args.crop, views=views)[0]
-                     for i, bag in enumerate(args.bag)]
+            parts = [build_map_from_bag(bag, work / f'{i:03d}', describer, crop=args.crop, views=views,
+                                        store_local=args.local_features)[0] for i, bag in enumerate(args.bag)]
             out = merge_maps(parts, args.out, overwrite=args.overwrite)
         finally:
             shutil.rmtree(work, ignore_errors=True)  # the bags' maps this command made

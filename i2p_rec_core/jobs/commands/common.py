@@ -63,6 +63,9 @@ def add_check_arguments(parser: argparse.ArgumentParser, rerank: bool = True) ->
                              'local features have the most mutual nearest neighbours with the query\'s that agree on '
                              'one shift (i2p_rec_core.retrieval.rerank; needs a map that stores local features and a '
                              'network describer; 0 = off; default: %(default)s)')
+    parser.add_argument('--rerank-lead', type=int, default=VerifyConfig().rerank_lead,
+                        help='the re-ranking moves the top-1 only to a scan with at least this many more such '
+                             'matches than it (0 = on any lead; default: %(default)s)')
 
 
 def add_index_argument(parser: argparse.ArgumentParser) -> None:
@@ -92,11 +95,12 @@ def gate_config(args: argparse.Namespace):
 
 
 def check_config(args: argparse.Namespace):
-    """The VerifyConfig of --check-k / --check-radius / --check-shift / --rerank-k."""
+    """The VerifyConfig of --check-k / --check-radius / --check-shift / --rerank-k / --rerank-lead."""
     from ...retrieval.check import VerifyConfig
 
     return VerifyConfig(int(args.check_k), float(args.check_radius), float(getattr(args, 'check_shift', 0.0)),
-                        int(getattr(args, 'rerank_k', VerifyConfig().rerank_k)))
+                        int(getattr(args, 'rerank_k', VerifyConfig().rerank_k)),
+                        int(getattr(args, 'rerank_lead', VerifyConfig().rerank_lead)))
 
 
 def write_json(obj: object, path: str | Path) -> None:

@@ -51,9 +51,10 @@ Without --model the describer the map was built with is used.
 
 The BEV check (--check-k, default on when the map stores BEVs) re-ranks each query's first
 candidates after the protocol's exclusions, as the node does; the JSON's "check" says whether
-it ran. --check-k 0 scores the descriptor ranking alone. --rerank-k K first makes the top-1 the
-one of the first K candidates with the most local-feature matches (a map that stores local features,
-a network describer; "check" says whether it ran as "reranked").
+it ran. --check-k 0 --rerank-k 0 scores the descriptor ranking alone. Before the check, the re-ranking (--rerank-k K,
+default 10) makes the top-1 the one of the first K candidates with the most local-feature matches
+when it leads the descriptor's top-1 by --rerank-lead (default 25) matches (a map that stores local
+features, a network describer; "check" says whether it ran as "reranked"; --rerank-k 0 = off).
 """
 
 
@@ -206,7 +207,8 @@ def run(args: argparse.Namespace) -> int:
         'exclude_seconds': args.exclude_seconds if candidates is not None else None,
         'check': {'applied': loc.checks, 'k': check.k,
                   'radius_m': check.radius_m if np.isfinite(check.radius_m) else None,  # None: unlimited
-                  'shift_m': check.shift_m, 'rerank_k': check.rerank_k, 'reranked': loc.reranks},
+                  'shift_m': check.shift_m, 'rerank_k': check.rerank_k, 'rerank_lead': check.rerank_lead,
+                  'reranked': loc.reranks},
         'sequence_length': args.sequence_length,
         'odometry_noise': args.odometry_noise.describe() if motion else None,
         'camera_mount': None if seq.mount is None else ('ignored' if args.no_mount else seq.mount.to_dict()),

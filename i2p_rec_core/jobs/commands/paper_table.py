@@ -35,7 +35,9 @@ Query BEVs and point sets are cached (--cache-dir) exactly as `i2p-rec train` ca
 With --check-k > 1 (default 10) every method also gets a "+ BEV check" row: its ranking after the
 BEV check of the node and `evaluate` (the first K candidates within --check-radius m of the top-1
 re-ranked by full-resolution BEV similarity against the map's uint8 BEVs, after the protocol's
-exclusions). The rows without it are the descriptors alone, the paper's comparison.
+exclusions). The rows without it are the descriptors alone, the paper's comparison. The re-ranking
+by local-feature matches that the node and `evaluate` run before the check (--rerank-k) is not in
+these rows: `evaluate` measures the whole default query.
 Also writes --json with every metric of every cell.
 """
 
