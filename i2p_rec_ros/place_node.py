@@ -240,11 +240,14 @@ class PlaceNode(Node):
 
     def _rerank_text(self, p: NodeParams) -> str:
         """The re-ranking as the ready line says it: on, off, or asked for on a map without local features."""
-        if self.localizer.reranks:
+        loc = self.localizer
+        if loc.reranks:
             return f're-ranking first {p.rerank_k} (lead {p.rerank_lead})'
-        if p.rerank_k > 1:
-            return 're-ranking off (the map stores no local features: rebuild it with build-map to have them)'
-        return 're-ranking off'
+        if p.rerank_k <= 1:
+            return 're-ranking off'
+        if not callable(getattr(loc.describer, 'describe_local', None)):
+            return f're-ranking off ({loc.describer.kind} describer: no local features)'
+        return 're-ranking off (the map stores no local features: rebuild it with build-map to have them)'
 
     def _build_localizer(self, p: NodeParams):
         from i2p_rec_core.depth.factory import build_depth, default_backend

@@ -89,6 +89,8 @@ def test_default_dds_settings_answer_full_size_frames(robot, fused_map, bag):
     answered (qos auto subscribes reliable); a best-effort driver that sends over shared memory is followed
     too; a best-effort driver without it loses its images, and /diagnostics says why and what to change."""
     r = robot(90, profile=False, map_dir=fused_map)
+    # The product's defaults end to end: the default map stores local features, so the node re-ranks.
+    assert r.node.wait_log(r're-ranking first 10 \(lead 25\)', 5), r.node.log()
     # 2 Hz. Without a profile, reliable delivery of 2.8 MB frames stalls (lost UDP fragments wait for the
     # writer's heartbeat) and then bursts: the node's frame backlog answers the burst in full.
     first = publish_bag_process(bag, 90, reliability='reliable', frames=10, rate_hz=2.0)

@@ -207,3 +207,20 @@ def test_localizer_reranks_real_queries(kitti_seq, network, local_maps):
             assert [c.index for c in r_on.candidates] == want.tolist()
             moved[lead] += int(want[0] != ranked[0])
     assert moved[0] > 0 and moved[MIN_LEAD] <= moved[0]
+
+
+def test_build_map_cli_stores_local_features_by_default(kitti_dir, network, tmp_path):
+    from i2p_rec_core.jobs.cli import main
+
+    common = ['build-map', '--kitti-root', str(kitti_dir), '--sequence', '04', '--frames', '0:4']
+    assert main([*common, '--out', str(tmp_path / 'default')]) == 0
+    assert MapDatabase.load(tmp_path / 'default').local.shape[1:] == (16, 16, 128)
+    assert main([*common, '--no-local-features', '--out', str(tmp_path / 'without')]) == 0
+    without = MapDatabase.load(tmp_path / 'without')
+    assert without.local is None and 'local.npy' not in without.schema['files']
+    # Asked for explicitly where they cannot be: a clear error, and no map.
+    assert main([*common, '--local-features', '--descriptor', 'training-free', '--out', str(tmp_path / 'tf')]) == 2
+    assert not (tmp_path / 'tf').exists()
+    # The training-free describer's map, by default: no local features, no error.
+    assert main([*common, '--descriptor', 'training-free', '--out', str(tmp_path / 'tf')]) == 0
+    assert MapDatabase.load(tmp_path / 'tf').local is None
