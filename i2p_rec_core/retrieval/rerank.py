@@ -90,6 +90,9 @@ def rerank_by_matches(ranked: np.ndarray, query_local: np.ndarray, map_local: np
         (int64 [K] the new ranking, int64 [min(k, valid rows)] the scores of the competing rows, in their old
         order). Ties go to the earlier row (the descriptor's order).
     """
+    if min_lead < 0:
+        msg = f're-ranking lead must be >= 0 matches, got {min_lead!r}'
+        raise ConfigError(msg)
     out = np.array(ranked, dtype=np.int64, copy=True)
     if out.ndim != 1:
         msg = f'a ranking must be one row of map rows, got {list(out.shape)}'
@@ -99,9 +102,6 @@ def rerank_by_matches(ranked: np.ndarray, query_local: np.ndarray, map_local: np
     if len(top) < 2:
         return out, np.zeros(len(top), dtype=np.int64)
     scores = mutual_matches(query_local, np.asarray(map_local[top]), tolerance)
-    if min_lead < 0:
-        msg = f're-ranking lead must be >= 0 matches, got {min_lead!r}'
-        raise ConfigError(msg)
     best = int(np.argmax(scores))  # the first of the highest
     if best and scores[best] - scores[0] >= min_lead:
         out[:best + 1] = np.r_[top[best], top[:best]]
