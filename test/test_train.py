@@ -209,7 +209,8 @@ def test_train_and_evaluate_cli(tiny_town, tmp_path, capsys):
 
 
 def test_paper_table_check_rows(tiny_town, tmp_path):
-    """paper-table: each method with and without the BEV check; --check-k 0 leaves the check rows out."""
+    """paper-table: each method with and without the BEV check, and the network with the re-ranking before it
+    (the default query); --check-k 0 / --rerank-k 0 leave those rows out."""
     from i2p_rec_core.jobs.cli import main
     from i2p_rec_core.model.checkpoint import save_checkpoint
     from i2p_rec_core.model.descriptor import DescriptorNet
@@ -224,14 +225,19 @@ def test_paper_table_check_rows(tiny_town, tmp_path):
     costs = rows.pop('map_costs')
     assert costs['1'][next(iter(costs['1']))]['rows_per_scan'] == 1
     assert set(rows) == {'I2P (netvlad) | oracle', 'I2P (netvlad) + BEV check | oracle',
+                         'I2P (netvlad) + re-ranking + BEV check | oracle',
                          'training-free | oracle', 'training-free + BEV check | oracle'}
+    assert costs['1'][next(iter(costs['1']))]['rerank_ms_per_query'] > 0
     for cells in rows.values():
         same = next(v for k, v in cells.items() if k.endswith('same-time'))
         assert 0.0 <= same['exact@1'] <= 1.0
     assert '| training-free + BEV check | oracle |' in (tmp_path / 't.md').read_text()
-    assert main([*table, '--check-k', '0', '--json', str(tmp_path / 't0.json')]) == 0
+    assert main([*table, '--check-k', '0', '--rerank-k', '0', '--json', str(tmp_path / 't0.json')]) == 0
     assert set(json.loads((tmp_path / 't0.json').read_text())) == {'I2P (netvlad) | oracle', 'training-free | oracle',
                                                                    'map_costs'}
+    # The re-ranking without the check: its own row; at lead 0 it is the argmax of the matches.
+    assert main([*table, '--check-k', '0', '--rerank-lead', '0', '--json', str(tmp_path / 't1.json')]) == 0
+    assert 'I2P (netvlad) + re-ranking | oracle' in json.loads((tmp_path / 't1.json').read_text())
 
 
 def test_train_cli_fuses_the_grid_and_the_map_uses_it(tiny_town, tmp_path):

@@ -35,9 +35,10 @@ Query BEVs and point sets are cached (--cache-dir) exactly as `i2p-rec train` ca
 With --check-k > 1 (default 10) every method also gets a "+ BEV check" row: its ranking after the
 BEV check of the node and `evaluate` (the first K candidates within --check-radius m of the top-1
 re-ranked by full-resolution BEV similarity against the map's uint8 BEVs, after the protocol's
-exclusions). The rows without it are the descriptors alone, the paper's comparison. The re-ranking
-by local-feature matches that the node and `evaluate` run before the check (--rerank-k) is not in
-these rows: `evaluate` measures the whole default query.
+exclusions). The rows without it are the descriptors alone, the paper's comparison. A network
+describer (I2P) also gets a "+ re-ranking + BEV check" row: the default query of the node and
+`evaluate`, the re-ranking by local-feature matches (--rerank-k, --rerank-lead) before the check
+(i2p_rec_core.retrieval.rerank); --rerank-k 0 leaves it out.
 Also writes --json with every metric of every cell.
 """
 
@@ -63,7 +64,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--cache-dir', type=Path, default=Path('.i2p_rec_cache'), help='frame cache (default: %(default)s)')
     p.add_argument('--out', type=Path, required=True, help='Markdown table to write')
     p.add_argument('--json', type=Path, default=None, help='all metrics as JSON')
-    add_check_arguments(p, rerank=False)
+    add_check_arguments(p)
 
 
 def _label(spec, query=None) -> str:
@@ -88,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
     from ...model.checkpoint import default_describer_name, load_describer
     from ...model.training_free import TrainingFreeDescriptor
     from ...retrieval.check import verify_ranking
+    from ...retrieval.rerank import rerank_by_matches
     from ..evaluate import cross_drive_transform, evaluate_retrieval, exclude_by_time, retrieve
     from ..train import DataSpec, load_frame_set, map_views
     from .common import check_config
@@ -150,8 +152,13 @@ def run(args: argparse.Namespace) -> int:
                     cand = exclude_by_time(q_fs.times, mv.times, args.exclude_seconds)
                 map_bevs = quantize_bevs(mv.lidar_bev) if check.enabled else None
                 for name, rep, model in methods:
-                    m_desc = describe(model, rep, mv.lidar(rep))
-                    q_desc = describe(model, rep, q_fs.anchors(rep))
+                    # A network's local features come from the descriptors' own pass, as in build-map.
+                    local = rep == 'bev' and check.rerank_k > 1 and callable(getattr(model, 'describe_local', None))
+                    if local:
+                        m_desc, m_local = model.describe_local(mv.lidar(rep))
+                        q_desc, q_local = model.describe_local(q_fs.anchors(rep))
+                    else:
+                        m_desc, q_desc = describe(model, rep, mv.lidar(rep)), describe(model, rep, q_fs.anchors(rep))
                     t0 = time.perf_counter()
                     ranked = retrieve(q_desc, m_desc, 25, cand)
                     t1 = time.perf_counter()
@@ -160,11 +167,22 @@ def run(args: argparse.Namespace) -> int:
                         checked, _ = verify_ranking(ranked, q_fs.anchor_bev, map_bevs, mv.positions, check)
                         rankings.append((f'{name} + BEV check', checked))
                     t2 = time.perf_counter()
+                    if local:
+                        rr = np.stack([rerank_by_matches(r, q_local[i], m_local, check.rerank_k,
+                                                         min_lead=check.rerank_lead)[0]
+                                       for i, r in enumerate(ranked)])
+                        t3 = time.perf_counter()
+                        if check.enabled:
+                            rr, _ = verify_ranking(rr, q_fs.anchor_bev, map_bevs, mv.positions, check)
+                        rankings.append((f'{name} + re-ranking' + (' + BEV check' if check.enabled else ''), rr))
+                    else:
+                        t3 = t2
                     if model is i2p:
                         costs.setdefault(vspec, {})[label] = {
                             'map_rows': len(mv.frames), 'rows_per_scan': len(views),
                             'search_ms_per_query': 1e3 * (t1 - t0) / max(len(q_fs), 1),
-                            'check_ms_per_query': 1e3 * (t2 - t1) / max(len(q_fs), 1)}
+                            'check_ms_per_query': 1e3 * (t2 - t1) / max(len(q_fs), 1),
+                            'rerank_ms_per_query': 1e3 * (t3 - t2) / max(len(q_fs), 1)}
                     same = protocol == 'same-time'
                     for row, r in rankings:
                         top1 = np.clip(r[:, 0], 0, None)
@@ -196,6 +214,9 @@ def run(args: argparse.Namespace) -> int:
     if check.enabled:
         text += (f' "+ BEV check": the first {check.k} candidates within {check.radius_m:g} m of the top-1 '
                  're-ranked by full-resolution BEV similarity.')
+    if check.rerank_k > 1:
+        text += (f' "+ re-ranking": the best-matched of the first {check.rerank_k} by local-feature matches made '
+                 f'the top-1 when it leads by {check.rerank_lead} matches (the default query).')
     text += '\n'
     cross = [s[0] for s in sets if s[1] == 'cross-drive']
     if cross:
@@ -220,13 +241,15 @@ def run(args: argparse.Namespace) -> int:
                                     'map scan within the threshold (same < 45 deg, crossing 45-135, opposite > 135); '
                                     'recall@1 in % at the threshold and at 3 m; heading: right answers whose pose '
                                     'heads within 15 deg of the query.\n')
-    lines = ['', '| Views | Set | Map rows | Rows per scan | Search ms/query | Check ms/query |',
-             '|---|---|---|---|---|---|']
+    lines = ['', '| Views | Set | Map rows | Rows per scan | Search ms/query | Check ms/query | Re-rank ms/query |',
+             '|---|---|---|---|---|---|---|']
     for vspec, per in costs.items():
         for lb, c in per.items():
             lines.append(f"| {vspec} | {lb} | {c['map_rows']} | {c['rows_per_scan']} | "
-                         f"{c['search_ms_per_query']:.2f} | {c['check_ms_per_query']:.2f} |")
-    text += '\n'.join(lines) + '\n\nSearch: exact top-25 of the I2P descriptor; check: its BEV check.\n'
+                         f"{c['search_ms_per_query']:.2f} | {c['check_ms_per_query']:.2f} | "
+                         f"{c['rerank_ms_per_query']:.2f} |")
+    text += '\n'.join(lines) + ('\n\nSearch: exact top-25 of the I2P descriptor; check: its BEV check; re-rank: its '
+                                're-ranking by local-feature matches (0 when off).\n')
     atomic_write_bytes(args.out, text.encode())
     if args.json is not None:
         atomic_write_bytes(args.json, (json.dumps({**results, 'map_costs': costs}, indent=2) + '\n').encode())
