@@ -891,7 +891,8 @@ def merge_maps(inputs: list[str | Path], out_dir: str | Path, *, overwrite: bool
              f'{first.schema.get("views")} vs {db.schema.get("views")}'),
             ('BEVs kept', None if (db.bevs is None) == (first.bevs is None) else 'one keeps BEVs, the other not'),
             ('local features', None if db.schema.get(_LOCAL) == first.schema.get(_LOCAL) else
-             f'{first.schema.get(_LOCAL)} vs {db.schema.get(_LOCAL)} ([h, w, channels] or none)'),
+             f'{first.schema.get(_LOCAL)} vs {db.schema.get(_LOCAL)} ([h, w, channels] or none; rebuild the one '
+             'without them with build-map, which stores them by default, or both with --no-local-features)'),
             ('PCA', None if _same_pca(first.pca, db.pca) else 'another PCA-whitening (fit one PCA for all)'),
         ]
         for what, why in checks:
