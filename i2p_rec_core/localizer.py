@@ -23,7 +23,7 @@ from .depth.base import DepthEstimator, check_depth
 from .errors import ConfigError, DepthError, FrameRefused
 from .geometry import pose_to_position_quaternion
 from .map import MapDatabase
-from .model.base import Describer
+from .model.base import Describer, has_local_features
 from .retrieval.check import VerifyConfig, verify_ranking
 from .retrieval.confidence import CONFIDENCE_ROWS, place_confidence
 from .retrieval.rerank import rerank_by_matches
@@ -310,7 +310,7 @@ class Localizer:
         """Whether queries get the re-ranking by local-feature matches (``verify.rerank_k > 1``, the map stores
         local features and the describer computes them)."""
         return (self.verify.rerank_k > 1 and self.database.local is not None
-                and callable(getattr(self.describer, 'describe_local', None)))
+                and has_local_features(self.describer))
 
     def __repr__(self) -> str:
         return (f'Localizer(map={self.database!r}, describer={self.describer!r}, '

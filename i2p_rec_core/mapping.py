@@ -21,7 +21,7 @@ from .calib import CameraMount
 from .cloud import CropMode, bev_view_transform, lidar_points
 from .errors import ConfigError, DatabaseError
 from .map import quantize_bevs, write_map
-from .model.base import Describer
+from .model.base import Describer, has_local_features
 from .retrieval.search import PcaWhitening, fit_pca
 
 __all__ = ['DEFAULT_VIEWS', 'MapScan', 'ScanRows', 'View', 'build_map', 'describe_scans', 'kitti_map_scans',
@@ -153,7 +153,7 @@ def describe_scans(scans: Iterable[MapScan], describer: Describer, *, batch_size
         msg = f'batch size must be >= 1, got {batch_size}'
         raise ConfigError(msg)
     desc, poses, stamps, frames, bevs, yaws, local = [], [], [], [], [], [], []
-    can_local = store_bevs and callable(getattr(describer, 'describe_local', None))
+    can_local = store_bevs and has_local_features(describer)
     if store_local is None:
         store_local = can_local
     if store_local and not can_local:

@@ -51,6 +51,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from i2p_rec_core.calib import OPTICAL_TO_FLU, CameraMount
 from i2p_rec_core.errors import ConfigError, FrameRefused, I2PRecError
+from i2p_rec_core.model.base import has_local_features
 from msg_tools import RclpyTypes, StampWatch, StereoSynchronizer, stamp_to_ns, static_transform
 from msg_tools.frame import FrameInput, OutputConfig, answer_frame, observe_frame
 from msg_tools.handoff import HandOff, HandOffConfig
@@ -245,7 +246,7 @@ class PlaceNode(Node):
             return f're-ranking first {p.rerank_k} (lead {p.rerank_lead})'
         if p.rerank_k <= 1:
             return 're-ranking off'
-        if not callable(getattr(loc.describer, 'describe_local', None)):
+        if not has_local_features(loc.describer):
             return f're-ranking off ({loc.describer.kind} describer: no local features)'
         return 're-ranking off (the map stores no local features: rebuild it with build-map to have them)'
 

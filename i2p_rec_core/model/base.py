@@ -11,7 +11,7 @@ import numpy as np
 from ..bev import BevConfig
 from ..errors import ConfigError
 
-__all__ = ['Describer', 'check_bevs', 'config_hash', 'identity_mismatch']
+__all__ = ['Describer', 'check_bevs', 'config_hash', 'has_local_features', 'identity_mismatch']
 
 
 @runtime_checkable
@@ -32,6 +32,12 @@ class Describer(Protocol):
     def identity(self) -> dict:
         """What a map's schema records: ``kind``, ``config``, ``model_hash``, ``bev`` (JSON-ready)."""
         ...
+
+
+def has_local_features(describer: object) -> bool:
+    """Whether a describer also gives local features (``describe_local``: a network's), for the re-ranking by
+    local-feature matches (:mod:`i2p_rec_core.retrieval.rerank`)."""
+    return callable(getattr(describer, 'describe_local', None))
 
 
 def check_bevs(bevs: np.ndarray, config: BevConfig) -> np.ndarray:

@@ -86,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
     from ...io import atomic_write_bytes
     from ...map import quantize_bevs
     from ...mapping import DEFAULT_VIEWS, parse_views
+    from ...model.base import has_local_features
     from ...model.checkpoint import default_describer_name, load_describer
     from ...model.training_free import TrainingFreeDescriptor
     from ...retrieval.check import verify_ranking
@@ -153,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
                 map_bevs = quantize_bevs(mv.lidar_bev) if check.enabled else None
                 for name, rep, model in methods:
                     # A network's local features come from the descriptors' own pass, as in build-map.
-                    local = rep == 'bev' and check.rerank_k > 1 and callable(getattr(model, 'describe_local', None))
+                    local = rep == 'bev' and check.rerank_k > 1 and has_local_features(model)
                     if local:
                         m_desc, m_local = model.describe_local(mv.lidar(rep))
                         q_desc, q_local = model.describe_local(q_fs.anchors(rep))
