@@ -27,7 +27,17 @@ __all__ = [
     'points_to_camera',
     'project',
     'transform',
+    'visible_points',
 ]
+
+#: the z-buffer pixel of :func:`visible_points`, in degrees: a little finer than a 64-beam LiDAR's 0.4 deg between
+#: rings (much finer lets hidden points show through the gaps between rings). Chosen on validation town 77 from
+#: 0.16-0.64 deg (docs/design.md, "Views that see what a camera there would see").
+VISIBLE_PIXEL_DEG = 0.32
+#: a point is hidden when it lies more than this share of the nearest depth in its pixel behind it ...
+VISIBLE_TOLERANCE = 0.10
+#: ... plus this many metres
+VISIBLE_MARGIN_M = 0.3
 
 
 class CropMode(StrEnum):
@@ -187,6 +197,48 @@ def _in_frustum(cols, camera: CameraModel, min_depth: float = 0.1) -> np.ndarray
     u = camera.fx * _coordinate(T, 0, sub) / zf + camera.cx
     v = camera.fy * _coordinate(T, 1, sub) / zf + camera.cy
     return front[(u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)]
+
+
+def visible_points(points_bev: np.ndarray, camera: CameraModel, pixel_deg: float = VISIBLE_PIXEL_DEG,
+                   tolerance: float = VISIBLE_TOLERANCE, margin_m: float = VISIBLE_MARGIN_M) -> np.ndarray:
+    """The BEV-frame points a camera would see: those not hidden behind a nearer point of the same z-buffer pixel.
+
+    A view of a LiDAR scan from a place the LiDAR was not (:func:`bev_view_transform`, the rear view from the next
+    lane) holds points the LiDAR saw round obstacles that stand between them and that place; a camera there, and
+    so a stereo query, sees first surfaces only. The z-buffer is the camera's image at ``pixel_deg`` a pixel
+    (whatever its resolution); a point in it is kept when its depth is at most ``(1 + tolerance) * nearest +
+    margin_m``. Points behind the camera or outside its image are left as they are (the frustum crop decides
+    those).
+
+    Args:
+        points_bev: float [N, 3] points in the camera's BEV frame.
+    Returns:
+        the kept rows of ``points_bev``, in order.
+    """
+    pts = np.asarray(points_bev)
+    if not (pixel_deg > 0 and tolerance >= 0 and margin_m >= 0):
+        msg = (f'visible points: the pixel must be > 0 deg, the tolerance and margin >= 0; got {pixel_deg}, '
+               f'{tolerance}, {margin_m}')
+        raise ConfigError(msg)
+    if len(pts) == 0:
+        return points_bev
+    T = np.linalg.inv(camera.T_bev_cam)
+    p = pts[:, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    z = p[:, 2]
+    scale = 1.0 / (camera.fx * np.radians(pixel_deg))  # z-buffer pixels per image pixel
+    w, h = max(int(np.ceil(camera.width * scale)), 1), max(int(np.ceil(camera.height * scale)), 1)
+    keep = np.ones(len(pts), dtype=bool)
+    front = np.flatnonzero(z > 1e-3)
+    zf = z[front]
+    u = np.floor((camera.fx * p[front, 0] / zf + camera.cx) * scale)
+    v = np.floor((camera.fy * p[front, 1] / zf + camera.cy) * scale)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    front, zf = front[inside], zf[inside]
+    pixel = v[inside].astype(np.int64) * w + u[inside].astype(np.int64)
+    nearest = np.full(h * w, np.inf)
+    np.minimum.at(nearest, pixel, zf)
+    keep[front] = zf <= nearest[pixel] * (1.0 + tolerance) + margin_m
+    return points_bev[keep]
 
 
 def lidar_points(

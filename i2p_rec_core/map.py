@@ -23,7 +23,8 @@ Layout of a map directory (format version 1)::
     sources.npy        int32 [N] for a merged map (schema ``sources``: the merged maps' ``source`` records):
                        which of them each row came from (:func:`merge_maps`, ``i2p-rec map-merge``)
     view_yaw.npy       float64 [N] for a map of several views per scan (schema ``views``: [yaw_deg, left_m]
-                       each, :class:`~i2p_rec_core.mapping.View`; ``view_yaw`` true): how far each row's view
+                       each, with 'seen' third for a view cut to what a camera there would see,
+                       :class:`~i2p_rec_core.mapping.View`; ``view_yaw`` true): how far each row's view
                        is turned from its scan's camera heading (radians, to the left); the row's pose is
                        the robot's at the view. Absent: one view per scan, the camera's own (all 0)
 
@@ -372,6 +373,14 @@ def _read_schema(path: Path) -> dict:
     return schema
 
 
+def _is_view(v) -> bool:
+    """A schema ``views`` record: ``[yaw_deg, left_m]``, or ``[yaw_deg, left_m, 'seen']`` for a view cut to what a
+    camera there would see (:class:`~i2p_rec_core.mapping.View`)."""
+    return (isinstance(v, list) and len(v) in (2, 3)
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v[:2])
+            and (len(v) == 2 or v[2] == 'seen'))
+
+
 def _is_int(v: object, low: int = 0) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= low
 
@@ -405,9 +414,8 @@ def _check_schema_types(schema: dict, file: Path) -> None:
     if not isinstance(schema.get('bevs', False), bool):
         raise bad('bevs', 'true or false')
     views = schema.get('views', [[0.0, 0.0]])
-    if not (isinstance(views, list) and views and all(
-            isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v) for v in views)):
-        raise bad('views', 'a list of [yaw_deg, left_m] pairs')
+    if not (isinstance(views, list) and views and all(_is_view(v) for v in views)):
+        raise bad('views', "a list of [yaw_deg, left_m] or [yaw_deg, left_m, 'seen']")
     if not isinstance(schema.get('view_yaw', False), bool):
         raise bad('view_yaw', 'true or false')
     loc = schema.get(_LOCAL)
@@ -654,8 +662,12 @@ def write_map(
             raise DatabaseError(msg)
         if np.any(vy != 0):
             arrays[_VIEW_YAW] = vy
-    views = [list(map(float, v)) for v in views or []]
-    turned = _VIEW_YAW in arrays or any(v != [0.0, 0.0] for v in views)
+    views = [v for v in views or []]
+    if not all(_is_view(v) for v in views):
+        msg = f"views must be [yaw_deg, left_m] or [yaw_deg, left_m, 'seen'] each, got {views!r}"
+        raise DatabaseError(msg)
+    views = [[float(v[0]), float(v[1]), *v[2:]] for v in views]
+    turned = _VIEW_YAW in arrays or any(v[:2] != [0.0, 0.0] for v in views)
     if pca is not None:
         arrays |= {'pca_mean': pca.mean, 'pca_projection': pca.projection}
     if sources is not None:

@@ -18,14 +18,14 @@ import numpy as np
 
 from .bev import BevConfig, bev_image
 from .calib import CameraMount
-from .cloud import CropMode, bev_view_transform, lidar_points
+from .cloud import CropMode, bev_view_transform, lidar_points, visible_points
 from .errors import ConfigError, DatabaseError
 from .map import quantize_bevs, write_map
 from .model.base import Describer, has_local_features
 from .retrieval.search import PcaWhitening, fit_pca
 
 __all__ = ['DEFAULT_VIEWS', 'MapScan', 'ScanRows', 'View', 'build_map', 'describe_scans', 'kitti_map_scans',
-           'parse_views', 'scan_views', 'view_pose', 'write_scan_rows']
+           'parse_views', 'scan_views', 'view_points', 'view_pose', 'write_scan_rows']
 
 
 @dataclass(frozen=True)
@@ -36,9 +36,30 @@ class View:
 
     yaw: float = 0.0
     left_m: float = 0.0
+    #: keep only the LiDAR points a camera at the view would see (:func:`~i2p_rec_core.cloud.visible_points`);
+    #: False = every point in its cone, as maps before 2026-12-18 (spec ``YAW:LEFT:all``). The camera's own view
+    #: is never culled, whatever this says.
+    seen: bool = True
 
-    def to_list(self) -> list[float]:
-        return [round(float(np.degrees(self.yaw)), 6), float(self.left_m)]
+    def __post_init__(self) -> None:
+        if self.own and not self.seen:  # one camera's own view, however it was written
+            object.__setattr__(self, 'seen', True)
+
+    @property
+    def own(self) -> bool:
+        """The mapping camera's own view (no turn, no move): its BEV is the scan's, nothing culled."""
+        return self.yaw == 0.0 and self.left_m == 0.0
+
+    @property
+    def culled(self) -> bool:
+        """Whether this view's points are cut to those a camera at the view would see."""
+        return self.seen and not self.own
+
+    def to_list(self) -> list:
+        """The schema's record: ``[yaw_deg, left_m]``, and ``'seen'`` third for a culled view (a map without
+        it, and every map before 2026-12-18, holds every point of its views)."""
+        out = [round(float(np.degrees(self.yaw)), 6), float(self.left_m)]
+        return [*out, 'seen'] if self.culled else out
 
 
 @dataclass(frozen=True)
@@ -247,8 +268,10 @@ DEFAULT_VIEWS = '0,180:3.5'
 
 def parse_views(spec: str | int) -> tuple[View, ...]:
     """Views from a spec: ``N`` (N evenly spaced headings from the camera's own: 1, 2 = and the rear, 4 = every
-    90 deg) or comma-separated ``YAW[:LEFT]`` (degrees to the left, metres to the left), e.g. ``0,180:3.5`` = the
-    camera's view and the rear view from one lane to the left (the other direction's lane in right-hand traffic).
+    90 deg) or comma-separated ``YAW[:LEFT[:all]]`` (degrees to the left, metres to the left), e.g. ``0,180:3.5`` =
+    the camera's view and the rear view from one lane to the left (the other direction's lane in right-hand
+    traffic). A view keeps only the points a camera there would see (:attr:`View.seen`); ``:all`` keeps every
+    point, as maps before 2026-12-18.
     """
     text = str(spec).strip()
     if text.isdigit():
@@ -260,6 +283,11 @@ def parse_views(spec: str | int) -> tuple[View, ...]:
     views = []
     for part in text.split(','):
         yaw_text, _, left_text = part.strip().partition(':')
+        left_text, _, points = left_text.partition(':')
+        if points not in ('', 'all'):
+            msg = (f'views: bad view {part!r} in {spec!r}: the third field can only be "all" (every point), '
+                   'e.g. 180:3.5:all')
+            raise ConfigError(msg)
         try:
             yaw_deg, left = float(yaw_text), float(left_text) if left_text else 0.0
         except ValueError:
@@ -268,7 +296,7 @@ def parse_views(spec: str | int) -> tuple[View, ...]:
         if not (np.isfinite(yaw_deg) and np.isfinite(left) and abs(left) <= 20):
             msg = f'views: view {part!r} must have a finite yaw and a left offset within 20 m'
             raise ConfigError(msg)
-        views.append(View(float(np.radians(yaw_deg % 360.0)), left))
+        views.append(View(float(np.radians(yaw_deg % 360.0)), left, seen=points != 'all'))
     if len(views) > 36 or len(set(views)) != len(views):
         msg = f'views: at most 36 distinct views, got {spec!r}'
         raise ConfigError(msg)
@@ -294,6 +322,21 @@ def view_pose(pose: np.ndarray, view: View, mount: CameraMount | None = None) ->
     return np.asarray(pose, dtype=np.float64) @ L @ move @ _turn_z(view.yaw) @ np.linalg.inv(L)
 
 
+def view_points(scan: np.ndarray, T_bev_velo: np.ndarray, config: BevConfig, camera, crop: CropMode | str,
+                view: View = View()) -> np.ndarray:
+    """float32 [N, 3] a LiDAR scan's points in the BEV frame of one of its views, cropped like the camera cloud;
+    a culled view (:attr:`View.culled`) keeps only those a camera at the view would see."""
+    if view.own:
+        return lidar_points(scan, T_bev_velo, config, camera, crop)
+    pts = lidar_points(scan, bev_view_transform(view.yaw, view.left_m) @ T_bev_velo, config, camera, crop)
+    if view.culled:
+        if camera is None:
+            msg = 'a view that keeps what a camera there would see needs the camera model'
+            raise ConfigError(msg)
+        pts = visible_points(pts, camera)
+    return pts
+
+
 def scan_views(
     points: np.ndarray, T_bev_velo: np.ndarray, camera, config: BevConfig, crop: CropMode | str,
     pose: np.ndarray, stamp: float, frame: int, views: tuple[View, ...] = (View(),),
@@ -303,8 +346,7 @@ def scan_views(
     camera's BEV frame, ``pose`` its base_link in the map): one per view, the BEV seen from the view's place."""
     out = []
     for v in views:
-        T = T_bev_velo if v == View() else bev_view_transform(v.yaw, v.left_m) @ T_bev_velo
-        bev = bev_image(lidar_points(points, T, config, camera, crop), config)
+        bev = bev_image(view_points(points, T_bev_velo, config, camera, crop, v), config)
         out.append(MapScan(bev, view_pose(pose, v, mount), float(stamp), int(frame), v))
     return out
 

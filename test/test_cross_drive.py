@@ -93,9 +93,14 @@ def test_parse_views():
     assert parse_views('1') == (View(),)
     assert [round(np.degrees(v.yaw)) for v in parse_views(4)] == [0, 90, 180, 270]
     two = parse_views(DEFAULT_VIEWS)
-    assert two == (View(), View(np.pi, 3.5)) and [v.to_list() for v in two] == [[0.0, 0.0], [180.0, 3.5]]
+    assert two == (View(), View(np.pi, 3.5)) and [v.to_list() for v in two] == [[0.0, 0.0], [180.0, 3.5, 'seen']]
     assert parse_views('0, -90:-1.5')[1] == View(float(np.radians(270)), -1.5)
-    for bad in ('0', '37', '0,x', '0,180:y', '0,0', '180:25', '0,nan'):
+    # ':all' keeps every point of a view (maps before 2026-12-18); the camera's own view is never culled
+    every = parse_views('0:0:all,180:3.5:all')
+    assert every == (View(), View(np.pi, 3.5, seen=False)) and not any(v.culled for v in every)
+    assert [v.to_list() for v in every] == [[0.0, 0.0], [180.0, 3.5]]
+    assert two[1].culled and not two[0].culled and parse_views('0,180:3.5,180:3.5:all')[2] != two[1]
+    for bad in ('0', '37', '0,x', '0,180:y', '0,0', '180:25', '0,nan', '0,180:3.5:some', '0,180::all:x'):
         with pytest.raises(ConfigError, match='views'):
             parse_views(bad)
 
@@ -144,6 +149,56 @@ def test_scan_views_see_behind_the_camera(kitti_seq):
     assert np.array_equal(again[0].bev, rear.bev)
 
 
+def test_visible_points_hides_what_is_behind_a_nearer_surface():
+    """A wall 10 m ahead hides a wall 20 m behind it where they overlap in the image; the far wall's part beside
+    the near one, and points behind the camera or outside its image, stay."""
+    from i2p_rec_core.calib import CameraModel
+    from i2p_rec_core.cloud import VISIBLE_PIXEL_DEG, visible_points
+
+    camera = CameraModel(np.array([[360.0, 0.0, 310.0], [0.0, 360.0, 94.0], [0.0, 0.0, 1.0]]), 621, 188)
+    xs, zs = np.meshgrid(np.arange(-2.0, 2.0, 0.05), np.arange(-1.0, 1.0, 0.05))
+    near = np.stack([xs.ravel(), np.full(xs.size, 10.0), zs.ravel()], axis=1)  # BEV frame: x right, y forward
+    xf, zf = np.meshgrid(np.arange(-8.0, 8.0, 0.1), np.arange(-1.0, 1.0, 0.1))
+    far = np.stack([xf.ravel(), np.full(xf.size, 20.0), zf.ravel()], axis=1)
+    behind = np.array([[0.0, -5.0, 0.0]])
+    pts = np.concatenate([near, far, behind]).astype(np.float32)
+    kept = visible_points(pts, camera)
+    kept_far = kept[np.isclose(kept[:, 1], 20.0)]
+    assert len(kept[np.isclose(kept[:, 1], 10.0)]) == len(near)  # the nearest surface is whole
+    assert (kept[:, 1] == -5.0).sum() == 1  # behind the camera: left to the frustum crop
+    # of the far wall only what lies beside the near one (with a pixel's margin) is left
+    shadow = np.abs(far[:, 0]) < 4.0 - 0.2
+    assert len(kept_far) < len(far) - 0.9 * shadow.sum() and np.all(np.abs(kept_far[:, 0]) > 3.5)
+    # the tolerance: a surface a little behind the nearest one in the same pixels is one surface
+    thick = np.concatenate([near, near + np.array([0.0, 0.5, 0.0])]).astype(np.float32)
+    assert len(visible_points(thick, camera)) == 2 * len(near)
+    with pytest.raises(ConfigError, match='pixel'):
+        visible_points(pts, camera, pixel_deg=0.0)
+    assert VISIBLE_PIXEL_DEG == 0.32
+
+
+def test_rear_views_keep_what_a_camera_there_sees(kitti_seq):
+    """Real KITTI scans: the default rear view holds fewer points than the same view of every point, every one
+    of them in that view; the camera's own view is the same either way."""
+    from i2p_rec_core.bev import BevConfig
+    from i2p_rec_core.mapping import view_points
+
+    f, calib, config = kitti_seq.frames[10], kitti_seq.calib, BevConfig()
+    scan = f.read_scan()
+    seen = view_points(scan, calib.T_bev_velo, config, calib.camera, 'frustum', View(np.pi, 3.5))
+    every = view_points(scan, calib.T_bev_velo, config, calib.camera, 'frustum', View(np.pi, 3.5, seen=False))
+    assert 0.5 * len(every) < len(seen) < len(every)
+    assert {tuple(p) for p in seen.tolist()} <= {tuple(p) for p in every.tolist()}
+    own = view_points(scan, calib.T_bev_velo, config, calib.camera, 'frustum', View())
+    assert np.array_equal(own, view_points(scan, calib.T_bev_velo, config, calib.camera, 'frustum',
+                                           View(0.0, 0.0, seen=False)))
+    # what build-map stores for either spec
+    rows = list(kitti_map_scans(kitti_seq, [10], views='0,180:3.5,180:3.5:all'))
+    assert rows[1].bev.sum() < rows[2].bev.sum() and np.array_equal(rows[0].bev, scan_views(
+        scan, calib.T_bev_velo, calib.camera, config, 'frustum', f.pose, f.time, f.index, (View(),),
+        kitti_seq.mount)[0].bev)
+
+
 def test_map_of_views_round_trip_and_validation(tmp_path):
     rng = np.random.default_rng(0)
     bevs = (rng.random((6, 125, 125)) ** 6).astype(np.float32)
@@ -156,7 +211,7 @@ def test_map_of_views_round_trip_and_validation(tmp_path):
              for i in range(3) for k, v in enumerate(views)]
     out = build_map(scans, TrainingFreeDescriptor(), tmp_path / 'map')
     db = MapDatabase.load(out)
-    assert db.views == 2 and db.schema['views'] == [[0.0, 0.0], [180.0, 3.5]] and db.schema['view_yaw']
+    assert db.views == 2 and db.schema['views'] == [[0.0, 0.0], [180.0, 3.5, 'seen']] and db.schema['view_yaw']
     assert np.allclose(db.view_yaw, [0, np.pi] * 3)
     assert np.allclose(np.angle(np.exp(1j * db.scan_yaw)), 0)  # every row's scan heads the mapping way
     assert np.allclose(np.angle(np.exp(1j * yaw(db.poses[1::2]))), np.pi)  # the rear rows' robots the other
@@ -170,9 +225,10 @@ def test_map_of_views_round_trip_and_validation(tmp_path):
     with pytest.raises(DatabaseError, match=r'view_yaw.npy: .* bytes, the schema says'):
         MapDatabase.load(out)
     schema = json.loads((out / 'schema.json').read_text())
-    (out / 'schema.json').write_text(json.dumps({**schema, 'views': [[180.0]]}))
-    with pytest.raises(DatabaseError, match='views'):
-        MapDatabase.load(out)
+    for bad in ([[180.0]], [[180.0, 3.5, 'all']], [[180.0, 3.5, 'seen', 1]], [[True, 3.5]]):
+        (out / 'schema.json').write_text(json.dumps({**schema, 'views': bad}))
+        with pytest.raises(DatabaseError, match='views'):
+            MapDatabase.load(out)
     with pytest.raises(DatabaseError, match='view_yaw must be finite'):
         write_map(tmp_path / 'bad', db.descriptors, db.poses, db.stamps, db.frame_ids,
                   TrainingFreeDescriptor().identity(),

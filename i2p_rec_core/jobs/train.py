@@ -345,9 +345,8 @@ def map_views(fs: FrameSet, spec: DataSpec, views, bev_config: BevConfig | None 
     projected from the scans (``views``: Views or a parse_views spec); point sets sampled as load_frame_set's."""
     from tqdm import tqdm
 
-    from ..cloud import bev_view_transform, lidar_points
     from ..datasets.kitti import KittiOdometry
-    from ..mapping import View, parse_views, view_pose
+    from ..mapping import View, parse_views, view_points, view_pose
 
     views = views if isinstance(views, tuple) else parse_views(views)
     bev_config = bev_config or BevConfig()
@@ -366,8 +365,7 @@ def map_views(fs: FrameSet, spec: DataSpec, views, bev_config: BevConfig | None 
                 bevs[r], pts[r] = fs.lidar_bev[i], fs.lidar_points[i]
                 continue
             scan = seq.frames[int(frame_id)].read_scan() if scan is None else scan
-            cloud = lidar_points(scan, bev_view_transform(v.yaw, v.left_m) @ calib.T_bev_velo, bev_config,
-                                 calib.camera, crop)
+            cloud = view_points(scan, calib.T_bev_velo, bev_config, calib.camera, crop, v)
             bevs[r] = bev_image(cloud, bev_config)
             pts[r] = sample_points(cloud, pts.shape[1], np.random.default_rng([int(frame_id), k]))
     return MapViews(np.repeat(fs.frames, nv), np.repeat(fs.times, nv), poses,
