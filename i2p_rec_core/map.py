@@ -900,7 +900,9 @@ def merge_maps(inputs: list[str | Path], out_dir: str | Path, *, overwrite: bool
             ('BEV config', None if db.schema['bev'] == first.schema['bev'] else 'differs'),
             ('camera mount', None if db.schema.get('camera_mount') == first.schema.get('camera_mount') else 'differs'),
             ('views', None if db.schema.get('views') == first.schema.get('views') else
-             f'{first.schema.get("views")} vs {db.schema.get("views")}'),
+             f'{first.schema.get("views")} vs {db.schema.get("views")}; "seen": a view that keeps what a camera '
+             'there would see, the default since 2026-12-18; rebuild one with the other\'s build-map --views, '
+             'YAW:LEFT:all for every point'),
             ('BEVs kept', None if (db.bevs is None) == (first.bevs is None) else 'one keeps BEVs, the other not'),
             ('local features', None if db.schema.get(_LOCAL) == first.schema.get(_LOCAL) else
              f'{first.schema.get(_LOCAL)} vs {db.schema.get(_LOCAL)} ([h, w, channels] or none; rebuild the one '

@@ -262,7 +262,8 @@ def write_scan_rows(
 #: a lane's width (typically 3.25-3.75 m), a prior, not a fitted figure. Chosen on validation town 77 by a rule
 #: written down first (mean cross-drive recall@1 of a same- and an opposite-direction drive, revisit recall
 #: not below today's - 0.01): 0.573 with the camera's view alone, 0.648 with the rear from the camera's own
-#: place, 0.815 with this (docs/design.md, "Views").
+#: place, 0.815 with this (docs/design.md, "Views"). The rear view keeps only what a camera there would see
+#: (:attr:`View.seen`, since 2026-12-18; docs/design.md, "Views that see what a camera there would see").
 DEFAULT_VIEWS = '0,180:3.5'
 
 

@@ -100,6 +100,12 @@ def test_parse_views():
     assert every == (View(), View(np.pi, 3.5, seen=False)) and not any(v.culled for v in every)
     assert [v.to_list() for v in every] == [[0.0, 0.0], [180.0, 3.5]]
     assert two[1].culled and not two[0].culled and parse_views('0,180:3.5,180:3.5:all')[2] != two[1]
+    # a training run started before views were culled resumes only with the spec that renders as it did
+    from i2p_rec_core.jobs.train import _every_point
+
+    assert [_every_point(s) for s in ('1', DEFAULT_VIEWS, '0,180:3.5:all', '2')] == [
+        '1', '0,180:3.5:all', '0,180:3.5:all', '0,180:0:all']
+    assert parse_views(_every_point(DEFAULT_VIEWS)) == every
     for bad in ('0', '37', '0,x', '0,180:y', '0,0', '180:25', '0,nan', '0,180:3.5:some', '0,180::all:x'):
         with pytest.raises(ConfigError, match='views'):
             parse_views(bad)
@@ -217,6 +223,14 @@ def test_map_of_views_round_trip_and_validation(tmp_path):
     assert np.allclose(np.angle(np.exp(1j * yaw(db.poses[1::2]))), np.pi)  # the rear rows' robots the other
     lanes = db.view_lanes()
     assert [lane.tolist() for lane in lanes] == [[0, 2, 4], [5, 3, 1]]  # rear views met in reverse order
+    # a map whose rear views hold every point (as before 2026-12-18) does not merge with one of culled views
+    from i2p_rec_core.map import merge_maps
+
+    every = [MapScan(s.bev, s.pose, s.stamp, s.frame, View(s.view.yaw, s.view.left_m, seen=False)) for s in scans]
+    old = MapDatabase.load(build_map(every, TrainingFreeDescriptor(), tmp_path / 'every'))
+    assert old.schema['views'] == [[0.0, 0.0], [180.0, 3.5]]
+    with pytest.raises(DatabaseError, match=r"another views .*'seen'.*YAW:LEFT:all"):
+        merge_maps([out, old.path], tmp_path / 'merged')
     # a map of one view has no view file and zeros
     one = MapDatabase.load(build_map(scans[::2], TrainingFreeDescriptor(), tmp_path / 'one'))
     assert one.views == 1 and not one.view_yaw.any() and not (tmp_path / 'one' / 'view_yaw.npy').exists()

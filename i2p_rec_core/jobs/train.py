@@ -488,6 +488,16 @@ def _save_model(path: Path, model, representation: str, extra: dict) -> None:
         save_pointnetvlad(path, model, extra=extra)
 
 
+def _every_point(spec: str) -> str:
+    """A views spec of a run started before 2026-12-18, when a view held every point, as it reads now."""
+    from ..mapping import parse_views
+
+    views = parse_views(spec)
+    if not any(v.culled for v in views):
+        return spec
+    return ','.join(f'{np.degrees(v.yaw):g}' + ('' if v.own else f':{v.left_m:g}:all') for v in views)
+
+
 def _load_state(path: Path) -> dict:
     state = read_torch(path, 'training state')
     if not isinstance(state, dict) or state.get('format') != _STATE_FORMAT:
@@ -674,6 +684,8 @@ def train(
             raise ModelError(msg)
         st = _load_state(state_path)
         saved = {'views': '1', 'cross_drive': '', **st['config']}  # runs from before these options
+        if not st.get('views_seen'):  # started before views kept only what a camera there sees: every point
+            saved['views'] = _every_point(saved['views'])
         if saved != config.run_key():
             diff = {k: (saved.get(k), v) for k, v in config.run_key().items() if saved.get(k) != v}
             msg = f'{state_path}: the run was started with other settings (saved vs now): {diff}'
@@ -775,7 +787,7 @@ def train(
             'format': _STATE_FORMAT, 'config': config.run_key(), 'model_config': _model_config_dict(model),
             'model_state': model.state_dict(), 'optimizer': opt.state_dict(), 'epoch': epoch + 1,
             'np_rng': rng.bit_generator.state, 'torch_rng': torch.get_rng_state(), 'history': history,
-            'best': best, 'init_hash': init_hash,
+            'best': best, 'init_hash': init_hash, 'views_seen': True,
         })
         log(json.dumps({k: v for k, v in record.items() if k != 'val'}))
 

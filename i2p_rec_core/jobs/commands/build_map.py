@@ -35,8 +35,11 @@ rig's camera mount (T_base_cam0) gets gravity-aligned BEVs, and the mount is rec
 --views: the views kept of each 360 deg scan, one map row each (OUT/view_yaw.npy): the camera's cone
 turned to other headings and moved sideways. The default, 0,180:3.5, keeps the camera's view and the
 rear seen from the next lane to the left, so a street driven the other way is recognised and the
-answer's pose is that lane's, heading the other way. Map size and search time grow with the number
-of views (2x by default); --views 1 gives the paper's map of the camera's cone alone.
+answer's pose is that lane's, heading the other way. A view other than the camera's own keeps only
+the LiDAR points a camera at the view would see (those behind a nearer surface from there are left
+out: docs/design.md, "Views that see what a camera there would see"); YAW:LEFT:all keeps every point,
+as maps built before 2026-12-18. Map size and search time grow with the number of views (2x by
+default); --views 1 gives the paper's map of the camera's cone alone.
 
 --engine ray describes the scans in shards by Ray actors (one a core) and writes the same map as the
 serial build (descriptors equal to 1e-5): on this machine by default (Ray started on the loopback
@@ -105,10 +108,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                        help='do not store them (a smaller map, 32 kB a row less; its queries get no re-ranking)')
     p.add_argument('--views', default=None,
                    help='views of each 360 deg scan: a count (1 = the camera\'s cone only, the paper\'s map; 2 = '
-                        'and the rear; 4 = every 90 deg) or YAW[:LEFT],... in degrees and metres to the left '
-                        '(default: 0,180:3.5 = the camera\'s view and the rear seen from one lane to the left, '
+                        'and the rear; 4 = every 90 deg) or YAW[:LEFT[:all]],... in degrees and metres to the '
+                        'left (default: 0,180:3.5 = the camera\'s view and the rear seen from one lane to the left, '
                         'where the other direction drives in right-hand traffic; 0,180:-3.5 for left-hand '
-                        'traffic)')
+                        'traffic). A view keeps what a camera there would see; :all keeps every LiDAR point of it')
 
 
 #: from this many rows build-map --pca-dim auto makes the rows compact (256-D), as a large map needs

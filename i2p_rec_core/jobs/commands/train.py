@@ -58,7 +58,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--views', default=d.views,
                    help="the LiDAR side's views of each scan, as build-map --views (1 = the camera's view only, "
                         "as before; 0,180:3.5 = the map's default: a later pass the other way is trained against an "
-                        "earlier pass's rear view; default: %(default)s)")
+                        "earlier pass's rear view, with only what a camera there would see, as build-map renders it "
+                        "(YAW:LEFT:all: every point, as v6 and v7 were trained); default: %(default)s)")
     p.add_argument('--hard-after', type=int, default=d.hard_after,
                    help='epochs of random negatives before hard mining (default: %(default)s)')
     p.add_argument('--triplets-per-epoch', type=int, default=d.triplets_per_epoch,
