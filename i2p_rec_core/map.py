@@ -662,7 +662,7 @@ def write_map(
             raise DatabaseError(msg)
         if np.any(vy != 0):
             arrays[_VIEW_YAW] = vy
-    views = [v for v in views or []]
+    views = list(views or [])
     if not all(_is_view(v) for v in views):
         msg = f"views must be [yaw_deg, left_m] or [yaw_deg, left_m, 'seen'] each, got {views!r}"
         raise DatabaseError(msg)
