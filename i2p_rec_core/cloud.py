@@ -24,6 +24,7 @@ __all__ = [
     'depth_to_points',
     'depth_window_xy',
     'lidar_points',
+    'lidar_view_points',
     'points_to_camera',
     'project',
     'transform',
@@ -222,8 +223,7 @@ def visible_points(points_bev: np.ndarray, camera: CameraModel, pixel_deg: float
         raise ConfigError(msg)
     if len(pts) == 0:
         return points_bev
-    T = np.linalg.inv(camera.T_bev_cam)
-    p = pts[:, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    p = points_to_camera(pts[:, :3], camera)
     z = p[:, 2]
     scale = 1.0 / (camera.fx * np.radians(pixel_deg))  # z-buffer pixels per image pixel
     w, h = max(int(np.ceil(camera.width * scale)), 1), max(int(np.ceil(camera.height * scale)), 1)
@@ -265,6 +265,30 @@ def lidar_points(
         keep = _in_frustum(cols, camera)
         cols = [c[keep] for c in cols]
     return np.stack(cols, axis=1).astype(np.float32)
+
+
+def lidar_view_points(
+    scan: np.ndarray,
+    T_bev_velo: np.ndarray,
+    config: BevConfig,
+    camera: CameraModel | None = None,
+    crop: CropMode | str = CropMode.FRUSTUM,
+    view_yaw: float = 0.0,
+    view_left_m: float = 0.0,
+    seen: bool = True,
+) -> np.ndarray:
+    """float32 [N, 3] :func:`lidar_points` in the BEV frame of a camera moved ``view_left_m`` metres to the left and
+    turned ``view_yaw`` radians to the left (:func:`bev_view_transform`; both 0 = the camera's own view). A moved or
+    turned view with ``seen`` keeps only the points a camera there would see (:func:`visible_points`)."""
+    if not (view_yaw or view_left_m):
+        return lidar_points(scan, T_bev_velo, config, camera, crop)
+    pts = lidar_points(scan, bev_view_transform(view_yaw, view_left_m) @ T_bev_velo, config, camera, crop)
+    if not seen:
+        return pts
+    if camera is None:
+        msg = 'a view that keeps what a camera there would see needs the camera model'
+        raise ConfigError(msg)
+    return visible_points(pts, camera)
 
 
 def _window_points(scan: np.ndarray, T: np.ndarray, config: BevConfig) -> list[np.ndarray]:

@@ -18,7 +18,7 @@ import numpy as np
 
 from .bev import BevConfig, bev_image
 from .calib import CameraMount
-from .cloud import CropMode, bev_view_transform, lidar_points, visible_points
+from .cloud import CropMode, lidar_view_points
 from .errors import ConfigError, DatabaseError
 from .map import quantize_bevs, write_map
 from .model.base import Describer, has_local_features
@@ -327,15 +327,7 @@ def view_points(scan: np.ndarray, T_bev_velo: np.ndarray, config: BevConfig, cam
                 view: View = View()) -> np.ndarray:
     """float32 [N, 3] a LiDAR scan's points in the BEV frame of one of its views, cropped like the camera cloud;
     a culled view (:attr:`View.culled`) keeps only those a camera at the view would see."""
-    if view.own:
-        return lidar_points(scan, T_bev_velo, config, camera, crop)
-    pts = lidar_points(scan, bev_view_transform(view.yaw, view.left_m) @ T_bev_velo, config, camera, crop)
-    if view.culled:
-        if camera is None:
-            msg = 'a view that keeps what a camera there would see needs the camera model'
-            raise ConfigError(msg)
-        pts = visible_points(pts, camera)
-    return pts
+    return lidar_view_points(scan, T_bev_velo, config, camera, crop, view.yaw, view.left_m, view.seen)
 
 
 def scan_views(

@@ -6,7 +6,7 @@ import numpy as np
 
 from .bev import BevConfig, bev_from_xy, bev_image
 from .calib import CameraModel, StereoCalib
-from .cloud import CropMode, bev_view_transform, depth_window_xy, lidar_points, visible_points
+from .cloud import CropMode, depth_window_xy, lidar_view_points
 from .depth.base import DepthEstimator
 
 __all__ = ['depth_bev', 'lidar_bev', 'stereo_bev']
@@ -35,8 +35,5 @@ def lidar_bev(
     moved ``view_left_m`` metres to its left and turned ``view_yaw`` radians to the left about its vertical (a
     view of the 360 deg scan it does not face, :class:`~i2p_rec_core.mapping.View`), then with ``seen`` only the
     points a camera there would see (:func:`~i2p_rec_core.cloud.visible_points`)."""
-    T = calib.T_bev_velo
-    if not (view_yaw or view_left_m):
-        return bev_image(lidar_points(scan, T, config, calib.camera, crop), config)
-    pts = lidar_points(scan, bev_view_transform(view_yaw, view_left_m) @ T, config, calib.camera, crop)
-    return bev_image(visible_points(pts, calib.camera) if seen else pts, config)
+    return bev_image(lidar_view_points(scan, calib.T_bev_velo, config, calib.camera, crop, view_yaw, view_left_m,
+                                       seen), config)

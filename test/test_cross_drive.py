@@ -483,6 +483,11 @@ def test_cross_drive_pairs_train_the_other_way_against_the_rear_views(drives, ki
                        seqs[0].common_frame.T_common_base0 @ q.poses)  # the same places in the town
     config = TrainConfig(views=DEFAULT_VIEWS, pos_radius=4.0, neg_radius=15.0)
     side = map_views(m, m_spec, DEFAULT_VIEWS, progress=False)
+    # training sees each view as build-map stores it (the rear one cut to what a camera there would see)
+    built = list(kitti_map_scans(seqs[1], [int(m.frames[1])], views=DEFAULT_VIEWS))
+    assert np.allclose(side.lidar_bev[2:4], [s.bev for s in built])
+    every = map_views(m, m_spec, '0,180:3.5:all', progress=False)
+    assert every.lidar_bev[1::2].sum() > side.lidar_bev[1::2].sum()
     pos, _ = triplet_candidates(posed, config, side)
     with_pos = [p for p in pos if len(p)]
     assert len(with_pos) >= len(pos) // 2  # the route driven back: most frames near a mapped place
