@@ -152,6 +152,9 @@ class TrainConfig:
     views: str = '1'
     #: cross-drive pairs (:func:`cross_drive_set`), recorded as ``QUERIES,MAP`` specs joined by ``;``
     cross_drive: str = ''
+    #: the BEV window's lower edge, metres in the level camera frame, on both sides (the paper's -5; about -1.2
+    #: leaves the ground out, which lies some 1.65 m below a car's camera); the model records its window
+    z_min: float = BevConfig().z_min
 
     def __post_init__(self) -> None:
         if self.representation not in REPRESENTATIONS:
@@ -174,6 +177,15 @@ class TrainConfig:
         from ..mapping import parse_views
 
         parse_views(self.views)  # ConfigError for a bad spec
+        if self.representation != 'bev' and self.z_min != BevConfig().z_min:
+            msg = f'z_min applies to the BEV model only (the points baseline keeps the paper window), got {self.z_min}'
+            raise ConfigError(msg)
+        self.bev_config  # noqa: B018 - a window that is empty (z_min >= z_max) fails here
+
+    @property
+    def bev_config(self) -> BevConfig:
+        """The BEV window and cells both modalities are projected into (the default, but for ``z_min``)."""
+        return BevConfig(z_min=float(self.z_min))
 
     def run_key(self) -> dict:
         """The fields a resumed run must share with the original (all but the epoch count)."""
@@ -391,12 +403,13 @@ def triplet_candidates(fs: FrameSet, config: TrainConfig, lidar: MapViews | None
 # --------------------------------------------------------------------------- model
 
 
-def build_model(representation: str, model_config: dict | None = None):
-    """A fresh model of the representation: DescriptorNet (BEV) or PointNetVLAD (points)."""
+def build_model(representation: str, model_config: dict | None = None, bev_config: BevConfig | None = None):
+    """A fresh model of the representation: DescriptorNet (BEV, in ``bev_config``'s window) or PointNetVLAD
+    (points)."""
     if representation == 'bev':
         from ..model.descriptor import DescriptorNet, ModelConfig
 
-        return DescriptorNet(ModelConfig(**(model_config or {})))
+        return DescriptorNet(ModelConfig(**(model_config or {})), bev_config)
     from ..model.pointnetvlad import PointNetVLAD, PointNetVLADConfig
 
     return PointNetVLAD(PointNetVLADConfig(**(model_config or {})))
@@ -538,8 +551,8 @@ def _pool(sets: Sequence[FrameSet], config: TrainConfig,
         side = None
         if not own or config.views != '1':
             if m.name not in sides:
-                sides[m.name] = map_views(m, DataSpec.parse(m.name), config.views, crop=config.crop,
-                                          num_points=config.num_points)
+                sides[m.name] = map_views(m, DataSpec.parse(m.name), config.views, config.bev_config,
+                                          crop=config.crop, num_points=config.num_points)
             side = sides[m.name]
         times = m.times if side is None else side.times
         pos, neg = triplet_candidates(q, config, side)
@@ -643,7 +656,12 @@ def _load_init(model, config: TrainConfig) -> None:
         raise ConfigError(msg)
     from ..model.checkpoint import load_checkpoint
 
-    start, _ = load_checkpoint(config.init, expect_bev=model.bev_config)
+    start, _ = load_checkpoint(config.init)
+    a, b = model.bev_config, start.bev_config
+    if (a.x_min, a.x_max, a.y_min, a.y_max, a.cell, a.norm) != (b.x_min, b.x_max, b.y_min, b.y_max, b.cell, b.norm):
+        msg = (f'{config.init}: its BEV window {b} differs from this run\'s {a} in more than its heights; a network '
+               'is fine-tuned into another z window only (--z-min)')
+        raise ConfigError(msg)
     model.load_from(start)
     model.train()
 
@@ -683,14 +701,14 @@ def train(
             msg = f'{state_path}: nothing to resume (no training state in {out_dir})'
             raise ModelError(msg)
         st = _load_state(state_path)
-        saved = {'views': '1', 'cross_drive': '', **st['config']}  # runs from before these options
+        saved = {'views': '1', 'cross_drive': '', 'z_min': BevConfig().z_min, **st['config']}  # runs before them
         if not st.get('views_seen'):  # started before views kept only what a camera there sees: every point
             saved['views'] = _every_point(saved['views'])
         if saved != config.run_key():
             diff = {k: (saved.get(k), v) for k, v in config.run_key().items() if saved.get(k) != v}
             msg = f'{state_path}: the run was started with other settings (saved vs now): {diff}'
             raise ConfigError(msg)
-        model = build_model(rep, st['model_config'])
+        model = build_model(rep, st['model_config'], config.bev_config)
         model.load_state_dict(st['model_state'])
         rng.bit_generator.state = st['np_rng']
         torch.set_rng_state(st['torch_rng'])
@@ -700,7 +718,7 @@ def train(
         log(f'resumed {out_dir} after epoch {start_epoch}')
     else:
         torch.manual_seed(config.seed)
-        model = build_model(rep, model_config)
+        model = build_model(rep, model_config, config.bev_config)
         if config.init:
             _load_init(model, config)
         else:

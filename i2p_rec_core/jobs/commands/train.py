@@ -60,6 +60,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "as before; 0,180:3.5 = the map's default: a later pass the other way is trained against an "
                         "earlier pass's rear view, with only what a camera there would see, as build-map renders it "
                         "(YAW:LEFT:all: every point, as v6 and v7 were trained); default: %(default)s)")
+    p.add_argument('--z-min', type=float, default=d.z_min, metavar='M',
+                   help='BEV model: the BEV window\'s lower edge in metres below the camera, on both sides '
+                        '(default: %(default)s, the paper\'s; -1.2 leaves out the ground, about 1.65 m below a car\'s '
+                        'camera). The model records its window: maps and queries of it use the same one')
     p.add_argument('--hard-after', type=int, default=d.hard_after,
                    help='epochs of random negatives before hard mining (default: %(default)s)')
     p.add_argument('--triplets-per-epoch', type=int, default=d.triplets_per_epoch,
@@ -108,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
         hard_after=args.hard_after, triplets_per_epoch=args.triplets_per_epoch, seed=args.seed,
         num_points=args.num_points, init=str(args.init) if args.init else '',
         val_exclude_s=args.val_exclude_seconds, views=str(args.views), cross_drive=';'.join(args.cross_drive),
+        z_min=args.z_min,
     )
     model_config = {}
     if args.coords:
@@ -122,9 +127,10 @@ def run(args: argparse.Namespace) -> int:
 
         ModelConfig(**model_config)  # a bad --grid / --grid-weight fails now, before the data is read
     cache = args.cache_dir or args.out / 'cache'
-    train_sets = [load_frame_set(DataSpec.parse(s), config.depth, crop=config.crop, num_points=config.num_points,
+    bev = config.bev_config
+    train_sets = [load_frame_set(DataSpec.parse(s), config.depth, bev, crop=config.crop, num_points=config.num_points,
                                  cache_dir=cache) for s in args.train]
-    val_sets = [load_frame_set(DataSpec.parse(s), config.depth, crop=config.crop, num_points=config.num_points,
+    val_sets = [load_frame_set(DataSpec.parse(s), config.depth, bev, crop=config.crop, num_points=config.num_points,
                                cache_dir=cache) for s in args.val]
     pairs = []
     for spec in args.cross_drive:
@@ -133,8 +139,8 @@ def run(args: argparse.Namespace) -> int:
             msg = f'--cross-drive {spec!r}: expected QUERIES,MAP (two data specs)'
             raise ConfigError(msg)
         q_spec, m_spec = DataSpec.parse(parts[0]), DataSpec.parse(parts[1])
-        q, m = (load_frame_set(x, config.depth, crop=config.crop, num_points=config.num_points, cache_dir=cache)
-                for x in (q_spec, m_spec))
+        q, m = (load_frame_set(x, config.depth, bev, crop=config.crop, num_points=config.num_points,
+                               cache_dir=cache) for x in (q_spec, m_spec))
         pairs.append((cross_drive_set(q, q_spec, m_spec), m))
     path = train(train_sets, val_sets, args.out, config, model_config=model_config or None,
                  resume=args.resume, cross_pairs=pairs)
