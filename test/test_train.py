@@ -270,6 +270,49 @@ def test_train_cli_fuses_the_grid_and_the_map_uses_it(tiny_town, tmp_path):
         assert main(['train', '--train', f'{tiny_town}:00', '--out', str(tmp_path / 'p'), *bad]) == 2
 
 
+def test_train_cli_z_min_fine_tunes_into_a_window_without_the_ground(tiny_town, tmp_path):
+    """`train --z-min`: a network of the paper's window fine-tuned into one that starts 1.2 m below the camera; the
+    model records the window, its anchors and LiDAR views leave the ground out, and its map and queries use it."""
+    from i2p_rec_core.bev import BevConfig
+    from i2p_rec_core.jobs.cli import main
+    from i2p_rec_core.map import MapDatabase
+    from i2p_rec_core.model.checkpoint import load_checkpoint, save_checkpoint
+    from i2p_rec_core.model.descriptor import DescriptorNet
+
+    torch.manual_seed(6)
+    start = save_checkpoint(tmp_path / 'start.pt', DescriptorNet())
+    out = tmp_path / 'run'
+    base = ['train', '--train', f'{tiny_town}:00', '--epochs', '1', '--batch-size', '4', '--triplets-per-epoch', '4',
+            '--pos-radius', '2', '--neg-radius', '6', '--threads', '2', '--hard-after', '0']
+    assert main([*base, '--out', str(out), '--init', str(start), '--z-min', '-1.2']) == 0
+    model, extra = load_checkpoint(out / 'model.pt')
+    assert model.bev_config == BevConfig(z_min=-1.2) and extra['training']['config']['z_min'] == -1.2
+    plain, _ = load_checkpoint(start)
+    assert not torch.equal(model.netvlad.centroids, plain.netvlad.centroids)
+    # the cached anchors of the two windows differ: the ground is gone from the cut ones
+    full = load_frame_set(DataSpec(tiny_town, '00'), 'sgbm', cache_dir=tmp_path / 'c', progress=False)
+    cut = load_frame_set(DataSpec(tiny_town, '00'), 'sgbm', BevConfig(z_min=-1.2), cache_dir=tmp_path / 'c',
+                         progress=False)
+    assert 0 < cut.anchor_bev.sum() < full.anchor_bev.sum() and 0 < cut.lidar_bev.sum() < full.lidar_bev.sum()
+    assert main(['build-map', '--kitti-root', str(tiny_town), '--sequence', '00', '--model', str(out / 'model.pt'),
+                 '--out', str(tmp_path / 'map')]) == 0
+    db = MapDatabase.load(tmp_path / 'map')
+    assert db.describer_identity['bev'] == BevConfig(z_min=-1.2).to_dict()
+    report = tmp_path / 'eval.json'
+    assert main(['evaluate', '--map', str(tmp_path / 'map'), '--kitti-root', str(tiny_town), '--sequence', '00',
+                 '--model', str(out / 'model.pt'), '--json', str(report)]) == 0
+    assert json.loads(report.read_text())['exact@1'] >= 0
+    # a run resumes only in its own window; an empty window and the points baseline are refused
+    assert main([*base, '--out', str(out), '--init', str(start), '--epochs', '2', '--resume']) == 2
+    for bad in (['--z-min', '6'], ['--representation', 'points', '--z-min', '-1.2']):
+        assert main([*base, '--out', str(tmp_path / 'p'), *bad]) == 2
+    # a start of another window than heights alone is refused, with the file named
+    odd = save_checkpoint(tmp_path / 'odd.pt', DescriptorNet(bev_config=BevConfig(cell=0.5)))
+    with pytest.raises(ConfigError, match='odd.pt'):
+        train([full], [], tmp_path / 'o', TrainConfig(**{**TINY, 'epochs': 1, 'init': str(odd), 'z_min': -1.2}),
+              progress=False)
+
+
 def test_fuse_grid_choice_rule():
     from i2p_rec_core.jobs.commands.fuse_grid import choose
 
