@@ -270,7 +270,7 @@ def test_train_cli_fuses_the_grid_and_the_map_uses_it(tiny_town, tmp_path):
         assert main(['train', '--train', f'{tiny_town}:00', '--out', str(tmp_path / 'p'), *bad]) == 2
 
 
-def test_train_cli_z_min_fine_tunes_into_a_window_without_the_ground(tiny_town, tmp_path):
+def test_train_cli_z_min_fine_tunes_into_a_window_without_the_ground(tiny_town, tmp_path, capsys):
     """`train --z-min`: a network of the paper's window fine-tuned into one that starts 1.2 m below the camera; the
     model records the window, its anchors and LiDAR views leave the ground out, and its map and queries use it."""
     from i2p_rec_core.bev import BevConfig
@@ -302,8 +302,13 @@ def test_train_cli_z_min_fine_tunes_into_a_window_without_the_ground(tiny_town, 
     assert main(['evaluate', '--map', str(tmp_path / 'map'), '--kitti-root', str(tiny_town), '--sequence', '00',
                  '--model', str(out / 'model.pt'), '--json', str(report)]) == 0
     assert json.loads(report.read_text())['exact@1'] >= 0
+    from i2p_rec_core.localizer import Localizer  # queries are projected into the model's window, not the paper's
+
+    assert Localizer.from_paths(tmp_path / 'map', out / 'model.pt').bev_config == BevConfig(z_min=-1.2)
     # a run resumes only in its own window; an empty window and the points baseline are refused
+    capsys.readouterr()
     assert main([*base, '--out', str(out), '--init', str(start), '--epochs', '2', '--resume']) == 2
+    assert 'z_min' in capsys.readouterr().err
     for bad in (['--z-min', '6'], ['--representation', 'points', '--z-min', '-1.2']):
         assert main([*base, '--out', str(tmp_path / 'p'), *bad]) == 2
     # a start of another window than heights alone is refused, with the file named

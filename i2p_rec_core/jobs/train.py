@@ -33,7 +33,7 @@ import json
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -587,8 +587,6 @@ def cross_drive_set(queries: FrameSet, query_spec: DataSpec, map_spec: DataSpec)
     """``queries`` (a frame set of ``query_spec``) with its poses in the frame of the drive ``map_spec``, through
     the common frame both sequences declare (a synthetic town's); ConfigError when they declare none or
     different ones."""
-    from dataclasses import replace
-
     from ..datasets.kitti import KittiOdometry
 
     a, b = KittiOdometry(query_spec.root, query_spec.sequence), KittiOdometry(map_spec.root, map_spec.sequence)
@@ -658,7 +656,7 @@ def _load_init(model, config: TrainConfig) -> None:
 
     start, _ = load_checkpoint(config.init)
     a, b = model.bev_config, start.bev_config
-    if (a.x_min, a.x_max, a.y_min, a.y_max, a.cell, a.norm) != (b.x_min, b.x_max, b.y_min, b.y_max, b.cell, b.norm):
+    if replace(b, z_min=a.z_min, z_max=a.z_max) != a:
         msg = (f'{config.init}: its BEV window {b} differs from this run\'s {a} in more than its heights; a network '
                'is fine-tuned into another z window only (--z-min)')
         raise ConfigError(msg)

@@ -61,9 +61,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "earlier pass's rear view, with only what a camera there would see, as build-map renders it "
                         "(YAW:LEFT:all: every point, as v6 and v7 were trained); default: %(default)s)")
     p.add_argument('--z-min', type=float, default=d.z_min, metavar='M',
-                   help='BEV model: the BEV window\'s lower edge in metres below the camera, on both sides '
-                        '(default: %(default)s, the paper\'s; -1.2 leaves out the ground, about 1.65 m below a car\'s '
-                        'camera). The model records its window: maps and queries of it use the same one')
+                   help='BEV model: the height of the BEV window\'s lower edge, metres in the level camera frame '
+                        '(z up), on both sides (default: %(default)s, the paper\'s; -1.2 leaves out the ground, about '
+                        '1.65 m below a car\'s camera). The model records its window: maps and queries of it use the '
+                        'same one')
     p.add_argument('--hard-after', type=int, default=d.hard_after,
                    help='epochs of random negatives before hard mining (default: %(default)s)')
     p.add_argument('--triplets-per-epoch', type=int, default=d.triplets_per_epoch,
