@@ -1,17 +1,19 @@
-"""Query time and map size per view count, at the same number of map scans.
+"""Query time and map size per view count, at the same number of map scans, and per describer.
 
 A map of --scans scans stores 1, 2 (the default, 0,180:3.5) or 4 views of each: rows = scans x views. The map here
-has random L2-normalised 9216-D descriptors (the default describer's size; search cost does not depend on their
-content) and random uint8 BEVs for the BEV check. Each query goes through ``Localizer.localize`` from a BEV (the
-default describer with random weights: the same speed as the trained one) with the exact search and the check, so
-the table is describe + search + check; the stereo depth step in front of it (about 100 ms for SGBM,
-docs/design.md) does not depend on the map. The last column adds that figure to compare whole queries.
-Issue 19's targets: query time <= 1.5x the one-view map's at the same scan count; rows <= 4x. The last rows
-time the re-ranking by local-feature matches (``--rerank-k``, random int8 local features in the map; counted in
-the check column) on the default two-view map: ``2+r10`` is the default query since 2026-12-18 (its lead test
-adds nothing to the cost: every one of the first k is scored either way); the rows without ``+r`` are maps
-without local features.
-Run: .venv/bin/python bench/bench_views.py [--scans 4541] [--repeats 15] [--depth-ms 100]
+has random L2-normalised descriptors of the describer's size (search cost does not depend on their content) and
+random uint8 BEVs for the BEV check. Each query goes through ``Localizer.localize`` from a ready depth map (a
+KITTI-sized camera looking down a street: ground 1.65 m below, walls 8 m to each side) with the exact search and
+the check, so the table is cloud + BEV + describe + search + check; the stereo depth step in front of it (about
+100 ms for SGBM, docs/design.md) does not depend on the map or the describer. The last column adds that figure to
+compare whole queries. Every ratio is to the first row: the fused v7 network (i2p_fused_bev.pt) on a map of one
+view, the query of before issue 19. Issue 19's targets: query time <= 1.5x that at the same scan count; rows <=
+4x. The rows ``2+r10`` / ``2+r20`` time the re-ranking by local-feature matches (``--rerank-k``, random int8 local
+features in the map; counted in the check column) on the two-view map; ``2+r10`` is the default query since
+2026-12-18 (its lead test adds nothing to the cost: every one of the first k is scored either way). The last row
+is the same query with --model (default: the shipped default describer; an ensemble projects the query into each
+of its windows and describes it with each member, docs/design.md, "Two describers, two windows").
+Run: .venv/bin/python bench/bench_views.py [--scans 4541] [--repeats 15] [--depth-ms 100] [--model FILE]
 """
 
 from __future__ import annotations
@@ -23,10 +25,24 @@ import time
 import numpy as np
 
 from i2p_rec_core.bev import BevConfig
+from i2p_rec_core.calib import CameraModel
 from i2p_rec_core.localizer import Localizer, Query
 from i2p_rec_core.map import MapDatabase
-from i2p_rec_core.model.checkpoint import load_describer
+from i2p_rec_core.model.checkpoint import DEFAULT_MODEL_PATH, load_describer
 from i2p_rec_core.retrieval.check import VerifyConfig
+
+
+def street_depth(rng: np.random.Generator) -> tuple[np.ndarray, CameraModel]:
+    """A depth map of a KITTI-sized camera (1241 x 376, f 718.9 px) looking down a street, 1 % noise."""
+    K = np.array([[718.856, 0.0, 607.19], [0.0, 718.856, 185.22], [0.0, 0.0, 1.0]])
+    camera = CameraModel(K, 1241, 376, 0.54)
+    v, u = np.mgrid[0:376, 0:1241]
+    rx, ry = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
+    with np.errstate(divide='ignore'):
+        ground = np.where(ry > 0, 1.65 / ry, np.inf)
+        wall = np.where(rx != 0, 8.0 / np.abs(rx), np.inf)
+    depth = np.minimum(np.minimum(ground, wall), 80.0)
+    return (depth * (1 + 0.01 * rng.normal(size=depth.shape))).astype(np.float32), camera
 
 
 def random_map(scans: int, views: int, describer, rng: np.random.Generator, local: bool = False) -> MapDatabase:
@@ -47,33 +63,39 @@ def main() -> None:
     ap.add_argument('--scans', type=int, default=4541, help='map scans (default: KITTI 00\'s 4,541)')
     ap.add_argument('--repeats', type=int, default=15)
     ap.add_argument('--depth-ms', type=float, default=100.0, help='stereo depth time added in the last column')
+    ap.add_argument('--model', default='default', help='the describer of the last row (default: the shipped one)')
     args = ap.parse_args()
-    describer = load_describer('default')
+    v7 = load_describer(DEFAULT_MODEL_PATH.parent / 'i2p_fused_bev.pt')
+    model = load_describer(args.model)
     rng = np.random.default_rng(0)
-    bev = (rng.random(BevConfig().shape) ** 8).astype(np.float32)
+    depth, camera = street_depth(rng)
     print(f'load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs; {args.scans} scans; '
           f'ms per query, median of {args.repeats}')
-    print(f'  {"views":>5} {"rows":>7} {"MB":>6} {"describe":>9} {"search":>7} {"check":>6} {"total":>6} '
-          f'{"ratio":>6} {"with depth":>11} {"ratio":>6}')
+    print(f'  {"views":>5} {"rows":>7} {"MB":>6} {"cloud+bev":>9} {"describe":>9} {"search":>7} {"check":>6} '
+          f'{"total":>6} {"ratio":>6} {"with depth":>11} {"ratio":>6}')
     base = None
-    for views, rerank in ((1, 0), (2, 0), (4, 0), (2, 10), (2, 20)):
+    rows = [(v7, 1, 0, ''), (v7, 2, 0, ''), (v7, 4, 0, ''), (v7, 2, 10, ''), (v7, 2, 20, ''),
+            (model, 2, 10, f' {model.kind}')]
+    for describer, views, rerank, name in rows:
         db = random_map(args.scans, views, describer, rng, local=rerank > 0)
         loc = Localizer(db, describer, top_k=10, verify=VerifyConfig(rerank_k=rerank))
         stages: dict[str, list[float]] = {}
         for r in range(args.repeats + 2):
             t = time.perf_counter()
-            res = loc.localize(Query.from_bev(bev))
+            res = loc.localize(Query.from_depth(depth, camera))
             total = 1e3 * (time.perf_counter() - t)
             if r >= 2:  # warm-up
                 for k in ('descriptor', 'search', 'check'):
                     stages.setdefault(k, []).append(res.timing_ms.get(k, 0.0))
+                stages.setdefault('cloud+bev', []).append(res.timing_ms['cloud'] + res.timing_ms['bev'])
                 stages.setdefault('total', []).append(total)
         med = {k: float(np.median(v)) for k, v in stages.items()}
         base = base or med['total']
         mb = (db.descriptors.nbytes + db.bevs.nbytes + (0 if db.local is None else db.local.nbytes)) / 2**20
         with_depth = med['total'] + args.depth_ms
-        label = f'{views}' if not rerank else f'{views}+r{rerank}'
-        print(f'  {label:>5} {len(db):>7} {mb:>6.0f} {med["descriptor"]:>9.1f} {med["search"]:>7.1f} '
+        label = (f'{views}' if not rerank else f'{views}+r{rerank}') + name
+        print(f'  {label:>5} {len(db):>7} {mb:>6.0f} {med["cloud+bev"]:>9.1f} {med["descriptor"]:>9.1f} '
+              f'{med["search"]:>7.1f} '
               f'{med["check"]:>6.1f} {med["total"]:>6.1f} {med["total"] / base:>6.2f} {with_depth:>11.1f} '
               f'{with_depth / (base + args.depth_ms):>6.2f}', flush=True)
 

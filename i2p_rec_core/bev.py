@@ -9,10 +9,14 @@ density gap between a dense stereo cloud near the camera and a sparse far LiDAR 
 per-image maximum makes the image independent of the total number of points. It is the only
 normalisation: ``BevConfig.norm`` stays in every map schema and checkpoint as the record of it (the
 plain-count and binary variants it was chosen against are in docs/design.md).
+
+A window may also leave out the ground (``BevConfig.ground_cut``): the points less than that many metres above a
+ground plane fitted to each cloud (:func:`i2p_rec_core.cloud.ground_heights`) are dropped before counting.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -26,7 +30,12 @@ _NORMS = ('log',)
 
 @dataclass(frozen=True)
 class BevConfig:
-    """The BEV window and cells (defaults: the paper's 50 m x 50 m, 0.4 m -> 125 x 125)."""
+    """The BEV window and cells (defaults: the paper's 50 m x 50 m, 0.4 m -> 125 x 125).
+
+    ``ground_cut``: None (the paper's window) or metres; then of the points inside the window only those more than
+    this high above the ground plane fitted to their cloud are kept (:func:`i2p_rec_core.cloud.ground_heights`).
+    A window with a cut records it in ``to_dict``; one without records what every window did before it existed.
+    """
 
     x_min: float = -25.0
     x_max: float = 25.0
@@ -36,6 +45,7 @@ class BevConfig:
     z_max: float = 5.0
     cell: float = 0.4
     norm: str = 'log'
+    ground_cut: float | None = None
 
     def __post_init__(self) -> None:
         if not (self.x_max > self.x_min and self.y_max > self.y_min and self.z_max > self.z_min):
@@ -47,6 +57,11 @@ class BevConfig:
         if self.norm not in _NORMS:
             msg = f'BEV norm must be one of {_NORMS}, got {self.norm!r}'
             raise ConfigError(msg)
+        g = self.ground_cut
+        if g is not None and (isinstance(g, bool) or not isinstance(g, (int, float)) or not math.isfinite(g)
+                              or g < 0):
+            msg = f'BEV ground_cut must be None or a height >= 0 in metres, got {g!r}'
+            raise ConfigError(msg)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -54,7 +69,12 @@ class BevConfig:
         return (round((self.y_max - self.y_min) / self.cell), round((self.x_max - self.x_min) / self.cell))
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if self.ground_cut is None:  # the window of every map and model from before the cut existed
+            del d['ground_cut']
+        else:
+            d['ground_cut'] = float(self.ground_cut)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> BevConfig:
@@ -66,7 +86,8 @@ class BevConfig:
 
 
 def bev_image(points: np.ndarray, config: BevConfig | None = None) -> np.ndarray:
-    """float32 [rows, cols] normalised density of float [N, >=3] BEV-frame points (out-of-window ignored)."""
+    """float32 [rows, cols] normalised density of float [N, >=3] BEV-frame points (out-of-window ignored; the
+    ground cut of a window that has one is the cloud functions' to make, :mod:`i2p_rec_core.cloud`)."""
     config = config or BevConfig()
     p = np.asarray(points)
     x, y, z = p[:, 0], p[:, 1], p[:, 2]

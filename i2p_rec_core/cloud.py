@@ -7,6 +7,7 @@ through the Velodyne->camera extrinsics, so a stereo cloud and the scan of one f
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
@@ -16,13 +17,19 @@ from .calib import CameraModel
 from .errors import ConfigError
 
 __all__ = [
+    'DEPTH_GROUND',
+    'LIDAR_GROUND',
     'CropMode',
+    'GroundFit',
     'backproject',
     'bev_view_transform',
     'crop_frustum',
     'crop_window',
+    'cut_lidar_ground',
     'depth_to_points',
     'depth_window_xy',
+    'ground_heights',
+    'ground_plane',
     'lidar_points',
     'lidar_view_points',
     'points_to_camera',
@@ -39,6 +46,32 @@ VISIBLE_PIXEL_DEG = 0.32
 VISIBLE_TOLERANCE = 0.10
 #: ... plus this many metres
 VISIBLE_MARGIN_M = 0.3
+
+
+@dataclass(frozen=True)
+class GroundFit:
+    """How a cloud's ground plane is fitted (:func:`ground_plane`): each cell's ``quantile`` of height, over every
+    ``stride``-th point."""
+
+    quantile: float
+    stride: int
+
+
+#: The ground plane of a window with a ground cut (:func:`ground_heights`, ``BevConfig.ground_cut``): the points
+#: that may be ground lie at least this far below the camera (z up, metres): a car camera sits about 1.65 m above the
+#: road, and a metre is left for the road's slope and the camera's pitch over the window's 50 m.
+GROUND_BELOW_Z = -0.6
+#: the plane is fitted to one height per cell of this side (metres) ...
+GROUND_CELL_M = 2.0
+#: ... the cell's lowest LiDAR point (a LiDAR return lies on the surface it hit) or the 10th percentile of a depth
+#: cloud's points (stereo points scatter below the surface as well as above it); a depth cloud's plane is fitted
+#: to every 4th of its points (in their order): a stereo frame gives some 200,000 below the camera, hundreds a
+#: cell, and the fit of all of them would be a query's slowest step
+LIDAR_GROUND = GroundFit(quantile=0.0, stride=1)
+DEPTH_GROUND = GroundFit(quantile=0.1, stride=4)
+#: least squares, then the cells more than this far from the plane are dropped and it is fitted again, this often
+GROUND_INLIER_M = 0.3
+GROUND_ROUNDS = 4
 
 
 class CropMode(StrEnum):
@@ -134,8 +167,8 @@ def depth_window_xy(depth: np.ndarray, camera: CameraModel, config: BevConfig) -
     """float32 x and y [N] of the valid depth pixels whose point lies inside the BEV window.
 
     Exactly ``crop_window(depth_to_points(depth, camera), config)[:, :2]`` (same float32 arithmetic,
-    same order), computed per component on the whole image instead of gathering [N, 3] points first:
-    ~6x faster on a 1226x370 frame, and this runs on every query.
+    same order, the same ground cut), computed per component on the whole image instead of gathering [N, 3]
+    points first: ~6x faster on a 1226x370 frame, and this runs on every query.
     """
     d = np.asarray(depth, dtype=np.float32)
     rays = _pixel_rays(camera)
@@ -153,7 +186,11 @@ def depth_window_xy(depth: np.ndarray, camera: CameraModel, config: BevConfig) -
     keep &= y < config.y_max
     keep &= z >= config.z_min
     keep &= z < config.z_max
-    return x[keep], y[keep]
+    if config.ground_cut is None:
+        return x[keep], y[keep]
+    x, y, z = x[keep], y[keep], z[keep]
+    above = _above_ground(x, y, z, config.ground_cut, DEPTH_GROUND)
+    return x[above], y[above]
 
 
 def points_to_camera(points_bev: np.ndarray, camera: CameraModel) -> np.ndarray:
@@ -173,12 +210,83 @@ def bev_view_transform(view_yaw: float = 0.0, view_left_m: float = 0.0) -> np.nd
     return T
 
 
-def crop_window(points: np.ndarray, config: BevConfig) -> np.ndarray:
-    """Points inside the BEV window ``[x_min, x_max) x [y_min, y_max) x [z_min, z_max)``."""
+def crop_window(points: np.ndarray, config: BevConfig, ground: GroundFit = DEPTH_GROUND) -> np.ndarray:
+    """Points inside the BEV window ``[x_min, x_max) x [y_min, y_max) x [z_min, z_max)``; with the window's
+    ``ground_cut``, only those of them more than that high above their ground plane (:func:`ground_plane`, fitted
+    as ``ground`` says: as to a depth cloud by default)."""
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
     keep = ((x >= config.x_min) & (x < config.x_max) & (y >= config.y_min) & (y < config.y_max)
             & (z >= config.z_min) & (z < config.z_max))
-    return points[keep]
+    inside = points[keep]
+    if config.ground_cut is None:
+        return inside
+    return inside[_above_ground(inside[:, 0], inside[:, 1], inside[:, 2], config.ground_cut, ground)]
+
+
+def ground_heights(x: np.ndarray, y: np.ndarray, z: np.ndarray, quantile: float) -> np.ndarray | None:
+    """float64 [N] heights of BEV-frame points above the ground plane fitted to them (:func:`ground_plane`), or
+    None when too little of the cloud can be ground to fit one."""
+    plane = ground_plane(x, y, z, quantile)
+    if plane is None:
+        return None
+    a, b, c = plane
+    return np.asarray(z, dtype=np.float64) - (a + b * np.asarray(x, dtype=np.float64) + c * np.asarray(y, np.float64))
+
+
+def ground_plane(x: np.ndarray, y: np.ndarray, z: np.ndarray, quantile: float) -> tuple[float, float, float] | None:
+    """(a, b, c) of the ground plane ``z = a + b x + c y`` fitted to BEV-frame points, or None when too little of
+    the cloud can be ground to fit one (fewer than 50 points below :data:`GROUND_BELOW_Z`, or 10 cells).
+
+    The fit: the points below ``GROUND_BELOW_Z`` binned in :data:`GROUND_CELL_M` cells; each cell of 3 or more
+    gives one point (its points' mean x and y, the ``quantile`` of their z, numpy's linear quantile); a plane
+    ``z = a + b x + c y`` by least squares over those, then :data:`GROUND_ROUNDS` rounds that refit to the cells
+    within :data:`GROUND_INLIER_M` of the last plane (a round left with fewer than 10 keeps the last plane). A
+    real road is not flat in the camera's frame: in a KITTI scan its lowest points rise from -1.62 m near the
+    camera to -0.98 m 40-50 m ahead; a flat cut keeps the far ground (docs/design.md, "The same, with the ground
+    cut relative to a plane")."""
+    low = np.flatnonzero(np.asarray(z) < GROUND_BELOW_Z)
+    if len(low) < 50:
+        return None
+    lx, ly, lz = (np.asarray(c)[low].astype(np.float64) for c in (x, y, z))
+    ix, iy = np.floor(lx / GROUND_CELL_M).astype(np.int64), np.floor(ly / GROUND_CELL_M).astype(np.int64)
+    ix -= ix.min()
+    iy -= iy.min()
+    key = ix * (int(iy.max()) + 1) + iy
+    # The heights sorted by cell, then by height within the cell, in one sort of ``cell x span + height offset``
+    # (span exceeds the heights' range, so no two cells mix; equal heights give one quantile in either order).
+    span = float(lz.max() - lz.min()) + 1.0
+    zs = lz[np.argsort(key * span + (lz - lz.min()))]
+    counts = np.bincount(key)
+    sx, sy = np.bincount(key, weights=lx), np.bincount(key, weights=ly)
+    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    full = counts >= 3
+    starts, counts = starts[full], counts[full]
+    if len(starts) < 10:
+        return None
+    pos = quantile * (counts - 1)
+    lo = np.floor(pos).astype(np.int64)
+    hi = np.minimum(lo + 1, counts - 1)
+    gz = zs[starts + lo] + (pos - lo) * (zs[starts + hi] - zs[starts + lo])
+    gx, gy = sx[full] / counts, sy[full] / counts
+    keep = np.ones(len(gz), dtype=bool)
+    for _ in range(GROUND_ROUNDS):
+        A = np.stack([np.ones(int(keep.sum())), gx[keep], gy[keep]], axis=1)
+        coef = np.linalg.lstsq(A, gz[keep], rcond=None)[0]
+        keep = np.abs(gz - (coef[0] + coef[1] * gx + coef[2] * gy)) < GROUND_INLIER_M
+        if keep.sum() < 10:
+            break
+    return float(coef[0]), float(coef[1]), float(coef[2])
+
+
+def _above_ground(x, y, z, cut: float, ground: GroundFit) -> np.ndarray:
+    """bool [N]: the points more than ``cut`` metres above the ground plane fitted to them as ``ground`` says (all
+    of them when none fits)."""
+    k = ground.stride
+    plane = ground_plane(x[::k], y[::k], z[::k], ground.quantile)
+    if plane is None:
+        return np.ones(len(z), dtype=bool)
+    a, b, c = plane
+    return z - (a + b * x + c * y) > cut
 
 
 def crop_frustum(points_bev: np.ndarray, camera: CameraModel, min_depth: float = 0.1) -> np.ndarray:
@@ -255,7 +363,16 @@ def lidar_points(
         T_bev_velo: Velodyne -> BEV frame.
         camera: needed for the frustum crop.
         crop: ``window`` or ``frustum``.
+
+    A window with a ``ground_cut`` keeps the points above the ground plane fitted to what the crops leave
+    (:func:`ground_heights`, each cell's lowest point).
     """
+    pts = _lidar_points(scan, T_bev_velo, config, camera, crop)
+    return pts if config.ground_cut is None else cut_lidar_ground(pts, config)
+
+
+def _lidar_points(scan, T_bev_velo, config: BevConfig, camera, crop) -> np.ndarray:
+    """:func:`lidar_points` before the window's ground cut."""
     crop = CropMode(crop)
     if crop is CropMode.FRUSTUM and camera is None:
         msg = 'the frustum crop needs the camera model'
@@ -265,6 +382,14 @@ def lidar_points(
         keep = _in_frustum(cols, camera)
         cols = [c[keep] for c in cols]
     return np.stack(cols, axis=1).astype(np.float32)
+
+
+def cut_lidar_ground(pts: np.ndarray, config: BevConfig) -> np.ndarray:
+    """The LiDAR points (BEV frame, already cropped) more than the window's ``ground_cut`` above their ground
+    plane (:func:`ground_heights`, each cell's lowest point); all of them for a window without a cut."""
+    if config.ground_cut is None:
+        return pts
+    return pts[_above_ground(pts[:, 0], pts[:, 1], pts[:, 2], config.ground_cut, LIDAR_GROUND)]
 
 
 def lidar_view_points(
@@ -282,13 +407,14 @@ def lidar_view_points(
     turned view with ``seen`` keeps only the points a camera there would see (:func:`visible_points`)."""
     if not (view_yaw or view_left_m):
         return lidar_points(scan, T_bev_velo, config, camera, crop)
-    pts = lidar_points(scan, bev_view_transform(view_yaw, view_left_m) @ T_bev_velo, config, camera, crop)
-    if not seen:
-        return pts
-    if camera is None:
-        msg = 'a view that keeps what a camera there would see needs the camera model'
-        raise ConfigError(msg)
-    return visible_points(pts, camera)
+    pts = _lidar_points(scan, bev_view_transform(view_yaw, view_left_m) @ T_bev_velo, config, camera, crop)
+    if seen:
+        if camera is None:
+            msg = 'a view that keeps what a camera there would see needs the camera model'
+            raise ConfigError(msg)
+        pts = visible_points(pts, camera)
+    # the ground of what the view's camera would see, fitted after the culling (as the query's)
+    return pts if config.ground_cut is None else cut_lidar_ground(pts, config)
 
 
 def _window_points(scan: np.ndarray, T: np.ndarray, config: BevConfig) -> list[np.ndarray]:

@@ -5,7 +5,8 @@ Every model file of the project (descriptor networks, the mono depth network, th
 one ``torch.save`` dict of plain values and tensors, read back with ``torch.load(weights_only=True)``
 (nothing in it is executed)::
 
-    {'format': 'i2p_rec.checkpoint', 'version': 2, 'kind': 'descriptor' | 'mono_depth' | 'pointnetvlad',
+    {'format': 'i2p_rec.checkpoint', 'version': 2,
+     'kind': 'descriptor' | 'mono_depth' | 'pointnetvlad' | 'ensemble',
      'config': {...architecture...}, 'bev': BevConfig dict or None, 'state_dict': {name: tensor},
      'extra': {...training record...}}
 
@@ -38,6 +39,7 @@ __all__ = [
     'CHECKPOINT_VERSION',
     'Checkpoint',
     'atomic_write_bytes',
+    'checkpoint_kind',
     'partial_dir',
     'read_checkpoint',
     'read_torch',
@@ -49,7 +51,7 @@ CHECKPOINT_FORMAT = 'i2p_rec.checkpoint'
 CHECKPOINT_VERSION = 2
 #: kind -> how errors name it
 CHECKPOINT_KINDS: dict[str, str] = {'descriptor': 'descriptor', 'mono_depth': 'mono depth',
-                                    'pointnetvlad': 'PointNetVLAD'}
+                                    'pointnetvlad': 'PointNetVLAD', 'ensemble': 'ensemble'}
 # The version-1 layouts: kind -> (format value, version value or None, config key)
 _LEGACY = {'descriptor': ('i2p_rec_descriptor', 1, 'arch'), 'mono_depth': ('i2p_rec.mono_depth', 1, 'config'),
            'pointnetvlad': (1, None, 'config')}
@@ -225,7 +227,7 @@ def _fields(payload: Any, kind: str, path: Path) -> tuple[Any, Any, Any, Any]:
                    f'this code reads {CHECKPOINT_VERSION}')
             raise ModelError(msg)
         return payload.get('config'), payload.get('bev'), payload.get('state_dict'), payload.get('extra')
-    legacy_format, legacy_version, config_key = _LEGACY[kind]
+    legacy_format, legacy_version, config_key = _LEGACY.get(kind, (CHECKPOINT_FORMAT, None, 'config'))
     if fmt == legacy_format and (kind != 'pointnetvlad' or payload.get('kind') == 'pointnetvlad'):
         if legacy_version is not None and payload.get('version') != legacy_version:
             msg = (f'{path}: {label} checkpoint format version {payload.get("version")!r}, '
@@ -235,6 +237,21 @@ def _fields(payload: Any, kind: str, path: Path) -> tuple[Any, Any, Any, Any]:
                 payload.get('extra') or {})
     msg = f'{path}: not an i2p_rec {label} checkpoint (format {fmt!r})'
     raise ModelError(msg)
+
+
+def checkpoint_kind(path: str | Path) -> str | None:
+    """The ``kind`` of an envelope file (loaded safely), or None for anything else (a version-1 file, no file,
+    an unreadable one: :func:`read_checkpoint` says what is wrong with those)."""
+    import torch
+
+    try:
+        payload = torch.load(Path(path), map_location='cpu', weights_only=True)
+    except Exception:  # any unreadable file: read_checkpoint reports it
+        return None
+    if isinstance(payload, dict) and payload.get('format') == CHECKPOINT_FORMAT:
+        kind = payload.get('kind')
+        return kind if isinstance(kind, str) else None
+    return None
 
 
 def _first_line(err: BaseException) -> str:

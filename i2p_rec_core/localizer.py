@@ -24,6 +24,7 @@ from .errors import ConfigError, DepthError, FrameRefused
 from .geometry import pose_to_position_quaternion
 from .map import MapDatabase
 from .model.base import Describer, has_local_features
+from .model.ensemble import describer_windows
 from .retrieval.check import VerifyConfig, verify_ranking
 from .retrieval.confidence import CONFIDENCE_ROWS, place_confidence
 from .retrieval.rerank import rerank_by_matches
@@ -230,7 +231,9 @@ class Localizer:
 
     Args:
         database: the loaded map; it must have been built by ``describer`` (checked).
-        describer: BEV -> descriptor (training-free or a DescriptorNet).
+        describer: BEV -> descriptor (training-free, a DescriptorNet, or an ensemble of several windows: each
+            query is then projected into every window, and the first is the BEV the gate, the check and the
+            result see).
         depth: stereo depth estimator (default SGBM) for stereo queries.
         mono_depth: monocular depth estimator for mono queries (None: mono queries are refused).
         top_k: candidates returned by default.
@@ -290,6 +293,7 @@ class Localizer:
             raise ConfigError(msg)
         self.database = database
         self.describer = describer
+        self.windows = describer_windows(describer)
         self.depth = depth if depth is not None else make_depth('sgbm')
         self.mono_depth = mono_depth
         self.top_k = int(top_k)
@@ -375,6 +379,10 @@ class Localizer:
         allowed = self._check_allowed(allowed)
         kind = query.kind
         if kind == 'bev':
+            if len(self.windows) > 1:
+                msg = (f'a ready BEV cannot be described by an ensemble of {len(self.windows)} windows: send the '
+                       'frame, its depth or its cloud')
+                raise ConfigError(msg)
             bev = np.asarray(query.bev, dtype=np.float32)
             self.gate.check_bev(bev)
             return self._describe_and_search(bev, top_k, {'depth': 0.0, 'cloud': 0.0, 'bev': 0.0}, t0, stamp,
@@ -384,9 +392,10 @@ class Localizer:
             t2 = self.clock()
             bev = bev_image(pts, self.bev_config)
             self.gate.check_bev(bev)
+            windows = self._other_windows(lambda w: bev_image(crop_window(query.points[:, :3], w), w), bev)
             t3 = self.clock()
             timing = {'depth': 0.0, 'cloud': (t2 - t0) * 1000, 'bev': (t3 - t2) * 1000}
-            return self._describe_and_search(bev, top_k, timing, t0, stamp, allowed)
+            return self._describe_and_search(bev, top_k, timing, t0, stamp, allowed, windows)
         camera = query.camera if self.mount is None else query.camera.with_mount(self.mount)
         if kind == 'depth':
             depth = check_depth(query.depth, (camera.height, camera.width), 'localize')
@@ -408,9 +417,17 @@ class Localizer:
         t2 = self.clock()
         bev = bev_from_xy(x, y, self.bev_config)
         self.gate.check_bev(bev)
+        windows = self._other_windows(lambda w: bev_from_xy(*depth_window_xy(depth, camera, w), w), bev)
         t3 = self.clock()
         timing = {'depth': (t1 - t0) * 1000, 'cloud': (t2 - t1) * 1000, 'bev': (t3 - t2) * 1000}
-        return self._describe_and_search(bev, top_k, timing, t0, stamp, allowed)
+        return self._describe_and_search(bev, top_k, timing, t0, stamp, allowed, windows)
+
+    def _other_windows(self, project, bev: np.ndarray) -> np.ndarray | None:
+        """float32 [W, rows, cols]: ``bev`` (the first window's) and the query projected into each other window
+        of an ensemble describer; None for a describer of one window."""
+        if len(self.windows) == 1:
+            return None
+        return np.stack([bev, *(project(w) for w in self.windows[1:])])
 
     def _check_allowed(self, allowed: np.ndarray | None) -> np.ndarray | None:
         if allowed is None:
@@ -479,13 +496,14 @@ class Localizer:
         return idx[keep][:n], dist[keep][:n]
 
     def _describe_and_search(self, bev: np.ndarray, top_k, timing: dict, t0: float, stamp: float | None,
-                             allowed: np.ndarray | None) -> LocalizeResult:
+                             allowed: np.ndarray | None, windows: np.ndarray | None = None) -> LocalizeResult:
         t3 = self.clock()
         local = None
+        described = (bev if windows is None else windows)[None]
         if self.reranks:
-            desc, local = self.describer.describe_local(bev[None])
+            desc, local = self.describer.describe_local(described)
         else:
-            desc = self.describer.describe(bev[None])
+            desc = self.describer.describe(described)
         query = self.database.project_queries(desc)
         t4 = self.clock()
         k = self.top_k if top_k is None else int(top_k)

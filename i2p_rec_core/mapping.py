@@ -11,14 +11,14 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from .bev import BevConfig, bev_image
 from .calib import CameraMount
-from .cloud import CropMode, lidar_view_points
+from .cloud import CropMode, cut_lidar_ground, lidar_view_points
 from .errors import ConfigError, DatabaseError
 from .map import quantize_bevs, write_map
 from .model.base import Describer, has_local_features
@@ -67,7 +67,8 @@ class MapScan:
     """One map scan ready to describe.
 
     Attributes:
-        bev: float32 [rows, cols] BEV image of the scan.
+        bev: float32 [rows, cols] BEV image of the scan, or [W, rows, cols] one per window of a describer of
+            several (:func:`~i2p_rec_core.model.ensemble.describer_windows`; the first is the one a map stores).
         pose: float64 [4, 4] base_link -> map.
         stamp: seconds.
         frame: source frame id.
@@ -185,7 +186,7 @@ def describe_scans(scans: Iterable[MapScan], describer: Describer, *, batch_size
 
     def placed(scan: MapScan) -> bool:
         # An empty or all-invalid scan has no place to describe: it is counted, never a row that cannot load.
-        if np.any(scan.bev):
+        if np.any(_primary(scan.bev)):
             return True
         skipped['empty BEV'] = skipped.get('empty BEV', 0) + 1
         return False
@@ -199,7 +200,7 @@ def describe_scans(scans: Iterable[MapScan], describer: Describer, *, batch_size
         else:
             desc.append(describer.describe(stack))
         if store_bevs:
-            bevs.append(quantize_bevs(stack))
+            bevs.append(quantize_bevs(_primary(stack, batch=True)))
         poses.extend(np.asarray(s.pose, dtype=np.float64) for s in batch)
         stamps.extend(float(s.stamp) for s in batch)
         frames.extend(int(s.frame) for s in batch)
@@ -211,6 +212,12 @@ def describe_scans(scans: Iterable[MapScan], describer: Describer, *, batch_size
         np.array(frames, dtype=np.int64), yaws,
         (np.concatenate(bevs) if bevs else np.zeros((0, *shape), np.uint8)) if store_bevs else None, skipped,
         np.concatenate(local) if local else None)
+
+
+def _primary(bev: np.ndarray, batch: bool = False) -> np.ndarray:
+    """The first window's image of a scan's BEV (or a batch's): the one a map stores and the check compares."""
+    several = bev.ndim == (4 if batch else 3)
+    return (bev[:, 0] if batch else bev[0]) if several else bev
 
 
 def write_scan_rows(
@@ -331,21 +338,35 @@ def view_points(scan: np.ndarray, T_bev_velo: np.ndarray, config: BevConfig, cam
 
 
 def scan_views(
-    points: np.ndarray, T_bev_velo: np.ndarray, camera, config: BevConfig, crop: CropMode | str,
-    pose: np.ndarray, stamp: float, frame: int, views: tuple[View, ...] = (View(),),
+    points: np.ndarray, T_bev_velo: np.ndarray, camera, config: BevConfig | Sequence[BevConfig],
+    crop: CropMode | str, pose: np.ndarray, stamp: float, frame: int, views: tuple[View, ...] = (View(),),
     mount: CameraMount | None = None,
 ) -> list[MapScan]:
     """The MapScans of one LiDAR scan (float [N, >=3] in its own frame, ``T_bev_velo`` into the mapping
-    camera's BEV frame, ``pose`` its base_link in the map): one per view, the BEV seen from the view's place."""
+    camera's BEV frame, ``pose`` its base_link in the map): one per view, the BEV seen from the view's place.
+
+    ``config`` is a window, or the windows of a describer of several (``describer_windows``): each scan's BEV is
+    then [W, rows, cols], and windows that differ only in their ground cut share one projection of the view."""
+    windows = (config,) if isinstance(config, BevConfig) else tuple(config)
     out = []
     for v in views:
-        bev = bev_image(view_points(points, T_bev_velo, config, camera, crop, v), config)
+        if len(windows) == 1:
+            bev = bev_image(view_points(points, T_bev_velo, windows[0], camera, crop, v), windows[0])
+        else:
+            uncut: dict[BevConfig, np.ndarray] = {}
+            images = []
+            for w in windows:
+                base = replace(w, ground_cut=None)
+                if base not in uncut:
+                    uncut[base] = view_points(points, T_bev_velo, base, camera, crop, v)
+                images.append(bev_image(cut_lidar_ground(uncut[base], w), w))
+            bev = np.stack(images)
         out.append(MapScan(bev, view_pose(pose, v, mount), float(stamp), int(frame), v))
     return out
 
 
 def kitti_map_scans(
-    sequence, frames: Iterable[int] | None = None, config: BevConfig | None = None,
+    sequence, frames: Iterable[int] | None = None, config: BevConfig | Sequence[BevConfig] | None = None,
     crop: CropMode | str = CropMode.FRUSTUM, workers: int = 1, views: tuple[View, ...] | str | int = 1,
 ) -> Iterator[MapScan]:
     """MapScan records of a :class:`~i2p_rec_core.datasets.kitti.KittiOdometry` sequence's LiDAR scans, in order.
@@ -354,6 +375,7 @@ def kitti_map_scans(
         workers: threads reading + projecting scans ahead of the consumer (numpy and file reads
             release the GIL, so 2 threads on 2 cores keep the describer fed); at most
             ``2 * workers`` scans are in flight, whatever the sequence length.
+        config: the window, or a describer's windows (:func:`scan_views`); default the paper's.
         views: views of each 360 deg scan (:class:`View`, or a :func:`parse_views` spec): one MapScan each,
             scan by scan; 1 = the camera's own view (the paper's map).
 

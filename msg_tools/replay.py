@@ -255,6 +255,7 @@ def build_map_from_bag(
     from tqdm import tqdm
 
     from i2p_rec_core.mapping import DEFAULT_VIEWS, MapScan, View, build_map, parse_views, scan_views
+    from i2p_rec_core.model.ensemble import describer_windows
 
     views = views if isinstance(views, tuple) else parse_views(DEFAULT_VIEWS if views is None else views)
 
@@ -276,7 +277,7 @@ def build_map_from_bag(
     mount = bag_camera_mount(small[topics.tf_static], info, base_frame) if tf else camera_mount
     camera = camera_info_to_camera(info).with_mount(mount)
     gt_stamps, gt_poses = _gt_table(small[topics.ground_truth])
-    config = describer.bev_config
+    config = describer_windows(describer)
     slop = round(pose_slop_s * 1e9)
     skipped: Counter[str] = Counter()
     stats = ReadStats()
@@ -305,7 +306,8 @@ def build_map_from_bag(
                 fid = frame_ids[ordinal] if frame_ids is not None and ordinal < len(frame_ids) else ordinal
                 rows = scan_views(points, T_bev_velo, camera, config, crop, pose, stamp / 1e9, fid, views, mount)
                 if bev_sink is not None:
-                    bev_sink[fid] = next((r.bev for r in rows if r.view == View()), rows[0].bev)
+                    own = next((r.bev for r in rows if r.view == View()), rows[0].bev)
+                    bev_sink[fid] = own[0] if own.ndim == 3 else own  # the first window's, as the map stores
                 yield from rows
         finally:
             reader.close()

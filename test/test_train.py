@@ -364,3 +364,43 @@ def test_fuse_grid_cli_chooses_the_weight_on_validation(tiny_town, tmp_path, cap
                 ['--model', str(start), '--weights', 'x'], ['--model', str(tmp_path / 'none.pt')]):
         assert main(['fuse-grid', '--val', val, '--out', str(tmp_path / 'bad.pt'), *bad]) == 2
     assert not (tmp_path / 'bad.pt').exists()
+
+
+def test_fuse_grid_ground_cut_and_an_ensemble_through_build_map_and_evaluate(tiny_town, tmp_path):
+    """`fuse-grid --z-min --ground-cut` declares a network in a window that cuts the ground relative to a fitted
+    plane; `ensemble` joins it with a network of the paper's window; build-map and evaluate use both windows."""
+    from i2p_rec_core.bev import BevConfig
+    from i2p_rec_core.jobs.cli import main
+    from i2p_rec_core.map import MapDatabase
+    from i2p_rec_core.model.checkpoint import load_checkpoint, load_describer, save_checkpoint
+    from i2p_rec_core.model.descriptor import DescriptorNet, weights_hash
+
+    torch.manual_seed(7)
+    low = save_checkpoint(tmp_path / 'low.pt', DescriptorNet(bev_config=BevConfig(z_min=-1.2)))
+    torch.manual_seed(8)
+    paper = save_checkpoint(tmp_path / 'paper.pt', DescriptorNet())
+    val = f'{tiny_town}:00'
+    cut = tmp_path / 'cut.pt'
+    assert main(['fuse-grid', '--model', str(low), '--val', val, '--weights', '0.3', '--grid', '16',
+                 '--val-exclude-seconds', '0.5', '--z-min', '-5', '--ground-cut', '0.45', '--out', str(cut),
+                 '--cache-dir', str(tmp_path / 'c')]) == 0
+    fused, extra = load_checkpoint(cut)
+    assert fused.bev_config == BevConfig(ground_cut=0.45) and extra['fuse']['bev']['ground_cut'] == 0.45
+    ens = tmp_path / 'ens.pt'
+    assert main(['ensemble', '--member', f'{paper}:0.5', '--member', f'{cut}:0.5', '--out', str(ens)]) == 0
+    assert main(['build-map', '--kitti-root', str(tiny_town), '--sequence', '00', '--model', str(ens),
+                 '--out', str(tmp_path / 'map')]) == 0
+    db = MapDatabase.load(tmp_path / 'map')
+    identity = db.describer_identity
+    assert identity['kind'] == 'ensemble' and identity == load_describer(ens).identity()
+    assert [m['model_hash'] for m in identity['config']['members']] == [
+        weights_hash(load_checkpoint(paper)[0]), weights_hash(fused)]
+    assert db.bev_config == BevConfig() and db.descriptors.shape[1] == 8192 + 8192 + 256
+    report = tmp_path / 'eval.json'
+    assert main(['evaluate', '--map', str(tmp_path / 'map'), '--kitti-root', str(tiny_town), '--sequence', '00',
+                 '--model', str(ens), '--json', str(report)]) == 0
+    r = json.loads(report.read_text())
+    assert r['describer'] == 'ensemble' and r['queries'] > 0
+    # a map of the ensemble refuses one of its members alone
+    assert main(['evaluate', '--map', str(tmp_path / 'map'), '--kitti-root', str(tiny_town), '--sequence', '00',
+                 '--model', str(paper)]) == 2

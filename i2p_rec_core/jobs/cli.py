@@ -31,6 +31,7 @@ COMMANDS: dict[str, str] = {
     'replay': 'i2p_rec_core.jobs.commands.replay',
     'train': 'i2p_rec_core.jobs.commands.train',
     'fuse-grid': 'i2p_rec_core.jobs.commands.fuse_grid',
+    'ensemble': 'i2p_rec_core.jobs.commands.ensemble',
     'evaluate': 'i2p_rec_core.jobs.commands.evaluate',
     'paper-table': 'i2p_rec_core.jobs.commands.paper_table',
     'train-depth': 'i2p_rec_core.jobs.commands.train_depth',

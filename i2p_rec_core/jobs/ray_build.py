@@ -62,8 +62,10 @@ class _ShardWorker:
 
     def describe(self, frames: list[int]):
         from ..mapping import describe_scans, kitti_map_scans
+        from ..model.ensemble import describer_windows
 
-        scans = kitti_map_scans(self.seq, frames, self.describer.bev_config, self.crop, workers=1, views=self.views)
+        scans = kitti_map_scans(self.seq, frames, describer_windows(self.describer), self.crop, workers=1,
+                                views=self.views)
         return describe_scans(scans, self.describer, batch_size=self.batch_size, store_bevs=self.store_bevs,
                               store_local=self.store_local)
 

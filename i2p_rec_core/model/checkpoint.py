@@ -12,7 +12,7 @@ from pathlib import Path
 
 from ..bev import BevConfig
 from ..errors import ConfigError, I2PRecError, ModelError
-from ..io import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, Checkpoint, read_checkpoint, write_checkpoint
+from ..io import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, Checkpoint, checkpoint_kind, read_checkpoint, write_checkpoint
 from .training_free import TrainingFreeDescriptor
 
 __all__ = [
@@ -80,10 +80,18 @@ def load_checkpoint(path: str | Path, expect_arch=None, expect_bev: BevConfig | 
 
 def load_describer(path_or_name: str | Path | None = None, bev_config: BevConfig | None = None):
     """A describer by name or file: ``training-free``, ``default`` / None (shipped model, else training-free)
-    or a checkpoint path."""
+    or a checkpoint path (a descriptor network or an ensemble file, :mod:`.ensemble`)."""
     name = default_describer_name() if path_or_name in (None, 'default') else str(path_or_name)
     if name == TRAINING_FREE:
         return TrainingFreeDescriptor(bev_config=bev_config)
+    if checkpoint_kind(name) == 'ensemble':
+        from .ensemble import load_ensemble
+
+        model = load_ensemble(name)
+        if bev_config is not None and model.bev_config != bev_config:
+            msg = f'{name}: BEV config {model.bev_config} does not match the expected {bev_config}'
+            raise ModelError(msg)
+        return model
     model, _ = load_checkpoint(name, expect_bev=bev_config)
     return model
 
@@ -107,7 +115,29 @@ def describer_for_map(identity: dict, model_path: str | Path | None = None):
             raise ModelError(msg) from None
     if kind == 'netvlad':
         return _shipped_model_with_hash(identity.get('model_hash'))
+    if kind == 'ensemble':
+        return _shipped_ensemble_with_hash(identity.get('model_hash'))
     msg = f'the map names an unknown describer kind {kind!r}'
+    raise ModelError(msg)
+
+
+def _shipped_files() -> list[Path]:
+    """The shipped model files, the default first."""
+    return sorted(DEFAULT_MODEL_PATH.parent.glob('*.pt'), key=lambda p: (p != DEFAULT_MODEL_PATH, p.name))
+
+
+def _shipped_ensemble_with_hash(model_hash: str | None):
+    """The shipped ensemble file (default first) whose identity hash is ``model_hash``."""
+    from .ensemble import load_ensemble
+
+    for path in _shipped_files():
+        if checkpoint_kind(path) != 'ensemble':
+            continue
+        model = load_ensemble(path)
+        if model.identity()['model_hash'] == model_hash:
+            return model
+    msg = (f'the map was built with an ensemble describer ({str(model_hash)[:12]}) that is not one of the '
+           f'shipped ones in {DEFAULT_MODEL_PATH.parent}: pass its file with --model')
     raise ModelError(msg)
 
 
@@ -115,8 +145,7 @@ def _shipped_model_with_hash(model_hash: str | None):
     """The shipped checkpoint (default first) whose weights hash is ``model_hash``."""
     from .descriptor import weights_hash
 
-    shipped = sorted(DEFAULT_MODEL_PATH.parent.glob('*.pt'), key=lambda p: (p != DEFAULT_MODEL_PATH, p.name))
-    for path in shipped:
+    for path in _shipped_files():
         try:
             model, _ = load_checkpoint(path)
         except ModelError:

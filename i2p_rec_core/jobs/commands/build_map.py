@@ -217,6 +217,7 @@ def _describe_sequence(args: argparse.Namespace, s, frames: list[int], T, descri
     from tqdm import tqdm
 
     from ...mapping import ScanRows, describe_scans, kitti_map_scans
+    from ...model.ensemble import describer_windows
 
     if args.engine == 'ray':
         from ..ray_build import ray_describe
@@ -226,7 +227,8 @@ def _describe_sequence(args: argparse.Namespace, s, frames: list[int], T, descri
             shards=args.shards, batch_size=args.batch_size, store_bevs=not args.no_bevs,
             store_local=args.local_features))
     else:
-        scans = kitti_map_scans(s, frames, describer.bev_config, args.crop, workers=args.workers, views=views)
+        scans = kitti_map_scans(s, frames, describer_windows(describer), args.crop, workers=args.workers,
+                                views=views)
         rows = describe_scans(tqdm(scans, total=len(frames) * len(views), desc=f'build-map {s.sequence}',
                                    unit='view', disable=None),
                               describer, batch_size=args.batch_size, store_bevs=not args.no_bevs,

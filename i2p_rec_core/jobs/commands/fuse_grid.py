@@ -20,6 +20,12 @@ W (more of the network). The scores of all of them go into the checkpoint's extr
 printed as JSON lines.
 Choose the validation data as you would for training: never the data you will test on.
 
+--z-min and --ground-cut give the fused model another BEV window than the network was trained in
+(the heights only; validation then uses that window): e.g. a network trained with train --z-min -1.2
+on flat synthetic ground, declared with --z-min -5 --ground-cut 0.45 to cut the ground 0.45 m above
+a plane fitted to each cloud instead (docs/design.md, "The same, with the ground cut relative to a
+plane").
+
 The result is a normal checkpoint for build-map / localize / evaluate / place_node (--model).
 """
 
@@ -39,6 +45,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='depth source of the validation anchors, as in train (default: %(default)s)')
     p.add_argument('--val-exclude-seconds', type=float, default=d.val_exclude_s,
                    help='validation revisit protocol gap in seconds (default: %(default)s)')
+    p.add_argument('--z-min', type=float, default=None, metavar='M',
+                   help="the fused model's window starts M metres below the camera (default: the network's)")
+    p.add_argument('--ground-cut', type=float, default=None, metavar='M',
+                   help="the fused model's window keeps only points more than M metres above a ground plane "
+                        'fitted to each cloud (default: no cut)')
     p.add_argument('--threads', type=int, default=0, help='torch CPU threads, 0 = torch default')
     p.add_argument('--cache-dir', type=Path, default=None,
                    help='query-BEV cache shared with train (default: next to --out, fuse_cache/)')
@@ -74,6 +85,7 @@ def choose(scores: list[dict]) -> dict:
 def run(args: argparse.Namespace) -> int:
     import json
     import math
+    from dataclasses import replace
 
     import numpy as np
     import torch
@@ -91,14 +103,16 @@ def run(args: argparse.Namespace) -> int:
     if base.config.grid:
         msg = f'{args.model}: already a fused model (grid {base.config.grid}); give the plain network'
         raise ConfigError(msg)
+    window = replace(base.bev_config, ground_cut=args.ground_cut,
+                     z_min=base.bev_config.z_min if args.z_min is None else args.z_min)
     config = TrainConfig(depth=args.depth, val_exclude_s=args.val_exclude_seconds)
     cache = args.cache_dir or args.out.parent / 'fuse_cache'
-    sets = [load_frame_set(DataSpec.parse(s), config.depth, base.bev_config, crop=config.crop, cache_dir=cache)
+    sets = [load_frame_set(DataSpec.parse(s), config.depth, window, crop=config.crop, cache_dir=cache)
             for s in args.val]
     scores, models = [], {}
     for w in weights:
         fused = models[w] = DescriptorNet(
-            ModelConfig(**{**base.config.to_dict(), 'grid': args.grid, 'grid_weight': w}), base.bev_config)
+            ModelConfig(**{**base.config.to_dict(), 'grid': args.grid, 'grid_weight': w}), window)
         fused.load_from(base)
         v = validate(fused, sets, config)
         score = v['recall@1'] if math.isnan(v['revisit_recall@1']) else v['revisit_recall@1']
@@ -112,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     fused = models[best['grid_weight']]
     fuse = {'from': str(args.model), 'from_hash': weights_hash(base), 'val': list(args.val), 'depth': args.depth,
             'val_exclude_s': args.val_exclude_seconds, 'grid': args.grid, 'scores': scores,
-            'chosen': best['grid_weight']}
+            'chosen': best['grid_weight'], 'bev': window.to_dict()}
     # through JSON: plain floats / lists / dicts only, what the checkpoint's safe loader accepts
     save_checkpoint(args.out, fused, extra={**extra, 'fuse': json.loads(json.dumps(fuse))})
     print(f'wrote {args.out} (grid {args.grid}, weight {best["grid_weight"]}, validation {best["score"]:.3f})')

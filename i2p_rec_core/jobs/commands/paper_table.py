@@ -80,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
+    from ...bev import BevConfig
     from ...datasets.kitti import KittiOdometry
     from ...errors import ConfigError
     from ...geometry import yaw
@@ -88,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
     from ...mapping import DEFAULT_VIEWS, parse_views
     from ...model.base import has_local_features
     from ...model.checkpoint import default_describer_name, load_describer
+    from ...model.ensemble import describer_windows
     from ...model.training_free import TrainingFreeDescriptor
     from ...retrieval.check import verify_ranking
     from ...retrieval.rerank import rerank_by_matches
@@ -120,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
     def set_views(protocol: str) -> list[str]:
         return list(view_specs) if view_specs else ([DEFAULT_VIEWS] if protocol == 'cross-drive' else ['1'])
     i2p = load_describer(args.model or default_describer_name())
+    windows = describer_windows(i2p)
     methods: list[tuple[str, str, object]] = [(f'I2P ({i2p.kind})', 'bev', i2p)]
     if args.points_model is not None:
         from ...model.pointnetvlad import load_pointnetvlad
@@ -145,27 +148,48 @@ def run(args: argparse.Namespace) -> int:
                                                                                           query_spec.sequence)
                 q_poses = cross_drive_transform(mseq.common_frame, qseq.common_frame, where(map_spec),
                                                 where(query_spec)) @ q_poses
+            # The I2P describer's own windows (an ensemble's several): their frame sets, the default one reused.
+            i2p_sets = []
+            for w in windows:
+                if w == BevConfig():
+                    i2p_sets.append((map_fs, q_fs))
+                    continue
+                m_w = load_frame_set(map_spec, depth, w, cache_dir=args.cache_dir)
+                i2p_sets.append((m_w, m_w if query_spec is None else load_frame_set(query_spec, depth, w,
+                                                                                    cache_dir=args.cache_dir)))
             for vspec in set_views(protocol):
                 views = view_specs.get(vspec) or parse_views(vspec)
                 mv = map_views(map_fs, map_spec, views)
+                i2p_mv = [mv if m is map_fs else map_views(m, map_spec, views, w)
+                          for (m, _), w in zip(i2p_sets, windows)]
                 cand = None
                 if protocol == 'revisit' and query_spec is None:
                     cand = exclude_by_time(q_fs.times, mv.times, args.exclude_seconds)
-                map_bevs = quantize_bevs(mv.lidar_bev) if check.enabled else None
                 for name, rep, model in methods:
+                    own = model is i2p  # in its windows; the other methods in the paper's
+                    m_bev = i2p_mv[0].lidar_bev if own else mv.lidar_bev
+                    q_bev = i2p_sets[0][1].anchor_bev if own else q_fs.anchor_bev
+                    map_bevs = quantize_bevs(m_bev) if check.enabled else None
+                    if own and len(windows) > 1:
+                        m_data = np.stack([v.lidar_bev for v in i2p_mv], axis=1)
+                        q_data = np.stack([q.anchor_bev for _, q in i2p_sets], axis=1)
+                    elif own:
+                        m_data, q_data = m_bev, q_bev
+                    else:
+                        m_data, q_data = mv.lidar(rep), q_fs.anchors(rep)
                     # A network's local features come from the descriptors' own pass, as in build-map.
                     local = rep == 'bev' and check.rerank_k > 1 and has_local_features(model)
                     if local:
-                        m_desc, m_local = model.describe_local(mv.lidar(rep))
-                        q_desc, q_local = model.describe_local(q_fs.anchors(rep))
+                        m_desc, m_local = model.describe_local(m_data)
+                        q_desc, q_local = model.describe_local(q_data)
                     else:
-                        m_desc, q_desc = describe(model, rep, mv.lidar(rep)), describe(model, rep, q_fs.anchors(rep))
+                        m_desc, q_desc = describe(model, rep, m_data), describe(model, rep, q_data)
                     t0 = time.perf_counter()
                     ranked = retrieve(q_desc, m_desc, 25, cand)
                     t1 = time.perf_counter()
                     rankings = [(name, ranked)]
                     if check.enabled:
-                        checked, _ = verify_ranking(ranked, q_fs.anchor_bev, map_bevs, mv.positions, check)
+                        checked, _ = verify_ranking(ranked, q_bev, map_bevs, mv.positions, check)
                         rankings.append((f'{name} + BEV check', checked))
                     t2 = time.perf_counter()
                     if local:
@@ -174,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
                                        for i, r in enumerate(ranked)])
                         t3 = time.perf_counter()
                         if check.enabled:
-                            rr, _ = verify_ranking(rr, q_fs.anchor_bev, map_bevs, mv.positions, check)
+                            rr, _ = verify_ranking(rr, q_bev, map_bevs, mv.positions, check)
                         rankings.append((f'{name} + re-ranking' + (' + BEV check' if check.enabled else ''), rr))
                     else:
                         t3 = t2
