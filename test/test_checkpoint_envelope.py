@@ -90,12 +90,12 @@ def test_shipped_files_load_and_keep_their_weights_hashes(tmp_path):
     """The shipped files are version-1 files; saved again in the envelope their weights hash is unchanged."""
     shipped = {'i2p_fused_bev.pt': 'descriptor', 'i2p_synth_bev.pt': 'descriptor', 'i2p_mono_bev.pt': 'descriptor',
                'i2p_mono_fused_bev.pt': 'descriptor', 'pointnetvlad_synth.pt': 'pointnetvlad',
-               'default_depth.pt': 'mono_depth'}
+               'default_depth.pt': 'mono_depth', 'i2p_ground_bev.pt': 'descriptor', 'i2p_ensemble_bev.pt': 'ensemble'}
     assert {p.name for p in DATA.glob('*.pt')} == set(shipped)
     for name, kind in shipped.items():
         ck = read_checkpoint(DATA / name, kind)
-        assert ck.kind == kind and ck.state_dict
-    model, extra = load_checkpoint(DEFAULT_MODEL_PATH)
+        assert ck.kind == kind and (ck.state_dict or kind == 'ensemble')  # an ensemble names its members' files
+    model, extra = load_checkpoint(DATA / 'i2p_fused_bev.pt')
     save_checkpoint(tmp_path / 'again.pt', model, extra)
     again, _ = load_checkpoint(tmp_path / 'again.pt')
     assert weights_hash(again) == weights_hash(model) and weights_hash(model).startswith('751dff4035f2')

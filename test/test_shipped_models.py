@@ -120,18 +120,46 @@ def test_shipped_depth_model_is_the_v2_fine_tune():
     assert model.config.height == 96 and model.config.flip_average and model.config.edge_filter == 0.1
 
 
-@pytest.mark.skipif(not FUSED.is_file(), reason=f'{FUSED} is not shipped in this checkout')
-def test_the_default_describer_is_the_fused_model():
+GROUND = DEFAULT_MODEL_PATH.parent / 'i2p_ground_bev.pt'
+ENSEMBLE = DEFAULT_MODEL_PATH.parent / 'i2p_ensemble_bev.pt'
+
+
+@pytest.mark.skipif(not GROUND.is_file(), reason=f'{GROUND} is not shipped in this checkout')
+def test_shipped_ground_model_is_g_fused_and_declared_with_the_plane_cut():
+    """The ground-cut network (MODEL_CARD.md): v7's network fine-tuned with the ground cut (train --z-min -1.2,
+    candidate G), fused with the grid at 0.3, declared in the window that cuts 0.45 m above a fitted plane."""
+    from i2p_rec_core.bev import BevConfig
+    from i2p_rec_core.model import ModelConfig, load_checkpoint
+    from i2p_rec_core.model.descriptor import weights_hash
+
+    assert GROUND.stat().st_size <= 10 * 2**20
+    model, extra = load_checkpoint(GROUND)
+    assert model.config == ModelConfig(grid=32, grid_weight=0.3) and model.bev_config == BevConfig(ground_cut=0.45)
+    assert weights_hash(model).startswith('3b8cf2178d0d')
+    training, fuse = extra['training'], extra['fuse']
+    assert training['init_hash'].startswith('731946a5f84d') and training['epoch'] == 6
+    assert training['config']['z_min'] == -1.2 and training['config']['lr'] == 1e-4
+    assert fuse['chosen'] == 0.3 and fuse['bev'] == BevConfig(ground_cut=0.45).to_dict()
+
+
+@pytest.mark.skipif(not ENSEMBLE.is_file(), reason=f'{ENSEMBLE} is not shipped in this checkout')
+def test_the_default_describer_is_the_ensemble_of_v7_and_the_ground_model():
+    from i2p_rec_core.bev import BevConfig
     from i2p_rec_core.model.checkpoint import default_describer_name
     from i2p_rec_core.model.descriptor import weights_hash
 
-    assert DEFAULT_MODEL_PATH == FUSED and default_describer_name() == str(FUSED)
+    assert DEFAULT_MODEL_PATH == ENSEMBLE and default_describer_name() == str(ENSEMBLE)
     model = load_describer('default')
-    assert model.kind == 'netvlad' and weights_hash(model).startswith('751dff4035f2')
-    assert model.config.grid == 32 and model.config.grid_weight == 0.7
+    assert model.kind == 'ensemble' and model.shares == [0.5, 0.5] and model.dim == 2 * 9216
+    assert [weights_hash(m)[:12] for m in model.members] == ['751dff4035f2', '3b8cf2178d0d']
+    assert model.windows == (BevConfig(), BevConfig(ground_cut=0.45)) and callable(model.describe_local)
+    identity = model.identity()
+    assert identity['model_hash'].startswith('f7e30eedba57') and describer_for_map(identity).identity() == identity
+    fused = load_describer(FUSED)  # maps of the default before 2026-12-22 still find theirs
+    assert describer_for_map(fused.identity()).identity() == fused.identity()
 
 
-@pytest.mark.skipif(not FUSED.is_file(), reason=f'{FUSED} is not shipped in this checkout')
+@pytest.mark.skipif(not ENSEMBLE.is_file(), reason=f'{ENSEMBLE} is not shipped in this checkout')
 def test_the_default_model_meets_issue_6_kitti_targets(kitti_dir, tmp_path):
     """Issue 6's KITTI targets for the shipped default, through build-map + evaluate (SGBM, frustum crop):
     same-time recall@1 at 3 m >= 0.98 and exact same-time scan >= 0.9 (the BEV check on, as by default)."""
@@ -145,5 +173,5 @@ def test_the_default_model_meets_issue_6_kitti_targets(kitti_dir, tmp_path):
     r = json.loads((tmp_path / 'ev.json').read_text())
     print(f"\ndefault model on KITTI 04 (51 frames): recall@1 {r['recall@1']:.3f}, at 3 m {r['recall@1_at_3m']:.3f}, "
           f"exact {r['exact@1']:.3f}, check {r['check']}")
-    assert r['describer'] == 'netvlad' and r['check']['applied']
+    assert r['describer'] == 'ensemble' and r['check']['applied']
     assert r['recall@1_at_3m'] >= 0.98 and r['exact@1'] >= 0.9

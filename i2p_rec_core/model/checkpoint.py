@@ -27,9 +27,10 @@ __all__ = [
     'save_checkpoint',
 ]
 
-#: the default describer: the fused v7 network (MODEL_CARD.md); were the file missing (a stripped
-#: install), the default would fall back to the training-free describer
-DEFAULT_MODEL_PATH = Path(__file__).resolve().parent.parent / 'data' / 'i2p_fused_bev.pt'
+#: the default describer (MODEL_CARD.md): since 2026-12-22 the ensemble of the fused v7 network
+#: (i2p_fused_bev.pt, the paper's window) and the ground-cut network (i2p_ground_bev.pt), half the distance each;
+#: were the file missing (a stripped install), the default would fall back to the training-free describer
+DEFAULT_MODEL_PATH = Path(__file__).resolve().parent.parent / 'data' / 'i2p_ensemble_bev.pt'
 TRAINING_FREE = 'training-free'
 
 
