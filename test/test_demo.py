@@ -20,7 +20,7 @@ def _check_outputs(s: dict, out) -> None:
 def test_demo_on_a_generated_town(tmp_path):
     # The fallback of a machine without the KITTI sample (`make demo` picks it when the sample is absent).
     s = run_demo(tmp_path, None, True, 30, False)
-    assert s['source'].startswith('synthetic town') and s['map_scans'] == 30 and s['descriptor'] == 'netvlad'
+    assert s['source'].startswith('synthetic town') and s['map_scans'] == 30 and s['descriptor'] == 'ensemble'
     assert s['recall@1'] >= 0.9 and s['recall@1'] > s['random_recall@1']
     assert 0.0 <= s['confidence']['right_median'] <= 1.0
     _check_outputs(s, tmp_path)
