@@ -367,8 +367,9 @@ def test_paper_table_cross_drive_block(drives, tmp_path):
     costs = res.pop('map_costs')
     label = next(iter(costs['1']))
     assert costs['1'][label]['map_rows'] == 150 and costs[DEFAULT_VIEWS][label]['map_rows'] == 300
-    one = res['I2P (netvlad) + BEV check [views 1] | oracle'][label]
-    two = res[f'I2P (netvlad) + BEV check [views {DEFAULT_VIEWS}] | oracle'][label]
+    i2p = next(' '.join(k.split(' ')[:2]) for k in res if k.startswith('I2P ('))  # 'I2P (kind)', the default's
+    one = res[f'{i2p} + BEV check [views 1] | oracle'][label]
+    two = res[f'{i2p} + BEV check [views {DEFAULT_VIEWS}] | oracle'][label]
     assert two['recall@1_by_direction']['opposite']['recall@1'] > one['recall@1_by_direction']['opposite'][
         'recall@1'] + 0.3
     text = table.read_text()

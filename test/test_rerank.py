@@ -93,9 +93,10 @@ def test_config_validates_rerank_k_and_lead():
 def network():
     from i2p_rec_core.model.checkpoint import DEFAULT_MODEL_PATH, load_checkpoint
 
-    if not DEFAULT_MODEL_PATH.is_file():
+    fused = DEFAULT_MODEL_PATH.parent / 'i2p_fused_bev.pt'  # v7: the default ensemble's primary member
+    if not fused.is_file():
         pytest.skip('the shipped describer is not installed')
-    return load_checkpoint(DEFAULT_MODEL_PATH)[0]
+    return load_checkpoint(fused)[0]
 
 
 @pytest.fixture(scope='module')

@@ -351,22 +351,32 @@ class PcaWhitening:
         return y
 
 
+#: fit_pca's row blocks hold this many float64 values (256 MB)
+_PCA_BLOCK_VALUES = 2**25
+
+
 def fit_pca(descriptors: np.ndarray, dim: int, whiten: bool = True, eps: float = 1e-6) -> PcaWhitening:
     """PCA(-whitening) to ``dim`` dimensions fitted on float [N, D] descriptors (N > dim needed)."""
-    x = _check_matrix(descriptors, 'descriptors').astype(np.float64)
+    x = _check_matrix(descriptors, 'descriptors')
     n, d = x.shape
     if not 1 <= dim <= min(d, n - 1):
         msg = f'PCA to {dim} dimensions needs 1 <= dim <= min(D={d}, N-1={n - 1})'
         raise ConfigError(msg)
-    mean = x.mean(axis=0)
-    xc = x - mean
+    mean = x.mean(axis=0, dtype=np.float64)
     if n > d:
-        # Many descriptors: eigen-decompose the D x D covariance (cost independent of N beyond one GEMM).
-        var_all, vecs = np.linalg.eigh(xc.T @ xc / (n - 1))
+        # Many descriptors: eigen-decompose the D x D covariance (cost independent of N beyond one GEMM), summed
+        # over blocks of rows, so memory is the covariance and one block, not the rows twice over in float64
+        # (50,000 rows of 18,432-D would be 15 GB).
+        cov = np.zeros((d, d))
+        step = max(1, _PCA_BLOCK_VALUES // d)
+        for s0 in range(0, n, step):
+            xb = x[s0:s0 + step].astype(np.float64) - mean
+            cov += xb.T @ xb
+        var_all, vecs = np.linalg.eigh(cov / (n - 1))
         var, axes = var_all[::-1][:dim], vecs[:, ::-1][:, :dim]
     else:
         # Few descriptors: SVD of the centred data; right singular vectors are the axes, s^2/(n-1) the variances.
-        _, s, vt = np.linalg.svd(xc, full_matrices=False)
+        _, s, vt = np.linalg.svd(x.astype(np.float64) - mean, full_matrices=False)
         var, axes = s[:dim] ** 2 / (n - 1), vt[:dim].T
     # Fix each axis's sign (largest component positive) so a refit on the same data gives the same map.
     signs = np.sign(axes[np.argmax(np.abs(axes), axis=0), np.arange(dim)])
