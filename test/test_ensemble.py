@@ -170,6 +170,9 @@ def test_an_ensemble_file_names_its_members_and_refuses_a_changed_one(tmp_path):
     save_checkpoint(tmp_path / 'moved' / 'b.pt', DescriptorNet(small, CUT))
     with pytest.raises(ModelError, match='b.pt is not the file the ensemble was made of'):
         load_describer(tmp_path / 'moved' / 'e.pt')
+    (tmp_path / 'moved' / 'a.pt').unlink()
+    with pytest.raises(ModelError, match=r'e.pt: member a.pt: .*no such descriptor model file'):
+        load_describer(tmp_path / 'moved' / 'e.pt')
     assert main(['ensemble', '--member', f'{tmp_path}/m/a.pt', '--out', str(tmp_path / 'x.pt')]) == 2
     assert main(['ensemble', '--member', f'{tmp_path}/m/a.pt:0.7', '--member', f'{tmp_path}/m/b.pt:0.7',
                  '--out', str(tmp_path / 'x.pt')]) == 2
