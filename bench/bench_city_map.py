@@ -1,6 +1,8 @@
 """A city-scale map: N rows written, indexed and loaded the way the product does, searched by the sample's real queries.
 
-The map holds the real KITTI 04 sample's 51 scans (described by the shipped default describer; SGBM queries of
+The map holds the real KITTI 04 sample's 51 scans (described by the fused v7 network, i2p_fused_bev.pt: the default
+describer until 2026-12-22, since then the first member of the default ensemble, whose 18,432-D rows PCA makes the
+same --pca-dim rows; a ready query BEV cannot be asked of the ensemble, and issue 21's figures are v7's; SGBM queries of
 the same 51 frames: the same-time protocol, the query's own scan in the map) plus N - 51 distractor rows "shaped
 like real descriptors": Gaussian mixtures of the real rows with their mean and covariance,
 normalize(mean + sum_j g_j (r_j - mean) / sqrt(50) + s n), g_j ~ N(0, 1), plus isotropic noise n of unit
@@ -14,7 +16,7 @@ queries get no BEV check here.
 Steps, as the product runs them: ``write_map`` (build_s: rows -> map directory, then ``add_index`` with the
 ``auto`` kind: no index below 50,000 rows, IVF with 8-bit codes and an exact re-ranking of 100 above); then a fresh
 process (the node's) runs ``Localizer.from_paths`` on the map (load_s: the map, its index and the default
-describer; rss_mb: that process's peak resident memory after the indexed queries) and localizes each real query
+describer it names; rss_mb: that process's peak resident memory after the indexed queries) and localizes each real query
 from its BEV: query_ms_* = the Localizer's search stage through the map's index; recall@1 (10 m) through the index
 and then with ``index='exact'`` on the same rows; top1/top10_as_exact: the share of queries whose indexed top-1 /
 whole ranked top-10 is the exact search's; held_out_top1_as_exact: the same for 200 fresh distractor draws (the
@@ -60,10 +62,10 @@ def real_rows(root: Path, work: Path) -> dict:
     from i2p_rec_core.localizer import Localizer, Query
     from i2p_rec_core.map import MapDatabase
     from i2p_rec_core.mapping import build_map, kitti_map_scans, parse_views
-    from i2p_rec_core.model.checkpoint import load_describer
+    from i2p_rec_core.model.checkpoint import DEFAULT_MODEL_PATH, load_describer
 
     seq = KittiOdometry(root, '04')
-    describer = load_describer('default')
+    describer = load_describer(DEFAULT_MODEL_PATH.parent / 'i2p_fused_bev.pt')
     small = build_map(kitti_map_scans(seq, views=parse_views('1')), describer, work / 'real_map', overwrite=True)
     db = MapDatabase.load(small)
     loc = Localizer(db, describer)
