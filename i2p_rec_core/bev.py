@@ -11,7 +11,7 @@ normalisation: ``BevConfig.norm`` stays in every map schema and checkpoint as th
 plain-count and binary variants it was chosen against are in docs/design.md).
 
 A window may also leave out the ground (``BevConfig.ground_cut``): the points less than that many metres above a
-ground plane fitted to each cloud (:func:`i2p_rec_core.cloud.ground_heights`) are dropped before counting.
+ground plane fitted to each cloud (:func:`i2p_rec_core.cloud.ground_plane`) are dropped before counting.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ class BevConfig:
     """The BEV window and cells (defaults: the paper's 50 m x 50 m, 0.4 m -> 125 x 125).
 
     ``ground_cut``: None (the paper's window) or metres; then of the points inside the window only those more than
-    this high above the ground plane fitted to their cloud are kept (:func:`i2p_rec_core.cloud.ground_heights`).
+    this high above the ground plane fitted to their cloud are kept (:func:`i2p_rec_core.cloud.ground_plane`).
     A window with a cut records it in ``to_dict``; one without records what every window did before it existed.
     """
 

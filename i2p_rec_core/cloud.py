@@ -28,7 +28,6 @@ __all__ = [
     'cut_lidar_ground',
     'depth_to_points',
     'depth_window_xy',
-    'ground_heights',
     'ground_plane',
     'lidar_points',
     'lidar_view_points',
@@ -57,7 +56,7 @@ class GroundFit:
     stride: int
 
 
-#: The ground plane of a window with a ground cut (:func:`ground_heights`, ``BevConfig.ground_cut``): the points
+#: The ground plane of a window with a ground cut (:func:`ground_plane`, ``BevConfig.ground_cut``): the points
 #: that may be ground lie at least this far below the camera (z up, metres): a car camera sits about 1.65 m above the
 #: road, and a metre is left for the road's slope and the camera's pitch over the window's 50 m.
 GROUND_BELOW_Z = -0.6
@@ -223,16 +222,6 @@ def crop_window(points: np.ndarray, config: BevConfig, ground: GroundFit = DEPTH
     return inside[_above_ground(inside[:, 0], inside[:, 1], inside[:, 2], config.ground_cut, ground)]
 
 
-def ground_heights(x: np.ndarray, y: np.ndarray, z: np.ndarray, quantile: float) -> np.ndarray | None:
-    """float64 [N] heights of BEV-frame points above the ground plane fitted to them (:func:`ground_plane`), or
-    None when too little of the cloud can be ground to fit one."""
-    plane = ground_plane(x, y, z, quantile)
-    if plane is None:
-        return None
-    a, b, c = plane
-    return np.asarray(z, dtype=np.float64) - (a + b * np.asarray(x, dtype=np.float64) + c * np.asarray(y, np.float64))
-
-
 def ground_plane(x: np.ndarray, y: np.ndarray, z: np.ndarray, quantile: float) -> tuple[float, float, float] | None:
     """(a, b, c) of the ground plane ``z = a + b x + c y`` fitted to BEV-frame points, or None when too little of
     the cloud can be ground to fit one (fewer than 50 points below :data:`GROUND_BELOW_Z`, or 10 cells).
@@ -365,7 +354,7 @@ def lidar_points(
         crop: ``window`` or ``frustum``.
 
     A window with a ``ground_cut`` keeps the points above the ground plane fitted to what the crops leave
-    (:func:`ground_heights`, each cell's lowest point).
+    (:func:`ground_plane`, each cell's lowest point).
     """
     pts = _lidar_points(scan, T_bev_velo, config, camera, crop)
     return pts if config.ground_cut is None else cut_lidar_ground(pts, config)
@@ -386,7 +375,7 @@ def _lidar_points(scan, T_bev_velo, config: BevConfig, camera, crop) -> np.ndarr
 
 def cut_lidar_ground(pts: np.ndarray, config: BevConfig) -> np.ndarray:
     """The LiDAR points (BEV frame, already cropped) more than the window's ``ground_cut`` above their ground
-    plane (:func:`ground_heights`, each cell's lowest point); all of them for a window without a cut."""
+    plane (:func:`ground_plane`, each cell's lowest point); all of them for a window without a cut."""
     if config.ground_cut is None:
         return pts
     return pts[_above_ground(pts[:, 0], pts[:, 1], pts[:, 2], config.ground_cut, LIDAR_GROUND)]

@@ -227,7 +227,10 @@ def _fields(payload: Any, kind: str, path: Path) -> tuple[Any, Any, Any, Any]:
                    f'this code reads {CHECKPOINT_VERSION}')
             raise ModelError(msg)
         return payload.get('config'), payload.get('bev'), payload.get('state_dict'), payload.get('extra')
-    legacy_format, legacy_version, config_key = _LEGACY.get(kind, (CHECKPOINT_FORMAT, None, 'config'))
+    if kind not in _LEGACY:  # a kind with no version-1 layout: the envelope only
+        msg = f'{path}: not an i2p_rec {label} checkpoint (format {fmt!r})'
+        raise ModelError(msg)
+    legacy_format, legacy_version, config_key = _LEGACY[kind]
     if fmt == legacy_format and (kind != 'pointnetvlad' or payload.get('kind') == 'pointnetvlad'):
         if legacy_version is not None and payload.get('version') != legacy_version:
             msg = (f'{path}: {label} checkpoint format version {payload.get("version")!r}, '
@@ -244,9 +247,9 @@ def checkpoint_kind(path: str | Path) -> str | None:
     an unreadable one: :func:`read_checkpoint` says what is wrong with those)."""
     import torch
 
-    try:
-        payload = torch.load(Path(path), map_location='cpu', weights_only=True)
-    except Exception:  # any unreadable file: read_checkpoint reports it
+    try:  # memory-mapped: the tensors are not read, only the plain values around them
+        payload = torch.load(Path(path), map_location='cpu', weights_only=True, mmap=True)
+    except Exception:  # any unreadable file (or one torch cannot map): read_checkpoint reports it
         return None
     if isinstance(payload, dict) and payload.get('format') == CHECKPOINT_FORMAT:
         kind = payload.get('kind')

@@ -350,17 +350,14 @@ def scan_views(
     windows = (config,) if isinstance(config, BevConfig) else tuple(config)
     out = []
     for v in views:
-        if len(windows) == 1:
-            bev = bev_image(view_points(points, T_bev_velo, windows[0], camera, crop, v), windows[0])
-        else:
-            uncut: dict[BevConfig, np.ndarray] = {}
-            images = []
-            for w in windows:
-                base = replace(w, ground_cut=None)
-                if base not in uncut:
-                    uncut[base] = view_points(points, T_bev_velo, base, camera, crop, v)
-                images.append(bev_image(cut_lidar_ground(uncut[base], w), w))
-            bev = np.stack(images)
+        uncut: dict[BevConfig, np.ndarray] = {}
+        images = []
+        for w in windows:
+            base = replace(w, ground_cut=None)
+            if base not in uncut:
+                uncut[base] = view_points(points, T_bev_velo, base, camera, crop, v)
+            images.append(bev_image(cut_lidar_ground(uncut[base], w), w))
+        bev = images[0] if len(windows) == 1 else np.stack(images)
         out.append(MapScan(bev, view_pose(pose, v, mount), float(stamp), int(frame), v))
     return out
 

@@ -13,7 +13,7 @@ from i2p_rec_core.cloud import (
     cut_lidar_ground,
     depth_to_points,
     depth_window_xy,
-    ground_heights,
+    ground_plane,
     lidar_view_points,
 )
 from i2p_rec_core.errors import ConfigError, ModelError
@@ -21,6 +21,12 @@ from i2p_rec_core.model.ensemble import EnsembleDescriber, describer_windows
 from i2p_rec_core.model.training_free import TrainingFreeDescriptor
 
 CUT = BevConfig(ground_cut=0.45)
+
+
+def heights(pts, quantile):
+    """The points' heights above the plane fitted to them, or None."""
+    plane = ground_plane(pts[:, 0], pts[:, 1], pts[:, 2], quantile)
+    return None if plane is None else pts[:, 2] - (plane[0] + plane[1] * pts[:, 0] + plane[2] * pts[:, 1])
 
 
 def tilted_street(rng, n_ground=20000, slope=0.015):
@@ -35,16 +41,17 @@ def tilted_street(rng, n_ground=20000, slope=0.015):
     return ground, walls, box
 
 
-def test_ground_heights_follow_a_rising_road_and_the_cut_keeps_what_stands_on_it():
+def test_the_ground_plane_follows_a_rising_road_and_the_cut_keeps_what_stands_on_it():
     rng = np.random.default_rng(0)
     ground, walls, box = tilted_street(rng)
     pts = np.concatenate([ground, walls, box])
-    h = ground_heights(pts[:, 0], pts[:, 1], pts[:, 2], 0.0)
+    h = heights(pts, 0.0)
     assert h is not None
     hg = h[:len(ground)]
     assert np.abs(np.median(hg)) < 0.05 and np.percentile(np.abs(hg), 99) < 0.15  # the slope is fitted
     kept = crop_window(pts, CUT, LIDAR_GROUND)
     assert len(kept) < len(walls) + len(box) + 50  # the ground is gone, the far ground too
+    assert len(kept) > 0.85 * (len(walls) + len(box))  # what stands on it stays (the walls' lowest 0.45 m go)
     assert (kept[:, 1] > 40).sum() > 0 and np.all(np.isin(kept[:, 0].round(6), pts[len(ground):, 0].round(6)))
     # a flat cut at the same height keeps the far ground, which rises above it
     assert np.sum(ground[:, 2] > -1.65 + 0.45) > 1000
@@ -53,7 +60,7 @@ def test_ground_heights_follow_a_rising_road_and_the_cut_keeps_what_stands_on_it
 
 def test_too_little_ground_to_fit_cuts_nothing():
     pts = np.array([[0.0, 5.0, 1.0]] * 40 + [[1.0, 6.0, -1.6]] * 30)
-    assert ground_heights(pts[:, 0], pts[:, 1], pts[:, 2], 0.0) is None
+    assert heights(pts, 0.0) is None
     assert len(crop_window(pts, CUT)) == len(pts)
 
 
@@ -79,7 +86,7 @@ def test_every_path_cuts_the_ground_alike(kitti_seq):
     np.testing.assert_array_equal(y, pts[:, 1])
     full = crop_window(depth_to_points(depth, cam), BevConfig())
     assert 0.2 * len(full) < len(pts) < 0.8 * len(full)  # the real ground is most of a stereo cloud
-    h = ground_heights(full[:, 0], full[:, 1], full[:, 2], DEPTH_GROUND.quantile)
+    h = heights(full, DEPTH_GROUND.quantile)
     assert np.median(h[h < 0.3]) == pytest.approx(0.0, abs=0.15)
     scan, T = f.read_scan(), kitti_seq.calib.T_bev_velo
     for yaw, left in ((0.0, 0.0), (np.pi, 3.5)):

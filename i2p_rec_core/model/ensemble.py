@@ -95,16 +95,21 @@ class EnsembleDescriber:
     def describe(self, bevs: np.ndarray) -> np.ndarray:
         """float32 [B, dim] of float32 [B, W, rows, cols] BEVs (W = one per member window)."""
         b = self._split(bevs)
-        return np.concatenate([m.describe(np.ascontiguousarray(b[:, i])) * k
-                               for i, (m, k) in enumerate(zip(self.members, self._scale))], axis=1).astype(np.float32)
+        return self._join(self.members[0].describe(np.ascontiguousarray(b[:, 0])), b)
 
     def _describe_local(self, bevs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(descriptors, the primary member's local features), from one pass of each member."""
         b = self._split(bevs)
         d0, local = self.members[0].describe_local(np.ascontiguousarray(b[:, 0]))
-        rest = [m.describe(np.ascontiguousarray(b[:, i])) * k
-                for i, (m, k) in enumerate(zip(self.members, self._scale)) if i > 0]
-        return np.concatenate([d0 * self._scale[0], *rest], axis=1).astype(np.float32), local
+        return self._join(d0, b), local
+
+    def _join(self, first: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """The primary member's descriptors ``first`` and the other members' of their windows of ``b``, each
+        scaled by the square root of its share, side by side."""
+        parts = [first * self._scale[0]]
+        parts += [m.describe(np.ascontiguousarray(b[:, i])) * self._scale[i]
+                  for i, m in enumerate(self.members) if i > 0]
+        return np.concatenate(parts, axis=1).astype(np.float32)
 
     def identity(self) -> dict:
         config = {'members': [m.identity() for m in self.members], 'shares': self.shares}

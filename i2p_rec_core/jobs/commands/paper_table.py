@@ -165,11 +165,14 @@ def run(args: argparse.Namespace) -> int:
                 cand = None
                 if protocol == 'revisit' and query_spec is None:
                     cand = exclude_by_time(q_fs.times, mv.times, args.exclude_seconds)
+                # The BEV check's map BEVs: the paper's window, and the I2P describer's first window for its rows.
+                paper_bevs = quantize_bevs(mv.lidar_bev) if check.enabled else None
+                i2p_bevs = paper_bevs if i2p_mv[0] is mv or not check.enabled else quantize_bevs(i2p_mv[0].lidar_bev)
                 for name, rep, model in methods:
                     own = model is i2p  # in its windows; the other methods in the paper's
                     m_bev = i2p_mv[0].lidar_bev if own else mv.lidar_bev
                     q_bev = i2p_sets[0][1].anchor_bev if own else q_fs.anchor_bev
-                    map_bevs = quantize_bevs(m_bev) if check.enabled else None
+                    map_bevs = i2p_bevs if own else paper_bevs
                     if own and len(windows) > 1:
                         m_data = np.stack([v.lidar_bev for v in i2p_mv], axis=1)
                         q_data = np.stack([q.anchor_bev for _, q in i2p_sets], axis=1)
