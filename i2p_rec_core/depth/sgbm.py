@@ -22,7 +22,7 @@ from ..calib import CameraModel
 from ..errors import ConfigError
 from .base import check_pair
 
-__all__ = ['SgbmConfig', 'SgbmDepth']
+__all__ = ['SgbmConfig', 'SgbmDepth', 'drop_depth_edges']
 
 
 @dataclass(frozen=True)
@@ -39,6 +39,11 @@ class SgbmConfig:
     max_depth: float = 80.0
     #: 1 = match at full resolution; 2 = match at half resolution (num_disparities counts half-res pixels)
     downscale: int = 1
+    #: drop every pixel whose 3 x 3 neighbourhood of valid depths spans more than this many pixels of
+    #: (full-resolution) disparity: depth edges, where the matcher puts points between the two surfaces, and
+    #: noisy far matches; 0 = off. A level road spans baseline / camera height = 0.33 px a row, 0.65 px over
+    #: three rows, whatever the focal length, so 1.0 keeps it (docs/design.md, "Stereo depth")
+    edge_range_px: float = 0.0
 
     def __post_init__(self) -> None:
         if self.downscale not in (1, 2):
@@ -46,6 +51,9 @@ class SgbmConfig:
             raise ConfigError(msg)
         if self.mode not in _MODES:
             msg = f'SGBM mode must be one of {sorted(_MODES)}, got {self.mode!r}'
+            raise ConfigError(msg)
+        if not (np.isfinite(self.edge_range_px) and self.edge_range_px >= 0):
+            msg = f'SGBM edge range must be a number of pixels >= 0 (0 = off), got {self.edge_range_px!r}'
             raise ConfigError(msg)
 
     @classmethod
@@ -105,4 +113,18 @@ class SgbmDepth:
         depth[(depth < c.min_depth) | (depth > c.max_depth)] = 0.0
         # The leftmost num_disparities columns have no full search range: masked.
         depth[:, : c.num_disparities * c.downscale] = 0.0
+        if c.edge_range_px > 0:
+            depth = drop_depth_edges(depth, camera.fx * camera.baseline, c.edge_range_px)
         return depth
+
+
+def drop_depth_edges(depth: np.ndarray, fx_baseline: float, max_range_px: float) -> np.ndarray:
+    """float32 [H, W] ``depth`` with 0 wherever the valid disparities of a pixel's 3 x 3 neighbourhood (itself
+    included; invalid pixels ignored) span more than ``max_range_px`` pixels; disparity = ``fx_baseline`` / depth."""
+    valid = depth > 0
+    disp = np.zeros_like(depth, dtype=np.float32)
+    disp[valid] = fx_baseline / depth[valid]
+    kernel = np.ones((3, 3), np.uint8)
+    hi = cv2.dilate(np.where(valid, disp, np.float32(-1e6)).astype(np.float32), kernel)
+    lo = cv2.erode(np.where(valid, disp, np.float32(1e6)).astype(np.float32), kernel)
+    return np.where(valid & (hi - lo <= max_range_px), depth, np.float32(0)).astype(np.float32)
