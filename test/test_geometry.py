@@ -161,6 +161,42 @@ def test_sgbm_fast_backend():
     assert np.median(depth[depth > 0]) == pytest.approx(300 * 0.54 / 8, rel=0.05)
 
 
+def test_drop_depth_edges_keeps_the_road_and_drops_an_edge():
+    """A level road (0.33 px of disparity a row for a 0.54 m baseline 1.65 m up) stays; the pixels where a wall
+    at 10 m meets a background at 40 m go, on both sides of the edge; invalid pixels neither count nor come back."""
+    from i2p_rec_core.depth.sgbm import drop_depth_edges
+
+    fb = 700.0 * 0.54
+    h, w = 60, 80
+    rows = np.arange(h, dtype=np.float32)[:, None] + 5.0  # rows below the horizon
+    road = np.repeat(fb / (0.54 / 1.65 * rows), w, axis=1).astype(np.float32)
+    kept = drop_depth_edges(road, fb, 1.0)
+    assert np.array_equal(kept, road)
+    assert not drop_depth_edges(road, fb, 0.5)[1:-1].any()  # 0.65 px over three rows: gone at 0.5 px
+    scene = np.full((h, w), 40.0, np.float32)
+    scene[:, :30] = 10.0  # a wall: 37.8 px of disparity against 9.45 px behind it
+    scene[:5] = 0.0  # no match
+    out = drop_depth_edges(scene, fb, 1.0)
+    assert not out[5:, 29:31].any() and (out[5:, :29] == 10.0).all() and (out[5:, 31:] == 40.0).all()
+    assert not out[:5].any()
+
+
+def test_sgbm_edge_filter_option():
+    assert SgbmConfig().edge_range_px == SgbmConfig.fast().edge_range_px
+    for bad in (-1.0, float('nan'), float('inf')):
+        with pytest.raises(ConfigError, match='edge range'):
+            SgbmConfig(edge_range_px=bad)
+    rng = np.random.default_rng(1)
+    left = rng.integers(0, 255, (121, 301), dtype=np.uint8)
+    right = np.roll(left, -8, axis=1)
+    cam = CameraModel(np.array([[300.0, 0, 150], [0, 300, 60], [0, 0, 1]]), 301, 121, 0.54)
+    plain = SgbmDepth(SgbmConfig(edge_range_px=0.0)).estimate(left, right, cam)
+    filtered = SgbmDepth(SgbmConfig(edge_range_px=1.0)).estimate(left, right, cam)
+    # A fronto-parallel plane: the filter keeps what the matcher found, less what lies at its edges.
+    assert (filtered > 0).sum() > 0.9 * (plain > 0).sum()
+    assert np.array_equal(filtered[filtered > 0], plain[filtered > 0])
+
+
 @pytest.mark.parametrize('backend', ['sgbm', 'sgbm-fast'])
 def test_sgbm_accuracy_on_sample(kitti_seq, backend):
     calib = kitti_seq.calib

@@ -3,7 +3,8 @@
 Names (``spec``)::
 
     sgbm                 OpenCV semi-global matching on the stereo pair (needs the right image)
-    sgbm-fast            the same at half resolution: ~5x faster, a little less accurate far away
+    sgbm-fast            the same at half resolution: ~5x faster, less accurate far away
+    sgbm-3q              the same at 3/4 resolution: between the two
     mono                 the mono path: motion stereo over the camera's past frames and its odometry
                          (depth/motion.py; the frame's pose comes with the query); a frame with no usable past
                          frame (the first, standing still, no odometry) goes to the shipped mono network
@@ -29,15 +30,16 @@ from .base import DepthEstimator
 __all__ = ['DEPTH_SPEC_HELP', 'build_depth', 'default_backend', 'depth_fingerprint', 'describe_depth',
            'parse_depth_spec']
 
-DEPTH_SPEC_HELP = ('depth back-end: sgbm or sgbm-fast (stereo; -fast matches at half resolution), '
+DEPTH_SPEC_HELP = ('depth back-end: sgbm, sgbm-3q or sgbm-fast (stereo; -3q matches at 3/4 resolution, -fast at '
+                   'half), '
                    'mono (motion stereo from the camera\'s past frames and odometry, the shipped network where '
                    'there is none; real KITTI sample recall@1 0.90), mono:PATH (the same with an own network), '
                    'mono-net or mono-net:PATH (a network alone, frame by frame; the shipped one: 0.41 on that '
                    'sample), motion (motion stereo alone), '
                    'torchscript:PATH or onnx:PATH (model + sidecar, see docs/depth_backends.md)')
 
-_KINDS = ('sgbm', 'sgbm-fast', 'mono', 'mono-net', 'motion', 'torchscript', 'onnx')
-_SGBM = ('sgbm', 'sgbm-fast')
+_KINDS = ('sgbm', 'sgbm-fast', 'sgbm-3q', 'mono', 'mono-net', 'motion', 'torchscript', 'onnx')
+_SGBM = ('sgbm', 'sgbm-fast', 'sgbm-3q')
 
 
 def parse_depth_spec(spec: str) -> tuple[str, Path | None]:
@@ -104,7 +106,8 @@ def build_depth(
         if kind in _SGBM:
             from .sgbm import SgbmConfig, SgbmDepth
 
-            estimator: DepthEstimator = SgbmDepth(SgbmConfig.fast() if kind == 'sgbm-fast' else None)
+            estimator: DepthEstimator = SgbmDepth({'sgbm': SgbmConfig, 'sgbm-fast': SgbmConfig.fast,
+                                                   'sgbm-3q': SgbmConfig.three_quarter}[kind]())
         elif kind in ('mono', 'mono-net', 'motion'):
             from .learned import LearnedMonoDepth
             from .motion import MotionStereoDepth
@@ -143,6 +146,7 @@ def describe_depth(estimator: DepthEstimator) -> str:
 _CODE = {
     'sgbm': ('base.py', 'sgbm.py'),
     'sgbm-fast': ('base.py', 'sgbm.py'),
+    'sgbm-3q': ('base.py', 'sgbm.py'),
     'oracle': ('base.py', 'oracle.py'),
     'mono': ('base.py', 'motion.py', 'learned.py', 'align.py'),
     'mono-net': ('base.py', 'learned.py', 'align.py'),

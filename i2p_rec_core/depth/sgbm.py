@@ -9,10 +9,13 @@ ambiguous pixels instead of guessing. Disparity is sub-pixel (OpenCV's fixed poi
 48 disparities there (the same 4 m minimum depth), and brings the disparity back to full
 resolution by nearest-neighbour upsampling, so every later stage sees a full-size depth map.
 About 5x faster; its accuracy and recall cost are measured in docs/design.md, "Stereo depth".
+``SgbmConfig.three_quarter()`` (back-end ``sgbm-3q``) does the same at 3/4 resolution with 80 disparities
+there (3.6 m minimum depth on KITTI).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -37,8 +40,9 @@ class SgbmConfig:
     mode: str = '3way'  # 'sgbm' (5 paths), 'hh' (8 paths, slower), '3way' (faster)
     min_depth: float = 1.0
     max_depth: float = 80.0
-    #: 1 = match at full resolution; 2 = match at half resolution (num_disparities counts half-res pixels)
-    downscale: int = 1
+    #: 1 = match at full resolution; 2 = at half resolution, 4/3 at 3/4 (num_disparities counts the pixels of
+    #: the resolution matched at)
+    downscale: float = 1
     #: drop every pixel whose 3 x 3 neighbourhood of valid depths spans more than this many pixels of
     #: (full-resolution) disparity: depth edges, where the matcher puts points between the two surfaces, and
     #: noisy far matches; 0 = off. A level road spans baseline / camera height = 0.33 px a row, 0.65 px over
@@ -46,8 +50,12 @@ class SgbmConfig:
     edge_range_px: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.downscale not in (1, 2):
-            msg = f'SGBM downscale must be 1 or 2, got {self.downscale!r}'
+        if isinstance(self.downscale, bool) or not isinstance(self.downscale, (int, float)) \
+                or not 1 <= self.downscale <= 4:
+            msg = f'SGBM downscale must be a number 1 to 4 (1 = full resolution, 2 = half), got {self.downscale!r}'
+            raise ConfigError(msg)
+        if not isinstance(self.num_disparities, int) or self.num_disparities < 16 or self.num_disparities % 16:
+            msg = f'SGBM num_disparities must be a positive multiple of 16, got {self.num_disparities!r}'
             raise ConfigError(msg)
         if self.mode not in _MODES:
             msg = f'SGBM mode must be one of {sorted(_MODES)}, got {self.mode!r}'
@@ -60,6 +68,11 @@ class SgbmConfig:
     def fast(cls) -> SgbmConfig:
         """Half-resolution matching (back-end ``sgbm-fast``): same minimum depth, ~5x less time."""
         return cls(num_disparities=48, downscale=2)
+
+    @classmethod
+    def three_quarter(cls) -> SgbmConfig:
+        """3/4-resolution matching (back-end ``sgbm-3q``): 80 disparities there, 3.6 m minimum depth on KITTI."""
+        return cls(num_disparities=80, downscale=4 / 3)
 
 
 _MODES = {'sgbm': cv2.STEREO_SGBM_MODE_SGBM, 'hh': cv2.STEREO_SGBM_MODE_HH,
@@ -96,7 +109,7 @@ class SgbmDepth:
         if s == 1:
             return self.matcher.compute(gl, gr).astype(np.float32) / 16.0
         h, w = gl.shape[:2]
-        small = (max(w // s, 1), max(h // s, 1))
+        small = (max(int(w // s), 1), max(int(h // s), 1))
         gl = cv2.resize(gl, small, interpolation=cv2.INTER_AREA)
         gr = cv2.resize(gr, small, interpolation=cv2.INTER_AREA)
         disp = self.matcher.compute(gl, gr).astype(np.float32) * (s / 16.0)
@@ -112,7 +125,7 @@ class SgbmDepth:
         c = self.config
         depth[(depth < c.min_depth) | (depth > c.max_depth)] = 0.0
         # The leftmost num_disparities columns have no full search range: masked.
-        depth[:, : c.num_disparities * c.downscale] = 0.0
+        depth[:, : math.ceil(c.num_disparities * c.downscale)] = 0.0
         if c.edge_range_px > 0:
             depth = drop_depth_edges(depth, camera.fx * camera.baseline, c.edge_range_px)
         return depth
