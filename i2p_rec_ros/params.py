@@ -56,7 +56,9 @@ PARAMETERS: dict[str, Param] = {
     'mode': Param('stereo', 'string', "'stereo' (left/right image_rect + camera_info) or 'mono' (image + "
                   "camera_info).", ('stereo', 'mono')),
     'depth_backend': Param('', 'string', "Depth back-end; '' = sgbm-fast in mode stereo, mono in mode mono. One of "
-                           "sgbm, sgbm-fast (SGBM at half resolution, fast enough for a 10 Hz camera on 2 cores), "
+                           "sgbm, sgbm-fast (SGBM at half resolution, fast enough for a 10 Hz camera on 2 cores; "
+                           "it costs recall: docs/place_node.md, \"Benchmark\"), sgbm-3q (at 3/4 resolution: more "
+                           "recall, too slow for 10 Hz on 2 cores), "
                            "mono (motion stereo from the camera's past frames and odom_topic, the shipped network "
                            "for a frame without odometry or motion; real KITTI sample recall@1 0.90), mono:PATH, "
                            "mono-net (the network alone; 0.41 there), "

@@ -146,7 +146,7 @@ def test_sgbm_fast_backend():
     with pytest.raises(ConfigError, match='takes no path'):
         build_depth('sgbm-fast:x.pt')
     with pytest.raises(ConfigError, match='downscale'):
-        SgbmConfig(downscale=3)
+        SgbmConfig(downscale=0.5)
     # The node's and replay's default in stereo mode (10 Hz cameras on 2 cores), the shipped network in mono.
     assert (default_backend('stereo'), default_backend('mono')) == ('sgbm-fast', 'mono')
     with pytest.raises(ConfigError, match='mode'):
@@ -159,6 +159,28 @@ def test_sgbm_fast_backend():
     depth = est.estimate(left, right, cam)
     assert depth.shape == (121, 301) and not depth[:, :96].any()
     assert np.median(depth[depth > 0]) == pytest.approx(300 * 0.54 / 8, rel=0.05)
+
+
+def test_sgbm_three_quarter_backend():
+    est = build_depth('sgbm-3q')
+    assert isinstance(est, SgbmDepth) and est.config == SgbmConfig.three_quarter()
+    assert est.config.downscale == pytest.approx(4 / 3) and est.config.num_disparities == 80
+    assert len({depth_fingerprint(b) for b in ('sgbm', 'sgbm-fast', 'sgbm-3q')}) == 3
+    with pytest.raises(ConfigError, match='takes no path'):
+        build_depth('sgbm-3q:x.pt')
+    for bad in (0.5, 5, True, '2'):
+        with pytest.raises(ConfigError, match='downscale'):
+            SgbmConfig(downscale=bad)
+    with pytest.raises(ConfigError, match='multiple of 16'):
+        SgbmConfig(num_disparities=72)
+    # Full size back, the unsearched left border (80 px at 3/4 = 107 full-resolution px) masked, the depth right.
+    rng = np.random.default_rng(2)
+    left = rng.integers(0, 255, (121, 401), dtype=np.uint8)
+    right = np.roll(left, -12, axis=1)
+    cam = CameraModel(np.array([[300.0, 0, 200], [0, 300, 60], [0, 0, 1]]), 401, 121, 0.54)
+    depth = est.estimate(left, right, cam)
+    assert depth.shape == (121, 401) and not depth[:, :107].any() and depth[:, 107:].any()
+    assert np.median(depth[depth > 0]) == pytest.approx(300 * 0.54 / 12, rel=0.05)
 
 
 def test_drop_depth_edges_keeps_the_road_and_drops_an_edge():
