@@ -70,7 +70,8 @@ def parse_depth_spec(spec: str) -> tuple[str, Path | None]:
 def default_backend(mode: str) -> str:
     """The back-end of ``place_node`` and ``i2p-rec replay`` when none is named: ``sgbm-fast`` in stereo mode
     (the full-resolution ``sgbm`` takes 80-110 ms per 1226x370 pair on 2 cores, about a 10 Hz camera's
-    whole period; the half-resolution one ~17 ms for about a point of recall, see docs/design.md "Stereo depth"),
+    whole period; the half-resolution one ~17 ms, at a cost in recall that grew with the default describer of
+    2026-12-22, see docs/design.md "The node's back-end"),
     ``mono`` (motion stereo when the frames come with odometry, else the shipped network) in mono mode."""
     if mode not in ('stereo', 'mono'):
         msg = f'mode must be stereo or mono, got {mode!r}'
