@@ -64,7 +64,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--model', default=None,
                    help="describer: checkpoint path or 'training-free' (default: the map's own)")
     p.add_argument('--depth', default='sgbm',
-                   help='query depth: sgbm (stereo), oracle (the LiDAR projected into the image), mono, mono:PATH: '
+                   help='query depth: sgbm (stereo; sgbm-3q / sgbm-fast at 3/4 / half resolution), oracle (the '
+                        'LiDAR projected into the image), mono, mono:PATH: '
                         'mono: motion stereo from the left images, the sequence\'s poses standing in for odometry '
                         '(--odometry-noise; the frames within 1 s before a query are its past), the shipped network '
                         'where no past frame is usable; mono-net: the network alone, frame by frame; '

@@ -47,8 +47,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--mode', default='stereo', choices=['stereo', 'mono'], help='input images (default: %(default)s)')
     p.add_argument('--depth-backend', default='',
                    help="depth back-end: '' = the node's default, sgbm-fast (stereo) / mono (mono: motion stereo on "
-                        "the bag's --odom-topic, the shipped network for frames without); or sgbm | sgbm-fast | "
-                        'mono[:PATH] | mono-net[:PATH] | motion | torchscript:PATH | onnx:PATH')
+                        "the bag's --odom-topic, the shipped network for frames without); or sgbm | sgbm-3q | "
+                        'sgbm-fast | mono[:PATH] | mono-net[:PATH] | motion | torchscript:PATH | onnx:PATH')
     p.add_argument('--top-k', type=int, default=10, help='candidates per frame (default: %(default)s)')
     p.add_argument('--out', required=True, type=Path, help='results bag directory to write (must not exist)')
     p.add_argument('--json', default=None, help='also write the summary + per-frame candidates as JSON (- = stdout)')
