@@ -25,9 +25,11 @@ __all__ = [
     'bev_view_transform',
     'crop_frustum',
     'crop_window',
+    'cut_depth_ground',
     'cut_lidar_ground',
     'depth_to_points',
     'depth_window_xy',
+    'depth_window_xyz',
     'ground_plane',
     'lidar_points',
     'lidar_view_points',
@@ -167,8 +169,16 @@ def depth_window_xy(depth: np.ndarray, camera: CameraModel, config: BevConfig) -
 
     Exactly ``crop_window(depth_to_points(depth, camera), config)[:, :2]`` (same float32 arithmetic,
     same order, the same ground cut), computed per component on the whole image instead of gathering [N, 3]
-    points first: ~6x faster on a 1226x370 frame, and this runs on every query.
+    points first: ~6x faster on a 1226x370 frame, and this runs on every query. It is
+    :func:`cut_depth_ground` of :func:`depth_window_xyz`.
     """
+    return cut_depth_ground(*depth_window_xyz(depth, camera, config), config)
+
+
+def depth_window_xyz(depth: np.ndarray, camera: CameraModel, config: BevConfig
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """float32 x, y and z [N] of the valid depth pixels whose point lies inside the BEV window's bounds, before any
+    ground cut (windows that differ only in their cut share it: :func:`cut_depth_ground`)."""
     d = np.asarray(depth, dtype=np.float32)
     rays = _pixel_rays(camera)
     t = camera.T_bev_cam[:3, 3].astype(np.float32)
@@ -185,9 +195,15 @@ def depth_window_xy(depth: np.ndarray, camera: CameraModel, config: BevConfig) -
     keep &= y < config.y_max
     keep &= z >= config.z_min
     keep &= z < config.z_max
+    return x[keep], y[keep], z[keep]
+
+
+def cut_depth_ground(x: np.ndarray, y: np.ndarray, z: np.ndarray, config: BevConfig
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """x and y of a depth cloud's window points (:func:`depth_window_xyz`) more than the window's ``ground_cut``
+    above their ground plane (:func:`ground_plane`, fitted as to a depth cloud); all of them without a cut."""
     if config.ground_cut is None:
-        return x[keep], y[keep]
-    x, y, z = x[keep], y[keep], z[keep]
+        return x, y
     above = _above_ground(x, y, z, config.ground_cut, DEPTH_GROUND)
     return x[above], y[above]
 

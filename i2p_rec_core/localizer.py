@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -18,7 +18,7 @@ import numpy as np
 
 from .bev import BevConfig, bev_from_xy, bev_image
 from .calib import CameraModel, CameraMount
-from .cloud import crop_window, depth_window_xy
+from .cloud import crop_window, cut_depth_ground, depth_window_xyz
 from .depth.base import DepthEstimator, check_depth
 from .errors import ConfigError, DepthError, FrameRefused
 from .geometry import pose_to_position_quaternion
@@ -412,12 +412,21 @@ class Localizer:
             else:
                 depth = estimator.estimate(query.left, query.right, camera)
             t1 = self.clock()
-        # pipeline.depth_bev, stage by stage
-        x, y = depth_window_xy(depth, camera, self.bev_config)
+        # pipeline.depth_bev, stage by stage; the windows that differ only in their ground cut share one projection
+        xyz = depth_window_xyz(depth, camera, self.bev_config)
+        x, y = cut_depth_ground(*xyz, self.bev_config)
         t2 = self.clock()
         bev = bev_from_xy(x, y, self.bev_config)
         self.gate.check_bev(bev)
-        windows = self._other_windows(lambda w: bev_from_xy(*depth_window_xy(depth, camera, w), w), bev)
+        uncut = {replace(self.bev_config, ground_cut=None): xyz}
+
+        def project(w: BevConfig) -> np.ndarray:
+            base = replace(w, ground_cut=None)
+            if base not in uncut:
+                uncut[base] = depth_window_xyz(depth, camera, w)
+            return bev_from_xy(*cut_depth_ground(*uncut[base], w), w)
+
+        windows = self._other_windows(project, bev)
         t3 = self.clock()
         timing = {'depth': (t1 - t0) * 1000, 'cloud': (t2 - t1) * 1000, 'bev': (t3 - t2) * 1000}
         return self._describe_and_search(bev, top_k, timing, t0, stamp, allowed, windows)

@@ -203,20 +203,22 @@ def test_drop_depth_edges_keeps_the_road_and_drops_an_edge():
     assert not out[:5].any()
 
 
-def test_sgbm_edge_filter_option():
-    assert SgbmConfig().edge_range_px == SgbmConfig.fast().edge_range_px
-    for bad in (-1.0, float('nan'), float('inf')):
+def test_sgbm_edge_filter_option(kitti_seq):
+    """Off by default on every back-end; on, the estimate is the matcher's depth less its edges (a real frame has
+    them: a clean synthetic pair gives the matcher none to keep)."""
+    from i2p_rec_core.depth.sgbm import drop_depth_edges
+
+    assert SgbmConfig().edge_range_px == SgbmConfig.fast().edge_range_px == SgbmConfig.three_quarter().edge_range_px
+    assert SgbmConfig().edge_range_px == 0
+    for bad in (-1.0, float('nan'), float('inf'), '1', True):
         with pytest.raises(ConfigError, match='edge range'):
             SgbmConfig(edge_range_px=bad)
-    rng = np.random.default_rng(1)
-    left = rng.integers(0, 255, (121, 301), dtype=np.uint8)
-    right = np.roll(left, -8, axis=1)
-    cam = CameraModel(np.array([[300.0, 0, 150], [0, 300, 60], [0, 0, 1]]), 301, 121, 0.54)
-    plain = SgbmDepth(SgbmConfig(edge_range_px=0.0)).estimate(left, right, cam)
+    cam = kitti_seq.calib.camera
+    left, right = kitti_seq.read_pair(kitti_seq.frames[0])
+    plain = SgbmDepth(SgbmConfig()).estimate(left, right, cam)
     filtered = SgbmDepth(SgbmConfig(edge_range_px=1.0)).estimate(left, right, cam)
-    # A fronto-parallel plane: the filter keeps what the matcher found, less what lies at its edges.
-    assert (filtered > 0).sum() > 0.9 * (plain > 0).sum()
-    assert np.array_equal(filtered[filtered > 0], plain[filtered > 0])
+    np.testing.assert_array_equal(filtered, drop_depth_edges(plain, cam.fx * cam.baseline, 1.0))
+    assert 0.5 * (plain > 0).sum() < (filtered > 0).sum() < 0.99 * (plain > 0).sum()
 
 
 @pytest.mark.parametrize('backend', ['sgbm', 'sgbm-fast'])

@@ -60,7 +60,8 @@ class SgbmConfig:
         if self.mode not in _MODES:
             msg = f'SGBM mode must be one of {sorted(_MODES)}, got {self.mode!r}'
             raise ConfigError(msg)
-        if not (np.isfinite(self.edge_range_px) and self.edge_range_px >= 0):
+        e = self.edge_range_px
+        if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) or e < 0:
             msg = f'SGBM edge range must be a number of pixels >= 0 (0 = off), got {self.edge_range_px!r}'
             raise ConfigError(msg)
 
