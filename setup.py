@@ -35,6 +35,11 @@ setup(
         'tqdm>=4.66',
         'matplotlib>=3.8',
         'PyYAML>=6',
+        # the query path: the describer's networks run by onnxruntime (exported with onnx), BLAS held to the
+        # query's threads (i2p_rec_core/model/runtime.py, Localizer)
+        'onnx>=1.16',
+        'onnxruntime>=1.18',
+        'threadpoolctl>=3.1',
     ],
     extras_require={
         # ROS 2 Jazzy's rclpy and message packages from PyPI, for a machine without a ROS install (the Makefile

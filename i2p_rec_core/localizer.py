@@ -32,7 +32,7 @@ from .retrieval.search import SearchIndex, squared_distances
 from .retrieval.sequence import SequenceConfig, SequenceMatcher
 
 __all__ = ['DEFAULT_MIN_BEV_CELLS', 'INDEX_CHOICES', 'Candidate', 'FrameGate', 'LocalizeResult', 'Localizer', 'Query',
-           'QueryKind', 'make_depth']
+           'QueryKind', 'limit_query_threads', 'make_depth']
 
 QueryKind = Literal['stereo', 'mono', 'depth', 'cloud', 'bev']
 
@@ -226,6 +226,26 @@ def _resolve_index(database: MapDatabase, index: SearchIndex | str | None) -> Se
     return database.build_index(index)
 
 
+def limit_query_threads(threads: int) -> None:
+    """Run torch's intra-op work and numpy's BLAS (every BLAS library loaded by now: numpy's, OpenCV's) on
+    ``threads`` threads, process-wide (neither library has a per-call setting).
+
+    One query is a tiny workload. On 2 cores torch's second intra-op thread only adds synchronisation, and when
+    another process holds a core it is ruinous (measured for the 8192-D network: 13 ms on 1 thread, 776 ms on 2).
+    OpenBLAS's threads spin for a while after each call (the search's, the re-ranking's), holding the core that
+    the stereo matcher and the other ensemble member need next: on the KITTI sample with ``sgbm-3q`` and the
+    members side by side, limiting BLAS to one thread took the depth from 53 to 38 ms and the descriptor from 56
+    to 29 ms a query (docs/design.md, "The query's threads").
+    """
+    if 'torch' in sys.modules:
+        sys.modules['torch'].set_num_threads(threads)
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # a ROS install without it: BLAS keeps its threads
+        return
+    threadpool_limits(threads, user_api='blas')
+
+
 class Localizer:
     """Map + describer + depth -> :meth:`localize` of one :class:`Query` -> :class:`LocalizeResult`.
 
@@ -277,13 +297,12 @@ class Localizer:
         sequence: SequenceConfig | None = None,
         gate: FrameGate | None = None,
         mount: CameraMount | None = None,
+        runtime: str = 'auto',
+        parallel: bool = True,
     ) -> None:
         database.check_describer(describer)
-        if torch_threads is not None and 'torch' in sys.modules:
-            # One query is a tiny workload: on 2 cores torch's second intra-op thread only adds
-            # synchronisation, and when another process holds a core it is ruinous (measured for the
-            # 8192-D network: 13 ms on 1 thread, 776 ms on 2). Process-wide, like every torch setting.
-            sys.modules['torch'].set_num_threads(int(torch_threads))
+        if torch_threads is not None:
+            limit_query_threads(int(torch_threads))
         self.bev_config = bev_config or describer.bev_config
         if self.bev_config != describer.bev_config:
             msg = f'query BEV config {self.bev_config} differs from the describer\'s {describer.bev_config}'
@@ -291,8 +310,10 @@ class Localizer:
         if int(top_k) < 1:
             msg = f'top_k must be >= 1, got {top_k}'
             raise ConfigError(msg)
+        from .model.runtime import for_queries
+
         self.database = database
-        self.describer = describer
+        self.describer = for_queries(describer, runtime, threads=int(torch_threads or 1), parallel=parallel)
         self.windows = describer_windows(describer)
         self.depth = depth if depth is not None else make_depth('sgbm')
         self.mono_depth = mono_depth
@@ -334,6 +355,8 @@ class Localizer:
         sequence: SequenceConfig | None = None,
         gate: FrameGate | None = None,
         mount: CameraMount | None = None,
+        runtime: str = 'auto',
+        parallel: bool = True,
     ) -> Localizer:
         """Load a map and its describer.
 
@@ -344,18 +367,21 @@ class Localizer:
             depth: a back-end name (``sgbm``, ...; see :mod:`i2p_rec_core.depth.factory`) or an estimator;
                 None means SGBM too.
             mono_depth: a mono back-end name (``mono``, ``mono:PATH``, ...) or estimator for mono queries.
-            torch_threads: torch intra-op threads for the query networks (None leaves torch's setting).
+            torch_threads: threads of torch's and BLAS's work for queries (:func:`limit_query_threads`, process-wide;
+            None leaves both as they are).
             verify: the BEV check (see the class).
             sequence: sequence matching (see the class).
             gate: the refusal of frames that carry no place (see the class).
             mount: the query camera's mount on its robot (see the class).
+            runtime, parallel: what runs the describer's networks (see the class).
         """
         from .model.checkpoint import describer_for_map
 
         database = MapDatabase.load(map_dir)
         describer = describer_for_map(database.describer_identity, model_path)
         return cls(database, describer, make_depth(depth), make_depth(mono_depth, 'mono'), top_k, index=index,
-                   torch_threads=torch_threads, verify=verify, sequence=sequence, gate=gate, mount=mount)
+                   torch_threads=torch_threads, verify=verify, sequence=sequence, gate=gate, mount=mount,
+                   runtime=runtime, parallel=parallel)
 
     # The one entry point -----------------------------------------------------------------------------
 

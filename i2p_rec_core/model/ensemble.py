@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import Executor
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -38,11 +40,13 @@ def describer_windows(describer: Describer) -> tuple[BevConfig, ...]:
 
 
 class EnsembleDescriber:
-    """Members (describers) and their shares of the distance (each > 0, summing to 1)."""
+    """Members (describers) and their shares of the distance (each > 0, summing to 1); with ``pool`` (an executor)
+    the members after the first describe on its threads while the calling thread describes the first (worth it
+    only for members that release the GIL: :mod:`.runtime`)."""
 
     kind = KIND
 
-    def __init__(self, members: Sequence[Describer], shares: Sequence[float]) -> None:
+    def __init__(self, members: Sequence[Describer], shares: Sequence[float], pool: Executor | None = None) -> None:
         members, shares = list(members), [float(s) for s in shares]
         if len(members) < 2 or len(members) != len(shares):
             msg = f'an ensemble needs two or more members with one share each, got {len(members)} and {len(shares)}'
@@ -62,6 +66,7 @@ class EnsembleDescriber:
         self.members = members
         self.shares = shares
         self._scale = [math.sqrt(s) for s in shares]
+        self._pool = pool  # runs the other members while this thread runs the primary (see _join)
         if has_local_features(members[0]):
             self.describe_local = self._describe_local
 
@@ -95,20 +100,28 @@ class EnsembleDescriber:
     def describe(self, bevs: np.ndarray) -> np.ndarray:
         """float32 [B, dim] of float32 [B, W, rows, cols] BEVs (W = one per member window)."""
         b = self._split(bevs)
-        return self._join(self.members[0].describe(np.ascontiguousarray(b[:, 0])), b)
+        others = self._start_others(b)
+        return self._join(self.members[0].describe(np.ascontiguousarray(b[:, 0])), others)
 
     def _describe_local(self, bevs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(descriptors, the primary member's local features), from one pass of each member."""
         b = self._split(bevs)
+        others = self._start_others(b)
         d0, local = self.members[0].describe_local(np.ascontiguousarray(b[:, 0]))
-        return self._join(d0, b), local
+        return self._join(d0, others), local
 
-    def _join(self, first: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """The primary member's descriptors ``first`` and the other members' of their windows of ``b``, each
-        scaled by the square root of its share, side by side."""
-        parts = [first * self._scale[0]]
-        parts += [m.describe(np.ascontiguousarray(b[:, i])) * self._scale[i]
-                  for i, m in enumerate(self.members) if i > 0]
+    def _start_others(self, b: np.ndarray) -> list[Callable[[], np.ndarray]]:
+        """What gives each other member's descriptors of its window of ``b``: with a pool they are already being
+        described on its threads while this one runs the primary, else each is described when asked."""
+        jobs = [(m, np.ascontiguousarray(b[:, i])) for i, m in enumerate(self.members) if i > 0]
+        if self._pool is None:
+            return [partial(m.describe, x) for m, x in jobs]
+        return [self._pool.submit(m.describe, x).result for m, x in jobs]
+
+    def _join(self, first: np.ndarray, others: list[Callable[[], np.ndarray]]) -> np.ndarray:
+        """The primary member's descriptors ``first`` and the other members', each scaled by the square root of
+        its share, side by side."""
+        parts = [first * self._scale[0]] + [get() * self._scale[i] for i, get in enumerate(others, start=1)]
         return np.concatenate(parts, axis=1).astype(np.float32)
 
     def identity(self) -> dict:

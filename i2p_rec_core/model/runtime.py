@@ -1,0 +1,170 @@
+"""Describers for queries run by onnxruntime: the same networks, exported once, in less time and without the GIL.
+
+A query describes one BEV per member window. In torch each operator returns to Python in between, so one core
+does ~40 ms of work per member and a second thread cannot take the other member (the GIL). :func:`for_queries`
+exports each :class:`~.descriptor.DescriptorNet` (an ensemble's members too) to ONNX in memory and runs it with
+onnxruntime, which runs the whole network in one call with the GIL released: about 0.7x the time on one core
+(``bench/bench_query.py``), and an ensemble's members side by side on two (``parallel``).
+
+The answers are the network's: on load each exported network describes a fixed probe BEV and must agree with torch
+to 1e-4 (float noise is ~1e-6), or it is a ModelError naming the network. The identity (``model_hash``) is the
+torch network's, so a map built with torch answers queries described here and the other way round. The weights
+are those at the time of the call: a network trained further needs a new call. An exported network is kept per
+process by its weights hash, so a second Localizer of the same model pays the ~2 s export once.
+
+Describers that are not DescriptorNets (the training-free one, PointNetVLAD) are returned as they are.
+"""
+
+from __future__ import annotations
+
+import io
+import warnings
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from ..errors import ConfigError, ModelError
+from .base import Describer, check_bevs
+
+__all__ = ['RUNTIMES', 'OnnxNet', 'for_queries', 'runtime_available']
+
+#: what runs a network's queries: ``auto`` = onnxruntime when it imports, else torch
+RUNTIMES: tuple[str, ...] = ('auto', 'onnxruntime', 'torch')
+
+#: largest difference from torch allowed on the probe BEV (descriptor entries; float noise is ~1e-6)
+TOLERANCE = 1e-4
+
+_EXPORTED: dict[str, bytes] = {}  # weights hash -> ONNX model, per process
+
+
+def runtime_available() -> bool:
+    """Whether onnxruntime and onnx (the exporter needs it) import here."""
+    try:
+        import onnx  # noqa: F401
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _probe(bev_shape: tuple[int, int], batch: int = 2) -> np.ndarray:
+    """float32 [batch, 1, rows, cols]: sparse log-like densities, seeded (the same probe every time)."""
+    rng = np.random.default_rng(19)
+    b = rng.random((batch, 1, *bev_shape)) * (rng.random((batch, 1, *bev_shape)) < 0.15)
+    return b.astype(np.float32)
+
+
+def _export(net) -> bytes:
+    """ONNX bytes of ``net``: BEV [B, 1, rows, cols] -> (descriptor [B, dim], backbone features [B, C, h, w])."""
+    import torch
+
+    class _Both(torch.nn.Module):
+        def __init__(self, net) -> None:
+            super().__init__()
+            self.net = net
+
+        def forward(self, x):
+            f = self.net.local_features(x)
+            return self.net._describe(x, f), f
+
+    was_training = net.training
+    net.eval()
+    buf = io.BytesIO()
+    try:
+        with warnings.catch_warnings(), torch.no_grad():
+            warnings.simplefilter('ignore')  # the tracer's notes on the shape checks and the exporter's deprecation
+            torch.onnx.export(_Both(net), torch.from_numpy(_probe(net.bev_config.shape, 1)), buf,
+                              input_names=['bev'], output_names=['descriptor', 'local'], dynamo=False,
+                              dynamic_axes={'bev': {0: 'batch'}, 'descriptor': {0: 'batch'}, 'local': {0: 'batch'}})
+    finally:
+        net.train(was_training)
+    return buf.getvalue()
+
+
+class OnnxNet:
+    """A DescriptorNet's queries run by onnxruntime (see the module); a Describer with ``describe_local``.
+
+    Args:
+        net: the DescriptorNet (its weights now are the ones exported).
+        threads: onnxruntime's intra-op threads (1: one core; the Localizer's choice, as for torch).
+    """
+
+    kind = 'netvlad'
+
+    def __init__(self, net, threads: int = 1) -> None:
+        import onnxruntime as ort
+        import torch
+
+        from .descriptor import quantize_local
+
+        self._quantize = lambda f: quantize_local(torch.from_numpy(f))
+        self.net = net
+        self.config = net.config
+        self.bev_config = net.bev_config
+        self.dim = net.dim
+        self._identity = net.identity()
+        name = f'describer {self._identity["model_hash"][:12]}'
+        key = self._identity['model_hash']
+        if key not in _EXPORTED:
+            try:
+                _EXPORTED[key] = _export(net)
+            except Exception as err:  # the exporter raises many kinds; one clear line
+                msg = f'{name}: cannot export it to ONNX for onnxruntime ({type(err).__name__}: {err}); ' \
+                      'run it with the torch runtime'
+                raise ModelError(msg) from err
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = max(1, int(threads))
+        so.inter_op_num_threads = 1
+        # no busy-waiting between runs: another thread (depth, DDS) needs the core
+        so.add_session_config_entry('session.intra_op.allow_spinning', '0')
+        self._session = ort.InferenceSession(_EXPORTED[key], so, providers=['CPUExecutionProvider'])
+        probe = _probe(self.bev_config.shape)
+        want = net.describe(probe[:, 0])
+        got = self._run(probe)[0]
+        diff = float(np.abs(got - want).max())
+        if not diff <= TOLERANCE:
+            msg = f'{name}: onnxruntime differs from torch by {diff:.2e} on the probe BEV (> {TOLERANCE:g})'
+            raise ModelError(msg)
+
+    def _run(self, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d, f = self._session.run(None, {'bev': np.ascontiguousarray(b, dtype=np.float32)})
+        return d.astype(np.float32, copy=False), f
+
+    def describe(self, bevs: np.ndarray) -> np.ndarray:
+        """float32 [B, dim] of float32 [B, rows, cols] BEVs, as DescriptorNet.describe."""
+        return self._run(check_bevs(bevs, self.bev_config)[:, None])[0]
+
+    def describe_local(self, bevs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(descriptors, int8 local features), as DescriptorNet.describe_local."""
+        d, f = self._run(check_bevs(bevs, self.bev_config)[:, None])
+        return d, self._quantize(f)
+
+    def identity(self) -> dict:
+        return self._identity
+
+    def __repr__(self) -> str:
+        return f'OnnxNet({self._identity["model_hash"][:12]})'
+
+
+def for_queries(describer: Describer, runtime: str = 'auto', threads: int = 1, parallel: bool = False) -> Describer:
+    """The describer a query path runs: ``describer`` itself (``torch``, or a describer that is no network), or its
+    networks run by onnxruntime (``onnxruntime``; ``auto`` when it imports). ``parallel``: an ensemble's members
+    describe side by side on threads of their own (onnxruntime only)."""
+    if runtime not in RUNTIMES:
+        msg = f'describer runtime must be one of {list(RUNTIMES)}, got {runtime!r}'
+        raise ConfigError(msg)
+    if runtime == 'torch' or (runtime == 'auto' and not runtime_available()):
+        return describer
+    if runtime == 'onnxruntime' and not runtime_available():
+        msg = 'describer runtime onnxruntime needs the onnxruntime and onnx packages (pip install onnxruntime onnx)'
+        raise ConfigError(msg)
+    from .descriptor import DescriptorNet
+    from .ensemble import EnsembleDescriber
+
+    if isinstance(describer, DescriptorNet):
+        return OnnxNet(describer, threads)
+    if isinstance(describer, EnsembleDescriber):
+        members = [OnnxNet(m, threads) if isinstance(m, DescriptorNet) else m for m in describer.members]
+        pool = ThreadPoolExecutor(len(members), thread_name_prefix='describe') if parallel else None
+        return EnsembleDescriber(members, describer.shares, pool=pool)
+    return describer

@@ -1,0 +1,105 @@
+"""The query describer run by onnxruntime: the torch network's answers, its identity, its members side by side;
+and the query's threads (torch and BLAS held to the Localizer's)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from threadpoolctl import threadpool_info
+
+from i2p_rec_core.errors import ConfigError, ModelError
+from i2p_rec_core.localizer import Localizer, Query
+from i2p_rec_core.mapping import kitti_map_scans
+from i2p_rec_core.model import runtime
+from i2p_rec_core.model.checkpoint import load_describer
+from i2p_rec_core.model.ensemble import EnsembleDescriber, describer_windows
+from i2p_rec_core.model.runtime import OnnxNet, for_queries
+from i2p_rec_core.model.training_free import TrainingFreeDescriptor
+
+pytestmark = pytest.mark.usefixtures('one_torch_thread')
+
+
+@pytest.fixture(scope='module')
+def default():
+    return load_describer()
+
+
+@pytest.fixture(scope='module')
+def real_bevs(kitti_seq, default):
+    """float32 [6, 2, rows, cols]: six KITTI scans' BEVs in each of the default ensemble's two windows."""
+    scans = kitti_map_scans(kitti_seq, range(0, len(kitti_seq), 9), describer_windows(default))
+    return np.stack([s.bev for s in scans]).astype(np.float32)
+
+
+def test_onnxruntime_gives_the_torch_networks_answers(default, real_bevs):
+    """Each member, exported: the same descriptors (to float noise) and int8 local features (to one step, where a
+    product of ~1e-6 noise crosses a rounding boundary), the same identity, so maps built with torch fit."""
+    fast = for_queries(default, 'onnxruntime', parallel=False)
+    assert isinstance(fast, EnsembleDescriber) and all(isinstance(m, OnnxNet) for m in fast.members)
+    assert fast.identity() == default.identity()
+    d0, l0 = default.describe_local(real_bevs)
+    d1, l1 = fast.describe_local(real_bevs)
+    assert d1.shape == d0.shape == (6, default.dim) and d1.dtype == np.float32
+    assert np.abs(d1 - d0).max() < 1e-5
+    assert l1.dtype == np.int8 and l1.shape == l0.shape
+    assert np.abs(l1.astype(int) - l0).max() <= 1 and np.mean(l1 != l0) < 1e-3
+    member = fast.members[1]
+    assert np.abs(member.describe(real_bevs[:, 1]) - default.members[1].describe(real_bevs[:, 1])).max() < 1e-5
+
+
+def test_members_side_by_side_give_the_same_descriptors(default, real_bevs):
+    serial = for_queries(default, 'onnxruntime', parallel=False)
+    side = for_queries(default, 'onnxruntime', parallel=True)
+    assert side._pool is not None and serial._pool is None
+    np.testing.assert_array_equal(side.describe(real_bevs), serial.describe(real_bevs))
+    for a, b in zip(side.describe_local(real_bevs[:1]), serial.describe_local(real_bevs[:1])):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_runtime_choices_and_refusals(default, monkeypatch):
+    assert for_queries(default, 'torch') is default
+    tf = TrainingFreeDescriptor()
+    assert for_queries(tf, 'onnxruntime') is tf  # no network: nothing to export
+    with pytest.raises(ConfigError, match="describer runtime must be one of \\['auto', 'onnxruntime', 'torch'\\]"):
+        for_queries(default, 'tensorrt')
+    monkeypatch.setattr(runtime, 'runtime_available', lambda: False)
+    assert for_queries(default, 'auto') is default
+    with pytest.raises(ConfigError, match='needs the onnxruntime and onnx packages'):
+        for_queries(default, 'onnxruntime')
+
+
+def test_an_export_that_disagrees_with_torch_is_refused(default, monkeypatch):
+    """The probe check is what stands between a wrong export and wrong answers: with no tolerance at all the
+    float noise trips it, and the message names the network."""
+    monkeypatch.setattr(runtime, 'TOLERANCE', 0.0)
+    with pytest.raises(ModelError, match=f'describer {default.members[0].identity()["model_hash"][:12]}: '
+                                         'onnxruntime differs from torch by'):
+        OnnxNet(default.members[0])
+
+
+@pytest.fixture(scope='module')
+def default_map(kitti_dir, tmp_path_factory):
+    """The sample's every 4th scan, mapped by build-map with the default describer (stored local features)."""
+    from i2p_rec_core.jobs.cli import main
+
+    out = tmp_path_factory.mktemp('runtime') / 'map'
+    assert main(['build-map', '--kitti-root', str(kitti_dir), '--sequence', '04', '--frames', '::4',
+                 '--out', str(out)]) == 0
+    return out
+
+
+def test_the_localizer_runs_onnxruntime_and_answers_as_torch(kitti_seq, default_map):
+    """The Localizer's default runtime is onnxruntime, with BLAS held to its one thread; its answers on the
+    sample's stereo pairs are torch's, re-ranking and BEV check included."""
+    fast = Localizer.from_paths(default_map, top_k=5)
+    assert all(isinstance(m, OnnxNet) for m in fast.describer.members) and fast.reranks and fast.checks
+    assert {i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'} == {1}
+    slow = Localizer.from_paths(default_map, top_k=5, runtime='torch')
+    assert not any(isinstance(m, OnnxNet) for m in slow.describer.members)
+    cam = kitti_seq.calib.camera
+    for f in kitti_seq.frames[2::12]:
+        q = Query.stereo(*kitti_seq.read_pair(f), cam)
+        a, b = fast.localize(q), slow.localize(q)
+        assert [c.index for c in a.candidates] == [c.index for c in b.candidates]
+        np.testing.assert_allclose([c.distance for c in a.candidates], [c.distance for c in b.candidates],
+                                   atol=1e-5)
