@@ -52,6 +52,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from i2p_rec_core.calib import OPTICAL_TO_FLU, CameraMount
 from i2p_rec_core.errors import ConfigError, FrameRefused, I2PRecError
 from i2p_rec_core.model.base import has_local_features
+from i2p_rec_core.model.runtime import runtime_text
 from msg_tools import RclpyTypes, StampWatch, StereoSynchronizer, stamp_to_ns, static_transform
 from msg_tools.frame import FrameInput, OutputConfig, answer_frame, observe_frame
 from msg_tools.handoff import HandOff, HandOffConfig
@@ -233,7 +234,7 @@ class PlaceNode(Node):
         self.create_timer(p.diagnostics_period, self._publish_diagnostics)
         self.get_logger().info(
             f'ready: mode {p.mode}, map {p.map_dir} ({self._map_size()} places, {self._search_kind()} search), '
-            f'top_k {p.top_k}, {self._rerank_text(p)}, '
+            f'top_k {p.top_k}, {self._rerank_text(p)}, describer on {runtime_text(self.localizer.describer)}, '
             f'initialpose {p.initialpose_policy}, inputs '
             f'{", ".join(self.resolve_topic_name(i.topic) for i in self.inputs if i.role in ("left", "right"))}')
 

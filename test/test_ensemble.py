@@ -152,13 +152,14 @@ def test_a_map_and_its_queries_through_an_ensemble_of_two_windows(kitti_seq, tmp
     cam = kitti_seq.calib.camera
     depth = SgbmDepth().estimate(*kitti_seq.read_pair(f), cam)
     asked = []
-    describe = e.describe
-    e.describe = lambda bevs: asked.append(np.array(bevs)) or describe(bevs)
+    used = loc.describer  # the Localizer's (its networks run by onnxruntime)
+    describe = used.describe
+    used.describe = lambda bevs: asked.append(np.array(bevs)) or describe(bevs)
     loc.localize(Query.from_depth(depth, cam), 3)
     want = np.stack([bev_from_xy(*depth_window_xy(depth, cam, w), w) for w in describer_windows(e)])
     assert asked[-1].shape == (1, 2, 125, 125) and not np.array_equal(want[0], want[1])
     np.testing.assert_array_equal(asked[-1][0], want)
-    del e.describe
+    del used.describe
     with pytest.raises(ConfigError, match='ensemble of 2 windows'):
         loc.localize(Query.from_bev(r.bev))
     with pytest.raises(Exception, match='another describer'):

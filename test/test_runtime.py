@@ -13,7 +13,7 @@ from i2p_rec_core.mapping import kitti_map_scans
 from i2p_rec_core.model import runtime
 from i2p_rec_core.model.checkpoint import load_describer
 from i2p_rec_core.model.ensemble import EnsembleDescriber, describer_windows
-from i2p_rec_core.model.runtime import OnnxNet, for_queries
+from i2p_rec_core.model.runtime import OnnxNet, for_queries, runtime_text
 from i2p_rec_core.model.training_free import TrainingFreeDescriptor
 
 pytestmark = pytest.mark.usefixtures('one_torch_thread')
@@ -51,6 +51,8 @@ def test_members_side_by_side_give_the_same_descriptors(default, real_bevs):
     serial = for_queries(default, 'onnxruntime', parallel=False)
     side = for_queries(default, 'onnxruntime', parallel=True)
     assert side._pool is not None and serial._pool is None
+    assert runtime_text(side) == 'onnxruntime, 2 members side by side' and runtime_text(serial) == 'onnxruntime'
+    assert runtime_text(default) == 'torch' and runtime_text(TrainingFreeDescriptor()) == 'numpy'
     np.testing.assert_array_equal(side.describe(real_bevs), serial.describe(real_bevs))
     for a, b in zip(side.describe_local(real_bevs[:1]), serial.describe_local(real_bevs[:1])):
         np.testing.assert_array_equal(a, b)

@@ -26,7 +26,7 @@ import numpy as np
 from ..errors import ConfigError, ModelError
 from .base import Describer, check_bevs
 
-__all__ = ['RUNTIMES', 'OnnxNet', 'for_queries', 'runtime_available']
+__all__ = ['RUNTIMES', 'OnnxNet', 'for_queries', 'runtime_available', 'runtime_text']
 
 #: what runs a network's queries: ``auto`` = onnxruntime when it imports, else torch
 RUNTIMES: tuple[str, ...] = ('auto', 'onnxruntime', 'torch')
@@ -168,3 +168,15 @@ def for_queries(describer: Describer, runtime: str = 'auto', threads: int = 1, p
         pool = ThreadPoolExecutor(len(members), thread_name_prefix='describe') if parallel else None
         return EnsembleDescriber(members, describer.shares, pool=pool)
     return describer
+
+
+def runtime_text(describer: Describer) -> str:
+    """What runs a describer's queries, in words (a node's ready line): ``onnxruntime`` (``, N members side by
+    side``), ``torch``, or ``numpy`` (no network)."""
+    members = list(getattr(describer, 'members', None) or [describer])
+    if any(isinstance(m, OnnxNet) for m in members):
+        side = getattr(describer, '_pool', None) is not None
+        return f'onnxruntime, {len(members)} members side by side' if side else 'onnxruntime'
+    from .descriptor import DescriptorNet
+
+    return 'torch' if any(isinstance(m, DescriptorNet) for m in members) else 'numpy'
