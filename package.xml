@@ -18,8 +18,8 @@
   <exec_depend>nav_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>tf2_msgs</exec_depend>
-  <!-- Python packages with rosdep keys (torch, faiss-cpu, rosbags and rosbags-image have none: pip installs
-       them from setup.py's install_requires) -->
+  <!-- Python packages with rosdep keys (torch, faiss-cpu, rosbags, rosbags-image, onnx, onnxruntime and threadpoolctl
+       have none here: pip installs them from setup.py's install_requires) -->
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
