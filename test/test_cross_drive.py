@@ -300,7 +300,7 @@ def drives(tmp_path_factory):
     """A small town's drive (10), the start of its route driven again (11) and the route driven backwards in
     the other lane (12), 416x128 stereo: the KITTI root."""
     root = tmp_path_factory.mktemp('drives')
-    kw = dict(town_seed=0, image_size=(416, 128), blocks=(3, 3), progress=False)
+    kw = dict(town_seed=0, image_size=(416, 128), blocks=(3, 3), progress=False, workers=2)  # the same bytes as 1
     generate_sequence(root, '10', drive_seed=0, frames=300, **kw)
     generate_sequence(root, '11', drive_seed=1, route_seed=0, frames=60, **kw)
     generate_sequence(root, '12', drive_seed=2, route_seed=0, reverse=True, frames=300, **kw)
