@@ -3,6 +3,8 @@ and the query's threads (torch and BLAS held to the Localizer's)."""
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 from threadpoolctl import threadpool_info
@@ -70,13 +72,18 @@ def test_runtime_choices_and_refusals(default, monkeypatch):
         for_queries(default, 'onnxruntime')
 
 
-def test_an_export_that_disagrees_with_torch_is_refused(default, monkeypatch):
+def test_an_export_that_disagrees_with_torch_is_refused(default, monkeypatch, caplog):
     """The probe check is what stands between a wrong export and wrong answers: with no tolerance at all the
-    float noise trips it, and the message names the network."""
+    float noise trips it, and the message names the network. ``auto`` then runs the network in torch."""
     monkeypatch.setattr(runtime, 'TOLERANCE', 0.0)
     with pytest.raises(ModelError, match=f'describer {default.members[0].identity()["model_hash"][:12]}: '
                                          'onnxruntime differs from torch by'):
         OnnxNet(default.members[0])
+    with pytest.raises(ModelError, match='onnxruntime differs from torch'):
+        for_queries(default, 'onnxruntime')
+    with caplog.at_level(logging.WARNING, logger='i2p_rec_core.model.runtime'):
+        assert for_queries(default, 'auto') is default  # auto: the torch network answers, slower
+    assert 'onnxruntime differs from torch' in caplog.text and 'its queries run in torch' in caplog.text
 
 
 @pytest.fixture(scope='module')

@@ -12,12 +12,15 @@ torch network's, so a map built with torch answers queries described here and th
 are those at the time of the call: a network trained further needs a new call. An exported network is kept per
 process by its weights hash, so a second Localizer of the same model pays the ~2 s export once.
 
-Describers that are not DescriptorNets (the training-free one, PointNetVLAD) are returned as they are.
+Describers that are not DescriptorNets (the training-free one, PointNetVLAD) are returned as they are. With
+``auto``, a network that cannot be exported or fails the probe check is logged (a warning) and runs in torch;
+with ``onnxruntime`` that is a ModelError.
 """
 
 from __future__ import annotations
 
 import io
+import logging
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 
@@ -161,12 +164,18 @@ def for_queries(describer: Describer, runtime: str = 'auto', threads: int = 1, p
     from .descriptor import DescriptorNet
     from .ensemble import EnsembleDescriber
 
-    if isinstance(describer, DescriptorNet):
-        return OnnxNet(describer, threads)
-    if isinstance(describer, EnsembleDescriber):
-        members = [OnnxNet(m, threads) if isinstance(m, DescriptorNet) else m for m in describer.members]
-        pool = ThreadPoolExecutor(len(members), thread_name_prefix='describe') if parallel else None
-        return EnsembleDescriber(members, describer.shares, pool=pool)
+    try:
+        if isinstance(describer, DescriptorNet):
+            return OnnxNet(describer, threads)
+        if isinstance(describer, EnsembleDescriber):
+            members = [OnnxNet(m, threads) if isinstance(m, DescriptorNet) else m for m in describer.members]
+            pool = ThreadPoolExecutor(len(members), thread_name_prefix='describe') if parallel else None
+            return EnsembleDescriber(members, describer.shares, pool=pool)
+    except ModelError as err:
+        if runtime == 'onnxruntime':
+            raise
+        # auto: the network is still right in torch, only slower
+        logging.getLogger(__name__).warning('%s; its queries run in torch', err)
     return describer
 
 
