@@ -10,6 +10,7 @@
     depth_backend: ''                   # Depth back-end; '' = sgbm-fast in mode stereo, mono in mode mono.
     top_k: 10                           # Number of ranked candidates published per frame.
     index: map                          # How the map is searched: 'map' = through the map's persisted index when it has one (`i2p-rec map-index`: FAISS in the map, or a Milvus collection a fleet shares), else exact; 'exact' = every row; 'faiss' / 'milvus' = the persisted index of that backend (the node refuses to start without one).
+    describer_runtime: auto             # What runs the describer's networks: 'auto' = onnxruntime (the two networks of the default side by side; a query's descriptor in about a third of torch's time on 2 cores, the same answers) when it imports, else torch; 'onnxruntime' (refuse to start without it); 'torch'.
     check_k: 10                         # BEV check of the first check_k retrieved scans; 0 = off.
     check_radius: 5.0                   # BEV check radius [m]: how far the check may move the answer.
     rerank_k: 10                        # Re-ranking by local-feature matches before the BEV check: the top-1 becomes the one of the first rerank_k retrieved scans whose local features have the most mutual nearest neighbours with the query's that agree on one shift, when it leads by rerank_lead; 0 = off.

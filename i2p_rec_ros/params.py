@@ -69,6 +69,11 @@ PARAMETERS: dict[str, Param] = {
                    "has one (`i2p-rec map-index`: FAISS in the map, or a Milvus collection a fleet shares), else "
                    "exact; 'exact' = every row; 'faiss' / 'milvus' = the persisted index of that backend (the "
                    "node refuses to start without one).", ('map', 'exact', 'faiss', 'milvus')),
+    'describer_runtime': Param('auto', 'string', "What runs the describer's networks: 'auto' = onnxruntime (the "
+                               "two networks of the default side by side; a query's descriptor in about a third of "
+                               "torch's time on 2 cores, the same answers) when it imports, else torch; "
+                               "'onnxruntime' (refuse to start without it); 'torch'.",
+                               ('auto', 'onnxruntime', 'torch')),
     'check_k': Param(10, 'integer', 'BEV check of the first check_k retrieved scans; 0 = off. Those within '
                      'check_radius of the top-1 are re-ranked by full-resolution BEV similarity (maps built with '
                      'BEVs, the default of `build-map`).', (0, 1000)),
@@ -152,6 +157,7 @@ class NodeParams:
     depth_backend: str
     top_k: int
     index: str
+    describer_runtime: str
     check_k: int
     check_radius: float
     rerank_k: int
@@ -184,7 +190,7 @@ class NodeParams:
         if self.mode not in ('stereo', 'mono'):
             msg = f"parameter mode must be 'stereo' or 'mono', got {self.mode!r}"
             raise ConfigError(msg)
-        for name in ('qos', 'image_transport', 'initialpose_policy'):
+        for name in ('qos', 'image_transport', 'initialpose_policy', 'describer_runtime'):
             choices = PARAMETERS[name].choices
             if getattr(self, name) not in choices:
                 msg = f'parameter {name} must be one of {", ".join(map(repr, choices))}, got {getattr(self, name)!r}'

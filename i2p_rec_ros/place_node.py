@@ -270,7 +270,8 @@ class PlaceNode(Node):
         mount = None if p.camera_mount.strip() in ('', 'tf') else CameraMount.parse(p.camera_mount)
         return Localizer.from_paths(p.map_dir, p.model_path or None, depth=depth if stereo else None,
                                     mono_depth=None if stereo else depth, top_k=p.top_k, verify=check,
-                                    sequence=sequence, gate=gate, mount=mount, index=p.index)
+                                    sequence=sequence, gate=gate, mount=mount, index=p.index,
+                                    runtime=p.describer_runtime)
 
     def _search_kind(self) -> str:
         index = getattr(self.localizer, 'index', None)

@@ -112,3 +112,23 @@ def test_the_localizer_runs_onnxruntime_and_answers_as_torch(kitti_seq, default_
         assert [c.index for c in a.candidates] == [c.index for c in b.candidates]
         np.testing.assert_allclose([c.distance for c in a.candidates], [c.distance for c in b.candidates],
                                    atol=1e-5)
+
+
+def test_the_commands_take_the_runtime(kitti_dir, default_map, tmp_path, capsys):
+    """localize / evaluate / replay --describer-runtime: torch answers a frame as the default (onnxruntime) does;
+    a runtime that does not exist is a usage error (exit 2)."""
+    import json
+
+    from i2p_rec_core.jobs.cli import main
+
+    answers = {}
+    for rt in ('auto', 'torch'):
+        out = tmp_path / f'{rt}.json'
+        assert main(['localize', '--map', str(default_map), '--kitti-root', str(kitti_dir), '--frame', '9',
+                     '--describer-runtime', rt, '--json', str(out)]) == 0
+        answers[rt] = [c['index'] for c in json.loads(out.read_text())['candidates']]
+    assert answers['auto'] == answers['torch'] and len(answers['auto']) == 10
+    for command in ('localize', 'evaluate', 'replay'):
+        with pytest.raises(SystemExit) as e:
+            main([command, '--describer-runtime', 'tensorrt'])
+        assert e.value.code == 2 and "invalid choice: 'tensorrt'" in capsys.readouterr().err

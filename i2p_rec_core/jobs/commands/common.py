@@ -77,6 +77,13 @@ def add_index_argument(parser: argparse.ArgumentParser) -> None:
                              'default: %(default)s)')
 
 
+def add_runtime_argument(parser: argparse.ArgumentParser) -> None:
+    """--describer-runtime auto|onnxruntime|torch: what runs the describer's networks (the Localizer's ``runtime``)."""
+    parser.add_argument('--describer-runtime', default='auto', choices=('auto', 'onnxruntime', 'torch'),
+                        help="what runs the describer's networks for the queries: auto = onnxruntime when it "
+                             "imports (the same answers, faster), else torch (default: %(default)s)")
+
+
 def add_gate_arguments(parser: argparse.ArgumentParser) -> None:
     """--min-bev-cells: the refusal of frames that carry no place (i2p_rec_core.localizer.FrameGate)."""
     from ...localizer import DEFAULT_MIN_BEV_CELLS

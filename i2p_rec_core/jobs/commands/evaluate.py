@@ -11,6 +11,7 @@ from .common import (
     add_index_argument,
     add_kitti_arguments,
     add_odometry_noise_argument,
+    add_runtime_argument,
 )
 
 HELP = 'evaluate place recognition: image queries of a sequence against a map (recall@N, plots)'
@@ -87,6 +88,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         '(calib.txt T_base_cam0): no gravity alignment of the BEVs')
     add_check_arguments(p)
     add_index_argument(p)
+    add_runtime_argument(p)
     add_gate_arguments(p)
 
 
@@ -147,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
     loc = Localizer.from_paths(args.map, args.model, index=args.index, depth=None if mono else estimator,
                                mono_depth=estimator if mono else None, verify=check,
                                sequence=SequenceConfig(length=args.sequence_length), gate=gate_config(args),
-                               mount=mount)
+                               mount=mount, runtime=args.describer_runtime)
     db = loc.database
     calib = seq.calib
     camera = calib.camera.with_mount(mount)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import add_check_arguments, add_gate_arguments, add_index_argument
+from .common import add_check_arguments, add_gate_arguments, add_index_argument, add_runtime_argument
 
 HELP = 'localize one stereo pair (or, with --mode mono, one image) on a map: top-K map poses as JSON'
 DESCRIPTION = """\
@@ -47,6 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--json', default='-', help='output path, or - for stdout (default: %(default)s)')
     add_check_arguments(p)
     add_index_argument(p)
+    add_runtime_argument(p)
     add_gate_arguments(p)
 
 
@@ -84,11 +85,13 @@ def run(args: argparse.Namespace) -> int:
     # A calib.txt that declares the rig's mount (T_base_cam0): gravity-aligned BEV, the robot's base_link pose.
     if mono:
         localizer = Localizer.from_paths(args.map, args.model, index=args.index, mono_depth=args.depth or 'mono',
-                                         top_k=args.top_k, verify=check, gate=gate, mount=mount)
+                                         top_k=args.top_k, verify=check, gate=gate, mount=mount,
+                                         runtime=args.describer_runtime)
         result = localizer.localize(Query.mono(left, camera))
     else:
         localizer = Localizer.from_paths(args.map, args.model, index=args.index, depth=args.depth or 'sgbm',
-                                         top_k=args.top_k, verify=check, gate=gate, mount=mount)
+                                         top_k=args.top_k, verify=check, gate=gate, mount=mount,
+                                         runtime=args.describer_runtime)
         result = localizer.localize(Query.stereo(left, right, camera))
     write_json(result.to_dict(), args.json)
     if str(args.json) != '-':
