@@ -243,6 +243,11 @@ def limit_query_threads(threads: int) -> None:
         from threadpoolctl import threadpool_limits
     except ImportError:  # a ROS install without it: BLAS keeps its threads
         return
+    # One product on BLAS's own threads first: an OpenBLAS held to one thread before its threads ever ran does
+    # its products ~2.5x slower for the life of the process (the re-ranking's 10 x 256 x 256 similarities: 15.6 ms
+    # cold, 6.2 ms after this; the node's check stage 15-17 ms before it was added).
+    warm = np.ones((256, 256), dtype=np.float32)
+    warm @ warm
     threadpool_limits(threads, user_api='blas')
 
 
