@@ -4,7 +4,7 @@ A query describes one BEV per member window. In torch each operator returns to P
 does ~40 ms of work per member and a second thread cannot take the other member (the GIL). :func:`for_queries`
 exports each :class:`~.descriptor.DescriptorNet` (an ensemble's members too) to ONNX in memory and runs it with
 onnxruntime, which runs the whole network in one call with the GIL released: about 0.7x the time on one core
-(``bench/bench_query.py``), and an ensemble's members side by side on two (``parallel``).
+(``bench/bench_runtime.py``), and an ensemble's members side by side on two (``parallel``).
 
 The answers are the network's: on load each exported network describes a fixed probe BEV and must agree with torch
 to 1e-4 (float noise is ~1e-6), or it is a ModelError naming the network. The identity (``model_hash``) is the
