@@ -21,6 +21,7 @@ from typing import NamedTuple
 
 from i2p_rec_core.errors import ConfigError
 from i2p_rec_core.localizer import DEFAULT_MIN_BEV_CELLS
+from i2p_rec_core.model.runtime import RUNTIMES
 from msg_tools.handoff import DEFAULT_CONSISTENCY_RADIUS_M, DEFAULT_MIN_CONFIDENCE
 
 __all__ = ['PARAMETERS', 'NodeParams', 'Param', 'declaration_errors', 'parameters_table', 'parameters_yaml', 'usage']
@@ -73,7 +74,7 @@ PARAMETERS: dict[str, Param] = {
                                "two networks of the default side by side; a query's descriptor in about a third of "
                                "torch's time on 2 cores, the same answers) when it imports, else torch; "
                                "'onnxruntime' (refuse to start without it); 'torch'.",
-                               ('auto', 'onnxruntime', 'torch')),
+                               RUNTIMES),
     'check_k': Param(10, 'integer', 'BEV check of the first check_k retrieved scans; 0 = off. Those within '
                      'check_radius of the top-1 are re-ranked by full-resolution BEV similarity (maps built with '
                      'BEVs, the default of `build-map`).', (0, 1000)),

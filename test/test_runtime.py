@@ -4,10 +4,11 @@ and the query's threads (torch and BLAS held to the Localizer's)."""
 from __future__ import annotations
 
 import logging
+import threading
 
 import numpy as np
 import pytest
-from threadpoolctl import threadpool_info
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from i2p_rec_core.errors import ConfigError, ModelError
 from i2p_rec_core.localizer import Localizer, Query
@@ -53,6 +54,12 @@ def test_members_side_by_side_give_the_same_descriptors(default, real_bevs):
     serial = for_queries(default, 'onnxruntime', parallel=False)
     side = for_queries(default, 'onnxruntime', parallel=True)
     assert side._pool is not None and serial._pool is None
+    ran_on = []  # the second member must run on the pool's thread, not this one
+    second = side.members[1].describe
+    side.members[1].describe = lambda b: ran_on.append(threading.current_thread().name) or second(b)
+    side.describe(real_bevs[:1])
+    assert len(ran_on) == 1 and ran_on[0].startswith('describe') and ran_on[0] != threading.current_thread().name
+    del side.members[1].describe
     assert runtime_text(side) == 'onnxruntime, 2 members side by side' and runtime_text(serial) == 'onnxruntime'
     assert runtime_text(default) == 'torch' and runtime_text(TrainingFreeDescriptor()) == 'numpy'
     np.testing.assert_array_equal(side.describe(real_bevs), serial.describe(real_bevs))
@@ -100,6 +107,8 @@ def default_map(kitti_dir, tmp_path_factory):
 def test_the_localizer_runs_onnxruntime_and_answers_as_torch(kitti_seq, default_map):
     """The Localizer's default runtime is onnxruntime, with BLAS held to its one thread; its answers on the
     sample's stereo pairs are torch's, re-ranking and BEV check included."""
+    threadpool_limits(2, user_api='blas')  # as a process would start: the Localizer must hold BLAS to its one thread
+    assert {i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'} == {2}
     fast = Localizer.from_paths(default_map, top_k=5)
     assert all(isinstance(m, OnnxNet) for m in fast.describer.members) and fast.reranks and fast.checks
     assert {i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'} == {1}

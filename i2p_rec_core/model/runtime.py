@@ -101,7 +101,6 @@ class OnnxNet:
         from .descriptor import quantize_local
 
         self._quantize = lambda f: quantize_local(torch.from_numpy(f))
-        self.net = net
         self.config = net.config
         self.bev_config = net.bev_config
         self.dim = net.dim

@@ -79,7 +79,9 @@ def add_index_argument(parser: argparse.ArgumentParser) -> None:
 
 def add_runtime_argument(parser: argparse.ArgumentParser) -> None:
     """--describer-runtime auto|onnxruntime|torch: what runs the describer's networks (the Localizer's ``runtime``)."""
-    parser.add_argument('--describer-runtime', default='auto', choices=('auto', 'onnxruntime', 'torch'),
+    from ...model.runtime import RUNTIMES
+
+    parser.add_argument('--describer-runtime', default='auto', choices=RUNTIMES,
                         help="what runs the describer's networks for the queries: auto = onnxruntime when it "
                              "imports (the same answers, faster), else torch (default: %(default)s)")
 
