@@ -495,7 +495,8 @@ def test_flood_at_30hz_keeps_latency_flat_and_reports_drops(session_factory, kit
     msgs = decoded_frames(bag_frames(kitti_bag, 6))
     # Full-resolution SGBM (~110 ms a frame) keeps the node slower than the 30 Hz input even on a quiet
     # machine, so it really is a flood; the default sgbm-fast may keep up with it.
-    s = session_factory(85, map_dir=kitti_map, diagnostics_period=0.25, depth_backend='sgbm')
+    backlog = 4  # the default, named: the bounds below follow from it
+    s = session_factory(85, map_dir=kitti_map, diagnostics_period=0.25, depth_backend='sgbm', frame_backlog=backlog)
     cands, _, _, _, diags = _outputs(s.client)
     pubs = stereo_publishers(s.client)
     assert s.node.wait_log(r'\bready\b', 60), s.node.log()
@@ -517,7 +518,7 @@ def test_flood_at_30hz_keeps_latency_flat_and_reports_drops(session_factory, kit
     while time.monotonic() - t0 < seconds:
         time.sleep(max(0.0, t0 + len(sent) / rate - time.monotonic()))
         sent.append(publish(len(sent) + 1))
-    t_end = time.monotonic()
+    t_end, t_end_wall = time.monotonic(), time.time()
     values = _settled(s.client, diags, len(sent) + 1, 30)
     s.client.wait_for(lambda: len(cands) >= int(values.get('frames answered', 0)), 10)
     time.sleep(0.5)
@@ -539,13 +540,21 @@ def test_flood_at_30hz_keeps_latency_flat_and_reports_drops(session_factory, kit
     # Answers keep pace with the node's own processing rate (never idle while frames wait).
     out_rate = answered / (t_end - t0)
     assert out_rate >= 0.7 * 1000.0 / per_frame_ms, (out_rate, per_frame_ms)
-    # No backlog: latency does not grow across the flood and stays within a couple of frame times.
-    third = max(1, len(lat) // 3)
-    first, last = np.median(lat[:third]), np.median(lat[-third:])
+    # No growing backlog. While the flood lasts, the frame taken next is the oldest of the last `backlog`
+    # arrivals (older ones are pushed out), so latency is flat: about one processing time plus transport.
+    # When it ends, the frames left waiting are answered in order, the last after up to backlog + 1 processing
+    # times (the node's documented bound, frame_backlog), and no more than those frames come after the end.
+    during = np.array([c.t <= t_end_wall for c in flood])
+    lat_during, lat_after = lat[during], lat[~during]
+    third = max(1, len(lat_during) // 3)
+    first, last = np.median(lat_during[:third]), np.median(lat_during[-third:])
     assert last <= 1.5 * first + 0.1, (first, last)
-    assert lat.max() <= 3.0 * per_frame_ms / 1000.0 + 0.2, (lat.max(), per_frame_ms)
+    assert lat_during.max() <= 3.0 * per_frame_ms / 1000.0 + 0.2, (lat_during.max(), per_frame_ms)
+    # + 1: the frame in flight at the end, + 1: an answer already sent but not yet received by then
+    assert len(lat_after) <= backlog + 2, (len(lat_after), backlog)
+    assert lat.max() <= (backlog + 1) * per_frame_ms / 1000.0 + 0.2, (lat.max(), per_frame_ms)
     assert rss_after - rss_before < 100.0, (rss_before, rss_after)
     print(f'\nflood {achieved:.1f} Hz x {t_end - t0:.1f} s: {answered} answered ({out_rate:.1f} Hz), '
           f'{dropped} dropped; stamp->candidates latency median {np.median(lat) * 1e3:.0f} ms '
-          f'(first third {first * 1e3:.0f}, last third {last * 1e3:.0f}, max {lat.max() * 1e3:.0f}); '
-          f'per frame {per_frame_ms:.0f} ms; RSS {rss_before:.0f} -> {rss_after:.0f} MB')
+          f'(flood first third {first * 1e3:.0f}, last third {last * 1e3:.0f}; {len(lat_after)} answered after it, '
+          f'max {lat.max() * 1e3:.0f}); per frame {per_frame_ms:.0f} ms; RSS {rss_before:.0f} -> {rss_after:.0f} MB')
