@@ -73,7 +73,9 @@ PARAMETERS: dict[str, Param] = {
     'describer_runtime': Param('auto', 'string', "What runs the describer's networks: 'auto' = onnxruntime (the "
                                "two networks of the default side by side; a query's descriptor in about a third of "
                                "torch's time on 2 cores, the same answers) when it imports, else torch; "
-                               "'onnxruntime' (refuse to start without it); 'torch'.",
+                               "'onnxruntime' (refuse to start without it); 'torch'. The networks' ONNX "
+                               "exports are kept in $I2P_REC_CACHE_DIR/onnx (default ~/.cache/i2p_rec/onnx): "
+                               "a restart loads them instead of exporting again (~2.6 s).",
                                RUNTIMES),
     'check_k': Param(10, 'integer', 'BEV check of the first check_k retrieved scans; 0 = off. Those within '
                      'check_radius of the top-1 are re-ranked by full-resolution BEV similarity (maps built with '

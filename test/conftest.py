@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -10,6 +12,13 @@ import pytest
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', '77')
+# The suite's own cache (exported networks, i2p_rec_core.model.runtime), shared by its processes, not the user's.
+_CACHE = tempfile.mkdtemp(prefix='i2p_rec_test_cache_')
+os.environ['I2P_REC_CACHE_DIR'] = _CACHE
+
+
+def pytest_sessionfinish(session, exitstatus):
+    shutil.rmtree(_CACHE, ignore_errors=True)
 
 REPO = Path(__file__).resolve().parent.parent
 

@@ -93,6 +93,54 @@ def test_an_export_that_disagrees_with_torch_is_refused(default, monkeypatch, ca
     assert 'onnxruntime differs from torch' in caplog.text and 'its queries run in torch' in caplog.text
 
 
+def test_exports_are_kept_between_processes_and_a_bad_file_is_replaced(default, real_bevs, tmp_path, monkeypatch,
+                                                                      caplog):
+    """The on-disk cache: a process that finds a network's export there loads it without exporting (here: an
+    exporter that would fail); a truncated file, or another network's, fails to load or the probe check and is
+    exported again and replaced, with a warning naming it; 'off' keeps nothing; an unwritable cache only costs
+    the next process its export."""
+    member, other = default.members
+    monkeypatch.setenv('I2P_REC_CACHE_DIR', str(tmp_path / 'cache'))
+    monkeypatch.setattr(runtime, '_EXPORTED', {})  # a new process
+    assert runtime.export_cache_dir() == tmp_path / 'cache' / 'onnx'
+    OnnxNet(member)
+    files = sorted((tmp_path / 'cache' / 'onnx').glob('*.onnx'))
+    assert len(files) == 1
+    good = files[0].read_bytes()
+
+    def no_export(net):
+        raise AssertionError('exported although the cache had it')
+
+    monkeypatch.setattr(runtime, '_EXPORTED', {})
+    with monkeypatch.context() as m:
+        m.setattr(runtime, '_export', no_export)
+        cached = OnnxNet(member)
+    want = member.describe(real_bevs[:, 0])
+    assert np.abs(cached.describe(real_bevs[:, 0]) - want).max() < 1e-5
+    # A half-written file, then another network's export under this one's name: exported again, replaced.
+    OnnxNet(other)
+    other_file = next(f for f in (tmp_path / 'cache' / 'onnx').glob('*.onnx') if f != files[0])
+    for bad, why in ((good[:len(good) // 2], 'unusable'), (other_file.read_bytes(), 'differs from torch')):
+        files[0].write_bytes(bad)
+        monkeypatch.setattr(runtime, '_EXPORTED', {})
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger='i2p_rec_core.model.runtime'):
+            again = OnnxNet(member)
+        assert f'cached ONNX export {files[0]} is unusable' in caplog.text and why in caplog.text, caplog.text
+        assert files[0].read_bytes() == good
+        assert np.abs(again.describe(real_bevs[:, 0]) - want).max() < 1e-5
+    # off: nothing written; a cache directory that cannot be made (a file in its way): answers all the same
+    for value, where in (('off', tmp_path / 'off'), (str(tmp_path / 'a_file'), tmp_path / 'a_file')):
+        monkeypatch.setenv('I2P_REC_CACHE_DIR', value)
+        monkeypatch.setattr(runtime, '_EXPORTED', {})
+        if value != 'off':
+            where.write_text('not a directory')
+        else:
+            assert runtime.export_cache_dir() is None
+        assert np.abs(OnnxNet(member).describe(real_bevs[:, 0]) - want).max() < 1e-5
+        assert not (tmp_path / 'off').exists() and (value == 'off' or where.is_file())
+
+
 @pytest.fixture(scope='module')
 def default_map(kitti_dir, tmp_path_factory):
     """The sample's every 4th scan, mapped by build-map with the default describer (stored local features)."""

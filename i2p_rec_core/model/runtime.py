@@ -9,8 +9,14 @@ onnxruntime, which runs the whole network in one call with the GIL released: abo
 The answers are the network's: on load each exported network describes a fixed probe BEV and must agree with torch
 to 1e-4 (float noise is ~1e-6), or it is a ModelError naming the network. The identity (``model_hash``) is the
 torch network's, so a map built with torch answers queries described here and the other way round. The weights
-are those at the time of the call: a network trained further needs a new call. An exported network is kept per
-process by its weights hash, so a second Localizer of the same model pays the ~2 s export once.
+are those at the time of the call: a network trained further needs a new call.
+
+An export takes ~2.6 s on one core (most of it importing the exporter's ``onnx``), so exported networks are kept:
+per process, and on disk between processes (a node's restart, each CLI run) in the cache directory,
+``$I2P_REC_CACHE_DIR/onnx`` (else ``$XDG_CACHE_HOME/i2p_rec/onnx``, else ``~/.cache/i2p_rec/onnx``;
+``I2P_REC_CACHE_DIR=off`` keeps none). A file there is named by the weights hash, the BEV size and the torch
+version, written atomically, and passes the same probe check as a fresh export; one that does not load or does
+not pass is exported again and replaced (with a warning naming it). A cache that cannot be written is skipped.
 
 Describers that are not DescriptorNets (the training-free one, PointNetVLAD) are returned as they are. With
 ``auto``, a network that cannot be exported or fails the probe check is logged (a warning) and runs in torch;
@@ -19,17 +25,23 @@ with ``onnxruntime`` that is a ModelError.
 
 from __future__ import annotations
 
+import hashlib
+import importlib.util
 import io
+import json
 import logging
+import os
 import warnings
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
 from ..errors import ConfigError, ModelError
+from ..io import atomic_write_bytes
 from .base import Describer, check_bevs
 
-__all__ = ['RUNTIMES', 'OnnxNet', 'for_queries', 'runtime_available', 'runtime_text']
+__all__ = ['RUNTIMES', 'OnnxNet', 'export_cache_dir', 'for_queries', 'runtime_available', 'runtime_text']
 
 #: what runs a network's queries: ``auto`` = onnxruntime when it imports, else torch
 RUNTIMES: tuple[str, ...] = ('auto', 'onnxruntime', 'torch')
@@ -37,17 +49,59 @@ RUNTIMES: tuple[str, ...] = ('auto', 'onnxruntime', 'torch')
 #: largest difference from torch allowed on the probe BEV (descriptor entries; float noise is ~1e-6)
 TOLERANCE = 1e-4
 
-_EXPORTED: dict[str, bytes] = {}  # weights hash -> ONNX model, per process
+#: what an exported file is: bump when _export writes another graph for the same weights
+EXPORT_FORMAT = 1
+
+_EXPORTED: dict[str, bytes] = {}  # export key -> ONNX model, per process
+
+_log = logging.getLogger(__name__)
 
 
 def runtime_available() -> bool:
-    """Whether onnxruntime and onnx (the exporter needs it) import here."""
+    """Whether onnxruntime imports here and onnx (the exporter needs it) is installed (found, not imported: the
+    import takes ~1.7 s and a cached export does without it)."""
     try:
-        import onnx  # noqa: F401
         import onnxruntime  # noqa: F401
     except ImportError:
         return False
-    return True
+    return importlib.util.find_spec('onnx') is not None
+
+
+def export_cache_dir() -> Path | None:
+    """Where exported networks are kept between processes (see the module); None: nowhere."""
+    root = os.environ.get('I2P_REC_CACHE_DIR')
+    if root is not None:
+        return None if root.strip().lower() in ('', 'off') else Path(root) / 'onnx'
+    xdg = os.environ.get('XDG_CACHE_HOME')
+    return (Path(xdg) if xdg else Path.home() / '.cache') / 'i2p_rec' / 'onnx'
+
+
+def _export_key(identity: dict, bev_shape: tuple[int, int]) -> str:
+    """What an exported graph depends on: the weights, the BEV size, the exporter (torch's version) and ours."""
+    import torch
+
+    parts = {'model_hash': identity['model_hash'], 'bev': list(bev_shape), 'torch': torch.__version__,
+             'format': EXPORT_FORMAT}
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:32]
+
+
+def _read_cached(path: Path | None) -> bytes | None:
+    if path is None or not path.is_file():
+        return None
+    try:
+        return path.read_bytes()
+    except OSError as err:
+        _log.warning('cannot read the cached ONNX export %s (%s); exporting again', path, err)
+        return None
+
+
+def _write_cached(path: Path | None, data: bytes) -> None:
+    if path is None:
+        return
+    try:
+        atomic_write_bytes(path, data)
+    except OSError as err:  # a read-only home, a full disk: the next process exports again
+        _log.info('cannot keep the ONNX export in %s (%s)', path.parent, err)
 
 
 def _probe(bev_shape: tuple[int, int], batch: int = 2) -> np.ndarray:
@@ -106,24 +160,48 @@ class OnnxNet:
         self.dim = net.dim
         self._identity = net.identity()
         name = f'describer {self._identity["model_hash"][:12]}'
-        key = self._identity['model_hash']
-        if key not in _EXPORTED:
-            try:
-                _EXPORTED[key] = _export(net)
-            except Exception as err:  # the exporter raises many kinds; one clear line
-                msg = f'{name}: cannot export it to ONNX for onnxruntime ({type(err).__name__}: {err}); ' \
-                      'run it with the torch runtime'
-                raise ModelError(msg) from err
+        key = _export_key(self._identity, self.bev_config.shape)
+        cache = export_cache_dir()
+        path = None if cache is None else cache / f'{key}.onnx'
         so = ort.SessionOptions()
         so.intra_op_num_threads = max(1, int(threads))
         so.inter_op_num_threads = 1
         # no busy-waiting between runs: another thread (depth, DDS) needs the core
         so.add_session_config_entry('session.intra_op.allow_spinning', '0')
-        self._session = ort.InferenceSession(_EXPORTED[key], so, providers=['CPUExecutionProvider'])
         probe = _probe(self.bev_config.shape)
         want = net.describe(probe[:, 0])
+        data = _EXPORTED.get(key)
+        if data is None:
+            data = _read_cached(path)
+            if data is not None:
+                try:
+                    self._load(data, so, probe, want, name)
+                except Exception as err:  # ours: a half-copied or stale file is exported again
+                    _log.warning('cached ONNX export %s is unusable (%s); exporting again', path, err)
+                    data = None
+                else:
+                    _EXPORTED[key] = data
+                    return
+        fresh = data is None
+        if fresh:
+            try:
+                data = _export(net)
+            except Exception as err:  # the exporter raises many kinds; one clear line
+                msg = f'{name}: cannot export it to ONNX for onnxruntime ({type(err).__name__}: {err}); ' \
+                      'run it with the torch runtime'
+                raise ModelError(msg) from err
+        self._load(data, so, probe, want, name)
+        _EXPORTED[key] = data
+        if fresh:
+            _write_cached(path, data)
+
+    def _load(self, data: bytes, so, probe: np.ndarray, want: np.ndarray, name: str) -> None:
+        """A session of ``data`` that describes ``probe`` as torch did (``want``), or a ModelError."""
+        import onnxruntime as ort
+
+        self._session = ort.InferenceSession(data, so, providers=['CPUExecutionProvider'])
         got = self._run(probe)[0]
-        diff = float(np.abs(got - want).max())
+        diff = float(np.abs(got - want).max()) if got.shape == want.shape else float('inf')
         if not diff <= TOLERANCE:
             msg = f'{name}: onnxruntime differs from torch by {diff:.2e} on the probe BEV (> {TOLERANCE:g})'
             raise ModelError(msg)
