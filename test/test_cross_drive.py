@@ -377,6 +377,31 @@ def test_paper_table_cross_drive_block(drives, tmp_path):
     assert f'| training-free [views {DEFAULT_VIEWS}] | oracle |' in text
 
 
+def test_paper_table_describes_each_row_once():
+    """The view sets of an evaluation set share its queries and its maps' unturned views: paper-table describes
+    each distinct row once (by its bytes) and gives every call the rows' descriptors in its order."""
+    from i2p_rec_core.jobs.commands.paper_table import _Described
+
+    tf = TrainingFreeDescriptor()
+    seen: list[int] = []
+
+    class Counted:  # the training-free describer, counting the rows it is asked for
+        def describe(self, bevs):
+            seen.append(len(bevs))
+            return tf.describe(bevs)
+
+    rng = np.random.default_rng(0)
+    a, b, c = (rng.random((2, *tf.bev_config.shape)).astype(np.float32) for _ in range(3))
+    memo, model = _Described(), Counted()
+    d1, none = memo(model, 'bev', np.concatenate([a, b, a]), False)
+    d2, _ = memo(model, 'bev', np.concatenate([c, a]), False)
+    assert seen == [4, 2] and none is None  # a's rows once, then only c's
+    np.testing.assert_array_equal(d1, tf.describe(np.concatenate([a, b, a])))
+    np.testing.assert_array_equal(d2, tf.describe(np.concatenate([c, a])))
+    memo(Counted(), 'bev', a, False)  # another model: its own rows
+    assert seen == [4, 2, 2]
+
+
 # ------------------------------------------------------------------------------ training against the views
 
 

@@ -67,6 +67,38 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_check_arguments(p)
 
 
+class _Described:
+    """The descriptors (and local features) of the rows one evaluation set has described so far, by each row's
+    bytes: the view sets of a set share their queries and their maps' unturned views, so each such row is
+    described once, not once per view set. Kept for one evaluation set and depth at a time (its memory)."""
+
+    def __init__(self) -> None:
+        self._rows: dict[tuple, tuple] = {}
+
+    def __call__(self, model, rep: str, data, local: bool):
+        """(descriptors [N, dim], local features [N, ...] or None) of ``data``'s rows, as ``model`` gives them."""
+        import hashlib
+
+        import numpy as np
+
+        keys = [(id(model), rep, local, hashlib.blake2b(np.ascontiguousarray(row).tobytes(), digest_size=16)
+                 .digest()) for row in data]
+        todo = list({k: i for i, k in enumerate(keys) if k not in self._rows}.values())
+        if todo:
+            part = data[np.asarray(todo)]
+            if local:
+                desc, feats = model.describe_local(part)
+            elif rep == 'bev':
+                desc, feats = model.describe(part), None
+            else:
+                desc, feats = model.describe_points(part), None
+            for j, i in enumerate(todo):
+                self._rows[keys[i]] = (desc[j], None if feats is None else feats[j])
+        got = [self._rows[k] for k in keys]
+        desc = np.stack([g[0] for g in got])
+        return desc, (np.stack([g[1] for g in got]) if local else None)
+
+
 def _label(spec, query=None) -> str:
     name = f'{spec.root.name}/{spec.sequence}' + (f'[{spec.frames}]' if spec.frames else '')
     if query is not None:
@@ -130,13 +162,11 @@ def run(args: argparse.Namespace) -> int:
         methods.append(('Points (PointNetVLAD)', 'points', load_pointnetvlad(args.points_model)[0]))
     methods.append(('training-free', 'bev', TrainingFreeDescriptor()))
 
-    def describe(model, rep: str, data: np.ndarray) -> np.ndarray:
-        return model.describe(data) if rep == 'bev' else model.describe_points(data)
-
     results: dict = {}
     costs: dict = {}  # view set -> label -> {map_rows, rows_per_scan, search_ms, check_ms} (the I2P method)
     for label, protocol, map_spec, query_spec in sets:
         for depth in args.depth:
+            described = _Described()
             map_fs = load_frame_set(map_spec, depth, cache_dir=args.cache_dir)
             q_fs = map_fs if query_spec is None else load_frame_set(query_spec, depth, cache_dir=args.cache_dir)
             q_poses = q_fs.poses
@@ -182,11 +212,8 @@ def run(args: argparse.Namespace) -> int:
                         m_data, q_data = mv.lidar(rep), q_fs.anchors(rep)
                     # A network's local features come from the descriptors' own pass, as in build-map.
                     local = rep == 'bev' and check.rerank_k > 1 and has_local_features(model)
-                    if local:
-                        m_desc, m_local = model.describe_local(m_data)
-                        q_desc, q_local = model.describe_local(q_data)
-                    else:
-                        m_desc, q_desc = describe(model, rep, m_data), describe(model, rep, q_data)
+                    m_desc, m_local = described(model, rep, m_data, local)
+                    q_desc, q_local = described(model, rep, q_data, local)
                     t0 = time.perf_counter()
                     ranked = retrieve(q_desc, m_desc, 25, cand)
                     t1 = time.perf_counter()
