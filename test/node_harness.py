@@ -347,24 +347,33 @@ def run_cli(args: list[str], timeout: float = 300.0) -> subprocess.CompletedProc
     return proc
 
 
-def publish_bag_process(bag: Path, domain_id: int, *, reliability: str = 'reliable', rate_hz: float = 5.0,
-                        frames: int = 10, profile: bool = False, stamp_offset_s: float = 0.0,
-                        timeout: float = 120.0) -> dict:
-    """Publish a bag's stereo frames from a process of its own (test/publish_bag.py), with default QoS of the
-    given reliability and, unless ``profile``, no Fast DDS profile: a camera driver the node did not configure.
-    Gives its report: ``{'matched': bool, 'sent': [stamp_ns, ...]}``."""
-    import json
-
+def start_bag_publisher(bag: Path, domain_id: int, *, reliability: str = 'reliable', rate_hz: float = 5.0,
+                        frames: int = 10, profile: bool = False, stamp_offset_s: float = 0.0) -> subprocess.Popen:
+    """Start test/publish_bag.py: a bag's stereo frames from a process of its own, with default QoS of the given
+    reliability and, unless ``profile``, no Fast DDS profile (a camera driver the node did not configure)."""
     env = dds_env(domain_id)
     if not profile:
         env.pop('FASTRTPS_DEFAULT_PROFILES_FILE')
     cmd = [sys.executable, str(REPO / 'test' / 'publish_bag.py'), '--bag', str(bag), '--domain', str(domain_id),
            '--reliability', reliability, '--rate', str(rate_hz), '--frames', str(frames),
            '--stamp-offset', str(stamp_offset_s)]
-    proc = subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout, check=False)
+    return subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def publish_bag_process(bag: Path, domain_id: int, *, timeout: float = 120.0, **kw) -> dict:
+    """:func:`start_bag_publisher` (same keywords), to its end; its report: ``{'matched': bool, 'sent': [stamp_ns,
+    ...]}``."""
+    import json
+
+    proc = start_bag_publisher(bag, domain_id, **kw)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        raise
     if proc.returncode != 0:
-        msg = f'publish_bag.py failed ({proc.returncode}):\n{proc.stderr[-3000:]}'
+        msg = f'publish_bag.py failed ({proc.returncode}):\n{err[-3000:]}'
         raise AssertionError(msg)
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith('{')]  # Fast DDS may print to stdout too
+    lines = [ln for ln in out.splitlines() if ln.startswith('{')]  # Fast DDS may print to stdout too
     return json.loads(lines[-1])

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import os
 import re
+import signal
+import subprocess
 import time
 from pathlib import Path
 
@@ -22,6 +24,7 @@ from node_harness import (
     publish_bag_process,
     run_cli,
     stamp_ns,
+    start_bag_publisher,
     stereo_publishers,
 )
 
@@ -116,22 +119,24 @@ def test_default_dds_settings_answer_full_size_frames(robot, fused_map, bag):
     assert 'subscribed best effort' in r.node.log()
 
     # The driver that cannot get large images through best effort: publishers, no frames -> WARN with the fix.
-    import threading
-
-    result: dict = {}
-    t = threading.Thread(target=lambda: result.update(publish_bag_process(bag, 90, reliability='best_effort',
-                                                                          frames=51, rate_hz=2.5,
-                                                                          stamp_offset_s=20.0)))
-    t.start()
+    # It publishes for ~20 s at most; once the node has warned, it is stopped (Ctrl-C: rclpy shuts down).
+    proc = start_bag_publisher(bag, 90, reliability='best_effort', frames=51, rate_hz=2.5, stamp_offset_s=20.0)
     seen: list[str] = []
 
     def warned_now() -> bool:
         seen.append(_status_message(r.diags))
         return 'no complete frame' in seen[-1]
 
-    warned = r.client.wait_for(warned_now, 25)
+    try:
+        warned = r.client.wait_for(warned_now, 25)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
     message = seen[-1]
-    t.join(60)
     code = r.close()
     assert code == 0, r.node.log()
     assert warned and message.startswith('WARN') and 'lost in transport' in message, message
