@@ -356,17 +356,18 @@ def test_the_other_way_is_recognised_with_the_rear_views(drives, tmp_path, kitti
 
 
 def test_paper_table_cross_drive_block(drives, tmp_path):
-    """paper-table --cross-drive: the directions table and the cost of each view set, one row block each."""
+    """paper-table --cross-drive: the directions table and the cost of each view set, one row block each (on every
+    4th scan and every 8th image: the rear views' recall is the test above's)."""
     from i2p_rec_core.jobs.cli import main
 
     table = tmp_path / 't.md'
-    assert main(['paper-table', '--cross-drive', f'{drives}:10:0:300:2={drives}:12:0:300:4', '--views', '1',
+    assert main(['paper-table', '--cross-drive', f'{drives}:10:0:300:4={drives}:12:0:300:8', '--views', '1',
                  '--views', DEFAULT_VIEWS, '--depth', 'oracle', '--cache-dir', str(tmp_path / 'cache'),
                  '--out', str(table), '--json', str(tmp_path / 't.json')]) == 0
     res = json.loads((tmp_path / 't.json').read_text())
     costs = res.pop('map_costs')
     label = next(iter(costs['1']))
-    assert costs['1'][label]['map_rows'] == 150 and costs[DEFAULT_VIEWS][label]['map_rows'] == 300
+    assert costs['1'][label]['map_rows'] == 75 and costs[DEFAULT_VIEWS][label]['map_rows'] == 150
     i2p = next(' '.join(k.split(' ')[:2]) for k in res if k.startswith('I2P ('))  # 'I2P (kind)', the default's
     one = res[f'{i2p} + BEV check [views 1] | oracle'][label]
     two = res[f'{i2p} + BEV check [views {DEFAULT_VIEWS}] | oracle'][label]
