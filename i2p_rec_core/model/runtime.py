@@ -25,10 +25,8 @@ with ``onnxruntime`` that is a ModelError.
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 import io
-import json
 import logging
 import os
 import warnings
@@ -39,7 +37,7 @@ import numpy as np
 
 from ..errors import ConfigError, ModelError
 from ..io import atomic_write_bytes
-from .base import Describer, check_bevs
+from .base import Describer, check_bevs, config_hash
 
 __all__ = ['RUNTIMES', 'OnnxNet', 'export_cache_dir', 'for_queries', 'runtime_available', 'runtime_text']
 
@@ -80,9 +78,8 @@ def _export_key(identity: dict, bev_shape: tuple[int, int]) -> str:
     """What an exported graph depends on: the weights, the BEV size, the exporter (torch's version) and ours."""
     import torch
 
-    parts = {'model_hash': identity['model_hash'], 'bev': list(bev_shape), 'torch': torch.__version__,
-             'format': EXPORT_FORMAT}
-    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:32]
+    return config_hash({'model_hash': identity['model_hash'], 'bev': list(bev_shape), 'torch': torch.__version__,
+                        'format': EXPORT_FORMAT})[:32]
 
 
 def _read_cached(path: Path | None) -> bytes | None:
@@ -170,30 +167,28 @@ class OnnxNet:
         so.add_session_config_entry('session.intra_op.allow_spinning', '0')
         probe = _probe(self.bev_config.shape)
         want = net.describe(probe[:, 0])
-        data = _EXPORTED.get(key)
-        if data is None:
-            data = _read_cached(path)
-            if data is not None:
-                try:
-                    self._load(data, so, probe, want, name)
-                except Exception as err:  # ours: a half-copied or stale file is exported again
-                    _log.warning('cached ONNX export %s is unusable (%s); exporting again', path, err)
-                    data = None
-                else:
-                    _EXPORTED[key] = data
-                    return
-        fresh = data is None
-        if fresh:
+        known = _EXPORTED.get(key)
+        if known is not None:  # exported or loaded earlier in this process
+            self._load(known, so, probe, want, name)
+            return
+        cached = _read_cached(path)
+        if cached is not None:
             try:
-                data = _export(net)
-            except Exception as err:  # the exporter raises many kinds; one clear line
-                msg = f'{name}: cannot export it to ONNX for onnxruntime ({type(err).__name__}: {err}); ' \
-                      'run it with the torch runtime'
-                raise ModelError(msg) from err
+                self._load(cached, so, probe, want, name)
+            except Exception as err:  # ours: a half-copied or stale file is exported again
+                _log.warning('cached ONNX export %s is unusable (%s); exporting again', path, err)
+            else:
+                _EXPORTED[key] = cached
+                return
+        try:
+            data = _export(net)
+        except Exception as err:  # the exporter raises many kinds; one clear line
+            msg = f'{name}: cannot export it to ONNX for onnxruntime ({type(err).__name__}: {err}); ' \
+                  'run it with the torch runtime'
+            raise ModelError(msg) from err
         self._load(data, so, probe, want, name)
         _EXPORTED[key] = data
-        if fresh:
-            _write_cached(path, data)
+        _write_cached(path, data)
 
     def _load(self, data: bytes, so, probe: np.ndarray, want: np.ndarray, name: str) -> None:
         """A session of ``data`` that describes ``probe`` as torch did (``want``), or a ModelError."""
