@@ -56,6 +56,10 @@ def main() -> int:
     parser.add_argument('--depth-backend', nargs='+', default=['', 'sgbm'],
                         help="depth back-ends to run, one node each ('' = the node's default; "
                              "default: %(default)s)")
+    parser.add_argument('--pipeline', default='on', choices=('on', 'off', 'both'),
+                        help="the node's pipeline_depth: the next frame's depth on a thread of its own ('on', the "
+                             "node's default), one thread ('off'), or a node of each per back-end, alternating "
+                             "('both'; default: %(default)s)")
     parser.add_argument('--domain', type=int, default=89, help='ROS_DOMAIN_ID (default: %(default)s)')
     args = parser.parse_args()
     root = Path(os.environ.get('I2P_REC_KITTI_DIR', REPO.parent / 'shared' / 'data' / 'kitti_odometry'))
@@ -71,18 +75,21 @@ def main() -> int:
         run_cli(['kitti2bag', '--kitti-root', root, '--sequence', '04', '--frames', '0:51:5', '--out', tmp / 'bag'])
         frames = decoded_frames(bag_frames(tmp / 'bag'))
         failed = 0
+        stages = {'on': [True], 'off': [False], 'both': [True, False]}[args.pipeline]
         for backend in args.depth_backend:
-            failed += run_node(args, backend, tmp, frames)
+            for pipeline in stages:
+                failed += run_node(args, backend, tmp, frames, pipeline)
     return 1 if failed else 0
 
 
-def run_node(args: argparse.Namespace, backend: str, tmp: Path, frames: list[dict]) -> int:
-    """One node with depth back-end ``backend`` ('' = the node's default), fed --frames at --rate; prints figures."""
+def run_node(args: argparse.Namespace, backend: str, tmp: Path, frames: list[dict], pipeline: bool) -> int:
+    """One node with depth back-end ``backend`` ('' = the node's default) and ``pipeline_depth`` ``pipeline``,
+    fed --frames at --rate; prints figures."""
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseArray
 
     before = shm_files()
-    params = {'map_dir': tmp / 'map', 'diagnostics_period': 0.5}
+    params = {'map_dir': tmp / 'map', 'diagnostics_period': 0.5, 'pipeline_depth': pipeline}
     if backend:
         params['depth_backend'] = backend
     node = NodeProcess(node_command(params), dds_env(args.domain), tmp / 'logs')
@@ -132,7 +139,8 @@ def run_node(args: argparse.Namespace, backend: str, tmp: Path, frames: list[dic
     from i2p_rec_core.depth.factory import default_backend
 
     name = backend or f'{default_backend("stereo")} (the default)'
-    print(f'place_node, depth_backend {name}: {args.frames} stereo frames (KITTI 04, 1226x370 rgb8) '
+    stages = 'two stages (pipeline_depth)' if pipeline else 'one thread'
+    print(f'place_node, depth_backend {name}, {stages}: {args.frames} stereo frames (KITTI 04, 1226x370 rgb8) '
           f'at {args.frames / seconds:.1f} Hz, {os.cpu_count()} cores, load average {load[0]:.1f}')
     print(f'  answered {lat.size}, dropped {values.get("frames dropped")} (a newer frame took over), '
           f'skipped {values.get("frames skipped")}, unmatched {values.get("frames unmatched")}')

@@ -47,7 +47,8 @@ class Query:
     * :meth:`stereo` - rectified uint8 left/right images ([H, W] or [H, W, 3]) of ``camera``;
     * :meth:`mono` - one uint8 image (through the mono depth back-end), with the camera's odometry pose
       ``T_odom_cam`` (float [4, 4], optical frame -> a fixed odometry frame) for motion stereo;
-    * :meth:`from_depth` - a float [H, W] metric depth map of ``camera`` (0 = none), e.g. the LiDAR oracle;
+    * :meth:`from_depth` - a float [H, W] metric depth map of ``camera`` (0 = none), e.g. the LiDAR oracle, or
+      :meth:`Localizer.estimate_depth`'s (its ``depth_ms``: the time the depth took, reported as the depth stage);
     * :meth:`from_cloud` - float [N, >=3] points already in the BEV frame (x right, y forward, z up);
     * :meth:`from_bev` - a ready float32 [rows, cols] BEV image (describe + search only).
     """
@@ -60,6 +61,7 @@ class Query:
     points: np.ndarray | None = None
     bev: np.ndarray | None = None
     pose: np.ndarray | None = None
+    depth_ms: float = 0.0
 
     @classmethod
     def stereo(cls, left: np.ndarray, right: np.ndarray, camera: CameraModel) -> Query:
@@ -70,8 +72,8 @@ class Query:
         return cls('mono', camera, left=image, pose=None if pose is None else np.asarray(pose, dtype=np.float64))
 
     @classmethod
-    def from_depth(cls, depth: np.ndarray, camera: CameraModel) -> Query:
-        return cls('depth', camera, depth=depth)
+    def from_depth(cls, depth: np.ndarray, camera: CameraModel, depth_ms: float = 0.0) -> Query:
+        return cls('depth', camera, depth=depth, depth_ms=float(depth_ms))
 
     @classmethod
     def from_cloud(cls, points_bev: np.ndarray) -> Query:
@@ -396,7 +398,8 @@ class Localizer:
 
         Args:
             query: what the frame gives (:class:`Query`: a stereo pair, a mono image, or a depth map,
-                cloud or BEV computed elsewhere); the stages it already holds are skipped (timed as 0).
+                cloud or BEV computed elsewhere); the stages it already holds are skipped (timed as 0; a depth
+                from :meth:`estimate_depth` as it took there).
             top_k: candidates returned (default: the Localizer's).
             stamp: the frame's time in seconds, for sequence matching (one Localizer per stream, in order).
             allowed: bool [N], the map rows this query may be answered by (an evaluation protocol's
@@ -430,19 +433,12 @@ class Localizer:
         camera = query.camera if self.mount is None else query.camera.with_mount(self.mount)
         if kind == 'depth':
             depth = check_depth(query.depth, (camera.height, camera.width), 'localize')
-            t1 = t0
+            # 'total' counts a depth estimated beforehand (estimate_depth) as if it had run here
+            depth_ms, t1, start = query.depth_ms, t0, t0 - query.depth_ms / 1000
         else:
-            self.gate.check_images(query.left, query.right)
-            estimator = self.depth if kind == 'stereo' else self.mono_depth
-            if estimator is None:
-                msg = ('no mono depth backend configured: a mono query needs a monocular depth estimator '
-                       '(pass mono_depth=...); localize a stereo pair meanwhile')
-                raise DepthError(msg)
-            if getattr(estimator, 'needs_motion', False):  # motion stereo: the frame's pose and time too
-                depth = estimator.estimate(query.left, None, camera, pose=query.pose, stamp=stamp)
-            else:
-                depth = estimator.estimate(query.left, query.right, camera)
-            t1 = self.clock()
+            depth = self._estimate(query, camera, stamp)
+            t1, start = self.clock(), t0
+            depth_ms = (t1 - t0) * 1000
         # pipeline.depth_bev, stage by stage; the windows that differ only in their ground cut share one projection
         xyz = depth_window_xyz(depth, camera, self.bev_config)
         x, y = cut_depth_ground(*xyz, self.bev_config)
@@ -459,8 +455,38 @@ class Localizer:
 
         windows = self._other_windows(project, bev)
         t3 = self.clock()
-        timing = {'depth': (t1 - t0) * 1000, 'cloud': (t2 - t1) * 1000, 'bev': (t3 - t2) * 1000}
-        return self._describe_and_search(bev, top_k, timing, t0, stamp, allowed, windows)
+        timing = {'depth': depth_ms, 'cloud': (t2 - t1) * 1000, 'bev': (t3 - t2) * 1000}
+        return self._describe_and_search(bev, top_k, timing, start, stamp, allowed, windows)
+
+    def estimate_depth(self, query: Query, stamp: float | None = None) -> Query:
+        """The depth stage of :meth:`localize` alone: a stereo or mono query -> :meth:`Query.from_depth` of its
+        depth map, with the stage's time in ``depth_ms``; any other query as it is. ``localize`` of the result
+        answers as ``localize`` of ``query`` would, its timing the same stages. For a caller that estimates the
+        next frame's depth while this one is described and searched (place_node's two-stage worker): the depth
+        back-ends are used by this call only, the rest by ``localize``, so one thread may run each, in order.
+
+        Raises:
+            FrameRefused: a blank or too small image (:class:`FrameGate`).
+            DepthError: a mono query and no mono depth back-end.
+        """
+        if query.kind not in ('stereo', 'mono'):
+            return query
+        t0 = self.clock()
+        camera = query.camera if self.mount is None else query.camera.with_mount(self.mount)
+        depth = self._estimate(query, camera, stamp)
+        return Query.from_depth(depth, query.camera, depth_ms=(self.clock() - t0) * 1000)
+
+    def _estimate(self, query: Query, camera: CameraModel, stamp: float | None) -> np.ndarray:
+        """A stereo or mono query's depth map (its images checked by the gate first)."""
+        self.gate.check_images(query.left, query.right)
+        estimator = self.depth if query.kind == 'stereo' else self.mono_depth
+        if estimator is None:
+            msg = ('no mono depth backend configured: a mono query needs a monocular depth estimator '
+                   '(pass mono_depth=...); localize a stereo pair meanwhile')
+            raise DepthError(msg)
+        if getattr(estimator, 'needs_motion', False):  # motion stereo: the frame's pose and time too
+            return estimator.estimate(query.left, None, camera, pose=query.pose, stamp=stamp)
+        return estimator.estimate(query.left, query.right, camera)
 
     def _other_windows(self, project, bev: np.ndarray) -> np.ndarray | None:
         """float32 [W, rows, cols]: ``bev`` (the first window's) and the query projected into each other window
@@ -502,12 +528,14 @@ class Localizer:
         return Candidate(rank=r + 1, index=i, frame=int(db.frame_ids[i]), distance=distance, pose=pose,
                          position=position, orientation=orientation, check=None if np.isnan(check) else float(check))
 
-    def reset_sequence(self) -> None:
-        """A new stream starts: forget the query history of sequence matching, and the past frames of a mono depth
-        back-end that keeps them (motion stereo)."""
-        self._matcher.reset()
+    def reset_sequence(self, matching: bool = True, depth: bool = True) -> None:
+        """A new stream starts: forget the query history of sequence matching (``matching``), and the past frames
+        of a mono depth back-end that keeps them (motion stereo; ``depth``). A two-stage caller resets each from
+        the thread that uses it (:meth:`estimate_depth`)."""
+        if matching:
+            self._matcher.reset()
         reset = getattr(self.mono_depth, 'reset', None)
-        if reset is not None:
+        if depth and reset is not None:
             reset()
 
     def _search(self, query: np.ndarray, n: int, stamp: float | None,

@@ -2,8 +2,10 @@
 
 Parameters (:mod:`i2p_rec_ros.params`) -> one :class:`~i2p_rec_core.localizer.Localizer` built at start.
 Image callbacks pair stereo images by stamp (:class:`~msg_tools.sync.StereoSynchronizer`) and hand each
-frame to a worker thread (:class:`~i2p_rec_ros.worker.LatestFrameWorker`), which does msg -> numpy ->
-Localizer -> msg through :func:`msg_tools.frame.answer_frame`, the function the offline replay uses too.
+frame to a worker (:class:`~i2p_rec_ros.worker.LatestFrameWorker`), which does msg -> numpy -> Localizer -> msg
+through :mod:`msg_tools.frame`, the functions the offline replay uses too: on two threads by default
+(``pipeline_depth``), the next frame's depth (:func:`~msg_tools.frame.prepare_frame`) while the current frame is
+described, searched and published (:func:`~msg_tools.frame.finish_frame`), in order.
 Frames that arrive while one is processed wait in a short backlog (``frame_backlog``); when it is full the
 oldest is dropped (counted), so latency stays bounded. A :class:`~msg_tools.handoff.HandOff` decides when an
 answer goes out on ``initialpose``.
@@ -54,7 +56,7 @@ from i2p_rec_core.errors import ConfigError, FrameRefused, I2PRecError
 from i2p_rec_core.model.base import has_local_features
 from i2p_rec_core.model.runtime import runtime_text
 from msg_tools import RclpyTypes, StampWatch, StereoSynchronizer, stamp_to_ns, static_transform
-from msg_tools.frame import FrameInput, OutputConfig, answer_frame, observe_frame
+from msg_tools.frame import FrameInput, OutputConfig, PreparedFrame, finish_frame, observe_frame, prepare_frame
 from msg_tools.handoff import HandOff, HandOffConfig
 from msg_tools.odometry import OdometryBuffer
 
@@ -206,8 +208,8 @@ class PlaceNode(Node):
 
             self.create_subscription(Odometry, p.odom_topic.strip(), self._on_odometry,
                                      QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT))
-        self._epoch = 0  # bumped by stamp jumps and relocalize; the worker follows it
-        self._worker_epoch = 0
+        self._epoch = 0  # bumped by stamp jumps and relocalize; the worker's two stages follow it
+        self._prepare_epoch = self._finish_epoch = 0
         self._infos: dict[str, Any] = {}
         self._unmatched_seen = 0
         self._last_complete: float | None = None
@@ -228,14 +230,14 @@ class PlaceNode(Node):
         self.create_timer(0.5, self._refresh_inputs)
 
         self.worker: LatestFrameWorker[_Frame] = LatestFrameWorker(
-            self._process, on_error=self._on_worker_error,
+            self._prepare if p.pipeline_depth else self._process, on_error=self._on_worker_error,
             min_interval_s=1.0 / p.max_rate if p.max_rate > 0 else 0.0, name='place_node_worker',
-            backlog=p.frame_backlog).start()
+            backlog=p.frame_backlog, finish=self._finish if p.pipeline_depth else None).start()
         self.create_timer(p.diagnostics_period, self._publish_diagnostics)
         self.get_logger().info(
             f'ready: mode {p.mode}, map {p.map_dir} ({self._map_size()} places, {self._search_kind()} search), '
             f'top_k {p.top_k}, {self._rerank_text(p)}, describer on {runtime_text(self.localizer.describer)}, '
-            f'initialpose {p.initialpose_policy}, inputs '
+            f'initialpose {p.initialpose_policy}, worker {"two stages" if p.pipeline_depth else "one thread"}, inputs '
             f'{", ".join(self.resolve_topic_name(i.topic) for i in self.inputs if i.role in ("left", "right"))}')
 
     # -- start-up ---------------------------------------------------------------------------------
@@ -463,22 +465,41 @@ class PlaceNode(Node):
     # -- worker thread: msg -> numpy -> Localizer -> msg (msg_tools.frame, shared with the replay) ----------
 
     def _process(self, frame: _Frame) -> None:
-        if frame.epoch != self._worker_epoch:
-            self._worker_epoch = frame.epoch
-            self.localizer.reset_sequence()  # and motion stereo's past frames: not this stream's any more
+        """Both stages on one thread (``pipeline_depth`` false)."""
+        prepared = self._prepare(frame)
+        if prepared is not None:
+            self._finish(prepared)
+
+    def _prepare(self, frame: _Frame) -> tuple[_Frame, PreparedFrame] | None:
+        """The first stage: camera mount, odometry, msg -> numpy and depth; None for a frame skipped here."""
+        if frame.epoch != self._prepare_epoch:
+            self._prepare_epoch = frame.epoch
+            self.localizer.reset_sequence(matching=False)  # motion stereo's past frames: not this stream's any more
             self._last_motion_ns = None
         if self._mount_pending:
             waiting = self._resolve_mount(frame.input)
             if waiting is not None:
                 self._skip(frame.input.stamp_ns, waiting, key='camera mount')
-                return
+                return None
         inp = frame.input
         if self._wants_odometry:  # resolved here, not on arrival: the odometry of the image's instant may trail it
             self._observe_passed(frame.epoch, inp.stamp_ns)
             inp = dataclasses.replace(inp, camera_pose=self._camera_pose(inp.stamp_ns))
             self._last_motion_ns = inp.stamp_ns
         try:
-            answer = answer_frame(self.localizer, inp, self.output, self.types, self.handoff)
+            return frame, prepare_frame(self.localizer, inp)
+        except I2PRecError as err:
+            self._skip(frame.input.stamp_ns, str(err))
+            return None
+
+    def _finish(self, prepared: tuple[_Frame, PreparedFrame]) -> None:
+        """The second stage, in arrival order: describe, search, check, hand-off and publish."""
+        frame, ready = prepared
+        if frame.epoch != self._finish_epoch:
+            self._finish_epoch = frame.epoch
+            self.localizer.reset_sequence(depth=False)  # sequence matching's history: of another stream
+        try:
+            answer = finish_frame(self.localizer, ready, self.output, self.types, self.handoff)
         except FrameRefused as err:
             self.stats.frame_refused(err.reason)
             self._warn(f'refused:{err.reason}', f'frame {frame.input.stamp_ns / 1e9:.6f} refused: {err}')

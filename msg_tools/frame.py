@@ -1,7 +1,9 @@
 """The one frame path of place_node and the offline replay: input messages -> numpy -> Localizer -> output messages.
 
 :func:`answer_frame` takes one complete input frame (the (left) image, the right image in stereo, their
-CameraInfos), localizes it and builds the messages place_node publishes:
+CameraInfos), localizes it and builds the messages place_node publishes, in two stages that one thread each may
+run (place_node's two-stage worker): :func:`prepare_frame` (msg -> numpy, depth) and :func:`finish_frame` (BEV,
+descriptor, search, check, messages):
 
 * ``candidates`` - geometry_msgs/PoseArray of the top-K map poses, best first, frame ``frame_id``,
   stamped with the (left) image's stamp;
@@ -36,7 +38,8 @@ from .handoff import HandOff
 from .image import camera_image_to_numpy, numpy_to_image
 from .types import MessageTypes
 
-__all__ = ['OUTPUTS', 'OUTPUT_TYPES', 'FrameAnswer', 'FrameInput', 'OutputConfig', 'answer_frame', 'observe_frame']
+__all__ = ['OUTPUTS', 'OUTPUT_TYPES', 'FrameAnswer', 'FrameInput', 'OutputConfig', 'PreparedFrame', 'answer_frame',
+           'finish_frame', 'observe_frame', 'prepare_frame']
 
 #: the output names, in publication order
 OUTPUTS: tuple[str, ...] = ('candidates', 'scored_candidates', 'best_pose', 'initialpose', 'bev')
@@ -122,14 +125,30 @@ class FrameAnswer:
     cpu_ms: float
 
 
-def answer_frame(localizer: Localizer, frame: FrameInput, config: OutputConfig, types: MessageTypes,
-                 handoff: HandOff | None = None) -> FrameAnswer:
-    """Localize one frame and build its output messages (see the module docstring).
+@dataclass(frozen=True)
+class PreparedFrame:
+    """A frame through its first stage (:func:`prepare_frame`): its images converted and its depth estimated.
 
-    ``handoff``: the stream's hand-off state (None: no ``initialpose``); a refused frame breaks its run.
+    Attributes:
+        frame: the input frame.
+        query: the Localizer's query of its depth (:meth:`~i2p_rec_core.localizer.Query.from_depth`, carrying
+            the depth's time), or None when the frame was refused.
+        refused: why the frame carries no place (a blank or too small image), or None.
+        convert_ms, cpu_ms: wall time of msg -> numpy, and this stage's CPU time for it.
+    """
+
+    frame: FrameInput
+    query: Query | None
+    refused: FrameRefused | None
+    convert_ms: float
+    cpu_ms: float
+
+
+def prepare_frame(localizer: Localizer, frame: FrameInput) -> PreparedFrame:
+    """The first stage of :func:`answer_frame`: msg -> numpy and the depth (see the module docstring); the
+    depth back-ends are used here only, so one thread may prepare the next frame while another finishes this one.
 
     Raises:
-        FrameRefused: the frame carries no place (blank, too small, an empty BEV): nothing is published.
         I2PRecError: the frame cannot be localized (bad CameraInfo, undecodable image, sizes that do not fit,
             no mono depth back-end, ...); the caller skips the frame and says why.
     """
@@ -139,9 +158,28 @@ def answer_frame(localizer: Localizer, frame: FrameInput, config: OutputConfig, 
     query = (Query.stereo(left, camera_image_to_numpy(frame.right), camera) if frame.stereo
              else Query.mono(left, camera, pose=frame.camera_pose))
     t1, c1 = time.perf_counter(), time.thread_time()
+    try:
+        depth = localizer.estimate_depth(query, stamp=frame.stamp_ns * 1e-9)
+    except FrameRefused as err:
+        return PreparedFrame(frame, None, err, (t1 - t0) * 1e3, (c1 - c0) * 1e3)
+    return PreparedFrame(frame, depth, None, (t1 - t0) * 1e3, (c1 - c0) * 1e3)
+
+
+def finish_frame(localizer: Localizer, prepared: PreparedFrame, config: OutputConfig, types: MessageTypes,
+                 handoff: HandOff | None = None) -> FrameAnswer:
+    """The second stage of :func:`answer_frame`: describe, search, check and the output messages. Frames of one
+    stream are finished in order (sequence matching and the hand-off keep their history).
+
+    Raises:
+        FrameRefused: the frame carries no place (blank, too small, an empty BEV): nothing is published.
+    """
+    frame = prepared.frame
     k = int(config.top_k or localizer.top_k)
     try:
-        result = localizer.localize(query, top_k=max(k, int(config.depth or k)), stamp=frame.stamp_ns * 1e-9)
+        if prepared.refused is not None:
+            raise prepared.refused
+        result = localizer.localize(prepared.query, top_k=max(k, int(config.depth or k)),
+                                    stamp=frame.stamp_ns * 1e-9)
     except FrameRefused:
         if handoff is not None:  # no answer breaks a run of consistent answers
             handoff.offer(frame.stamp_ns * 1e-9, None, None)
@@ -162,8 +200,23 @@ def answer_frame(localizer: Localizer, frame: FrameInput, config: OutputConfig, 
         bev8 = (result.bev.clip(0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
         messages['bev'] = numpy_to_image(bev8, 'mono8', stamp, frame.left.header.frame_id, types)
     t3, c3 = time.perf_counter(), time.thread_time()
-    return FrameAnswer(result, cands, messages, handed_off, (t1 - t0) * 1e3, (t3 - t2) * 1e3,
-                       ((c1 - c0) + (c3 - c2)) * 1e3)
+    return FrameAnswer(result, cands, messages, handed_off, prepared.convert_ms, (t3 - t2) * 1e3,
+                       prepared.cpu_ms + (c3 - c2) * 1e3)
+
+
+def answer_frame(localizer: Localizer, frame: FrameInput, config: OutputConfig, types: MessageTypes,
+                 handoff: HandOff | None = None) -> FrameAnswer:
+    """Localize one frame and build its output messages (see the module docstring): :func:`prepare_frame`,
+    then :func:`finish_frame`.
+
+    ``handoff``: the stream's hand-off state (None: no ``initialpose``); a refused frame breaks its run.
+
+    Raises:
+        FrameRefused: the frame carries no place (blank, too small, an empty BEV): nothing is published.
+        I2PRecError: the frame cannot be localized (bad CameraInfo, undecodable image, sizes that do not fit,
+            no mono depth back-end, ...); the caller skips the frame and says why.
+    """
+    return finish_frame(localizer, prepare_frame(localizer, frame), config, types, handoff)
 
 
 def observe_frame(localizer: Localizer, frame: FrameInput) -> bool:

@@ -25,7 +25,15 @@ from msg_tools import (
     scored_candidates_to_numpy,
     stamp_to_ns,
 )
-from msg_tools.frame import OUTPUT_TYPES, OUTPUTS, FrameInput, OutputConfig, answer_frame
+from msg_tools.frame import (
+    OUTPUT_TYPES,
+    OUTPUTS,
+    FrameInput,
+    OutputConfig,
+    answer_frame,
+    finish_frame,
+    prepare_frame,
+)
 from msg_tools.handoff import HandOff, HandOffConfig
 
 REPO = Path(__file__).resolve().parent.parent
@@ -102,6 +110,40 @@ def test_hand_off_and_switches(kitti_seq, localizer):
         HandOffConfig('sometimes')
 
 
+def test_two_stages_answer_as_one(kitti_seq, localizer):
+    """prepare_frame of the next frame may run before finish_frame of this one (place_node's two-stage worker):
+    the answers, the hand-off and a refusal's place in the run are those of answer_frame."""
+    types = RosbagsTypes()
+    frames = [frame_input(kitti_seq, i, types) for i in (10, 11, 12)]
+    frames = [FrameInput(STAMP + i * 100_000_000, f.left, f.left_info, f.right, f.right_info)
+              for i, f in enumerate(frames)]
+    blank = numpy_to_image(np.zeros(kitti_seq.read_pair(kitti_seq.frames[0])[0].shape, np.uint8), 'rgb8', STAMP,
+                           'cam_left', types)
+    frames.insert(2, FrameInput(STAMP + 250_000_000, blank, frames[0].left_info, blank, frames[0].right_info))
+    config = HandOffConfig('always', min_confidence=0.0, consistency_frames=2, consistency_radius_m=20.0)
+    one, two = HandOff(config), HandOff(config)
+    want = []
+    for f in frames:
+        try:
+            want.append(answer_frame(localizer, f, OutputConfig(), types, one))
+        except FrameRefused as err:
+            want.append(err.reason)
+    prepared = [prepare_frame(localizer, f) for f in frames]  # every depth first, then the rest in order
+    assert prepared[2].query is None and prepared[2].refused.reason == 'featureless image'
+    assert all(p.query.kind == 'depth' and p.query.depth_ms > 0 for i, p in enumerate(prepared) if i != 2)
+    got = []
+    for p in prepared:
+        try:
+            got.append(finish_frame(localizer, p, OutputConfig(), types, two))
+        except FrameRefused as err:
+            got.append(err.reason)
+    assert got[2] == want[2] == 'featureless image'
+    for g, w in ((g, w) for i, (g, w) in enumerate(zip(got, want)) if i != 2):
+        assert [c.index for c in g.result.candidates] == [c.index for c in w.result.candidates]
+        assert g.result.confidence == w.result.confidence and g.handed_off == w.handed_off
+    assert [g.handed_off for i, g in enumerate(got) if i != 2] == [False, True, False]  # the refusal broke the run
+
+
 def test_frames_that_cannot_be_answered_raise_project_errors(kitti_seq, localizer):
     types = RosbagsTypes()
     with pytest.raises(DepthError, match='no mono depth backend configured'):
@@ -143,19 +185,20 @@ def _calls(path: Path) -> set[str]:
 
 
 def test_one_implementation_of_the_frame_path():
-    """The node and the replay turn frames into answers through answer_frame, and nothing else in the adapters
-    builds the answer messages or calls the Localizer."""
+    """The node and the replay turn frames into answers through msg_tools.frame (the node through its two stages,
+    prepare_frame and finish_frame; the replay through answer_frame, the two in one), and nothing else in the
+    adapters builds the answer messages or calls the Localizer."""
     builders = {'candidates_to_pose_array', 'candidates_to_scored', 'candidates_to_pose_with_covariance',
-                'localize', 'camera_info_to_camera'}
+                'localize', 'estimate_depth', 'camera_info_to_camera'}
     users = {}
     for pkg in ('msg_tools', 'i2p_rec_ros'):
         for path in (REPO / pkg).glob('*.py'):
             for name in _calls(path) & builders:
                 users.setdefault(name, set()).add(f'{pkg}/{path.name}')
-    assert users['localize'] == {'msg_tools/frame.py'}
+    assert users['localize'] == users['estimate_depth'] == {'msg_tools/frame.py'}
     for name in ('candidates_to_pose_array', 'candidates_to_scored', 'candidates_to_pose_with_covariance'):
         assert users[name] == {'msg_tools/frame.py'}, name
     # the map builder of the replay reads a CameraInfo too (for the LiDAR crop); frames only through answer_frame
     assert users['camera_info_to_camera'] == {'msg_tools/frame.py', 'msg_tools/replay.py'}
-    assert 'answer_frame' in _calls(REPO / 'i2p_rec_ros' / 'place_node.py')
+    assert {'prepare_frame', 'finish_frame'} <= _calls(REPO / 'i2p_rec_ros' / 'place_node.py')
     assert 'answer_frame' in _calls(REPO / 'msg_tools' / 'replay.py')

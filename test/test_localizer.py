@@ -10,7 +10,7 @@ import pytest
 from i2p_rec_core.bev import BevConfig
 from i2p_rec_core.cloud import lidar_points, transform
 from i2p_rec_core.depth import OracleDepth, SgbmDepth
-from i2p_rec_core.errors import ConfigError, DatabaseError, DepthError, ModelError
+from i2p_rec_core.errors import ConfigError, DatabaseError, DepthError, FrameRefused, ModelError
 from i2p_rec_core.geometry import (
     matrix_to_quaternion,
     pose_from_position_quaternion,
@@ -167,6 +167,27 @@ def test_localize_depth_and_cloud(kitti_seq, localizer):
         localizer.localize(Query.from_cloud(np.zeros((10, 2))))
     with pytest.raises(DepthError, match='depth has shape'):
         localizer.localize(Query.from_depth(np.zeros((10, 10), np.float32), calib.camera))
+
+
+def test_estimate_depth_then_localize_answers_as_localize(kitti_seq, localizer, stereo_results):
+    """The depth stage alone (place_node's first stage) and localize of its depth give localize's answer; the
+    depth's time is reported as the depth stage and counted in the total."""
+    cam = kitti_seq.calib.camera
+    blank = np.zeros((cam.height, cam.width), np.uint8)
+    for f in (5, 33):
+        query = localizer.estimate_depth(Query.stereo(*kitti_seq.read_pair(kitti_seq.frames[f]), cam))
+        assert query.kind == 'depth' and query.depth.shape == (cam.height, cam.width) and query.depth_ms > 0
+        r = localizer.localize(query)
+        expected = stereo_results[f]
+        assert [c.index for c in r.candidates] == [c.index for c in expected.candidates]
+        assert np.array_equal(r.bev, expected.bev) and r.confidence == expected.confidence
+        assert r.timing_ms['depth'] == query.depth_ms and r.timing_ms['total'] >= query.depth_ms
+    bev = Query.from_bev(stereo_results[0].bev)
+    assert localizer.estimate_depth(bev) is bev  # nothing to estimate
+    with pytest.raises(FrameRefused):
+        localizer.estimate_depth(Query.stereo(blank, blank, cam))
+    with pytest.raises(DepthError, match='no mono depth backend configured'):
+        localizer.estimate_depth(Query.mono(kitti_seq.frames[0].read_left(), cam))
 
 
 def test_allowed_rows_answer_as_a_map_of_only_those_rows(kitti_map, stereo_results, tmp_path):

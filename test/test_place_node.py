@@ -496,6 +496,7 @@ def test_flood_at_30hz_keeps_latency_flat_and_reports_drops(session_factory, kit
     # Full-resolution SGBM (~110 ms a frame) keeps the node slower than the 30 Hz input even on a quiet
     # machine, so it really is a flood; the default sgbm-fast may keep up with it.
     backlog = 4  # the default, named: the bounds below follow from it
+    in_flight = 2  # pipeline_depth (the default): one frame's depth while the one before it is described
     s = session_factory(85, map_dir=kitti_map, diagnostics_period=0.25, depth_backend='sgbm', frame_backlog=backlog)
     cands, _, _, _, diags = _outputs(s.client)
     pubs = stereo_publishers(s.client)
@@ -543,15 +544,16 @@ def test_flood_at_30hz_keeps_latency_flat_and_reports_drops(session_factory, kit
     # No growing backlog. While the flood lasts, the frame taken next is the oldest of the last `backlog`
     # arrivals (older ones are pushed out), so latency is flat: about one processing time plus transport.
     # When it ends, the frames left waiting are answered in order, the last after up to backlog + 1 processing
-    # times (the node's documented bound, frame_backlog), and no more than those frames come after the end.
+    # times (the node's documented bound, frame_backlog: with two stages the frames ahead of it leave at the
+    # slower stage's pace), and no more than those frames come after the end.
     during = np.array([c.t <= t_end_wall for c in flood])
     lat_during, lat_after = lat[during], lat[~during]
     third = max(1, len(lat_during) // 3)
     first, last = np.median(lat_during[:third]), np.median(lat_during[-third:])
     assert last <= 1.5 * first + 0.1, (first, last)
     assert lat_during.max() <= 3.0 * per_frame_ms / 1000.0 + 0.2, (lat_during.max(), per_frame_ms)
-    # + 1: the frame in flight at the end, + 1: an answer already sent but not yet received by then
-    assert len(lat_after) <= backlog + 2, (len(lat_after), backlog)
+    # + in_flight: the frames in the two stages at the end, + 1: an answer already sent but not yet received
+    assert len(lat_after) <= backlog + in_flight + 1, (len(lat_after), backlog)
     assert lat.max() <= (backlog + 1) * per_frame_ms / 1000.0 + 0.2, (lat.max(), per_frame_ms)
     assert rss_after - rss_before < 100.0, (rss_before, rss_after)
     print(f'\nflood {achieved:.1f} Hz x {t_end - t0:.1f} s: {answered} answered ({out_rate:.1f} Hz), '

@@ -289,3 +289,77 @@ def test_worker_discards_the_waiting_frame():
     finally:
         worker.stop()
     assert seen == ['a']
+
+
+def _wait_for(predicate, timeout: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not predicate() and time.monotonic() < deadline:
+        time.sleep(0.001)
+    return predicate()
+
+
+def test_worker_two_stages_overlap_keep_order_and_hold_two_frames_at_most():
+    """With ``finish``, the first stage works on frame n+1 while the second runs frame n; frames finish in order;
+    the first stage takes no new frame while its last one waits for the second; None ends a frame in stage one."""
+    events: list[tuple[str, int]] = []
+    lock = threading.Lock()
+    gate = threading.Event()
+
+    def handle(i: int) -> int | None:
+        with lock:
+            events.append(('handle', i))
+        return None if i == 3 else i
+
+    def finish(i: int) -> None:
+        gate.wait(5)
+        with lock:
+            events.append(('finish', i))
+
+    worker = LatestFrameWorker(handle, backlog=4, finish=finish).start()
+    try:
+        assert worker.stages == 2
+        worker.submit(0)
+        worker.submit(1)
+        # frame 0 waits in finish (the gate), frame 1's first stage runs meanwhile
+        assert _wait_for(lambda: ('handle', 1) in events)
+        assert ('finish', 0) not in events and worker.busy
+        worker.submit(2)
+        time.sleep(0.1)  # frame 1 waits for the second stage: frame 2 is not taken yet
+        assert ('handle', 2) not in events and worker.pending == 1
+        gate.set()
+        assert worker.wait_idle(5)
+        worker.submit(3)  # ends in the first stage
+        worker.submit(4)
+        assert worker.wait_idle(5)
+    finally:
+        assert worker.stop()
+    assert [i for s, i in events if s == 'handle'] == [0, 1, 2, 3, 4]
+    assert [i for s, i in events if s == 'finish'] == [0, 1, 2, 4]
+    assert (worker.submitted, worker.processed, worker.dropped, worker.errors) == (5, 5, 0, 0)
+
+
+def test_worker_two_stages_survive_errors_in_either_stage():
+    errors: list[str] = []
+    finished: list[int] = []
+
+    def handle(i: int) -> int:
+        if i == 1:
+            msg = 'bad depth'
+            raise ValueError(msg)
+        return i
+
+    def finish(i: int) -> None:
+        if i == 2:
+            msg = 'bad search'
+            raise RuntimeError(msg)
+        finished.append(i)
+
+    worker = LatestFrameWorker(handle, on_error=lambda e: errors.append(str(e)), finish=finish).start()
+    try:
+        for i in range(4):
+            worker.submit(i)
+            assert worker.wait_idle(5)
+    finally:
+        assert worker.stop()
+    assert finished == [0, 3] and errors == ['bad depth', 'bad search']
+    assert (worker.processed, worker.errors) == (4, 2)
