@@ -56,9 +56,9 @@ def main() -> int:
     parser.add_argument('--depth-backend', nargs='+', default=['', 'sgbm'],
                         help="depth back-ends to run, one node each ('' = the node's default; "
                              "default: %(default)s)")
-    parser.add_argument('--pipeline', default='on', choices=('on', 'off', 'both'),
-                        help="the node's pipeline_depth: the next frame's depth on a thread of its own ('on', the "
-                             "node's default), one thread ('off'), or a node of each per back-end, alternating "
+    parser.add_argument('--pipeline', default='off', choices=('on', 'off', 'both'),
+                        help="the node's pipeline_depth: the next frame's depth on a thread of its own ('on'), one "
+                             "thread ('off', the node's default), or a node of each per back-end, alternating "
                              "('both'; default: %(default)s)")
     parser.add_argument('--domain', type=int, default=89, help='ROS_DOMAIN_ID (default: %(default)s)')
     args = parser.parse_args()

@@ -26,7 +26,7 @@
     sync_queue_size: 5                  # Unpaired stereo images kept per side while waiting for a partner.
     frame_backlog: 4                    # Most complete frames waiting while one is processed; a frame arriving when that many wait pushes out the oldest (counted as dropped).
     max_rate: 0.0                       # Most frames processed per second [Hz]; 0 = no limit.
-    pipeline_depth: true                # Estimate the next frame's depth on a thread of its own while the current frame is described, searched and checked: a two-stage pipeline, more frames a second on a machine with 2 or more cores.
+    pipeline_depth: false               # Estimate the next frame's depth on a thread of its own while the current frame is described, searched and checked: a two-stage pipeline, for a machine with cores to spare.
     publish_best_pose: true             # Publish best_pose (PoseWithCovarianceStamped) for every answered frame.
     initialpose_policy: once            # When an answer goes out on initialpose: 'once' (hand off once, then stay silent until the relocalize service re-arms), 'always' (every frame that passes the gate) or 'never'.
     min_confidence: 0.09                # Least confidence of an answer that counts towards a hand-off (0..1).

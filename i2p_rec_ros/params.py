@@ -123,10 +123,11 @@ PARAMETERS: dict[str, Param] = {
     'max_rate': Param(0.0, 'double', 'Most frames processed per second [Hz]; 0 = no limit. Without one the node '
                       'processes as many as the Localizer manages. With one, the newest waiting frame is taken '
                       'and the older ones dropped.', (0.0, 1000.0)),
-    'pipeline_depth': Param(True, 'bool', "Estimate the next frame's depth on a thread of its own while the current "
-                            "frame is described, searched and checked: a two-stage pipeline, more frames a second on "
-                            "a machine with 2 or more cores. Frames are still answered in order, at most two in "
-                            "flight, and the answers are the same. false = one thread does all of a frame."),
+    'pipeline_depth': Param(False, 'bool', "Estimate the next frame's depth on a thread of its own while the current "
+                            "frame is described, searched and checked: a two-stage pipeline, for a machine with cores "
+                            "to spare. Frames are still answered in order, at most two in flight, and the answers are "
+                            "the same. Off by default: on 2 cores it raised the latency of the default back-end "
+                            "(docs/design.md). false = one thread does all of a frame."),
     'publish_best_pose': Param(True, 'bool', 'Publish best_pose (PoseWithCovarianceStamped) for every answered '
                                'frame. The answer stream, for monitoring; the localizer gets initialpose.'),
     'initialpose_policy': Param('once', 'string', "When an answer goes out on initialpose: 'once' (hand off once, "
@@ -296,8 +297,8 @@ publishes: candidates (geometry_msgs/PoseArray in frame_id, best first, image st
     initialpose_policy), bev (sensor_msgs/Image mono8, when publish_bev), /diagnostics
 services: relocalize (std_srvs/Trigger): re-arm the hand-off (a kidnapped robot, an operator's request)
 Frames are processed in arrival order from a short backlog (frame_backlog); when it is full the oldest is
-dropped (counted), so latency and memory stay bounded. The next frame's depth is estimated while the current
-frame is described (pipeline_depth).
+dropped (counted), so latency and memory stay bounded; with pipeline_depth the next frame's depth is
+estimated while the current frame is described.
 Frames that carry no place (blank, too small, an empty BEV) are refused and counted, and a jump of the image
 stamps (a bag loop, a simulation reset) clears the pairing, the waiting frame and the hand-off run.
 

@@ -3,9 +3,9 @@
 Parameters (:mod:`i2p_rec_ros.params`) -> one :class:`~i2p_rec_core.localizer.Localizer` built at start.
 Image callbacks pair stereo images by stamp (:class:`~msg_tools.sync.StereoSynchronizer`) and hand each
 frame to a worker (:class:`~i2p_rec_ros.worker.LatestFrameWorker`), which does msg -> numpy -> Localizer -> msg
-through :mod:`msg_tools.frame`, the functions the offline replay uses too: on two threads by default
-(``pipeline_depth``), the next frame's depth (:func:`~msg_tools.frame.prepare_frame`) while the current frame is
-described, searched and published (:func:`~msg_tools.frame.finish_frame`), in order.
+through :mod:`msg_tools.frame`, the functions the offline replay uses too; with ``pipeline_depth`` on two
+threads, the next frame's depth (:func:`~msg_tools.frame.prepare_frame`) while the current frame is described,
+searched and published (:func:`~msg_tools.frame.finish_frame`), in order.
 Frames that arrive while one is processed wait in a short backlog (``frame_backlog``); when it is full the
 oldest is dropped (counted), so latency stays bounded. A :class:`~msg_tools.handoff.HandOff` decides when an
 answer goes out on ``initialpose``.

@@ -324,10 +324,13 @@ def test_sequence_matching_in_the_node_equals_offline_replay(session_factory, ki
              '--out', ref_dir / 'results', '--json', ref_dir / 'replay.json', '--no-progress'])
     reference = {int(f['stamp_ns']): f for f in json.loads((ref_dir / 'replay.json').read_text())['frames']}
     frames = bag_frames(kitti_bag)
-    s = session_factory(89, map_dir=kitti_map, top_k=TOP_K, diagnostics_period=0.25, sequence_length=5)
+    # The two-stage worker: sequence matching's history lives in its second stage, in order.
+    s = session_factory(89, map_dir=kitti_map, top_k=TOP_K, diagnostics_period=0.25, sequence_length=5,
+                        pipeline_depth=True)
     cands, scores, _, _, diags = _replay(s, frames, 3.0, MODE_KEYS['stereo'])
     values = _settled(s.client, diags, len(frames), 60)
     s.client.wait_for(lambda: len(scores) >= len(frames), 10)
+    assert 'worker two stages' in s.node.log()
     assert s.close() == 0, s.node.log()
     assert values['frames answered'] == str(len(frames)) and values['frames dropped'] == '0', values
     for c, sc in zip(cands, scores, strict=True):
@@ -342,13 +345,16 @@ def test_mono_node_dropping_frames_still_matches_against_them(session_factory, k
     # them (with their odometry), so every answer is offline replay's, which saw every frame.
     reference = offline('mono')
     frames = bag_frames(kitti_bag)
-    s = session_factory(99, map_dir=kitti_map, mode='mono', top_k=TOP_K, diagnostics_period=0.25, max_rate=3.0)
+    # The two-stage worker: motion stereo's past frames live in its first stage, in order.
+    s = session_factory(99, map_dir=kitti_map, mode='mono', top_k=TOP_K, diagnostics_period=0.25, max_rate=3.0,
+                        pipeline_depth=True)
     cands, scores, _, _, diags = _replay(s, frames, 10.0, MODE_KEYS['mono'], _bag_odometry(kitti_bag))
     values = _settled(s.client, diags, len(frames), 60)
     answered = int(values['frames answered'])
     s.client.wait_for(lambda: len(scores) >= answered, 10)
     log = s.node.log()
     assert s.close() == 0, log
+    assert 'worker two stages' in log
     assert int(values['frames dropped']) >= 3 and answered + int(values['frames dropped']) == len(frames), values
     assert 'no odometry' not in log, log
     for c, sc in zip(cands, scores, strict=True):
@@ -496,7 +502,7 @@ def test_flood_at_30hz_keeps_latency_flat_and_reports_drops(session_factory, kit
     # Full-resolution SGBM (~110 ms a frame) keeps the node slower than the 30 Hz input even on a quiet
     # machine, so it really is a flood; the default sgbm-fast may keep up with it.
     backlog = 4  # the default, named: the bounds below follow from it
-    in_flight = 2  # pipeline_depth (the default): one frame's depth while the one before it is described
+    in_flight = 1  # one stage (pipeline_depth false, the default)
     s = session_factory(85, map_dir=kitti_map, diagnostics_period=0.25, depth_backend='sgbm', frame_backlog=backlog)
     cands, _, _, _, diags = _outputs(s.client)
     pubs = stereo_publishers(s.client)
@@ -552,7 +558,7 @@ def test_flood_at_30hz_keeps_latency_flat_and_reports_drops(session_factory, kit
     first, last = np.median(lat_during[:third]), np.median(lat_during[-third:])
     assert last <= 1.5 * first + 0.1, (first, last)
     assert lat_during.max() <= 3.0 * per_frame_ms / 1000.0 + 0.2, (lat_during.max(), per_frame_ms)
-    # + in_flight: the frames in the two stages at the end, + 1: an answer already sent but not yet received
+    # + in_flight: the frame being processed at the end, + 1: an answer already sent but not yet received
     assert len(lat_after) <= backlog + in_flight + 1, (len(lat_after), backlog)
     assert lat.max() <= (backlog + 1) * per_frame_ms / 1000.0 + 0.2, (lat.max(), per_frame_ms)
     assert rss_after - rss_before < 100.0, (rss_before, rss_after)
