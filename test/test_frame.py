@@ -122,21 +122,18 @@ def test_two_stages_answer_as_one(kitti_seq, localizer):
     frames.insert(2, FrameInput(STAMP + 250_000_000, blank, frames[0].left_info, blank, frames[0].right_info))
     config = HandOffConfig('always', min_confidence=0.0, consistency_frames=2, consistency_radius_m=20.0)
     one, two = HandOff(config), HandOff(config)
-    want = []
-    for f in frames:
+
+    def answer_or_refusal(stage, arg, handoff):
         try:
-            want.append(answer_frame(localizer, f, OutputConfig(), types, one))
+            return stage(localizer, arg, OutputConfig(), types, handoff)
         except FrameRefused as err:
-            want.append(err.reason)
+            return err.reason
+
+    want = [answer_or_refusal(answer_frame, f, one) for f in frames]
     prepared = [prepare_frame(localizer, f) for f in frames]  # every depth first, then the rest in order
     assert prepared[2].query is None and prepared[2].refused.reason == 'featureless image'
     assert all(p.query.kind == 'depth' and p.query.depth_ms > 0 for i, p in enumerate(prepared) if i != 2)
-    got = []
-    for p in prepared:
-        try:
-            got.append(finish_frame(localizer, p, OutputConfig(), types, two))
-        except FrameRefused as err:
-            got.append(err.reason)
+    got = [answer_or_refusal(finish_frame, p, two) for p in prepared]
     assert got[2] == want[2] == 'featureless image'
     for g, w in ((g, w) for i, (g, w) in enumerate(zip(got, want)) if i != 2):
         assert [c.index for c in g.result.candidates] == [c.index for c in w.result.candidates]
