@@ -298,21 +298,22 @@ def test_shifted_bev_check_finds_the_shift():
 @pytest.fixture(scope='module')
 def drives(tmp_path_factory):
     """A small town's drive (10), the start of its route driven again (11) and the route driven backwards in
-    the other lane (12), 416x128 stereo: the KITTI root."""
+    the other lane (12), 416x128 stereo: the KITTI root. 10 and 12 keep every 2nd frame of their 300 (~2 m
+    apart: the tests read no other), 11 all of its 60."""
     root = tmp_path_factory.mktemp('drives')
     kw = dict(town_seed=0, image_size=(416, 128), blocks=(3, 3), progress=False, workers=2)  # the same bytes as 1
-    generate_sequence(root, '10', drive_seed=0, frames=300, **kw)
+    generate_sequence(root, '10', drive_seed=0, frames=300, every=2, **kw)
     generate_sequence(root, '11', drive_seed=1, route_seed=0, frames=60, **kw)
-    generate_sequence(root, '12', drive_seed=2, route_seed=0, reverse=True, frames=300, **kw)
+    generate_sequence(root, '12', drive_seed=2, route_seed=0, reverse=True, frames=300, every=2, **kw)
     return root
 
 
-def _evaluate(root, map_dir, sequence, tmp_path, *extra) -> dict:
+def _evaluate(root, map_dir, sequence, tmp_path, frames: str) -> dict:
     from i2p_rec_core.jobs.cli import main
 
     out = tmp_path / f'{map_dir.name}_{sequence}.json'
     assert main(['evaluate', '--map', str(map_dir), '--kitti-root', str(root), '--sequence', sequence,
-                 '--protocol', 'cross-drive', '--frames', '::4', '--json', str(out), *extra]) == 0
+                 '--protocol', 'cross-drive', '--frames', frames, '--json', str(out)]) == 0
     return json.loads(out.read_text())
 
 
@@ -324,11 +325,11 @@ def test_the_other_way_is_recognised_with_the_rear_views(drives, tmp_path, kitti
     maps = {}
     for views in ('1', DEFAULT_VIEWS):
         maps[views] = tmp_path / ('map1' if views == '1' else 'map2')
-        assert main(['build-map', '--kitti-root', str(drives), '--sequence', '10', '--frames', '::2',
+        assert main(['build-map', '--kitti-root', str(drives), '--sequence', '10',
                      '--out', str(maps[views]), '--views', views]) == 0
     assert MapDatabase.load(maps[DEFAULT_VIEWS]).views == 2 and len(MapDatabase.load(maps[DEFAULT_VIEWS])) == 300
     assert 'scans (300 rows: 2 views)' in capsys.readouterr().out
-    back = {v: _evaluate(drives, m, '12', tmp_path) for v, m in maps.items()}
+    back = {v: _evaluate(drives, m, '12', tmp_path, '::2') for v, m in maps.items()}  # every 4th of the drive
     for r in back.values():
         d = r['recall@1_by_direction']
         assert r['protocol'] == 'cross-drive' and d['same']['queries'] == 0 and d['opposite']['queries'] > 40
@@ -339,7 +340,7 @@ def test_the_other_way_is_recognised_with_the_rear_views(drives, tmp_path, kitti
     assert one['recall@1'] <= 0.1 and two['recall@1'] >= 0.45 and two['recall@1_at_3m'] >= 0.3
     assert two['recall@1_by_direction']['opposite']['recall@1'] >= 0.4
     assert two['top1_heading_error_deg']['within_15deg'] >= 0.85  # the answer turns round with the rear view
-    again = _evaluate(drives, maps[DEFAULT_VIEWS], '11', tmp_path)
+    again = _evaluate(drives, maps[DEFAULT_VIEWS], '11', tmp_path, '::4')
     assert again['recall@1_by_direction']['same']['queries'] == again['queries'] - again['queries_without_positive']
     assert again['recall@1'] >= 0.3 and again['top1_heading_error_deg']['within_15deg'] >= 0.85
     # the protocol's refusals: the map's own drive; a map with no common frame (a KITTI sequence)
@@ -357,11 +358,11 @@ def test_the_other_way_is_recognised_with_the_rear_views(drives, tmp_path, kitti
 
 def test_paper_table_cross_drive_block(drives, tmp_path):
     """paper-table --cross-drive: the directions table and the cost of each view set, one row block each (on every
-    4th scan and every 8th image: the rear views' recall is the test above's)."""
+    4th scan and every 8th image of the drives: the rear views' recall is the test above's)."""
     from i2p_rec_core.jobs.cli import main
 
     table = tmp_path / 't.md'
-    assert main(['paper-table', '--cross-drive', f'{drives}:10:0:300:4={drives}:12:0:300:8', '--views', '1',
+    assert main(['paper-table', '--cross-drive', f'{drives}:10:0:150:2={drives}:12:0:150:4', '--views', '1',
                  '--views', DEFAULT_VIEWS, '--depth', 'oracle', '--cache-dir', str(tmp_path / 'cache'),
                  '--out', str(table), '--json', str(tmp_path / 't.json')]) == 0
     res = json.loads((tmp_path / 't.json').read_text())
@@ -457,12 +458,12 @@ def test_one_map_of_several_drives_of_a_town(drives, tmp_path):
     for s in ('10', '11'):
         assert main([*common, '--sequence', s, '--out', str(tmp_path / s)]) == 0
     both, a, b = (MapDatabase.load(tmp_path / n) for n in ('both', '10', '11'))
-    assert len(both) == len(a) + len(b) == 360
-    assert both.sources.tolist() == [0] * 300 + [1] * 60
+    assert len(both) == len(a) + len(b) == 210
+    assert both.sources.tolist() == [0] * 150 + [1] * 60
     assert [s['sequence'] for s in both.schema['sources']] == ['10', '11']
     assert np.array_equal(both.descriptors, np.concatenate([a.descriptors, b.descriptors]))
     # Drive 11 re-drives the start of 10's route: in 10's frame its first pose lies at 10's start.
-    assert np.linalg.norm(both.positions[300] - both.positions[0]) < 5.0
+    assert np.linalg.norm(both.positions[150] - both.positions[0]) < 5.0
     assert np.linalg.norm(b.positions[0]) < 1e-9  # alone, 11 is posed from its own first frame
     merged = MapDatabase.load(merge_maps_cli(tmp_path, a, b))
     assert np.allclose(merged.poses, both.poses, atol=1e-9)
@@ -501,7 +502,7 @@ def test_cross_drive_pairs_train_the_other_way_against_the_rear_views(drives, ki
     )
     from i2p_rec_core.model.checkpoint import load_checkpoint
 
-    q_spec, m_spec = DataSpec.parse(f'{drives}:12:0:300:10'), DataSpec.parse(f'{drives}:10:0:300:5')
+    q_spec, m_spec = DataSpec.parse(f'{drives}:12:0:150:5'), DataSpec.parse(f'{drives}:10:0:150:2')
     q = load_frame_set(q_spec, 'oracle', progress=False)
     m = load_frame_set(m_spec, 'oracle', progress=False)
     posed = cross_drive_set(q, q_spec, m_spec)
@@ -531,7 +532,7 @@ def test_cross_drive_pairs_train_the_other_way_against_the_rear_views(drives, ki
     with pytest.raises(ConfigError, match='no common frame'):  # a KITTI drive: its poses start at its own frame
         cross_drive_set(q, q_spec, DataSpec(kitti_dir, '04'))
     out = tmp_path / 'run'
-    assert main(['train', '--train', f'{drives}:10:0:300:5', '--cross-drive', f'{q_spec},{m_spec}', '--out', str(out),
+    assert main(['train', '--train', f'{drives}:10:0:150:2', '--cross-drive', f'{q_spec},{m_spec}', '--out', str(out),
                  '--epochs', '1', '--batch-size', '4', '--triplets-per-epoch', '8', '--pos-radius', '4',
                  '--neg-radius', '15', '--threads', '2', '--views', DEFAULT_VIEWS, '--depth', 'oracle']) == 0
     _, meta = load_checkpoint(out / 'model.pt')

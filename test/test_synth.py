@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -13,7 +14,7 @@ from i2p_rec_core.calib import CameraModel
 from i2p_rec_core.cloud import transform
 from i2p_rec_core.datasets.kitti import KittiOdometry, read_depth_png
 from i2p_rec_core.depth import SgbmDepth
-from i2p_rec_core.errors import DataError
+from i2p_rec_core.errors import ConfigError, DataError
 from i2p_rec_core.jobs.cli import main as cli_main
 from i2p_rec_core.jobs.synth import (
     CAMERA_HEIGHT,
@@ -208,6 +209,26 @@ def test_same_seeds_give_byte_identical_output(tmp_path):
         generate_sequence(tmp_path / 'a', '07', **{**kw, 'frames': 2})
 
 
+def test_every_nth_frame_is_the_drives_frame_byte_for_byte(tmp_path):
+    """every=2 writes the drive's frames 0, 2, 4 as 0, 1, 2: the same bytes, poses and times (the drive is the
+    one of all the frames); the parameter is recorded, and a sequence of every frame is not taken for it."""
+    kw = dict(town_seed=3, drive_seed=5, frames=5, image_size=(208, 64), blocks=(2, 2), progress=False)
+    full = KittiOdometry(generate_sequence(tmp_path / 'full', '07', **kw), '07')
+    half = KittiOdometry(generate_sequence(tmp_path / 'half', '07', every=2, workers=2, **kw), '07')
+    assert len(full) == 5 and len(half) == 3
+    d_full, d_half = _digest(tmp_path / 'full'), _digest(tmp_path / 'half')
+    for out, src in ((0, 0), (1, 2), (2, 4)):
+        for sub, ext in (('image_2', 'png'), ('image_3', 'png'), ('depth_2', 'png'), ('velodyne', 'bin')):
+            assert d_half[f'sequences/07/{sub}/{out:06d}.{ext}'] == d_full[f'sequences/07/{sub}/{src:06d}.{ext}']
+    assert np.array_equal(half.poses, full.poses[::2]) and np.allclose(half.times, full.times[::2])
+    meta = json.loads((tmp_path / 'half/sequences/07/synth.json').read_text())
+    assert meta['every'] == 2 and 'every' not in json.loads((tmp_path / 'full/sequences/07/synth.json').read_text())
+    with pytest.raises(DataError, match='other parameters'):
+        generate_sequence(tmp_path / 'full', '07', every=2, **kw)
+    with pytest.raises(ConfigError, match='every must be >= 1'):
+        generate_sequence(tmp_path / 'x', '07', every=0, **kw)
+
+
 def test_cli_writes_a_sequence(tmp_path, capsys):
     rc = cli_main(['synth', '--out', str(tmp_path), '--sequence', '03', '--frames', '2', '--image-size', '160x48',
                    '--blocks', '2x2', '--town-seed', '2'])
@@ -218,6 +239,7 @@ def test_cli_writes_a_sequence(tmp_path, capsys):
     assert cli_main(['synth', '--out', str(tmp_path), '--sequence', '03', '--frames', '3', '--image-size', '160x48',
                      '--blocks', '2x2', '--town-seed', '2']) == 2
     assert cli_main(['synth', '--out', str(tmp_path), '--frames', '0']) == 2
+    assert cli_main(['synth', '--out', str(tmp_path), '--every', '0']) == 2
 
 
 def test_ground_intersection_is_exact():

@@ -77,6 +77,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "drive seed's own; the parked cars stay the drive seed's (default: the drive seed's route)")
     p.add_argument('--reverse', action='store_true',
                    help='drive the route backwards, in the other lane (with --route-seed: that route)')
+    p.add_argument('--every', type=int, default=1,
+                   help='write every n-th frame of the drive only (~n m apart; the drive is the one of --frames '
+                        'frames, and the sequence holds ceil(frames / n) of them): a map or a test that reads '
+                        'every n-th frame anyway renders that much less (default: %(default)s = every frame)')
     p.add_argument('--overwrite', action='store_true', help='replace a sequence made with other parameters')
 
 
@@ -84,8 +88,8 @@ def run(args: argparse.Namespace) -> int:
     from ...calib import CameraMount
     from ..synth import generate_sequence
 
-    if args.frames < 1 or args.workers < 1:
-        msg = f'--frames and --workers must be >= 1 (got {args.frames}, {args.workers})'
+    if args.frames < 1 or args.workers < 1 or args.every < 1:
+        msg = f'--frames, --workers and --every must be >= 1 (got {args.frames}, {args.workers}, {args.every})'
         raise ConfigError(msg)
     if min(args.blocks) < 2:
         msg = f'--blocks must be at least 2x2 (got {args.blocks[0]}x{args.blocks[1]})'
@@ -95,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
         args.out, sequence=args.sequence, town_seed=args.town_seed, drive_seed=args.drive_seed,
         frames=args.frames, image_size=args.image_size, blocks=args.blocks, workers=args.workers,
         overwrite=args.overwrite, camera_mount=mount, route_seed=args.route_seed, reverse=args.reverse,
+        every=args.every,
     )
     print(f'wrote {root / "sequences" / args.sequence}')
     return 0

@@ -175,11 +175,12 @@ def render_frame(world: World, index: int, lidar: bool = True) -> FrameData:
 _WORKER_WORLD: World | None = None
 
 
-def _render_and_write(args: tuple[Path, int]) -> int:
-    seq_dir, index = args
+def _render_and_write(args: tuple[Path, int, int]) -> int:
+    """Render the drive's frame ``index`` and write it as the sequence's frame ``out_index``."""
+    seq_dir, out_index, index = args
     assert _WORKER_WORLD is not None
     f = render_frame(_WORKER_WORLD, index)
-    write_frame(seq_dir, index, f.left, f.right, f.depth, f.scan)
+    write_frame(seq_dir, out_index, f.left, f.right, f.depth, f.scan)
     return len(f.scan)
 
 
@@ -198,6 +199,7 @@ def generate_sequence(
     camera_mount: CameraMount | None = None,
     route_seed: int | None = None,
     reverse: bool = False,
+    every: int = 1,
 ) -> Path:
     """Generate a synthetic KITTI odometry sequence and return the KITTI root (``out_root``).
 
@@ -217,6 +219,9 @@ def generate_sequence(
         camera_mount: the cameras' rig (cam0) on the base (:func:`make_world`); written to calib.txt as
             ``T_base_cam0``, which :class:`~i2p_rec_core.datasets.kitti.KittiOdometry` reads.
         route_seed, reverse: drive the route of another drive seed, or backwards (:func:`~.drive.plan_drive`).
+        every: write every n-th frame of the drive only (~n m apart): the sequence's frame i is the drive's frame
+            i * every, byte for byte, and the drive (its route, parked cars, poses) is the one of ``frames``
+            frames. For maps and tests that would only read every n-th frame; 1 = every frame.
 
     synth.json records the parameters and ``T_town_base0``, the first frame's base_link in the town frame,
     so drives of one town share a ground truth (:attr:`KittiOdometry.common_frame`).
@@ -224,6 +229,9 @@ def generate_sequence(
     root = Path(out_root)
     if not (str(sequence).isdigit() and len(str(sequence)) == 2):
         msg = f'sequence must be two digits like 00, got {sequence!r}'
+        raise ConfigError(msg)
+    if int(every) < 1:
+        msg = f'every must be >= 1, got {every}'
         raise ConfigError(msg)
     seq_dir = root / 'sequences' / sequence
     manifest = {
@@ -237,6 +245,8 @@ def generate_sequence(
         manifest['route_seed'] = int(route_seed)
     if reverse:
         manifest['reverse'] = True
+    if int(every) > 1:
+        manifest['every'] = int(every)
     mark = seq_dir / 'synth.json'
     if mark.exists() and not overwrite:
         try:
@@ -257,11 +267,13 @@ def generate_sequence(
         (seq_dir / sub).mkdir(parents=True, exist_ok=True)
     t_setup = time.perf_counter() - t0
     t1 = time.perf_counter()
-    bar = tqdm(total=frames, desc=f'synth {sequence}', unit='frame', disable=not progress or None)
+    every = int(every)
+    indices = range(0, frames, every)
+    bar = tqdm(total=len(indices), desc=f'synth {sequence}', unit='frame', disable=not progress or None)
     global _WORKER_WORLD
     _WORKER_WORLD = world
     try:
-        jobs = [(seq_dir, i) for i in range(frames)]
+        jobs = [(seq_dir, out, i) for out, i in enumerate(indices)]
         if workers > 1:
             with ProcessPoolExecutor(max_workers=workers, mp_context=get_context('fork')) as pool:
                 for _ in pool.map(_render_and_write, jobs, chunksize=4):
@@ -275,9 +287,10 @@ def generate_sequence(
         bar.close()
     elapsed = time.perf_counter() - t1
     manifest[TOWN_POSE_KEY] = [float(v) for v in world.T_town_base0[:3].ravel()]
-    write_sequence_meta(root, sequence, world.K, world.drive.times, world.kitti_poses(), manifest,
+    write_sequence_meta(root, sequence, world.K, world.drive.times[::every], world.kitti_poses()[::every], manifest,
                         world.T_cam0_velo, world.T_base_cam0)
     if progress:
-        print(f'{seq_dir}: {frames} frames in {elapsed:.1f} s ({frames / max(elapsed, 1e-9):.2f} frames/s, '
+        n = len(indices)
+        print(f'{seq_dir}: {n} frames in {elapsed:.1f} s ({n / max(elapsed, 1e-9):.2f} frames/s, '
               f'town and drive {t_setup:.1f} s, {workers} worker(s), pid {os.getpid()})')
     return root
