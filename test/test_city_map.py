@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import subprocess
 import sys
@@ -12,6 +14,7 @@ import pytest
 from i2p_rec_core import map as map_module
 from i2p_rec_core.errors import ConfigError, DatabaseError
 from i2p_rec_core.geometry import quaternion_to_matrix
+from i2p_rec_core.jobs.cli import main as cli_main
 from i2p_rec_core.localizer import Localizer, Query
 from i2p_rec_core.map import MapDatabase, add_index, merge_maps, remove_index, verify_map, write_map
 from i2p_rec_core.mapping import build_map, kitti_map_scans
@@ -236,9 +239,20 @@ def test_merge_refuses_other_describers_and_pcas(tmp_path, big_map):
 # -------------------------------------------------------------------------------------------------------- CLI
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, '-m', 'i2p_rec_core.jobs.cli', *map(str, args)], capture_output=True,
-                          text=True, timeout=300)
+def _cli(*args, own_process: bool = False) -> subprocess.CompletedProcess:
+    """``i2p-rec ARGS``: its exit code and what it printed. In this process (the imports are paid once, the output
+    captured), or with ``own_process`` in a process of its own (Ray: started and stopped there)."""
+    argv = [str(a) for a in args]
+    if own_process:
+        return subprocess.run([sys.executable, '-m', 'i2p_rec_core.jobs.cli', *argv], capture_output=True,
+                              text=True, timeout=300)
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = cli_main(argv)
+        except SystemExit as exit_:  # argparse's usage errors
+            code = exit_.code
+    return subprocess.CompletedProcess(argv, code, out.getvalue(), err.getvalue())
 
 
 def test_cli_map_index_verify_merge(tmp_path, big_map):
@@ -353,7 +367,7 @@ def test_ray_build_writes_the_serial_map(kitti_dir, tmp_path):
     common = ['build-map', '--kitti-root', kitti_dir, '--sequence', '04', '--frames', '0:51:2', '--local-features']
     r = _cli(*common, '--out', tmp_path / 'serial')
     assert r.returncode == 0, r.stderr
-    r = _cli(*common, '--out', tmp_path / 'ray', '--engine', 'ray', '--shards', '5')
+    r = _cli(*common, '--out', tmp_path / 'ray', '--engine', 'ray', '--shards', '5', own_process=True)
     assert r.returncode == 0, r.stderr
     assert '(ray)' in r.stdout
     a, b = MapDatabase.load(tmp_path / 'serial'), MapDatabase.load(tmp_path / 'ray')
