@@ -237,7 +237,8 @@ class PlaceNode(Node):
         self.get_logger().info(
             f'ready: mode {p.mode}, map {p.map_dir} ({self._map_size()} places, {self._search_kind()} search), '
             f'top_k {p.top_k}, {self._rerank_text(p)}, describer on {runtime_text(self.localizer.describer)}, '
-            f'initialpose {p.initialpose_policy}, worker {"two stages" if p.pipeline_depth else "one thread"}, inputs '
+            f'initialpose {p.initialpose_policy}, worker {"two stages" if self.worker.stages == 2 else "one thread"}, '
+            f'inputs '
             f'{", ".join(self.resolve_topic_name(i.topic) for i in self.inputs if i.role in ("left", "right"))}')
 
     # -- start-up ---------------------------------------------------------------------------------

@@ -230,7 +230,8 @@ def generate_sequence(
     if not (str(sequence).isdigit() and len(str(sequence)) == 2):
         msg = f'sequence must be two digits like 00, got {sequence!r}'
         raise ConfigError(msg)
-    if int(every) < 1:
+    every = int(every)
+    if every < 1:
         msg = f'every must be >= 1, got {every}'
         raise ConfigError(msg)
     seq_dir = root / 'sequences' / sequence
@@ -245,8 +246,8 @@ def generate_sequence(
         manifest['route_seed'] = int(route_seed)
     if reverse:
         manifest['reverse'] = True
-    if int(every) > 1:
-        manifest['every'] = int(every)
+    if every > 1:
+        manifest['every'] = every
     mark = seq_dir / 'synth.json'
     if mark.exists() and not overwrite:
         try:
@@ -267,7 +268,6 @@ def generate_sequence(
         (seq_dir / sub).mkdir(parents=True, exist_ok=True)
     t_setup = time.perf_counter() - t0
     t1 = time.perf_counter()
-    every = int(every)
     indices = range(0, frames, every)
     bar = tqdm(total=len(indices), desc=f'synth {sequence}', unit='frame', disable=not progress or None)
     global _WORKER_WORLD
