@@ -50,6 +50,17 @@ def kitti_seq(kitti_dir):
 
 
 @pytest.fixture(scope='session')
+def default_kitti_map(tmp_path_factory, kitti_dir) -> Path:
+    """``build-map`` of the sample's 51 LiDAR scans with the product's defaults (the default describer and views),
+    made once per session. Read it only: tests that change a map build their own."""
+    from i2p_rec_core.jobs.cli import main
+
+    out = tmp_path_factory.mktemp('default_kitti_map') / 'map'
+    assert main(['build-map', '--kitti-root', str(kitti_dir), '--sequence', '04', '--out', str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope='session')
 def tiny_town(tmp_path_factory) -> Path:
     """KITTI root of a tiny generated sequence '00' (30 frames, 416x128, town seed 0, drive seed 0).
 

@@ -298,13 +298,13 @@ def test_shifted_bev_check_finds_the_shift():
 @pytest.fixture(scope='module')
 def drives(tmp_path_factory):
     """A small town's drive (10), the start of its route driven again (11) and the route driven backwards in
-    the other lane (12), 416x128 stereo: the KITTI root. 10 and 12 keep every 2nd frame of their 300 (~2 m
-    apart: the tests read no other), 11 all of its 60."""
+    the other lane (12), 416x128 stereo: the KITTI root. Each keeps only the frames the tests read: 10 every
+    2nd of its 300 (~2 m apart), 12 every 4th of its 300, 11 every 4th of its 60."""
     root = tmp_path_factory.mktemp('drives')
     kw = dict(town_seed=0, image_size=(416, 128), blocks=(3, 3), progress=False, workers=2)  # the same bytes as 1
     generate_sequence(root, '10', drive_seed=0, frames=300, every=2, **kw)
-    generate_sequence(root, '11', drive_seed=1, route_seed=0, frames=60, **kw)
-    generate_sequence(root, '12', drive_seed=2, route_seed=0, reverse=True, frames=300, every=2, **kw)
+    generate_sequence(root, '11', drive_seed=1, route_seed=0, frames=60, every=4, **kw)
+    generate_sequence(root, '12', drive_seed=2, route_seed=0, reverse=True, frames=300, every=4, **kw)
     return root
 
 
@@ -318,34 +318,29 @@ def _evaluate(root, map_dir, sequence, tmp_path, frames: str) -> dict:
 
 
 def test_the_other_way_is_recognised_with_the_rear_views(drives, tmp_path, kitti_dir, capsys):
-    """build-map's default views answer the drive the other way (SGBM, the shipped describer), the camera's
-    view alone does not; the answers head the query's way. A second drive the same way stays answered."""
+    """build-map's default views answer the drive the other way (SGBM, the shipped describer); the answers head
+    the query's way. A second drive the same way stays answered. (That the camera's view alone does not answer
+    the other way is the paper-table test's, below.)"""
     from i2p_rec_core.jobs.cli import main
 
-    maps = {}
-    for views in ('1', DEFAULT_VIEWS):
-        maps[views] = tmp_path / ('map1' if views == '1' else 'map2')
-        assert main(['build-map', '--kitti-root', str(drives), '--sequence', '10',
-                     '--out', str(maps[views]), '--views', views]) == 0
-    assert MapDatabase.load(maps[DEFAULT_VIEWS]).views == 2 and len(MapDatabase.load(maps[DEFAULT_VIEWS])) == 300
+    map_dir = tmp_path / 'map'
+    assert main(['build-map', '--kitti-root', str(drives), '--sequence', '10', '--out', str(map_dir)]) == 0
+    assert MapDatabase.load(map_dir).views == 2 and len(MapDatabase.load(map_dir)) == 300
     assert 'scans (300 rows: 2 views)' in capsys.readouterr().out
-    back = {v: _evaluate(drives, m, '12', tmp_path, '::2') for v, m in maps.items()}  # every 4th of the drive
-    for r in back.values():
-        d = r['recall@1_by_direction']
-        assert r['protocol'] == 'cross-drive' and d['same']['queries'] == 0 and d['opposite']['queries'] > 40
-    one, two = back['1'], back[DEFAULT_VIEWS]
-    print(f"\nthe other way (75 queries): recall@1 {one['recall@1']:.3f} -> {two['recall@1']:.3f}, at 3 m "
-          f"{one['recall@1_at_3m']:.3f} -> {two['recall@1_at_3m']:.3f}, heading within 15 deg "
-          f"{two['top1_heading_error_deg']['within_15deg']}")
-    assert one['recall@1'] <= 0.1 and two['recall@1'] >= 0.45 and two['recall@1_at_3m'] >= 0.3
-    assert two['recall@1_by_direction']['opposite']['recall@1'] >= 0.4
+    two = _evaluate(drives, map_dir, '12', tmp_path, '::1')  # every 4th frame of the drive
+    d = two['recall@1_by_direction']
+    assert two['protocol'] == 'cross-drive' and d['same']['queries'] == 0 and d['opposite']['queries'] > 40
+    print(f"\nthe other way (75 queries): recall@1 {two['recall@1']:.3f}, at 3 m {two['recall@1_at_3m']:.3f}, "
+          f"heading within 15 deg {two['top1_heading_error_deg']['within_15deg']}")
+    assert two['recall@1'] >= 0.45 and two['recall@1_at_3m'] >= 0.3
+    assert d['opposite']['recall@1'] >= 0.4
     assert two['top1_heading_error_deg']['within_15deg'] >= 0.85  # the answer turns round with the rear view
-    again = _evaluate(drives, maps[DEFAULT_VIEWS], '11', tmp_path, '::4')
+    again = _evaluate(drives, map_dir, '11', tmp_path, '::1')  # every 4th frame of the drive
     assert again['recall@1_by_direction']['same']['queries'] == again['queries'] - again['queries_without_positive']
     assert again['recall@1'] >= 0.3 and again['top1_heading_error_deg']['within_15deg'] >= 0.85
     # the protocol's refusals: the map's own drive; a map with no common frame (a KITTI sequence)
     capsys.readouterr()
-    assert main(['evaluate', '--map', str(maps['1']), '--kitti-root', str(drives), '--sequence', '10',
+    assert main(['evaluate', '--map', str(map_dir), '--kitti-root', str(drives), '--sequence', '10',
                  '--protocol', 'cross-drive', '--frames', '0:3']) == 2
     assert 'built from this very sequence' in capsys.readouterr().err
     kitti_map = tmp_path / 'kitti_map'
@@ -362,7 +357,7 @@ def test_paper_table_cross_drive_block(drives, tmp_path):
     from i2p_rec_core.jobs.cli import main
 
     table = tmp_path / 't.md'
-    assert main(['paper-table', '--cross-drive', f'{drives}:10:0:150:2={drives}:12:0:150:4', '--views', '1',
+    assert main(['paper-table', '--cross-drive', f'{drives}:10:0:150:2={drives}:12:0:75:2', '--views', '1',
                  '--views', DEFAULT_VIEWS, '--depth', 'oracle', '--cache-dir', str(tmp_path / 'cache'),
                  '--out', str(table), '--json', str(tmp_path / 't.json')]) == 0
     res = json.loads((tmp_path / 't.json').read_text())
@@ -372,6 +367,8 @@ def test_paper_table_cross_drive_block(drives, tmp_path):
     i2p = next(' '.join(k.split(' ')[:2]) for k in res if k.startswith('I2P ('))  # 'I2P (kind)', the default's
     one = res[f'{i2p} + BEV check [views 1] | oracle'][label]
     two = res[f'{i2p} + BEV check [views {DEFAULT_VIEWS}] | oracle'][label]
+    # the paper's map (the camera's view alone) does not answer the other way; the rear views do
+    assert one['recall@1_by_direction']['opposite']['recall@1'] <= 0.1
     assert two['recall@1_by_direction']['opposite']['recall@1'] > one['recall@1_by_direction']['opposite'][
         'recall@1'] + 0.3
     text = table.read_text()
@@ -458,8 +455,8 @@ def test_one_map_of_several_drives_of_a_town(drives, tmp_path):
     for s in ('10', '11'):
         assert main([*common, '--sequence', s, '--out', str(tmp_path / s)]) == 0
     both, a, b = (MapDatabase.load(tmp_path / n) for n in ('both', '10', '11'))
-    assert len(both) == len(a) + len(b) == 210
-    assert both.sources.tolist() == [0] * 150 + [1] * 60
+    assert len(both) == len(a) + len(b) == 165
+    assert both.sources.tolist() == [0] * 150 + [1] * 15
     assert [s['sequence'] for s in both.schema['sources']] == ['10', '11']
     assert np.array_equal(both.descriptors, np.concatenate([a.descriptors, b.descriptors]))
     # Drive 11 re-drives the start of 10's route: in 10's frame its first pose lies at 10's start.
@@ -502,9 +499,10 @@ def test_cross_drive_pairs_train_the_other_way_against_the_rear_views(drives, ki
     )
     from i2p_rec_core.model.checkpoint import load_checkpoint
 
-    q_spec, m_spec = DataSpec.parse(f'{drives}:12:0:150:5'), DataSpec.parse(f'{drives}:10:0:150:2')
-    q = load_frame_set(q_spec, 'oracle', progress=False)
-    m = load_frame_set(m_spec, 'oracle', progress=False)
+    q_spec, m_spec = DataSpec.parse(f'{drives}:12::3'), DataSpec.parse(f'{drives}:10:0:150:2')
+    cache = tmp_path / 'cache'  # train below reads these two frame sets from it
+    q = load_frame_set(q_spec, 'oracle', cache_dir=cache, progress=False)
+    m = load_frame_set(m_spec, 'oracle', cache_dir=cache, progress=False)
     posed = cross_drive_set(q, q_spec, m_spec)
     seqs = KittiOdometry(drives, '12'), KittiOdometry(drives, '10')
     assert np.allclose(seqs[1].common_frame.T_common_base0 @ posed.poses,
@@ -534,7 +532,8 @@ def test_cross_drive_pairs_train_the_other_way_against_the_rear_views(drives, ki
     out = tmp_path / 'run'
     assert main(['train', '--train', f'{drives}:10:0:150:2', '--cross-drive', f'{q_spec},{m_spec}', '--out', str(out),
                  '--epochs', '1', '--batch-size', '4', '--triplets-per-epoch', '8', '--pos-radius', '4',
-                 '--neg-radius', '15', '--threads', '2', '--views', DEFAULT_VIEWS, '--depth', 'oracle']) == 0
+                 '--neg-radius', '15', '--threads', '2', '--views', DEFAULT_VIEWS, '--depth', 'oracle',
+                 '--cache-dir', str(cache)]) == 0
     _, meta = load_checkpoint(out / 'model.pt')
     assert meta['training']['cross_drive'] == [[str(q_spec), str(m_spec)]]
     assert main(['train', '--train', f'{drives}:10', '--cross-drive', f'{q_spec}', '--out', str(tmp_path / 'bad'),

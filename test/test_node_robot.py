@@ -30,11 +30,9 @@ from node_harness import (
 
 
 @pytest.fixture(scope='module')
-def fused_map(tmp_path_factory, kitti_dir) -> Path:
+def fused_map(default_kitti_map) -> Path:
     """A map of the sample's 51 LiDAR scans with the default describer (the product's defaults end to end)."""
-    out = tmp_path_factory.mktemp('robot_map') / 'map'
-    run_cli(['build-map', '--kitti-root', kitti_dir, '--sequence', '04', '--out', out])
-    return out
+    return default_kitti_map
 
 
 @pytest.fixture(scope='module')

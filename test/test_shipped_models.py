@@ -160,15 +160,14 @@ def test_the_default_describer_is_the_ensemble_of_v7_and_the_ground_model():
 
 
 @pytest.mark.skipif(not ENSEMBLE.is_file(), reason=f'{ENSEMBLE} is not shipped in this checkout')
-def test_the_default_model_meets_issue_6_kitti_targets(kitti_dir, tmp_path):
+def test_the_default_model_meets_issue_6_kitti_targets(kitti_dir, default_kitti_map, tmp_path):
     """Issue 6's KITTI targets for the shipped default, through build-map + evaluate (SGBM, frustum crop):
     same-time recall@1 at 3 m >= 0.98 and exact same-time scan >= 0.9 (the BEV check on, as by default)."""
     import json
 
     from i2p_rec_core.jobs.cli import main
 
-    assert main(['build-map', '--kitti-root', str(kitti_dir), '--sequence', '04', '--out', str(tmp_path / 'map')]) == 0
-    assert main(['evaluate', '--map', str(tmp_path / 'map'), '--kitti-root', str(kitti_dir), '--sequence', '04',
+    assert main(['evaluate', '--map', str(default_kitti_map), '--kitti-root', str(kitti_dir), '--sequence', '04',
                  '--json', str(tmp_path / 'ev.json')]) == 0
     r = json.loads((tmp_path / 'ev.json').read_text())
     print(f"\ndefault model on KITTI 04 (51 frames): recall@1 {r['recall@1']:.3f}, at 3 m {r['recall@1_at_3m']:.3f}, "
