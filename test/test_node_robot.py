@@ -30,12 +30,6 @@ from node_harness import (
 
 
 @pytest.fixture(scope='module')
-def fused_map(default_kitti_map) -> Path:
-    """A map of the sample's 51 LiDAR scans with the default describer (the product's defaults end to end)."""
-    return default_kitti_map
-
-
-@pytest.fixture(scope='module')
 def bag(tmp_path_factory, kitti_dir) -> Path:
     out = tmp_path_factory.mktemp('robot_bag') / 'bag'
     run_cli(['kitti2bag', '--kitti-root', kitti_dir, '--sequence', '04', '--out', out])
@@ -85,11 +79,11 @@ def _publish(pubs, msgs: dict, stamp: int, keys=('left_info', 'right_info', 'lef
         pubs[key].publish(msgs[key])
 
 
-def test_default_dds_settings_answer_full_size_frames(robot, fused_map, bag):
+def test_default_dds_settings_answer_full_size_frames(robot, default_kitti_map, bag):
     """No Fast DDS profile anywhere and the node's defaults: a reliable driver's full-size stereo frames are
     answered (qos auto subscribes reliable); a best-effort driver that sends over shared memory is followed
     too; a best-effort driver without it loses its images, and /diagnostics says why and what to change."""
-    r = robot(90, profile=False, map_dir=fused_map)
+    r = robot(90, profile=False, map_dir=default_kitti_map)
     # The product's defaults end to end: the default map stores local features, so the node re-ranks.
     assert r.node.wait_log(r're-ranking first 10 \(lead 25\)', 5), r.node.log()
     # 2 Hz. Without a profile, reliable delivery of 2.8 MB frames stalls (lost UDP fragments wait for the
@@ -173,13 +167,13 @@ def _status_message(diags) -> str:
     return ''
 
 
-def test_one_initialpose_per_handoff_and_relocalize_rearms(robot, fused_map, bag):
+def test_one_initialpose_per_handoff_and_relocalize_rearms(robot, default_kitti_map, bag):
     """50 frames in order -> exactly one initialpose (policy once, the defaults); relocalize, 20 more -> one more.
     best_pose carries every answer."""
     from std_srvs.srv import Trigger
 
     frames = decoded_frames(bag_frames(bag, 50))
-    r = robot(94, map_dir=fused_map)
+    r = robot(94, map_dir=default_kitti_map)
     pubs = stereo_publishers(r.client)
     assert r.client.wait_matched(list(pubs.values()))
     t0 = time.time_ns()
@@ -216,10 +210,10 @@ def test_one_initialpose_per_handoff_and_relocalize_rearms(robot, fused_map, bag
           f'(after {sum(stamp_ns(c.msg) <= stamp_ns(handed) for c in r.cands)} answers the first time)')
 
 
-def test_stamps_jumping_back_do_not_deafen_the_node(robot, fused_map, bag):
+def test_stamps_jumping_back_do_not_deafen_the_node(robot, default_kitti_map, bag):
     """10 frames, then 10 stamped 100 s earlier (a bag loop, a simulation reset): the second ten are answered."""
     frames = decoded_frames(bag_frames(bag, 10))
-    r = robot(95, map_dir=fused_map)
+    r = robot(95, map_dir=default_kitti_map)
     pubs = stereo_publishers(r.client)
     assert r.client.wait_matched(list(pubs.values()))
     t0 = time.time_ns()
@@ -240,11 +234,11 @@ def test_stamps_jumping_back_do_not_deafen_the_node(robot, fused_map, bag):
     assert len(re.findall(r'image stamps jumped backward by 102\.7 s', r.node.log())) == 1, r.node.log()
 
 
-def test_blank_frames_are_refused_and_a_real_one_answered(robot, fused_map, bag):
+def test_blank_frames_are_refused_and_a_real_one_answered(robot, default_kitti_map, bag):
     """5 black pairs (a lens cap, a dead camera) with a valid CameraInfo: no candidates, no best_pose, no
     initialpose, counted by reason; the real pair after them is answered."""
     frames = decoded_frames(bag_frames(bag, 1))
-    r = robot(96, map_dir=fused_map, initialpose_policy='always', consistency_frames=1, min_confidence=0.0)
+    r = robot(96, map_dir=default_kitti_map, initialpose_policy='always', consistency_frames=1, min_confidence=0.0)
     pubs = stereo_publishers(r.client)
     assert r.client.wait_matched(list(pubs.values()))
     msgs = frames[0]
@@ -277,7 +271,7 @@ def test_blank_frames_are_refused_and_a_real_one_answered(robot, fused_map, bag)
     assert 'refused: frame refused (featureless image)' in r.node.log()
 
 
-def test_no_exception_leaves_a_callback_and_both_severities_log(fused_map):
+def test_no_exception_leaves_a_callback_and_both_severities_log(default_kitti_map):
     """In-process: an ERROR then a WARN (and the reverse) from the node's logger, and callbacks fed garbage, do
     not raise; the problems are counted and logged (rclpy refuses one call site with two severities)."""
     import rclpy
@@ -291,7 +285,7 @@ def test_no_exception_leaves_a_callback_and_both_severities_log(fused_map):
     ctx = Context()
     rclpy.init(context=ctx, domain_id=97, signal_handler_options=SignalHandlerOptions.NO)
     try:
-        node = PlaceNode(context=ctx, parameter_overrides=[Parameter('map_dir', value=str(fused_map)),
+        node = PlaceNode(context=ctx, parameter_overrides=[Parameter('map_dir', value=str(default_kitti_map)),
                                                            Parameter('warn_period', value=0.0)])
         try:
             node._warn('a', 'an error first', error=True)
