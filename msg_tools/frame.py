@@ -158,11 +158,12 @@ def prepare_frame(localizer: Localizer, frame: FrameInput) -> PreparedFrame:
     query = (Query.stereo(left, camera_image_to_numpy(frame.right), camera) if frame.stereo
              else Query.mono(left, camera, pose=frame.camera_pose))
     t1, c1 = time.perf_counter(), time.thread_time()
+    convert_ms, cpu_ms = (t1 - t0) * 1e3, (c1 - c0) * 1e3
     try:
-        depth = localizer.estimate_depth(query, stamp=frame.stamp_ns * 1e-9)
+        of_depth = localizer.estimate_depth(query, stamp=frame.stamp_ns * 1e-9)
     except FrameRefused as err:
-        return PreparedFrame(frame, None, err, (t1 - t0) * 1e3, (c1 - c0) * 1e3)
-    return PreparedFrame(frame, depth, None, (t1 - t0) * 1e3, (c1 - c0) * 1e3)
+        return PreparedFrame(frame, None, err, convert_ms, cpu_ms)
+    return PreparedFrame(frame, of_depth, None, convert_ms, cpu_ms)
 
 
 def finish_frame(localizer: Localizer, prepared: PreparedFrame, config: OutputConfig, types: MessageTypes,
