@@ -10,6 +10,8 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export ROS_DOMAIN_ID ?= 77
 export FASTRTPS_DEFAULT_PROFILES_FILE := $(CURDIR)/config/fastdds_large_messages.xml
 export PYTHONDONTWRITEBYTECODE := 1
+# Two pytest workers, one per core of the 2-core machine the suite is sized for; each takes whole files.
+TEST_WORKERS ?= 2
 
 .PHONY: setup demo test lint bench clean
 
@@ -31,7 +33,7 @@ lint: $(STAMP)
 	$(VENV)/bin/lint-imports --no-logo
 
 test: lint
-	$(PY) -m pytest -q test
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder test
 
 bench: $(STAMP)
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done

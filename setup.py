@@ -50,6 +50,7 @@ setup(
         ],
         'test': [
             'pytest>=8',
+            'pytest-xdist>=3.6',
             'ruff>=0.6',
             'import-linter>=2.1,<3',
             'colcon-core>=0.17',

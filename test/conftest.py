@@ -20,6 +20,18 @@ os.environ['I2P_REC_CACHE_DIR'] = _CACHE
 def pytest_sessionfinish(session, exitstatus):
     shutil.rmtree(_CACHE, ignore_errors=True)
 
+
+# The slowest files first (about 145, 100, 92, 91, 35, 31, 22 and 17 s on 2 cores, run alone, 2026-12-23), the rest
+# in their own order: `make test` hands whole files to two workers (pytest-xdist, --dist loadfile), and the files
+# started last should be short ones, so that both workers finish together.
+_SLOWEST_FIRST = ('test_cross_drive.py', 'test_place_node.py', 'test_train.py', 'test_node_robot.py',
+                  'test_demo.py', 'test_city_map.py', 'test_motion_stereo.py', 'test_mono_depth.py')
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file keeps its tests' order
+
 REPO = Path(__file__).resolve().parent.parent
 
 
