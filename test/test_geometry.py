@@ -203,6 +203,31 @@ def test_drop_depth_edges_keeps_the_road_and_drops_an_edge():
     assert not out[:5].any()
 
 
+def test_drop_depth_edges_is_the_span_of_the_disparities():
+    """The filter works on depths (one erosion, one dilation) and gives exactly what its definition on
+    disparities gives: each valid pixel kept iff the max minus the min of its 3 x 3 neighbourhood's valid
+    disparities is at most the range; on scattered depths with holes, at three ranges."""
+    from i2p_rec_core.depth.sgbm import drop_depth_edges
+
+    rng = np.random.default_rng(7)
+    fb = np.float32(718.856 * 0.54)
+    depth = (2.0 + 78.0 * rng.random((47, 63)) ** 2).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.3] = 0.0
+    depth[:, :4] = 0.0
+    pad = np.pad(depth, 1)
+    disp = np.where(pad > 0, fb / np.where(pad > 0, pad, 1), np.nan).astype(np.float32)
+    windows = np.lib.stride_tricks.sliding_window_view(disp, (3, 3)).reshape(*depth.shape, 9)
+    hi = np.max(np.where(np.isnan(windows), -np.inf, windows), axis=-1)
+    lo = np.min(np.where(np.isnan(windows), np.inf, windows), axis=-1)
+    with np.errstate(invalid='ignore'):  # a pixel with no valid neighbour: inf - inf, and it is not kept
+        span = hi - lo
+    for max_range in (0.5, 1.0, 4.0):
+        want = np.where((depth > 0) & (span <= max_range), depth, 0).astype(np.float32)
+        got = drop_depth_edges(depth, float(fb), max_range)
+        assert got.dtype == np.float32 and np.array_equal(got, want), max_range
+    assert 0 < (drop_depth_edges(depth, float(fb), 1.0) > 0).sum() < (depth > 0).sum()
+
+
 def test_sgbm_edge_filter_option(kitti_seq):
     """Off by default on every back-end; on, the estimate is the matcher's depth less its edges (a real frame has
     them: a clean synthetic pair gives the matcher none to keep)."""
