@@ -48,11 +48,18 @@ class SgbmConfig:
     #: noisy far matches; 0 = off. A level road spans baseline / camera height = 0.33 px a row, 0.65 px over
     #: three rows, whatever the focal length, so 1.0 keeps it (docs/design.md, "Stereo depth")
     edge_range_px: float = 0.0
+    #: match the images padded on the left by ``num_disparities`` black columns, so that the image's own leftmost
+    #: ``num_disparities`` columns (15 % of a 621-pixel-wide image, 8 % of KITTI's) get a depth where their match
+    #: lies inside the right image, instead of none; False masks that band, as before
+    pad_left: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.downscale, bool) or not isinstance(self.downscale, (int, float)) \
                 or not 1 <= self.downscale <= 4:
             msg = f'SGBM downscale must be a number 1 to 4 (1 = full resolution, 2 = half), got {self.downscale!r}'
+            raise ConfigError(msg)
+        if not isinstance(self.pad_left, bool):
+            msg = f'SGBM pad_left must be True or False, got {self.pad_left!r}'
             raise ConfigError(msg)
         if not isinstance(self.num_disparities, int) or self.num_disparities < 16 or self.num_disparities % 16:
             msg = f'SGBM num_disparities must be a positive multiple of 16, got {self.num_disparities!r}'
@@ -108,14 +115,23 @@ class SgbmDepth:
         gr = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY) if right.ndim == 3 else right
         s = self.config.downscale
         if s == 1:
-            return self.matcher.compute(gl, gr).astype(np.float32) / 16.0
+            return self._match(gl, gr) / 16.0
         h, w = gl.shape[:2]
         small = (max(int(w // s), 1), max(int(h // s), 1))
         gl = cv2.resize(gl, small, interpolation=cv2.INTER_AREA)
         gr = cv2.resize(gr, small, interpolation=cv2.INTER_AREA)
-        disp = self.matcher.compute(gl, gr).astype(np.float32) * (s / 16.0)
+        disp = self._match(gl, gr) * (s / 16.0)
         # Nearest neighbour: an invalid (negative) disparity never blends into a valid one.
         return cv2.resize(disp, (w, h), interpolation=cv2.INTER_NEAREST)
+
+    def _match(self, gl: np.ndarray, gr: np.ndarray) -> np.ndarray:
+        """float32 disparity x 16 of two grey images of one size (the matcher's fixed point), padded on the left
+        first when the config says so."""
+        if not self.config.pad_left:
+            return self.matcher.compute(gl, gr).astype(np.float32)
+        n = self.config.num_disparities
+        pad = [cv2.copyMakeBorder(g, 0, 0, n, 0, cv2.BORDER_CONSTANT, value=0) for g in (gl, gr)]
+        return self.matcher.compute(*pad)[:, n:].astype(np.float32)
 
     def estimate(self, left: np.ndarray, right: np.ndarray | None, camera: CameraModel) -> np.ndarray:
         check_pair(left, right, camera, stereo=True)
@@ -125,8 +141,8 @@ class SgbmDepth:
         depth[valid] = camera.fx * camera.baseline / disp[valid]
         c = self.config
         depth[(depth < c.min_depth) | (depth > c.max_depth)] = 0.0
-        # The leftmost num_disparities columns have no full search range: masked.
-        depth[:, : math.ceil(c.num_disparities * c.downscale)] = 0.0
+        if not c.pad_left:  # the leftmost num_disparities columns have no full search range: masked
+            depth[:, : math.ceil(c.num_disparities * c.downscale)] = 0.0
         if c.edge_range_px > 0:
             depth = drop_depth_edges(depth, camera.fx * camera.baseline, c.edge_range_px)
         return depth
