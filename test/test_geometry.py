@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -244,6 +245,33 @@ def test_sgbm_edge_filter_option(kitti_seq):
     filtered = SgbmDepth(SgbmConfig(edge_range_px=1.0)).estimate(left, right, cam)
     np.testing.assert_array_equal(filtered, drop_depth_edges(plain, cam.fx * cam.baseline, 1.0))
     assert 0.5 * (plain > 0).sum() < (filtered > 0).sum() < 0.99 * (plain > 0).sum()
+
+
+def test_sgbm_pad_left_gives_the_band_a_depth(tiny_town):
+    """With the pair padded on the left, the num_disparities columns the matcher once had no full search range for
+    get depths that agree with the rendered ones; the rest of the image keeps (nearly) the depths it had."""
+    import dataclasses
+
+    from i2p_rec_core.datasets.kitti import KittiOdometry, read_depth_png
+
+    for bad in (1, 'yes', None):
+        with pytest.raises(ConfigError, match='pad_left'):
+            SgbmConfig(pad_left=bad)
+    seq = KittiOdometry(tiny_town, '00')
+    cam, frame = seq.calib.camera, seq.frames[10]
+    left, right = seq.read_pair(frame)
+    truth = read_depth_png(frame.depth)
+    for cfg in (SgbmConfig(), SgbmConfig.fast()):
+        band = math.ceil(cfg.num_disparities * cfg.downscale)
+        plain = SgbmDepth(dataclasses.replace(cfg, pad_left=False)).estimate(left, right, cam)
+        padded = SgbmDepth(dataclasses.replace(cfg, pad_left=True)).estimate(left, right, cam)
+        assert not plain[:, :band].any()
+        got = (padded[:, :band] > 0) & (truth[:, :band] > 0)
+        assert got.mean() > 0.5
+        assert np.median(np.abs(padded[:, :band][got] / truth[:, :band][got] - 1)) < 0.05
+        a, b = plain[:, band:], padded[:, band:]
+        both = (a > 0) & (b > 0)
+        assert ((a > 0) == (b > 0)).mean() > 0.99 and (a[both] == b[both]).mean() > 0.95
 
 
 @pytest.mark.parametrize('backend', ['sgbm', 'sgbm-fast'])
