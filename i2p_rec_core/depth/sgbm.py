@@ -50,7 +50,8 @@ class SgbmConfig:
     edge_range_px: float = 0.0
     #: match the images padded on the left by ``num_disparities`` black columns, so that the image's own leftmost
     #: ``num_disparities`` columns (15 % of a 621-pixel-wide image, 8 % of KITTI's) get a depth where their match
-    #: lies inside the right image, instead of none; False masks that band, as before
+    #: lies inside the right image, instead of none (a disparity that puts the match in the padding is dropped);
+    #: False masks that band, as before
     pad_left: bool = False
 
     def __post_init__(self) -> None:
@@ -131,7 +132,11 @@ class SgbmDepth:
             return self.matcher.compute(gl, gr).astype(np.float32)
         n = self.config.num_disparities
         pad = [cv2.copyMakeBorder(g, 0, 0, n, 0, cv2.BORDER_CONSTANT, value=0) for g in (gl, gr)]
-        return self.matcher.compute(*pad)[:, n:].astype(np.float32)
+        disp = self.matcher.compute(*pad)[:, n:].astype(np.float32)
+        # a disparity above the pixel's column puts its match in the padding, outside the right image: no match
+        band = disp[:, :n]
+        band[band > 16.0 * np.arange(band.shape[1], dtype=np.float32)] = -16.0
+        return disp
 
     def estimate(self, left: np.ndarray, right: np.ndarray | None, camera: CameraModel) -> np.ndarray:
         check_pair(left, right, camera, stereo=True)
