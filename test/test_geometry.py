@@ -227,6 +227,10 @@ def test_drop_depth_edges_is_the_span_of_the_disparities():
         got = drop_depth_edges(depth, float(fb), max_range)
         assert got.dtype == np.float32 and np.array_equal(got, want), max_range
     assert 0 < (drop_depth_edges(depth, float(fb), 1.0) > 0).sum() < (depth > 0).sum()
+    odd = depth.copy()
+    odd[10, 10], odd[20, 30] = np.nan, -2.0  # not depths: never kept, and never counted as neighbours
+    out = drop_depth_edges(odd, float(fb), 4.0)
+    assert out[10, 10] == 0 and out[20, 30] == 0 and np.isfinite(out).all()
 
 
 def test_sgbm_edge_filter_option(kitti_seq):

@@ -159,17 +159,15 @@ def drop_depth_edges(depth: np.ndarray, fx_baseline: float, max_range_px: float)
 
     Disparity falls as depth grows, and float32 rounding keeps that order, so a neighbourhood's largest disparity
     is ``fx_baseline`` over its nearest valid depth and its smallest over its farthest: the same float32 values as
-    the max and min of the disparities themselves, from one erosion and one dilation of the depth map (1.3x-2.4x
-    faster than filtering a disparity map)."""
+    the max and min of the disparities themselves, from one erosion and one dilation of the depth map (about 1.3x
+    as fast as filtering a disparity map)."""
     depth = np.asarray(depth, dtype=np.float32)
     valid = depth > 0
     kernel = np.ones((3, 3), np.uint8)
-    nearest = depth.copy()
-    nearest[~valid] = np.inf
-    nearest = cv2.erode(nearest, kernel)
-    farthest = cv2.dilate(depth, kernel)  # invalid pixels hold 0 and lose to any valid neighbour
+    nearest = cv2.erode(np.where(valid, depth, np.float32(np.inf)), kernel)
+    farthest = cv2.dilate(np.where(valid, depth, np.float32(0)), kernel)  # 0 loses to any valid neighbour
     fb = np.float32(fx_baseline)
     with np.errstate(divide='ignore', invalid='ignore'):
         span = fb / nearest
         span -= fb / farthest
-    return depth * (span <= max_range_px)  # an invalid pixel's depth is 0 already
+    return np.where(valid & (span <= max_range_px), depth, np.float32(0))
