@@ -16,7 +16,6 @@ import argparse
 import dataclasses
 import sys
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -24,22 +23,27 @@ import numpy as np
 from i2p_rec_core.datasets.kitti import KittiOdometry
 from i2p_rec_core.depth.sgbm import SgbmConfig, SgbmDepth, drop_depth_edges
 from i2p_rec_core.errors import I2PRecError
+from i2p_rec_core.jobs.demo import find_kitti
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--kitti-root', default=str(Path(__file__).resolve().parent.parent.parent / 'shared' / 'data'
-                                                / 'kitti_odometry'), help='KITTI odometry root (sequence 04)')
+    ap.add_argument('--kitti-root', help='KITTI odometry root with sequence 04 (default: $I2P_REC_KITTI_DIR, else '
+                                         '../shared/data/kitti_odometry beside the repository)')
     ap.add_argument('--repeats', type=int, default=3, help='runs of each frame, each way (default 3)')
     ap.add_argument('--cpu-time', action='store_true', help='one OpenCV thread, CPU time of each call')
     args = ap.parse_args(argv)
     if args.repeats < 1:
         print('error: --repeats must be >= 1', file=sys.stderr)
         return 2
+    root = args.kitti_root or find_kitti()
+    if root is None:
+        print('error: the KITTI sample was not found: pass --kitti-root or set I2P_REC_KITTI_DIR', file=sys.stderr)
+        return 2
     try:
-        seq = KittiOdometry(args.kitti_root, '04')
+        seq = KittiOdometry(root, '04')
     except I2PRecError as e:
-        print(f'error: KITTI sample at {args.kitti_root}: {e}', file=sys.stderr)
+        print(f'error: KITTI sample at {root}: {e}', file=sys.stderr)
         return 2
     if args.cpu_time:
         cv2.setNumThreads(1)

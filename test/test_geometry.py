@@ -253,7 +253,8 @@ def test_sgbm_edge_filter_option(kitti_seq):
 
 def test_sgbm_pad_left_gives_the_band_a_depth(tiny_town):
     """With the pair padded on the left, the num_disparities columns the matcher once had no full search range for
-    get depths that agree with the rendered ones; the rest of the image keeps (nearly) the depths it had."""
+    get depths that agree with the rendered ones, none of them matched into the padding; the rest of the image
+    keeps (nearly) the depths it had."""
     import dataclasses
 
     from i2p_rec_core.datasets.kitti import KittiOdometry, read_depth_png
@@ -273,6 +274,9 @@ def test_sgbm_pad_left_gives_the_band_a_depth(tiny_town):
         got = (padded[:, :band] > 0) & (truth[:, :band] > 0)
         assert got.mean() > 0.5
         assert np.median(np.abs(padded[:, :band][got] / truth[:, :band][got] - 1)) < 0.05
+        # no band depth comes from a match in the padding: its disparity never exceeds its column
+        v, u = np.nonzero(padded[:, :band] > 0)
+        assert (cam.fx * cam.baseline / padded[v, u] <= u + 1e-3).all()
         a, b = plain[:, band:], padded[:, band:]
         both = (a > 0) & (b > 0)
         assert ((a > 0) == (b > 0)).mean() > 0.99 and (a[both] == b[both]).mean() > 0.95
