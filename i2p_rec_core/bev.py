@@ -23,7 +23,7 @@ import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ['BevConfig', 'bev_from_xy', 'bev_image']
+__all__ = ['BevConfig', 'bev_counts', 'bev_from_counts', 'bev_from_xy', 'bev_image']
 
 _NORMS = ('log',)
 
@@ -96,17 +96,27 @@ def bev_image(points: np.ndarray, config: BevConfig | None = None) -> np.ndarray
     return bev_from_xy(x[keep], y[keep], config)
 
 
-def bev_from_xy(x: np.ndarray, y: np.ndarray, config: BevConfig | None = None) -> np.ndarray:
-    """float32 [rows, cols] normalised density of points already inside the window, given as x and y [N]."""
+def bev_counts(x: np.ndarray, y: np.ndarray, config: BevConfig | None = None) -> np.ndarray:
+    """float32 [rows, cols] point counts per cell of points already inside the window, given as x and y [N]
+    (exact integers: the counts of two sets of points add and subtract)."""
     config = config or BevConfig()
     rows, cols = config.shape
     col = ((x - config.x_min) / config.cell).astype(np.int64)
     row = ((config.y_max - y) / config.cell).astype(np.int64)
     np.clip(col, 0, cols - 1, out=col)
     np.clip(row, 0, rows - 1, out=row)
-    counts = np.bincount(row * cols + col, minlength=rows * cols).reshape(rows, cols).astype(np.float32)
+    return np.bincount(row * cols + col, minlength=rows * cols).reshape(rows, cols).astype(np.float32)
+
+
+def bev_from_counts(counts: np.ndarray) -> np.ndarray:
+    """float32 [rows, cols] normalised density (``log1p``, scaled to a peak of 1) of :func:`bev_counts`."""
     img = np.log1p(counts)
     peak = img.max()
     if peak > 0:
         img /= peak
     return img
+
+
+def bev_from_xy(x: np.ndarray, y: np.ndarray, config: BevConfig | None = None) -> np.ndarray:
+    """float32 [rows, cols] normalised density of points already inside the window, given as x and y [N]."""
+    return bev_from_counts(bev_counts(x, y, config))

@@ -175,12 +175,15 @@ def depth_window_xy(depth: np.ndarray, camera: CameraModel, config: BevConfig) -
     return cut_depth_ground(*depth_window_xyz(depth, camera, config), config)
 
 
-def depth_window_xyz(depth: np.ndarray, camera: CameraModel, config: BevConfig
+def depth_window_xyz(depth: np.ndarray, camera: CameraModel, config: BevConfig, columns: int | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """float32 x, y and z [N] of the valid depth pixels whose point lies inside the BEV window's bounds, before any
-    ground cut (windows that differ only in their cut share it: :func:`cut_depth_ground`)."""
+    ground cut (windows that differ only in their cut share it: :func:`cut_depth_ground`). ``columns``: only the
+    image's leftmost ``columns`` columns (the same values as those pixels' points of the whole image)."""
     d = np.asarray(depth, dtype=np.float32)
     rays = _pixel_rays(camera)
+    if columns is not None:
+        d, rays = d[:, :columns], rays[:, :, :columns]
     t = camera.T_bev_cam[:3, 3].astype(np.float32)
     x = rays[0] * d
     x += t[0]

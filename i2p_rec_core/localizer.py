@@ -16,7 +16,7 @@ from typing import Literal
 
 import numpy as np
 
-from .bev import BevConfig, bev_from_xy, bev_image
+from .bev import BevConfig, bev_counts, bev_from_counts, bev_from_xy, bev_image
 from .calib import CameraModel, CameraMount
 from .cloud import crop_window, cut_depth_ground, depth_window_xyz
 from .depth.base import DepthEstimator, check_depth
@@ -48,7 +48,8 @@ class Query:
     * :meth:`mono` - one uint8 image (through the mono depth back-end), with the camera's odometry pose
       ``T_odom_cam`` (float [4, 4], optical frame -> a fixed odometry frame) for motion stereo;
     * :meth:`from_depth` - a float [H, W] metric depth map of ``camera`` (0 = none), e.g. the LiDAR oracle, or
-      :meth:`Localizer.estimate_depth`'s (its ``depth_ms``: the time the depth took, reported as the depth stage);
+      :meth:`Localizer.estimate_depth`'s (its ``depth_ms``: the time the depth took, reported as the depth stage;
+      its ``band_columns``: the leftmost columns the BEV check leaves out, as the back-end's ``band_columns``);
     * :meth:`from_cloud` - float [N, >=3] points already in the BEV frame (x right, y forward, z up);
     * :meth:`from_bev` - a ready float32 [rows, cols] BEV image (describe + search only).
     """
@@ -62,6 +63,7 @@ class Query:
     bev: np.ndarray | None = None
     pose: np.ndarray | None = None
     depth_ms: float = 0.0
+    band_columns: int = 0
 
     @classmethod
     def stereo(cls, left: np.ndarray, right: np.ndarray, camera: CameraModel) -> Query:
@@ -72,8 +74,12 @@ class Query:
         return cls('mono', camera, left=image, pose=None if pose is None else np.asarray(pose, dtype=np.float64))
 
     @classmethod
-    def from_depth(cls, depth: np.ndarray, camera: CameraModel, depth_ms: float = 0.0) -> Query:
-        return cls('depth', camera, depth=depth, depth_ms=float(depth_ms))
+    def from_depth(cls, depth: np.ndarray, camera: CameraModel, depth_ms: float = 0.0, band_columns: int = 0
+                   ) -> Query:
+        if not isinstance(band_columns, int) or isinstance(band_columns, bool) or band_columns < 0:
+            msg = f'band_columns must be an integer >= 0, got {band_columns!r}'
+            raise ConfigError(msg)
+        return cls('depth', camera, depth=depth, depth_ms=float(depth_ms), band_columns=band_columns)
 
     @classmethod
     def from_cloud(cls, points_bev: np.ndarray) -> Query:
@@ -275,7 +281,9 @@ class Localizer:
             default 10), the re-ranking by local-feature matches makes top-1 the best-matched of the first
             ``rerank_k`` when it leads the descriptor's by ``verify.rerank_lead`` matches
             (:mod:`i2p_rec_core.retrieval.rerank`), when the map stores local features and the describer has
-            them (a network); the two count as the ``check`` stage of ``timing_ms``.
+            them (a network); the two count as the ``check`` stage of ``timing_ms``. The check scores the query
+            BEV without the depth back-end's ``band_columns`` (``sgbm``'s leftmost 96 columns, matched with less
+            than the full search range: docs/design.md, "The band SGBM leaves out"); the descriptor sees them.
         sequence: sequence matching over the last queries (:mod:`i2p_rec_core.retrieval.sequence`; default
             off).
             When on, the Localizer keeps the stream's history: give each query its ``stamp``, one
@@ -435,16 +443,20 @@ class Localizer:
             depth = check_depth(query.depth, (camera.height, camera.width), 'localize')
             # 'total' counts a depth estimated beforehand (estimate_depth) as if it had run here
             depth_ms, t1, start = query.depth_ms, t0, t0 - query.depth_ms / 1000
+            band = query.band_columns
         else:
             depth = self._estimate(query, camera, stamp)
             t1, start = self.clock(), t0
             depth_ms = (t1 - t0) * 1000
+            band = self._band_columns(query)
         # pipeline.depth_bev, stage by stage; the windows that differ only in their ground cut share one projection
         xyz = depth_window_xyz(depth, camera, self.bev_config)
         x, y = cut_depth_ground(*xyz, self.bev_config)
         t2 = self.clock()
-        bev = bev_from_xy(x, y, self.bev_config)
+        counts = bev_counts(x, y, self.bev_config)
+        bev = bev_from_counts(counts)
         self.gate.check_bev(bev)
+        check_bev = self._check_bev(depth, camera, band, counts) if band and self.checks else None
         uncut = {replace(self.bev_config, ground_cut=None): xyz}
 
         def project(w: BevConfig) -> np.ndarray:
@@ -456,7 +468,7 @@ class Localizer:
         windows = self._other_windows(project, bev)
         t3 = self.clock()
         timing = {'depth': depth_ms, 'cloud': (t2 - t1) * 1000, 'bev': (t3 - t2) * 1000}
-        return self._describe_and_search(bev, top_k, timing, start, stamp, allowed, windows)
+        return self._describe_and_search(bev, top_k, timing, start, stamp, allowed, windows, check_bev)
 
     def estimate_depth(self, query: Query, stamp: float | None = None) -> Query:
         """The depth stage of :meth:`localize` alone: a stereo or mono query -> :meth:`Query.from_depth` of its
@@ -474,7 +486,27 @@ class Localizer:
         t0 = self.clock()
         camera = query.camera if self.mount is None else query.camera.with_mount(self.mount)
         depth = self._estimate(query, camera, stamp)
-        return Query.from_depth(depth, query.camera, depth_ms=(self.clock() - t0) * 1000)
+        return Query.from_depth(depth, query.camera, depth_ms=(self.clock() - t0) * 1000,
+                                band_columns=self._band_columns(query))
+
+    def _band_columns(self, query: Query) -> int:
+        """The leftmost depth columns the BEV check leaves out for a stereo or mono query: its back-end's
+        ``band_columns`` (SGBM's band matched with less than the full search range, whose depths are the image's
+        least accurate on a real rig: docs/design.md, "The band SGBM leaves out"), else 0."""
+        estimator = self.depth if query.kind == 'stereo' else self.mono_depth
+        band = getattr(estimator, 'band_columns', 0)
+        return band if isinstance(band, int) and not isinstance(band, bool) and band > 0 else 0
+
+    def _check_bev(self, depth: np.ndarray, camera: CameraModel, band: int, counts: np.ndarray) -> np.ndarray:
+        """The query BEV the check scores: the depth's without its leftmost ``band`` columns. With no ground cut
+        it is ``counts`` less the band's own (the same image as projecting the depth with the band blanked)."""
+        cfg = self.bev_config
+        if cfg.ground_cut is None:
+            bx, by, _ = depth_window_xyz(depth, camera, cfg, columns=band)
+            return bev_from_counts(counts - bev_counts(bx, by, cfg))
+        blank = np.array(depth, dtype=np.float32)
+        blank[:, :band] = 0
+        return bev_from_xy(*cut_depth_ground(*depth_window_xyz(blank, camera, cfg), cfg), cfg)
 
     def _estimate(self, query: Query, camera: CameraModel, stamp: float | None) -> np.ndarray:
         """A stereo or mono query's depth map (its images checked by the gate first)."""
@@ -564,7 +596,8 @@ class Localizer:
         return idx[keep][:n], dist[keep][:n]
 
     def _describe_and_search(self, bev: np.ndarray, top_k, timing: dict, t0: float, stamp: float | None,
-                             allowed: np.ndarray | None, windows: np.ndarray | None = None) -> LocalizeResult:
+                             allowed: np.ndarray | None, windows: np.ndarray | None = None,
+                             check_bev: np.ndarray | None = None) -> LocalizeResult:
         t3 = self.clock()
         local = None
         described = (bev if windows is None else windows)[None]
@@ -591,7 +624,8 @@ class Localizer:
             idx, dist = new, _follow(idx, dist, new)
             t6 = self.clock()
         if self.checks:
-            new, check = verify_ranking(idx[None], bev[None], db.bevs, db.positions, self.verify,
+            scored = bev if check_bev is None else check_bev
+            new, check = verify_ranking(idx[None], scored[None], db.bevs, db.positions, self.verify,
                                         self.bev_config.cell)
             idx, dist, check = new[0], _follow(idx, dist, new[0]), check[0]
             t6 = self.clock()

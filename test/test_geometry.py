@@ -262,6 +262,10 @@ def test_sgbm_pad_left_gives_the_band_a_depth(tiny_town):
     for bad in (1, 'yes', None):
         with pytest.raises(ConfigError, match='pad_left'):
             SgbmConfig(pad_left=bad)
+    # on for `sgbm` only; the band it gives a depth is what the Localizer's BEV check leaves out
+    assert SgbmConfig().pad_left and not SgbmConfig.fast().pad_left and not SgbmConfig.three_quarter().pad_left
+    assert SgbmDepth().band_columns == 96
+    assert SgbmDepth(SgbmConfig.fast()).band_columns == SgbmDepth(SgbmConfig.three_quarter()).band_columns == 0
     seq = KittiOdometry(tiny_town, '00')
     cam, frame = seq.calib.camera, seq.frames[10]
     left, right = seq.read_pair(frame)

@@ -190,6 +190,34 @@ def test_estimate_depth_then_localize_answers_as_localize(kitti_seq, localizer, 
         localizer.estimate_depth(Query.mono(kitti_seq.frames[0].read_left(), cam))
 
 
+def test_bev_check_leaves_out_the_band(kitti_seq, localizer):
+    """`sgbm` gives the band of ``pad_left`` depths, which the descriptor sees; the BEV check scores the query's BEV
+    without them (the band's depths are a real image's least accurate): each checked candidate's score is the cosine
+    with the BEV of the depth whose band is blanked, and a depth handed in with no band is scored whole."""
+    from i2p_rec_core.retrieval.check import bev_features
+
+    cam = kitti_seq.calib.camera
+    band = localizer.depth.band_columns
+    assert band == 96 and localizer.checks
+    query = localizer.estimate_depth(Query.stereo(*kitti_seq.read_pair(kitti_seq.frames[27]), cam))
+    assert query.band_columns == band and (query.depth[:, :band] > 0).mean() > 0.3
+    blank = query.depth.copy()
+    blank[:, :band] = 0
+    bevs = {'band left out': depth_bev(blank, cam, localizer.bev_config),
+            'whole': depth_bev(query.depth, cam, localizer.bev_config)}
+    assert not np.array_equal(*bevs.values())
+    for name, q in (('band left out', query), ('whole', Query.from_depth(query.depth, cam))):
+        r = localizer.localize(q)
+        assert np.array_equal(r.bev, bevs['whole'])  # the descriptor's BEV holds the band either way
+        checked = [c for c in r.candidates if c.check is not None]
+        assert len(checked) >= 2
+        feats = bev_features(np.asarray(localizer.database.bevs)[[c.index for c in checked]])
+        expected = feats @ bev_features(bevs[name][None])[0]
+        np.testing.assert_allclose([c.check for c in checked], expected, atol=1e-5, err_msg=name)
+    with pytest.raises(ConfigError, match='band_columns'):
+        Query.from_depth(query.depth, cam, band_columns=-1)
+
+
 def test_allowed_rows_answer_as_a_map_of_only_those_rows(kitti_map, stereo_results, tmp_path):
     """An evaluation protocol's exclusions (``allowed``) give exactly what a map holding only the allowed
     rows gives: the same ranking, BEV check and confidence (evaluate relies on this)."""

@@ -76,6 +76,30 @@ def test_frame_set_cached(tiny_sets):
     np.testing.assert_array_equal(fs.poses, again.poses)
 
 
+def test_frame_set_check_bevs_leave_out_the_band(tiny_sets, tiny_town):
+    """A frame set keeps the BEVs the Localizer's BEV check scores: with `sgbm` the query's BEV without the band of
+    its ``pad_left`` (cached like the rest); a back-end with no band scores the anchor BEV itself."""
+    from i2p_rec_core.bev import BevConfig
+    from i2p_rec_core.datasets.kitti import KittiOdometry
+    from i2p_rec_core.depth import SgbmDepth
+    from i2p_rec_core.pipeline import depth_bev
+
+    fs, again, _ = tiny_sets
+    assert fs.check_bev is not None and fs.checked_bev is fs.check_bev
+    np.testing.assert_array_equal(fs.check_bev, again.check_bev)
+    seq = KittiOdometry(tiny_town, '00')
+    cam, i = seq.calib.camera, len(fs) // 2
+    estimator = SgbmDepth()
+    depth = estimator.estimate(*seq.read_pair(seq.frames[int(fs.frames[i])]), cam)
+    blank = depth.copy()
+    blank[:, :estimator.band_columns] = 0
+    np.testing.assert_allclose(fs.anchor_bev[i], depth_bev(depth, cam, BevConfig()), atol=1e-6)
+    np.testing.assert_allclose(fs.check_bev[i], depth_bev(blank, cam, BevConfig()), atol=1e-6)
+    assert not np.allclose(fs.check_bev[i], fs.anchor_bev[i])
+    fast = load_frame_set(DataSpec(tiny_town, '00', '0:2'), 'sgbm-fast', progress=False)
+    assert fast.check_bev is None and fast.checked_bev is fast.anchor_bev
+
+
 def test_train_checkpoints_and_resumes_exactly(tiny_sets, tmp_path):
     from i2p_rec_core.model.checkpoint import load_checkpoint
 

@@ -11,6 +11,11 @@ resolution by nearest-neighbour upsampling, so every later stage sees a full-siz
 About 5x faster; its accuracy and recall cost are measured in docs/design.md, "Stereo depth".
 ``SgbmConfig.three_quarter()`` (back-end ``sgbm-3q``) does the same at 3/4 resolution with 80 disparities
 there (3.6 m minimum depth on KITTI).
+
+``sgbm`` matches the pair padded on the left (``SgbmConfig.pad_left``), so the leftmost ``num_disparities``
+columns, which have no full search range, get a depth where their match lies inside the right image; the two
+faster back-ends mask that band. Its depths serve the descriptor; the Localizer's BEV check leaves them out
+(``SgbmDepth.band_columns``), since on the real KITTI rig they are the image's least accurate.
 """
 
 from __future__ import annotations
@@ -51,8 +56,10 @@ class SgbmConfig:
     #: match the images padded on the left by ``num_disparities`` black columns, so that the image's own leftmost
     #: ``num_disparities`` columns (15 % of a 621-pixel-wide image, 8 % of KITTI's) get a depth where their match
     #: lies inside the right image, instead of none (a disparity that puts the match in the padding is dropped);
-    #: False masks that band, as before
-    pad_left: bool = False
+    #: False masks that band. On for ``sgbm``, off for ``sgbm-fast`` and ``sgbm-3q`` (docs/design.md, "The band
+    #: SGBM leaves out"): the band's depths are the image's least accurate on a real rig, so the Localizer's BEV
+    #: check leaves them out (:attr:`SgbmDepth.band_columns`)
+    pad_left: bool = True
 
     def __post_init__(self) -> None:
         if isinstance(self.downscale, bool) or not isinstance(self.downscale, (int, float)) \
@@ -76,12 +83,12 @@ class SgbmConfig:
     @classmethod
     def fast(cls) -> SgbmConfig:
         """Half-resolution matching (back-end ``sgbm-fast``): same minimum depth, ~5x less time."""
-        return cls(num_disparities=48, downscale=2)
+        return cls(num_disparities=48, downscale=2, pad_left=False)
 
     @classmethod
     def three_quarter(cls) -> SgbmConfig:
         """3/4-resolution matching (back-end ``sgbm-3q``): 80 disparities there, 3.6 m minimum depth on KITTI."""
-        return cls(num_disparities=80, downscale=4 / 3)
+        return cls(num_disparities=80, downscale=4 / 3, pad_left=False)
 
 
 _MODES = {'sgbm': cv2.STEREO_SGBM_MODE_SGBM, 'hh': cv2.STEREO_SGBM_MODE_HH,
@@ -109,6 +116,13 @@ class SgbmDepth:
             speckleRange=c.speckle_range,
             mode=_MODES[c.mode],
         )
+
+    @property
+    def band_columns(self) -> int:
+        """How many of the depth map's leftmost columns were matched with less than the full search range (the
+        band of ``pad_left``): the Localizer's BEV check leaves them out. 0 when the band is masked."""
+        c = self.config
+        return math.ceil(c.num_disparities * c.downscale) if c.pad_left else 0
 
     def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """float32 [H, W] disparity in full-resolution pixels, <= 0 where invalid."""

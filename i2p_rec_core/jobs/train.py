@@ -98,6 +98,8 @@ class FrameSet:
         frames: int64 [N] source frame ids.  times: float64 [N] seconds.  poses: float64 [N, 4, 4] base->map.
         anchor_bev, lidar_bev: float32 [N, rows, cols] query-image BEVs / LiDAR BEVs (frame-aligned).
         anchor_points, lidar_points: float32 [N, P, 3] sampled BEV-frame points of the same clouds.
+        check_bev: float32 [N, rows, cols] the query BEVs the BEV check scores, where the depth back-end has a
+            band it leaves out (``band_columns``, as the Localizer does); None = ``anchor_bev``.
     """
 
     name: str
@@ -108,9 +110,15 @@ class FrameSet:
     lidar_bev: np.ndarray
     anchor_points: np.ndarray
     lidar_points: np.ndarray
+    check_bev: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.frames)
+
+    @property
+    def checked_bev(self) -> np.ndarray:
+        """float32 [N, rows, cols]: the query BEVs the BEV check scores (the Localizer's, band left out)."""
+        return self.anchor_bev if self.check_bev is None else self.check_bev
 
     def anchors(self, representation: str) -> np.ndarray:
         return self.anchor_bev if representation == 'bev' else self.anchor_points
@@ -278,13 +286,15 @@ def load_frame_set(
                                 poses=arrays['poses'], anchor_bev=arrays['anchor_bev'],
                                 lidar_bev=arrays['lidar_bev'],
                                 anchor_points=arrays['anchor_points'].astype(np.float32),
-                                lidar_points=arrays['lidar_points'].astype(np.float32))
+                                lidar_points=arrays['lidar_points'].astype(np.float32),
+                                check_bev=arrays.get('check_bev'))
             except (OSError, KeyError, ValueError) as err:
                 print(f'cache {path} unreadable ({err}); recomputing')
     calib = seq.calib
     camera = calib.camera
     built = None if depth == 'oracle' else build_depth(depth)  # sgbm, or a mono back-end (left image only)
     motion = getattr(built, 'needs_motion', False)
+    band = getattr(built, 'band_columns', 0)  # the leftmost columns the Localizer's BEV check leaves out
     if motion:  # mono motion stereo: the poses as odometry with evaluate's default noise, the frames before as past
         from ..depth import OdometryNoise
         from .evaluate import MotionFeed
@@ -295,6 +305,7 @@ def load_frame_set(
     lidar = np.zeros((n, rows, cols), np.float32)
     anchor_pts = np.zeros((n, num_points, 3), np.float16)
     lidar_pts = np.zeros((n, num_points, 3), np.float16)
+    check = np.zeros((n, rows, cols), np.float32) if band else None
     for i, frame in enumerate(tqdm(frames, desc=f'cache {spec}', unit='frame', disable=not progress or None)):
         scan = frame.read_scan()
         left, right = seq.read_pair(frame)
@@ -307,6 +318,10 @@ def load_frame_set(
         cam_pts = crop_window(depth_to_points(depth_image, camera), bev_config)
         lid_pts = lidar_points(scan, calib.T_bev_velo, bev_config, camera, crop)
         anchor_bev[i] = bev_image(cam_pts, bev_config)
+        if check is not None:
+            blank = np.array(depth_image, dtype=np.float32)
+            blank[:, :band] = 0
+            check[i] = bev_image(crop_window(depth_to_points(blank, camera), bev_config), bev_config)
         lidar[i] = bev_image(lid_pts, bev_config)
         # Point sets: a per-frame seed so the cache is the same whichever frames are selected.
         rng = np.random.default_rng(frame.index)
@@ -314,11 +329,13 @@ def load_frame_set(
         lidar_pts[i] = sample_points(lid_pts, num_points, rng)
     fs = FrameSet(name=str(spec), frames=np.array(ids, np.int64), times=seq.times[ids].astype(np.float64),
                   poses=seq.poses[ids].astype(np.float64), anchor_bev=anchor_bev, lidar_bev=lidar,
-                  anchor_points=anchor_pts.astype(np.float32), lidar_points=lidar_pts.astype(np.float32))
+                  anchor_points=anchor_pts.astype(np.float32), lidar_points=lidar_pts.astype(np.float32),
+                  check_bev=check)
     if path is not None:
         buf = io.BytesIO()
+        extra = {} if check is None else {'check_bev': check}
         np.savez_compressed(buf, frames=fs.frames, times=fs.times, poses=fs.poses, anchor_bev=anchor_bev,
-                            lidar_bev=lidar, anchor_points=anchor_pts, lidar_points=lidar_pts)
+                            lidar_bev=lidar, anchor_points=anchor_pts, lidar_points=lidar_pts, **extra)
         atomic_write_bytes(path, buf.getvalue())
     return fs
 

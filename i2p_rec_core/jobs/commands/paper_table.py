@@ -201,13 +201,14 @@ def run(args: argparse.Namespace) -> int:
                 for name, rep, model in methods:
                     own = model is i2p  # in its windows; the other methods in the paper's
                     m_bev = i2p_mv[0].lidar_bev if own else mv.lidar_bev
-                    q_bev = i2p_sets[0][1].anchor_bev if own else q_fs.anchor_bev
+                    # the BEVs the check scores: the Localizer's (a depth back-end's band left out)
+                    q_bev = i2p_sets[0][1].checked_bev if own else q_fs.checked_bev
                     map_bevs = i2p_bevs if own else paper_bevs
                     if own and len(windows) > 1:
                         m_data = np.stack([v.lidar_bev for v in i2p_mv], axis=1)
                         q_data = np.stack([q.anchor_bev for _, q in i2p_sets], axis=1)
                     elif own:
-                        m_data, q_data = m_bev, q_bev
+                        m_data, q_data = m_bev, i2p_sets[0][1].anchor_bev
                     else:
                         m_data, q_data = mv.lidar(rep), q_fs.anchors(rep)
                     # A network's local features come from the descriptors' own pass, as in build-map.
