@@ -12,7 +12,9 @@ view, the query of before issue 19. Issue 19's targets: query time <= 1.5x that 
 features in the map; counted in the check column) on the two-view map; ``2+r10`` is the default query since
 2026-12-18 (its lead test adds nothing to the cost: every one of the first k is scored either way). The last row
 is the same query with --model (default: the shipped default describer; an ensemble projects the query into each
-of its windows and describes it with each member, docs/design.md, "Two describers, two windows").
+of its windows and describes it with each member, docs/design.md, "Two describers, two windows"), handed the depth as
+`sgbm` hands it since 2026-12-24: its leftmost ``band_columns`` (96) left out of the BEV check's query BEV
+(docs/design.md, "Q"); `sgbm` itself takes about 1.1x as long with that band, which --depth-ms does not include.
 Run: .venv/bin/python bench/bench_views.py [--scans 4541] [--repeats 15] [--depth-ms 100] [--model FILE]
 """
 
@@ -26,6 +28,7 @@ import numpy as np
 
 from i2p_rec_core.bev import BevConfig
 from i2p_rec_core.calib import CameraModel
+from i2p_rec_core.depth import SgbmDepth
 from i2p_rec_core.localizer import Localizer, Query
 from i2p_rec_core.map import MapDatabase
 from i2p_rec_core.model.checkpoint import DEFAULT_MODEL_PATH, load_describer
@@ -74,15 +77,16 @@ def main() -> None:
     print(f'  {"views":>5} {"rows":>7} {"MB":>6} {"cloud+bev":>9} {"describe":>9} {"search":>7} {"check":>6} '
           f'{"total":>6} {"ratio":>6} {"with depth":>11} {"ratio":>6}')
     base = None
-    rows = [(v7, 1, 0, ''), (v7, 2, 0, ''), (v7, 4, 0, ''), (v7, 2, 10, ''), (v7, 2, 20, ''),
-            (model, 2, 10, f' {model.kind}')]
-    for describer, views, rerank, name in rows:
+    band = SgbmDepth().band_columns  # the default query's: what `sgbm` hands the Localizer
+    rows = [(v7, 1, 0, '', 0), (v7, 2, 0, '', 0), (v7, 4, 0, '', 0), (v7, 2, 10, '', 0), (v7, 2, 20, '', 0),
+            (model, 2, 10, f' {model.kind}', band)]
+    for describer, views, rerank, name, band_columns in rows:
         db = random_map(args.scans, views, describer, rng, local=rerank > 0)
         loc = Localizer(db, describer, top_k=10, verify=VerifyConfig(rerank_k=rerank))
         stages: dict[str, list[float]] = {}
         for r in range(args.repeats + 2):
             t = time.perf_counter()
-            res = loc.localize(Query.from_depth(depth, camera))
+            res = loc.localize(Query.from_depth(depth, camera, band_columns=band_columns))
             total = 1e3 * (time.perf_counter() - t)
             if r >= 2:  # warm-up
                 for k in ('descriptor', 'search', 'check'):
