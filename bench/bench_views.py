@@ -14,8 +14,14 @@ features in the map; counted in the check column) on the two-view map; ``2+r10``
 is the same query with --model (default: the shipped default describer; an ensemble projects the query into each
 of its windows and describes it with each member, docs/design.md, "Two describers, two windows"), handed the depth as
 `sgbm` hands it since 2026-12-24: its leftmost ``band_columns`` (96) left out of the BEV check's query BEV
-(docs/design.md, "Q"); `sgbm` itself takes about 1.1x as long with that band, which --depth-ms does not include.
-Run: .venv/bin/python bench/bench_views.py [--scans 4541] [--repeats 15] [--depth-ms 100] [--model FILE]
+(docs/design.md, "Q").
+The rows are timed in turn, a round at a time, so a machine that slows down slows every row alike. The stereo depth
+added in the "with depth" columns is timed in the same rounds on the KITTI sample (found as the demo finds it; one
+of five pairs a round, the two estimators in turn): `sgbm` as it was before issue 19 (the band masked) for the
+rows of v7, `sgbm` as it is (the band matched) for the default's row, so the last ratio is the whole query of today
+against the whole query of before on this machine. Without the sample, or with --depth-ms, a fixed figure is added
+to every row.
+Run: .venv/bin/python bench/bench_views.py [--scans 4541] [--repeats 15] [--depth-ms MS] [--model FILE]
 """
 
 from __future__ import annotations
@@ -28,7 +34,8 @@ import numpy as np
 
 from i2p_rec_core.bev import BevConfig
 from i2p_rec_core.calib import CameraModel
-from i2p_rec_core.depth import SgbmDepth
+from i2p_rec_core.depth import SgbmConfig, SgbmDepth
+from i2p_rec_core.jobs.demo import find_kitti
 from i2p_rec_core.localizer import Localizer, Query
 from i2p_rec_core.map import MapDatabase
 from i2p_rec_core.model.checkpoint import DEFAULT_MODEL_PATH, load_describer
@@ -61,30 +68,48 @@ def random_map(scans: int, views: int, describer, rng: np.random.Generator, loca
                        local=rng.integers(-127, 128, size=(n, 16, 16, 128), dtype=np.int8) if local else None)
 
 
+def sgbm_pairs():
+    """(the estimators of `sgbm` with the band masked, as before issue 19, and as shipped; the camera; five KITTI
+    sample pairs), or None without the sample."""
+    from i2p_rec_core.datasets.kitti import KittiOdometry
+
+    root = find_kitti()
+    if root is None:
+        return None
+    seq = KittiOdometry(root, '04')
+    pairs = [seq.read_pair(f) for f in seq.select('0:50:10')]
+    return (SgbmDepth(SgbmConfig(pad_left=False)), SgbmDepth()), seq.calib.camera, pairs
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--scans', type=int, default=4541, help='map scans (default: KITTI 00\'s 4,541)')
     ap.add_argument('--repeats', type=int, default=15)
-    ap.add_argument('--depth-ms', type=float, default=100.0, help='stereo depth time added in the last column')
+    ap.add_argument('--depth-ms', type=float, default=None,
+                    help='stereo depth time added in the last columns (default: `sgbm` timed on the KITTI sample, '
+                         'else 100)')
     ap.add_argument('--model', default='default', help='the describer of the last row (default: the shipped one)')
     args = ap.parse_args()
     v7 = load_describer(DEFAULT_MODEL_PATH.parent / 'i2p_fused_bev.pt')
     model = load_describer(args.model)
     rng = np.random.default_rng(0)
     depth, camera = street_depth(rng)
+    stereo = None if args.depth_ms is not None else sgbm_pairs()
     print(f'load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs; {args.scans} scans; '
-          f'ms per query, median of {args.repeats}')
-    print(f'  {"views":>5} {"rows":>7} {"MB":>6} {"cloud+bev":>9} {"describe":>9} {"search":>7} {"check":>6} '
-          f'{"total":>6} {"ratio":>6} {"with depth":>11} {"ratio":>6}')
-    base = None
+          f'ms per query, median of {args.repeats}, the rows in turn')
     band = SgbmDepth().band_columns  # the default query's: what `sgbm` hands the Localizer
-    rows = [(v7, 1, 0, '', 0), (v7, 2, 0, '', 0), (v7, 4, 0, '', 0), (v7, 2, 10, '', 0), (v7, 2, 20, '', 0),
-            (model, 2, 10, f' {model.kind}', band)]
-    for describer, views, rerank, name, band_columns in rows:
+    specs = [(v7, 1, 0, '', 0), (v7, 2, 0, '', 0), (v7, 4, 0, '', 0), (v7, 2, 10, '', 0), (v7, 2, 20, '', 0),
+             (model, 2, 10, f' {model.kind}', band)]
+    rows = []
+    for describer, views, rerank, name, band_columns in specs:
         db = random_map(args.scans, views, describer, rng, local=rerank > 0)
         loc = Localizer(db, describer, top_k=10, verify=VerifyConfig(rerank_k=rerank))
-        stages: dict[str, list[float]] = {}
-        for r in range(args.repeats + 2):
+        label = (f'{views}' if not rerank else f'{views}+r{rerank}') + name
+        rows.append((label, db, loc, band_columns, {}))
+    depth_ms: tuple[list[float], list[float]] = ([], [])  # sgbm before issue 19 (band masked), as shipped
+    for r in range(args.repeats + 2):
+        for i in range(len(rows)):  # every row once a round, the first one turning, so no row always runs first
+            label, db, loc, band_columns, stages = rows[(i + r) % len(rows)]
             t = time.perf_counter()
             res = loc.localize(Query.from_depth(depth, camera, band_columns=band_columns))
             total = 1e3 * (time.perf_counter() - t)
@@ -93,15 +118,32 @@ def main() -> None:
                     stages.setdefault(k, []).append(res.timing_ms.get(k, 0.0))
                 stages.setdefault('cloud+bev', []).append(res.timing_ms['cloud'] + res.timing_ms['bev'])
                 stages.setdefault('total', []).append(total)
+        if stereo is not None and r >= 2:
+            estimators, cam, pairs = stereo
+            left, right = pairs[r % len(pairs)]
+            for k in ((0, 1) if r % 2 == 0 else (1, 0)):
+                t = time.perf_counter()
+                estimators[k].estimate(left, right, cam)
+                depth_ms[k].append(1e3 * (time.perf_counter() - t))
+    if stereo is None:
+        before_ms = now_ms = 100.0 if args.depth_ms is None else args.depth_ms
+        print(f'stereo depth: {before_ms:.1f} ms added to every row (not timed)')
+    else:
+        before_ms, now_ms = float(np.median(depth_ms[0])), float(np.median(depth_ms[1]))
+        print(f'stereo depth, `sgbm` on the KITTI sample in the same rounds: {before_ms:.1f} ms with the band '
+              f'masked (before issue 19, the v7 rows), {now_ms:.1f} ms as shipped (the last row)')
+    print(f'  {"views":>5} {"rows":>7} {"MB":>6} {"cloud+bev":>9} {"describe":>9} {"search":>7} {"check":>6} '
+          f'{"total":>6} {"ratio":>6} {"with depth":>11} {"ratio":>6}')
+    base = None
+    for label, db, _, band_columns, stages in rows:
         med = {k: float(np.median(v)) for k, v in stages.items()}
         base = base or med['total']
         mb = (db.descriptors.nbytes + db.bevs.nbytes + (0 if db.local is None else db.local.nbytes)) / 2**20
-        with_depth = med['total'] + args.depth_ms
-        label = (f'{views}' if not rerank else f'{views}+r{rerank}') + name
+        with_depth = med['total'] + (now_ms if band_columns else before_ms)
         print(f'  {label:>5} {len(db):>7} {mb:>6.0f} {med["cloud+bev"]:>9.1f} {med["descriptor"]:>9.1f} '
               f'{med["search"]:>7.1f} '
               f'{med["check"]:>6.1f} {med["total"]:>6.1f} {med["total"] / base:>6.2f} {with_depth:>11.1f} '
-              f'{with_depth / (base + args.depth_ms):>6.2f}', flush=True)
+              f'{with_depth / (base + before_ms):>6.2f}', flush=True)
 
 
 if __name__ == '__main__':
