@@ -25,6 +25,7 @@ from .geometry import pose_to_position_quaternion
 from .map import MapDatabase
 from .model.base import Describer, has_local_features
 from .model.ensemble import describer_windows
+from .pipeline import depth_bev
 from .retrieval.check import VerifyConfig, verify_ranking
 from .retrieval.confidence import CONFIDENCE_ROWS, place_confidence
 from .retrieval.rerank import rerank_by_matches
@@ -493,8 +494,7 @@ class Localizer:
         """The leftmost depth columns the BEV check leaves out for a stereo or mono query: its back-end's
         ``band_columns`` (SGBM's band matched with less than the full search range, whose depths are the image's
         least accurate on a real rig: docs/design.md, "The band SGBM leaves out"), else 0."""
-        estimator = self.depth if query.kind == 'stereo' else self.mono_depth
-        band = getattr(estimator, 'band_columns', 0)
+        band = getattr(self._estimator(query), 'band_columns', 0)
         return band if isinstance(band, int) and not isinstance(band, bool) and band > 0 else 0
 
     def _check_bev(self, depth: np.ndarray, camera: CameraModel, band: int, counts: np.ndarray) -> np.ndarray:
@@ -506,12 +506,16 @@ class Localizer:
             return bev_from_counts(counts - bev_counts(bx, by, cfg))
         blank = np.array(depth, dtype=np.float32)
         blank[:, :band] = 0
-        return bev_from_xy(*cut_depth_ground(*depth_window_xyz(blank, camera, cfg), cfg), cfg)
+        return depth_bev(blank, camera, cfg)
+
+    def _estimator(self, query: Query) -> DepthEstimator | None:
+        """The depth back-end of a stereo or mono query."""
+        return self.depth if query.kind == 'stereo' else self.mono_depth
 
     def _estimate(self, query: Query, camera: CameraModel, stamp: float | None) -> np.ndarray:
         """A stereo or mono query's depth map (its images checked by the gate first)."""
         self.gate.check_images(query.left, query.right)
-        estimator = self.depth if query.kind == 'stereo' else self.mono_depth
+        estimator = self._estimator(query)
         if estimator is None:
             msg = ('no mono depth backend configured: a mono query needs a monocular depth estimator '
                    '(pass mono_depth=...); localize a stereo pair meanwhile')

@@ -218,6 +218,27 @@ def test_bev_check_leaves_out_the_band(kitti_seq, localizer):
         Query.from_depth(query.depth, cam, band_columns=-1)
 
 
+def test_check_bev_is_the_depth_with_its_band_blanked(kitti_seq, localizer):
+    """The check's query BEV, from the band's counts subtracted (a window with no ground cut) or from the depth
+    projected again (a window with a cut, whose ground plane the band's points helped fit), is the BEV of the
+    depth with its band blanked, exactly."""
+    from types import SimpleNamespace
+
+    from i2p_rec_core.bev import bev_counts
+    from i2p_rec_core.cloud import depth_window_xy
+
+    cam = kitti_seq.calib.camera
+    depth = localizer.depth.estimate(*kitti_seq.read_pair(kitti_seq.frames[5]), cam)
+    band = localizer.depth.band_columns
+    blank = depth.copy()
+    blank[:, :band] = 0
+    for cfg in (BevConfig(), BevConfig(ground_cut=0.3)):
+        counts = bev_counts(*depth_window_xy(depth, cam, cfg), cfg)
+        got = Localizer._check_bev(SimpleNamespace(bev_config=cfg), depth, cam, band, counts)
+        np.testing.assert_array_equal(got, depth_bev(blank, cam, cfg), err_msg=str(cfg))
+        assert not np.array_equal(got, depth_bev(depth, cam, cfg))
+
+
 def test_allowed_rows_answer_as_a_map_of_only_those_rows(kitti_map, stereo_results, tmp_path):
     """An evaluation protocol's exclusions (``allowed``) give exactly what a map holding only the allowed
     rows gives: the same ranking, BEV check and confidence (evaluate relies on this)."""

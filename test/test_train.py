@@ -100,6 +100,29 @@ def test_frame_set_check_bevs_leave_out_the_band(tiny_sets, tiny_town):
     assert fast.check_bev is None and fast.checked_bev is fast.anchor_bev
 
 
+def test_paper_table_checks_the_bevs_the_localizer_checks(tiny_town, tmp_path, monkeypatch):
+    """paper-table's BEV check scores each query by the BEV the Localizer's check would (with `sgbm`, the band left
+    out), for every method, so its default row is `evaluate`'s."""
+    import i2p_rec_core.retrieval.check as check_module
+    from i2p_rec_core.jobs.cli import main
+
+    scored = []
+    verify = check_module.verify_ranking
+
+    def spy(ranked, query_bevs, *args, **kwargs):
+        scored.append(np.array(query_bevs))
+        return verify(ranked, query_bevs, *args, **kwargs)
+
+    monkeypatch.setattr(check_module, 'verify_ranking', spy)
+    spec, cache = f'{tiny_town}:00:0:30:3', tmp_path / 'cache'
+    assert main(['paper-table', '--same-time', spec, '--depth', 'sgbm', '--cache-dir', str(cache),
+                 '--out', str(tmp_path / 't.md')]) == 0
+    fs = load_frame_set(DataSpec.parse(spec), 'sgbm', cache_dir=cache, progress=False)
+    assert fs.check_bev is not None and len(scored) >= 3  # every method's "+ BEV check" row
+    for q in scored:
+        np.testing.assert_array_equal(q, fs.check_bev)
+
+
 def test_train_checkpoints_and_resumes_exactly(tiny_sets, tmp_path):
     from i2p_rec_core.model.checkpoint import load_checkpoint
 

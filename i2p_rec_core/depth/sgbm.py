@@ -118,11 +118,15 @@ class SgbmDepth:
         )
 
     @property
+    def _band_width(self) -> int:
+        """The leftmost full-resolution columns that have less than the full search range."""
+        return math.ceil(self.config.num_disparities * self.config.downscale)
+
+    @property
     def band_columns(self) -> int:
         """How many of the depth map's leftmost columns were matched with less than the full search range (the
         band of ``pad_left``): the Localizer's BEV check leaves them out. 0 when the band is masked."""
-        c = self.config
-        return math.ceil(c.num_disparities * c.downscale) if c.pad_left else 0
+        return self._band_width if self.config.pad_left else 0
 
     def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """float32 [H, W] disparity in full-resolution pixels, <= 0 where invalid."""
@@ -160,8 +164,8 @@ class SgbmDepth:
         depth[valid] = camera.fx * camera.baseline / disp[valid]
         c = self.config
         depth[(depth < c.min_depth) | (depth > c.max_depth)] = 0.0
-        if not c.pad_left:  # the leftmost num_disparities columns have no full search range: masked
-            depth[:, : math.ceil(c.num_disparities * c.downscale)] = 0.0
+        if not c.pad_left:  # the band has no full search range: masked
+            depth[:, : self._band_width] = 0.0
         if c.edge_range_px > 0:
             depth = drop_depth_edges(depth, camera.fx * camera.baseline, c.edge_range_px)
         return depth
