@@ -14,13 +14,42 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ['STAGES', 'DiagnosticsSnapshot', 'NodeStats', 'RateMeter', 'diagnostic_array']
+__all__ = ['STAGES', 'DiagnosticsSnapshot', 'NodeStats', 'RateMeter', 'SequenceGaps', 'diagnostic_array']
 
 #: Localizer stages reported per frame (LocalizeResult.timing_ms keys).
 STAGES = ('depth', 'cloud', 'bev', 'descriptor', 'search', 'check', 'total')
 
 # diagnostic_msgs/DiagnosticStatus levels (bytes in the message).
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
+
+
+class SequenceGaps:
+    """Messages a topic's publisher sent that never reached the callback, from the publication sequence numbers
+    DDS hands each message (rclpy's ``message_info``).
+
+    A subscription's queue (KEEP_LAST) drops its oldest message without a word when the executor does not take
+    messages as fast as they come, and a best-effort sample lost on the way leaves the same gap. Counted only
+    while the topic has one publisher: the numbers are per publisher and the info does not say whose a message
+    is. A number at or below the last starts over (a new or restarted publisher): nothing is counted for it.
+    """
+
+    def __init__(self) -> None:
+        self.missed = 0
+        self.last_t: float | None = None  # time.monotonic() of the last gap
+        self._last: int | None = None
+
+    def add(self, sequence: int | None, publishers: int) -> int:
+        """Note one message's publication sequence number (None or 0: the middleware gives none) while the topic
+        has ``publishers`` publishers; give how many were missed just before it."""
+        if not sequence or publishers > 1:
+            self._last = None
+            return 0
+        gap = sequence - self._last - 1 if self._last is not None and sequence > self._last else 0
+        self._last = sequence
+        if gap:
+            self.missed += gap
+            self.last_t = time.monotonic()
+        return gap
 
 
 class RateMeter:

@@ -60,7 +60,7 @@ from msg_tools.frame import FrameInput, OutputConfig, PreparedFrame, finish_fram
 from msg_tools.handoff import HandOff, HandOffConfig
 from msg_tools.odometry import OdometryBuffer
 
-from .diagnostics import NodeStats, diagnostic_array
+from .diagnostics import NodeStats, SequenceGaps, diagnostic_array
 from .params import PARAMETERS, NodeParams, Param, usage
 from .worker import LatestFrameWorker
 
@@ -129,6 +129,8 @@ class _Input:
     last_t: float | None = None  # time.monotonic() of the last message
     lost: int = 0  # messages DDS reports lost on the way (a best-effort publisher's large images)
     last_lost_t: float | None = None
+    # sent but never taken: the queue overflowed while the node was busy, or lost on the way (one publisher)
+    gaps: SequenceGaps = dataclasses.field(default_factory=SequenceGaps)
 
 
 def _guarded(method):
@@ -316,7 +318,8 @@ class PlaceNode(Node):
                 message_lost=functools.partial(self._on_message_lost, inp),
                 matched=functools.partial(self._on_matched, inp))
             inp.matched = 0
-            inp.subscription = self.create_subscription(inp.msg_type, inp.topic, inp.callback, self._input_qos(want),
+            take = functools.partial(self._on_message, inp)  # (msg, message_info): rclpy passes both
+            inp.subscription = self.create_subscription(inp.msg_type, inp.topic, take, self._input_qos(want),
                                                         event_callbacks=events)
             inp.reliability = want
             if infos:
@@ -324,6 +327,12 @@ class PlaceNode(Node):
                                        f'subscribed {want.name.lower().replace("_", " ")}')
         if self._publishers_since is None and any(i.publishers for i in self.inputs if i.role in ('left', 'right')):
             self._publishers_since = time.monotonic()
+
+    @_guarded
+    def _on_message(self, inp: _Input, msg: Any, info: dict) -> None:
+        if inp.role in ('left', 'right'):
+            inp.gaps.add(info.get('publication_sequence_number'), max(inp.publishers, inp.matched))
+        inp.callback(msg)
 
     @_guarded
     def _on_matched(self, inp: _Input, info: Any) -> None:
@@ -591,7 +600,10 @@ class PlaceNode(Node):
         inputs = [(f'publishers {i.topic}', f'{i.publishers} ({i.reliability.name.lower() if i.reliability else "-"})')
                   for i in self.inputs]
         inputs += [(f'matched {i.topic}', str(i.matched)) for i in self.inputs]
-        inputs += [(f'lost in transport {i.topic}', str(i.lost)) for i in self.inputs if i.role in ('left', 'right')]
+        images = [i for i in self.inputs if i.role in ('left', 'right')]
+        inputs += [(f'lost in transport {i.topic}', str(i.lost)) for i in images]
+        inputs += [(f'images received {i.topic}', str(i.received)) for i in images]
+        inputs += [(f'images missed {i.topic}', str(i.gaps.missed)) for i in images]
         return self.stats.snapshot(self.worker.dropped, self.sync.dropped, self.worker.pending,
                                    handoff=self.handoff.describe(), extra=inputs, warning=self.input_warning())
 

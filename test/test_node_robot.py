@@ -300,3 +300,64 @@ def test_no_exception_leaves_a_callback_and_both_severities_log(default_kitti_ma
             node.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+def test_images_the_input_queue_drops_while_the_node_is_busy_are_counted(default_kitti_map):
+    """In-process, real DDS: images published while the node's executor takes none overflow the subscription's
+    queue (KEEP_LAST 5), which drops the oldest without a word; the node counts them from the publication
+    sequence numbers, so every image sent is either received or missed."""
+    import numpy as np
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rclpy.signals import SignalHandlerOptions
+    from sensor_msgs.msg import Image
+
+    from i2p_rec_ros.place_node import PlaceNode
+
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=93, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        camera = rclpy.create_node('camera', context=ctx)
+        # deep enough that the publisher never drops an image itself: every gap is the node's queue
+        pub = camera.create_publisher(Image, '/left/image_rect', QoSProfile(depth=100,
+                                                                           reliability=ReliabilityPolicy.RELIABLE))
+        node = PlaceNode(context=ctx, parameter_overrides=[Parameter('map_dir', value=str(default_kitti_map))])
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(node)
+        try:
+            left = next(i for i in node.inputs if i.role == 'left')
+            values = dict(node.diagnostics().values)
+            assert values['images received left/image_rect'] == '0', values
+
+            def spin(until, seconds: float) -> bool:
+                t0 = time.monotonic()
+                while time.monotonic() - t0 < seconds:
+                    executor.spin_once(timeout_sec=0.05)
+                    if until():
+                        return True
+                return until()
+
+            assert spin(lambda: left.subscription is not None and left.matched == 1, 10)
+            image = Image(height=4, width=8, encoding='mono8', step=8, data=np.zeros(32, np.uint8).tobytes())
+            pub.publish(image)  # the first image taken: numbers count from it
+            assert spin(lambda: left.received == 1, 10)
+            for _ in range(20):  # the executor takes nothing meanwhile
+                pub.publish(image)
+            time.sleep(0.5)
+            spin(lambda: left.received + left.gaps.missed == 21, 5)
+            time.sleep(0.3)
+            spin(lambda: False, 0.3)  # nothing more arrives
+            values = dict(node.diagnostics().values)
+        finally:
+            executor.shutdown()
+            node.destroy_node()
+            camera.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    received, missed = int(values['images received left/image_rect']), int(values['images missed left/image_rect'])
+    assert received + missed == 21 and received <= 1 + 5 and missed >= 15, values
+    assert values['images missed right/image_rect'] == '0' and values['lost in transport left/image_rect'] == '0'

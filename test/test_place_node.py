@@ -526,7 +526,15 @@ def test_flood_at_30hz_keeps_latency_flat_and_reports_drops(session_factory, kit
         time.sleep(max(0.0, t0 + len(sent) / rate - time.monotonic()))
         sent.append(publish(len(sent) + 1))
     t_end, t_end_wall = time.monotonic(), time.time()
-    values = _settled(s.client, diags, len(sent) + 1, 30)
+    topics = ('left/image_rect', 'right/image_rect')
+
+    def taken_or_missed() -> bool:  # each image sent reached the node, or the node counted it missed
+        v = diagnostic_values(diags)
+        return bool(v) and all(int(v[f'images received {t}']) + int(v[f'images missed {t}']) == len(sent) + 1
+                               for t in topics)
+
+    s.client.wait_for(taken_or_missed, 30)
+    values = _settled(s.client, diags, int(diagnostic_values(diags).get('frames received', len(sent) + 1)), 30)
     s.client.wait_for(lambda: len(cands) >= int(values.get('frames answered', 0)), 10)
     time.sleep(0.5)
     values = diagnostic_values(diags)
@@ -539,11 +547,20 @@ def test_flood_at_30hz_keeps_latency_flat_and_reports_drops(session_factory, kit
     answered, dropped = int(values['frames answered']) - 1, int(values['frames dropped'])
     achieved = len(sent) / (t_end - t0)
     per_frame_ms = float(values['total mean (ms)']) + float(values['node overhead p50 (ms)'])
-    # The input really was a flood, and every frame is accounted for: answered, or dropped (counted).
+    # The input really was a flood, and every frame is accounted for: answered, or dropped (counted), or it never
+    # became a pair because the input queue (KEEP_LAST 5) overflowed while the busy node took no image (the node
+    # counts those from DDS's sequence numbers; on a quiet machine there are none).
     assert achieved > 25.0, f'publisher managed only {achieved:.1f} Hz'
-    assert values['frames received'] == str(len(sent) + 1), values
-    assert answered == len(flood) and answered + dropped == len(sent), (values, len(flood))
-    assert dropped > 0 and values['frames unmatched'] == '0' and values['frames skipped'] == '0', values
+    missed = [int(values[f'images missed {t}']) for t in topics]
+    for t, m in zip(topics, missed):
+        assert int(values[f'images received {t}']) + m == len(sent) + 1, sorted(values.items())
+    received = int(values['frames received'])
+    unpaired = len(sent) + 1 - received
+    assert max(missed) <= unpaired <= sum(missed), sorted(values.items())
+    # an image whose partner was missed waits unpaired and is dropped (the last one may still wait)
+    assert 2 * unpaired - sum(missed) - 2 <= int(values['frames unmatched']) <= 2 * unpaired - sum(missed), values
+    assert answered == len(flood) and answered + dropped == received - 1, (values, len(flood))
+    assert dropped > 0 and values['frames skipped'] == '0', values
     # Answers keep pace with the node's own processing rate (never idle while frames wait).
     out_rate = answered / (t_end - t0)
     assert out_rate >= 0.7 * 1000.0 / per_frame_ms, (out_rate, per_frame_ms)
@@ -563,6 +580,7 @@ def test_flood_at_30hz_keeps_latency_flat_and_reports_drops(session_factory, kit
     assert lat.max() <= (backlog + 1) * per_frame_ms / 1000.0 + 0.2, (lat.max(), per_frame_ms)
     assert rss_after - rss_before < 100.0, (rss_before, rss_after)
     print(f'\nflood {achieved:.1f} Hz x {t_end - t0:.1f} s: {answered} answered ({out_rate:.1f} Hz), '
-          f'{dropped} dropped; stamp->candidates latency median {np.median(lat) * 1e3:.0f} ms '
+          f'{dropped} dropped, {unpaired} unpaired ({sum(missed)} images missed); '
+          f'stamp->candidates latency median {np.median(lat) * 1e3:.0f} ms '
           f'(flood first third {first * 1e3:.0f}, last third {last * 1e3:.0f}; {len(lat_after)} answered after it, '
           f'max {lat.max() * 1e3:.0f}); per frame {per_frame_ms:.0f} ms; RSS {rss_before:.0f} -> {rss_after:.0f} MB')

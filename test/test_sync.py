@@ -8,7 +8,7 @@ import time
 import pytest
 
 from i2p_rec_core.errors import ConfigError
-from i2p_rec_ros.diagnostics import NodeStats, RateMeter
+from i2p_rec_ros.diagnostics import NodeStats, RateMeter, SequenceGaps
 from i2p_rec_ros.worker import LatestFrameWorker
 from msg_tools.sync import StereoSynchronizer
 
@@ -214,6 +214,16 @@ def test_rate_meter():
         m.tick(100.0 + i * 0.1)
     assert m.rate(now=101.0) == pytest.approx(10.0)
     assert m.rate(now=103.0) == 0.0
+
+
+def test_sequence_gaps_count_what_one_publisher_sent_and_nobody_took():
+    g = SequenceGaps()
+    assert [g.add(n, 1) for n in (7, 8, 11, 12)] == [0, 0, 2, 0]  # the first sets the count going; 9, 10 missed
+    assert g.missed == 2 and g.last_t is not None
+    assert g.add(3, 1) == 0 and g.add(5, 1) == 1  # a restarted publisher starts over, then counts again
+    assert g.add(9, 2) == 0 and g.add(20, 2) == 0 and g.add(30, 1) == 0  # two publishers: their numbers mix
+    assert g.add(None, 1) == 0 and g.add(0, 1) == 0 and g.add(32, 1) == 0  # no numbers from the middleware
+    assert g.add(34, 1) == 1 and g.missed == 4
 
 
 def test_node_stats_snapshot_levels_and_values():
