@@ -35,7 +35,6 @@ class SequenceGaps:
 
     def __init__(self) -> None:
         self.missed = 0
-        self.last_t: float | None = None  # time.monotonic() of the last gap
         self._last: int | None = None
 
     def add(self, sequence: int | None, publishers: int) -> int:
@@ -46,9 +45,7 @@ class SequenceGaps:
             return 0
         gap = sequence - self._last - 1 if self._last is not None and sequence > self._last else 0
         self._last = sequence
-        if gap:
-            self.missed += gap
-            self.last_t = time.monotonic()
+        self.missed += gap
         return gap
 
 

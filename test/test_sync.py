@@ -219,7 +219,7 @@ def test_rate_meter():
 def test_sequence_gaps_count_what_one_publisher_sent_and_nobody_took():
     g = SequenceGaps()
     assert [g.add(n, 1) for n in (7, 8, 11, 12)] == [0, 0, 2, 0]  # the first sets the count going; 9, 10 missed
-    assert g.missed == 2 and g.last_t is not None
+    assert g.missed == 2
     assert g.add(3, 1) == 0 and g.add(5, 1) == 1  # a restarted publisher starts over, then counts again
     assert g.add(9, 2) == 0 and g.add(20, 2) == 0 and g.add(30, 1) == 0  # two publishers: their numbers mix
     assert g.add(None, 1) == 0 and g.add(0, 1) == 0 and g.add(32, 1) == 0  # no numbers from the middleware
