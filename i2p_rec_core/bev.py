@@ -11,7 +11,10 @@ normalisation: ``BevConfig.norm`` stays in every map schema and checkpoint as th
 plain-count and binary variants it was chosen against are in docs/design.md).
 
 A window may also leave out the ground (``BevConfig.ground_cut``): the points less than that many metres above a
-ground plane fitted to each cloud (:func:`i2p_rec_core.cloud.ground_plane`) are dropped before counting.
+ground plane fitted to each cloud (:func:`i2p_rec_core.cloud.ground_plane`) are dropped before counting. And it may
+cut a depth cloud to what the map's LiDAR could see (``BevConfig.ceiling_deg``): the points more than that many
+degrees above the horizontal seen from the LiDAR's origin (``ceiling_origin``) are dropped (LiDAR clouds keep theirs:
+a LiDAR sees nothing above its upper beam).
 """
 
 from __future__ import annotations
@@ -34,7 +37,12 @@ class BevConfig:
 
     ``ground_cut``: None (the paper's window) or metres; then of the points inside the window only those more than
     this high above the ground plane fitted to their cloud are kept (:func:`i2p_rec_core.cloud.ground_plane`).
-    A window with a cut records it in ``to_dict``; one without records what every window did before it existed.
+    ``ceiling_deg``: None or degrees; then of a depth cloud's points (stereo, mono) only those at most this far above
+    the horizontal seen from ``ceiling_origin`` (the map LiDAR's origin in the BEV frame, metres: right, forward, up of
+    the camera; KITTI's rig and the synthetic towns' by default) are kept: the cloud cut to what a LiDAR there, whose
+    upper beam points ``ceiling_deg`` up, could see (:func:`i2p_rec_core.cloud.below_ceiling`).
+    A window with a cut or a ceiling records it in ``to_dict``; one without records what every window did before
+    they existed.
     """
 
     x_min: float = -25.0
@@ -46,6 +54,8 @@ class BevConfig:
     cell: float = 0.4
     norm: str = 'log'
     ground_cut: float | None = None
+    ceiling_deg: float | None = None
+    ceiling_origin: tuple[float, float, float] = (0.06, -0.27, 0.08)
 
     def __post_init__(self) -> None:
         if not (self.x_max > self.x_min and self.y_max > self.y_min and self.z_max > self.z_min):
@@ -62,6 +72,19 @@ class BevConfig:
                               or g < 0):
             msg = f'BEV ground_cut must be None or a height >= 0 in metres, got {g!r}'
             raise ConfigError(msg)
+        c = self.ceiling_deg
+        if c is not None and (isinstance(c, bool) or not isinstance(c, (int, float)) or not -60 <= c <= 60):
+            msg = f'BEV ceiling_deg must be None or an angle of -60 to 60 degrees, got {c!r}'
+            raise ConfigError(msg)
+        o = self.ceiling_origin
+        try:
+            origin = tuple(float(v) for v in o)
+        except (TypeError, ValueError):
+            origin = ()
+        if len(origin) != 3 or not all(math.isfinite(v) for v in origin) or any(isinstance(v, bool) for v in o):
+            msg = f'BEV ceiling_origin must be 3 finite numbers (metres: right, forward, up), got {o!r}'
+            raise ConfigError(msg)
+        object.__setattr__(self, 'ceiling_origin', origin)  # a list from JSON becomes the tuple a hash needs
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -74,6 +97,11 @@ class BevConfig:
             del d['ground_cut']
         else:
             d['ground_cut'] = float(self.ground_cut)
+        if self.ceiling_deg is None:  # likewise: no ceiling, and then its origin means nothing
+            del d['ceiling_deg'], d['ceiling_origin']
+        else:
+            d['ceiling_deg'] = float(self.ceiling_deg)
+            d['ceiling_origin'] = list(self.ceiling_origin)
         return d
 
     @classmethod

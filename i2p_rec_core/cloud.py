@@ -7,6 +7,7 @@ through the Velodyne->camera extrinsics, so a stereo cloud and the scan of one f
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -22,9 +23,11 @@ __all__ = [
     'CropMode',
     'GroundFit',
     'backproject',
+    'below_ceiling',
     'bev_view_transform',
     'crop_frustum',
     'crop_window',
+    'cut_depth',
     'cut_depth_ground',
     'cut_lidar_ground',
     'depth_to_points',
@@ -168,17 +171,17 @@ def depth_window_xy(depth: np.ndarray, camera: CameraModel, config: BevConfig) -
     """float32 x and y [N] of the valid depth pixels whose point lies inside the BEV window.
 
     Exactly ``crop_window(depth_to_points(depth, camera), config)[:, :2]`` (same float32 arithmetic,
-    same order, the same ground cut), computed per component on the whole image instead of gathering [N, 3]
-    points first: ~6x faster on a 1226x370 frame, and this runs on every query. It is
-    :func:`cut_depth_ground` of :func:`depth_window_xyz`.
+    same order, the same ground cut and ceiling), computed per component on the whole image instead of gathering
+    [N, 3] points first: ~6x faster on a 1226x370 frame, and this runs on every query. It is :func:`cut_depth` of
+    :func:`depth_window_xyz`.
     """
-    return cut_depth_ground(*depth_window_xyz(depth, camera, config), config)
+    return cut_depth(*depth_window_xyz(depth, camera, config), config)
 
 
 def depth_window_xyz(depth: np.ndarray, camera: CameraModel, config: BevConfig, columns: int | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """float32 x, y and z [N] of the valid depth pixels whose point lies inside the BEV window's bounds, before any
-    ground cut (windows that differ only in their cut share it: :func:`cut_depth_ground`). ``columns``: only the
+    ground cut or ceiling (windows that differ only in those share it: :func:`cut_depth`). ``columns``: only the
     image's leftmost ``columns`` columns (the same values as those pixels' points of the whole image)."""
     d = np.asarray(depth, dtype=np.float32)
     rays = _pixel_rays(camera)
@@ -211,6 +214,26 @@ def cut_depth_ground(x: np.ndarray, y: np.ndarray, z: np.ndarray, config: BevCon
     return x[above], y[above]
 
 
+def below_ceiling(x: np.ndarray, y: np.ndarray, z: np.ndarray, config: BevConfig) -> np.ndarray:
+    """bool [N]: the points at most the window's ``ceiling_deg`` above the horizontal seen from its
+    ``ceiling_origin`` (all of them without a ceiling): what a LiDAR there, whose upper beam points that far up,
+    could see of a depth cloud. KITTI's HDL-64E, and the synthetic towns' LiDAR, have their upper beam at +2.0 deg."""
+    if config.ceiling_deg is None:
+        return np.ones(len(z), dtype=bool)
+    ox, oy, oz = (np.float32(v) for v in config.ceiling_origin)
+    tan = np.float32(math.tan(math.radians(config.ceiling_deg)))
+    return (z - oz) <= tan * np.hypot(x - ox, y - oy)
+
+
+def cut_depth(x: np.ndarray, y: np.ndarray, z: np.ndarray, config: BevConfig) -> tuple[np.ndarray, np.ndarray]:
+    """x and y of a depth cloud's window points (:func:`depth_window_xyz`) that the window keeps: below its ceiling
+    (:func:`below_ceiling`) and more than its ``ground_cut`` above their ground plane (:func:`cut_depth_ground`)."""
+    if config.ceiling_deg is not None:
+        keep = below_ceiling(x, y, z, config)
+        x, y, z = x[keep], y[keep], z[keep]
+    return cut_depth_ground(x, y, z, config)
+
+
 def points_to_camera(points_bev: np.ndarray, camera: CameraModel) -> np.ndarray:
     """BEV-frame points back into the camera's optical frame (float64 [N, 3])."""
     return transform(np.linalg.inv(camera.T_bev_cam), points_bev.astype(np.float64))
@@ -229,12 +252,15 @@ def bev_view_transform(view_yaw: float = 0.0, view_left_m: float = 0.0) -> np.nd
 
 
 def crop_window(points: np.ndarray, config: BevConfig, ground: GroundFit = DEPTH_GROUND) -> np.ndarray:
-    """Points inside the BEV window ``[x_min, x_max) x [y_min, y_max) x [z_min, z_max)``; with the window's
-    ``ground_cut``, only those of them more than that high above their ground plane (:func:`ground_plane`, fitted
-    as ``ground`` says: as to a depth cloud by default)."""
+    """Points of a depth cloud (or any cloud a query gives) inside the BEV window ``[x_min, x_max) x [y_min, y_max)
+    x [z_min, z_max)`` and below its ceiling (:func:`below_ceiling`); with the window's ``ground_cut``, only those of
+    them more than that high above their ground plane (:func:`ground_plane`, fitted as ``ground`` says: as to a depth
+    cloud by default). The LiDAR's crops (:func:`lidar_points`) do not pass here: they have no ceiling."""
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
     keep = ((x >= config.x_min) & (x < config.x_max) & (y >= config.y_min) & (y < config.y_max)
             & (z >= config.z_min) & (z < config.z_max))
+    if config.ceiling_deg is not None:
+        keep &= below_ceiling(x, y, z, config)
     inside = points[keep]
     if config.ground_cut is None:
         return inside

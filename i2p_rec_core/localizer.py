@@ -18,7 +18,7 @@ import numpy as np
 
 from .bev import BevConfig, bev_counts, bev_from_counts, bev_from_xy, bev_image
 from .calib import CameraModel, CameraMount
-from .cloud import crop_window, cut_depth_ground, depth_window_xyz
+from .cloud import crop_window, cut_depth, depth_window_xyz
 from .depth.base import DepthEstimator, check_depth
 from .errors import ConfigError, DepthError, FrameRefused
 from .geometry import pose_to_position_quaternion
@@ -197,6 +197,12 @@ class LocalizeResult:
         """The JSON of ``i2p-rec localize``: ``{"candidates": [...], "confidence": c, "timing_ms": {...}}``."""
         return {'candidates': [c.to_dict() for c in self.candidates], 'confidence': self.confidence,
                 'timing_ms': {k: round(v, 3) for k, v in self.timing_ms.items()}}
+
+
+def _bounds(w: BevConfig) -> BevConfig:
+    """The window's bounds and cells alone: windows that differ only in their ground cut or ceiling project a depth
+    map to the same points before those cuts (:func:`~i2p_rec_core.cloud.depth_window_xyz`)."""
+    return replace(w, ground_cut=None, ceiling_deg=None, ceiling_origin=BevConfig().ceiling_origin)
 
 
 def _follow(rows: np.ndarray, values: np.ndarray, reordered: np.ndarray) -> np.ndarray:
@@ -450,21 +456,22 @@ class Localizer:
             t1, start = self.clock(), t0
             depth_ms = (t1 - t0) * 1000
             band = self._band_columns(query)
-        # pipeline.depth_bev, stage by stage; the windows that differ only in their ground cut share one projection
+        # pipeline.depth_bev, stage by stage; the windows that differ only in their ground cut or ceiling share one
+        # projection
         xyz = depth_window_xyz(depth, camera, self.bev_config)
-        x, y = cut_depth_ground(*xyz, self.bev_config)
+        x, y = cut_depth(*xyz, self.bev_config)
         t2 = self.clock()
         counts = bev_counts(x, y, self.bev_config)
         bev = bev_from_counts(counts)
         self.gate.check_bev(bev)
         check_bev = self._check_bev(depth, camera, band, counts) if band and self.checks else None
-        uncut = {replace(self.bev_config, ground_cut=None): xyz}
+        uncut = {_bounds(self.bev_config): xyz}
 
         def project(w: BevConfig) -> np.ndarray:
-            base = replace(w, ground_cut=None)
+            base = _bounds(w)
             if base not in uncut:
                 uncut[base] = depth_window_xyz(depth, camera, w)
-            return bev_from_xy(*cut_depth_ground(*uncut[base], w), w)
+            return bev_from_xy(*cut_depth(*uncut[base], w), w)
 
         windows = self._other_windows(project, bev)
         t3 = self.clock()
@@ -499,10 +506,11 @@ class Localizer:
 
     def _check_bev(self, depth: np.ndarray, camera: CameraModel, band: int, counts: np.ndarray) -> np.ndarray:
         """The query BEV the check scores: the depth's without its leftmost ``band`` columns. With no ground cut
-        it is ``counts`` less the band's own (the same image as projecting the depth with the band blanked)."""
+        it is ``counts`` less the band's own (the same image as projecting the depth with the band blanked; a
+        ceiling keeps or drops each point alone, so it subtracts as well)."""
         cfg = self.bev_config
         if cfg.ground_cut is None:
-            bx, by, _ = depth_window_xyz(depth, camera, cfg, columns=band)
+            bx, by = cut_depth(*depth_window_xyz(depth, camera, cfg, columns=band), cfg)
             return bev_from_counts(counts - bev_counts(bx, by, cfg))
         blank = np.array(depth, dtype=np.float32)
         blank[:, :band] = 0

@@ -346,14 +346,15 @@ def scan_views(
     camera's BEV frame, ``pose`` its base_link in the map): one per view, the BEV seen from the view's place.
 
     ``config`` is a window, or the windows of a describer of several (``describer_windows``): each scan's BEV is
-    then [W, rows, cols], and windows that differ only in their ground cut share one projection of the view."""
+    then [W, rows, cols], and windows that differ only in their ground cut or ceiling share one projection of the
+    view (a ceiling cuts depth clouds only: a LiDAR sees nothing above its upper beam)."""
     windows = (config,) if isinstance(config, BevConfig) else tuple(config)
     out = []
     for v in views:
         uncut: dict[BevConfig, np.ndarray] = {}
         images = []
         for w in windows:
-            base = replace(w, ground_cut=None)
+            base = replace(w, ground_cut=None, ceiling_deg=None, ceiling_origin=BevConfig().ceiling_origin)
             if base not in uncut:
                 uncut[base] = view_points(points, T_bev_velo, base, camera, crop, v)
             images.append(bev_image(cut_lidar_ground(uncut[base], w), w))

@@ -451,3 +451,37 @@ def test_fuse_grid_ground_cut_and_an_ensemble_through_build_map_and_evaluate(tin
     # a map of the ensemble refuses one of its members alone
     assert main(['evaluate', '--map', str(tmp_path / 'map'), '--kitti-root', str(tiny_town), '--sequence', '00',
                  '--model', str(paper)]) == 2
+
+
+def test_train_and_fuse_grid_ceiling_cut_the_anchors_only(tiny_town, tmp_path):
+    """`train --ceiling-deg`: a network of the paper's window fine-tuned on anchors cut to what the map's LiDAR
+    could see; the LiDAR side is as before; the model records the window, and `fuse-grid` keeps it (or declares
+    another with --ceiling-deg)."""
+    from i2p_rec_core.bev import BevConfig
+    from i2p_rec_core.jobs.cli import main
+    from i2p_rec_core.model.checkpoint import load_checkpoint, save_checkpoint
+    from i2p_rec_core.model.descriptor import DescriptorNet
+
+    ceil = BevConfig(ceiling_deg=2.5)
+    assert TrainConfig(ceiling_deg=2.5).bev_config == ceil and TrainConfig().bev_config == BevConfig()
+    with pytest.raises(ConfigError, match='ceiling_deg'):
+        TrainConfig(representation='points', ceiling_deg=2.5)
+    full = load_frame_set(DataSpec(tiny_town, '00'), 'sgbm', cache_dir=tmp_path / 'c', progress=False)
+    cut = load_frame_set(DataSpec(tiny_town, '00'), 'sgbm', ceil, cache_dir=tmp_path / 'c', progress=False)
+    np.testing.assert_array_equal(cut.lidar_bev, full.lidar_bev)
+    assert not np.array_equal(cut.anchor_bev, full.anchor_bev)
+    torch.manual_seed(9)
+    start = save_checkpoint(tmp_path / 'start.pt', DescriptorNet())
+    out = tmp_path / 'run'
+    assert main(['train', '--train', f'{tiny_town}:00', '--epochs', '1', '--batch-size', '4', '--triplets-per-epoch',
+                 '4', '--pos-radius', '2', '--neg-radius', '6', '--threads', '2', '--hard-after', '0',
+                 '--cache-dir', str(tmp_path / 'c'), '--init', str(start), '--ceiling-deg', '2.5',
+                 '--out', str(out)]) == 0
+    model, extra = load_checkpoint(out / 'model.pt')
+    assert model.bev_config == ceil and extra['training']['config']['ceiling_deg'] == 2.5
+    for more, window in (([], ceil), (['--ceiling-deg', '3.0'], BevConfig(ceiling_deg=3.0))):
+        fused = tmp_path / f'fused{len(more)}.pt'
+        assert main(['fuse-grid', '--model', str(out / 'model.pt'), '--val', f'{tiny_town}:00', '--weights', '0.7',
+                     '--grid', '16', '--val-exclude-seconds', '0.5', '--out', str(fused),
+                     '--cache-dir', str(tmp_path / 'c'), *more]) == 0
+        assert load_checkpoint(fused)[0].bev_config == window

@@ -163,6 +163,9 @@ class TrainConfig:
     #: the BEV window's lower edge, metres in the level camera frame, on both sides (the paper's -5; about -1.2
     #: leaves the ground out, which lies some 1.65 m below a car's camera); the model records its window
     z_min: float = BevConfig().z_min
+    #: None, or the anchors' (depth clouds') ceiling in degrees (``BevConfig.ceiling_deg``): they keep only what the
+    #: map's LiDAR could see; the model records its window, so its maps and queries cut the same way
+    ceiling_deg: float | None = None
 
     def __post_init__(self) -> None:
         if self.representation not in REPRESENTATIONS:
@@ -188,12 +191,17 @@ class TrainConfig:
         if self.representation != 'bev' and self.z_min != BevConfig().z_min:
             msg = f'z_min applies to the BEV model only (the points baseline keeps the paper window), got {self.z_min}'
             raise ConfigError(msg)
+        if self.representation != 'bev' and self.ceiling_deg is not None:
+            msg = f'ceiling_deg applies to the BEV model only, got {self.ceiling_deg}'
+            raise ConfigError(msg)
         self.bev_config  # noqa: B018 - a window that is empty (z_min >= z_max) fails here
 
     @property
     def bev_config(self) -> BevConfig:
-        """The BEV window and cells both modalities are projected into (the default, but for ``z_min``)."""
-        return BevConfig(z_min=float(self.z_min))
+        """The BEV window and cells both modalities are projected into (the default, but for ``z_min`` and
+        ``ceiling_deg``)."""
+        return BevConfig(z_min=float(self.z_min),
+                         ceiling_deg=None if self.ceiling_deg is None else float(self.ceiling_deg))
 
     def run_key(self) -> dict:
         """The fields a resumed run must share with the original (all but the epoch count)."""
@@ -673,9 +681,9 @@ def _load_init(model, config: TrainConfig) -> None:
 
     start, _ = load_checkpoint(config.init)
     a, b = model.bev_config, start.bev_config
-    if replace(b, z_min=a.z_min, z_max=a.z_max) != a:
-        msg = (f'{config.init}: its BEV window {b} differs from this run\'s {a} in more than its heights; a network '
-               'is fine-tuned into another z window only (--z-min)')
+    if replace(b, z_min=a.z_min, z_max=a.z_max, ceiling_deg=a.ceiling_deg, ceiling_origin=a.ceiling_origin) != a:
+        msg = (f'{config.init}: its BEV window {b} differs from this run\'s {a} in more than its heights and ceiling; '
+               'a network is fine-tuned into another z window (--z-min) or ceiling (--ceiling-deg) only')
         raise ConfigError(msg)
     model.load_from(start)
     model.train()
@@ -716,7 +724,8 @@ def train(
             msg = f'{state_path}: nothing to resume (no training state in {out_dir})'
             raise ModelError(msg)
         st = _load_state(state_path)
-        saved = {'views': '1', 'cross_drive': '', 'z_min': BevConfig().z_min, **st['config']}  # runs before them
+        saved = {'views': '1', 'cross_drive': '', 'z_min': BevConfig().z_min, 'ceiling_deg': None,
+                 **st['config']}  # runs before them
         if not st.get('views_seen'):  # started before views kept only what a camera there sees: every point
             saved['views'] = _every_point(saved['views'])
         if saved != config.run_key():

@@ -20,11 +20,11 @@ W (more of the network). The scores of all of them go into the checkpoint's extr
 printed as JSON lines.
 Choose the validation data as you would for training: never the data you will test on.
 
---z-min and --ground-cut give the fused model another BEV window than the network was trained in
-(the heights only; validation then uses that window): e.g. a network trained with train --z-min -1.2
-on flat synthetic ground, declared with --z-min -5 --ground-cut 0.45 to cut the ground 0.45 m above
-a plane fitted to each cloud instead (docs/design.md, "The same, with the ground cut relative to a
-plane").
+--z-min, --ground-cut and --ceiling-deg give the fused model another BEV window than the network was
+trained in (the heights, the ground cut and the depth clouds' ceiling only; validation then uses that
+window): e.g. a network trained with train --z-min -1.2 on flat synthetic ground, declared with
+--z-min -5 --ground-cut 0.45 to cut the ground 0.45 m above a plane fitted to each cloud instead
+(docs/design.md, "The same, with the ground cut relative to a plane").
 
 The result is a normal checkpoint for build-map / localize / evaluate / place_node (--model).
 """
@@ -50,6 +50,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--ground-cut', type=float, default=None, metavar='M',
                    help="the fused model's window keeps only points more than M metres above a ground plane "
                         'fitted to each cloud (default: no cut)')
+    p.add_argument('--ceiling-deg', type=float, default=None, metavar='DEG',
+                   help="the fused model's window cuts depth clouds to DEG degrees above the horizontal seen from "
+                        "the map LiDAR's origin, as train --ceiling-deg (default: the network's)")
     p.add_argument('--threads', type=int, default=0, help='torch CPU threads, 0 = torch default')
     p.add_argument('--cache-dir', type=Path, default=None,
                    help='query-BEV cache shared with train (default: next to --out, fuse_cache/)')
@@ -104,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
         msg = f'{args.model}: already a fused model (grid {base.config.grid}); give the plain network'
         raise ConfigError(msg)
     window = replace(base.bev_config, ground_cut=args.ground_cut,
-                     z_min=base.bev_config.z_min if args.z_min is None else args.z_min)
+                     z_min=base.bev_config.z_min if args.z_min is None else args.z_min,
+                     ceiling_deg=base.bev_config.ceiling_deg if args.ceiling_deg is None else args.ceiling_deg)
     config = TrainConfig(depth=args.depth, val_exclude_s=args.val_exclude_seconds)
     cache = args.cache_dir or args.out.parent / 'fuse_cache'
     sets = [load_frame_set(DataSpec.parse(s), config.depth, window, crop=config.crop, cache_dir=cache)

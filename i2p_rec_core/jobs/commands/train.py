@@ -65,6 +65,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         '(z up), on both sides (default: %(default)s, the paper\'s; -1.2 leaves out the ground, about '
                         '1.65 m below a car\'s camera). The model records its window: maps and queries of it use the '
                         'same one')
+    p.add_argument('--ceiling-deg', type=float, default=None, metavar='DEG',
+                   help='BEV model: the anchors (depth clouds) keep only the points at most DEG degrees above the '
+                        "horizontal seen from the map LiDAR's origin, what a LiDAR whose upper beam points that far "
+                        'up could see (2.5 = the HDL-64E\'s +2.0 deg and 0.5 for the depth\'s noise; default: no '
+                        'ceiling). The model records it: its queries are cut the same way',
+                   )
     p.add_argument('--hard-after', type=int, default=d.hard_after,
                    help='epochs of random negatives before hard mining (default: %(default)s)')
     p.add_argument('--triplets-per-epoch', type=int, default=d.triplets_per_epoch,
@@ -113,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
         hard_after=args.hard_after, triplets_per_epoch=args.triplets_per_epoch, seed=args.seed,
         num_points=args.num_points, init=str(args.init) if args.init else '',
         val_exclude_s=args.val_exclude_seconds, views=str(args.views), cross_drive=';'.join(args.cross_drive),
-        z_min=args.z_min,
+        z_min=args.z_min, ceiling_deg=args.ceiling_deg,
     )
     model_config = {}
     if args.coords:

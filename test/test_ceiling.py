@@ -1,0 +1,133 @@
+"""A window's ceiling: a depth cloud cut to what the map's LiDAR could see (``BevConfig.ceiling_deg``)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from i2p_rec_core.bev import BevConfig, bev_from_xy, bev_image
+from i2p_rec_core.cloud import (
+    below_ceiling,
+    crop_window,
+    cut_depth,
+    depth_to_points,
+    depth_window_xy,
+    depth_window_xyz,
+    lidar_view_points,
+    transform,
+)
+from i2p_rec_core.errors import ConfigError
+
+CEIL = BevConfig(ceiling_deg=2.5)
+CUT = BevConfig(ground_cut=0.45)
+
+
+def test_a_window_records_its_ceiling_only_when_it_has_one():
+    assert 'ceiling_deg' not in BevConfig().to_dict() and 'ceiling_origin' not in CUT.to_dict()
+    d = CEIL.to_dict()
+    assert d['ceiling_deg'] == 2.5 and d['ceiling_origin'] == [0.06, -0.27, 0.08]
+    back = BevConfig.from_dict(json.loads(json.dumps(d)))  # a schema or checkpoint read back
+    assert back == CEIL and hash(back) == hash(CEIL) and isinstance(back.ceiling_origin, tuple)
+    for bad in (float('nan'), 90.0, True, '2.5'):
+        with pytest.raises(ConfigError, match='ceiling_deg'):
+            BevConfig(ceiling_deg=bad)
+    for bad in ((0.0, 0.0), (0.0, float('inf'), 0.0), 'abc', (True, 0.0, 0.0)):
+        with pytest.raises(ConfigError, match='ceiling_origin'):
+            BevConfig(ceiling_deg=2.5, ceiling_origin=bad)
+
+
+def test_the_ceiling_keeps_what_a_lidar_there_could_see():
+    """A wall 20 m ahead, 6 m tall: above the line 2.5 deg up from the LiDAR's origin it is gone, below it stays."""
+    z = np.linspace(-1.6, 4.4, 61)
+    pts = np.stack([np.zeros_like(z), np.full_like(z, 20.0), z], 1).astype(np.float32)
+    ox, oy, oz = CEIL.ceiling_origin
+    top = oz + math.tan(math.radians(2.5)) * math.hypot(0.0 - ox, 20.0 - oy)  # 0.965 m above the camera
+    kept = crop_window(pts, CEIL)
+    assert len(kept) == int(np.sum(z <= top)) and kept[:, 2].max() <= top < kept[:, 2].max() + 0.1
+    np.testing.assert_array_equal(below_ceiling(*pts.T, BevConfig()), np.ones(len(z), bool))  # no ceiling
+    np.testing.assert_array_equal(crop_window(pts, BevConfig()), pts)
+    x, y = cut_depth(*pts.T, CEIL)
+    np.testing.assert_array_equal(np.stack([x, y], 1), kept[:, :2])
+    # with a ground cut as well, a point stays only when both keep it
+    both = BevConfig(ground_cut=0.45, ceiling_deg=2.5)
+    rng = np.random.default_rng(0)
+    ground = np.stack([rng.uniform(-25, 25, 20000), rng.uniform(0, 50, 20000), np.full(20000, -1.65)], 1)
+    cloud = np.concatenate([ground, pts]).astype(np.float32)
+    kept = crop_window(cloud, both)
+    assert len(kept) == int(np.sum((z <= top) & (z > -1.65 + 0.45)))
+
+
+def test_every_path_cuts_a_real_stereo_cloud_alike_and_the_lidar_keeps_its_points(kitti_seq):
+    """The query's fast path equals the cloud path with a ceiling; the real LiDAR has little above it, which checks
+    the origin and the angle against the HDL-64E; a LiDAR view is not cut."""
+    from i2p_rec_core.depth.sgbm import SgbmDepth
+
+    f = kitti_seq.frames[10]
+    cam = kitti_seq.calib.camera
+    depth = SgbmDepth().estimate(*kitti_seq.read_pair(f), cam)
+    x, y = depth_window_xy(depth, cam, CEIL)
+    pts = crop_window(depth_to_points(depth, cam), CEIL)
+    np.testing.assert_array_equal(x, pts[:, 0])
+    np.testing.assert_array_equal(y, pts[:, 1])
+    np.testing.assert_array_equal(bev_from_xy(x, y, CEIL), bev_image(pts, CEIL))
+    full = crop_window(depth_to_points(depth, cam), BevConfig())
+    assert 0.02 * len(full) < len(full) - len(pts) < 0.5 * len(full)  # trees and upper walls go, most stays
+    scan, T = f.read_scan(), kitti_seq.calib.T_bev_velo
+    lidar = transform(T, scan[:, :3].astype(np.float64))
+    inside = crop_window(lidar, BevConfig())
+    above = ~below_ceiling(*inside.T.astype(np.float32), CEIL)
+    # KITTI's HDL-64E: the upper beam is +2.0 deg nominally, but in the level BEV frame its highest returns reach
+    # +3 to +4.5 deg (per-laser angles, the mount's tilt): 1.6 % of this frame's window points lie above 2.5 deg
+    assert 0.001 < above.mean() < 0.05
+    for yaw, left in ((0.0, 0.0), (np.pi, 3.5)):
+        np.testing.assert_array_equal(lidar_view_points(scan, T, CEIL, cam, 'frustum', yaw, left),
+                                      lidar_view_points(scan, T, BevConfig(), cam, 'frustum', yaw, left))
+    assert len(depth_window_xyz(depth, cam, CEIL)[0]) == len(full)  # the bounds alone, shared by every window
+
+
+def test_a_localizer_projects_each_window_of_an_ensemble_with_its_own_cuts(kitti_seq, tmp_path):
+    """An ensemble of a window with a ceiling and one with a ground cut: the query's BEVs are what each window
+    alone would give, the check's BEV leaves the band out of the ceiling's, and the map's BEVs have no ceiling."""
+    from i2p_rec_core.depth.sgbm import SgbmDepth
+    from i2p_rec_core.localizer import Localizer, Query
+    from i2p_rec_core.map import MapDatabase
+    from i2p_rec_core.mapping import build_map, kitti_map_scans
+    from i2p_rec_core.model.ensemble import EnsembleDescriber, describer_windows
+    from i2p_rec_core.model.training_free import TrainingFreeDescriptor
+    from i2p_rec_core.pipeline import depth_bev
+
+    e = EnsembleDescriber([TrainingFreeDescriptor(bev_config=CEIL), TrainingFreeDescriptor(bev_config=CUT)],
+                          [0.5, 0.5])
+    assert describer_windows(e) == (CEIL, CUT)
+    scans = list(kitti_map_scans(kitti_seq, range(0, 12), describer_windows(e)))
+    plain = list(kitti_map_scans(kitti_seq, range(0, 12)))
+    for s, p in zip(scans, plain):
+        np.testing.assert_array_equal(s.bev[0], p.bev)  # a LiDAR's BEV has no ceiling
+    db = MapDatabase.load(build_map(scans, e, tmp_path / 'map'))
+    loc = Localizer(db, e)
+    assert loc.bev_config == CEIL
+    f = kitti_seq.frames[5]
+    cam = kitti_seq.calib.camera
+    depth = SgbmDepth().estimate(*kitti_seq.read_pair(f), cam)
+    asked = []
+    describe = loc.describer.describe
+    loc.describer.describe = lambda bevs: asked.append(np.array(bevs)) or describe(bevs)
+    r = loc.localize(Query.from_depth(depth, cam, band_columns=96), 3)
+    want = np.stack([depth_bev(depth, cam, w) for w in (CEIL, CUT)])
+    np.testing.assert_array_equal(asked[-1][0], want)
+    np.testing.assert_array_equal(r.bev, want[0])
+    assert not np.array_equal(want[0], depth_bev(depth, cam, BevConfig()))
+    assert db.frame_ids[r.candidates[0].index] == 5
+    blank = depth.copy()
+    blank[:, :96] = 0
+    np.testing.assert_allclose(loc._check_bev(depth, cam, 96, _counts(depth, cam)), depth_bev(blank, cam, CEIL),
+                               atol=1e-6)
+
+
+def _counts(depth, cam):
+    from i2p_rec_core.bev import bev_counts
+
+    return bev_counts(*depth_window_xy(depth, cam, CEIL), CEIL)
