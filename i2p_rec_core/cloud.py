@@ -8,7 +8,7 @@ through the Velodyne->camera extrinsics, so a stereo cloud and the scan of one f
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 
 import numpy as np
@@ -20,6 +20,7 @@ from .errors import ConfigError
 __all__ = [
     'DEPTH_GROUND',
     'LIDAR_GROUND',
+    'TRAINING_LIDAR_EDGE_DEG',
     'CropMode',
     'GroundFit',
     'backproject',
@@ -33,8 +34,10 @@ __all__ = [
     'depth_to_points',
     'depth_window_xy',
     'depth_window_xyz',
+    'follow_lidar_edge',
     'ground_plane',
     'lidar_points',
+    'lidar_upper_edge',
     'lidar_view_points',
     'points_to_camera',
     'project',
@@ -223,6 +226,38 @@ def below_ceiling(x: np.ndarray, y: np.ndarray, z: np.ndarray, config: BevConfig
     ox, oy, oz = (np.float32(v) for v in config.ceiling_origin)
     tan = np.float32(math.tan(math.radians(config.ceiling_deg)))
     return (z - oz) <= tan * np.hypot(x - ox, y - oy)
+
+
+#: degrees: the upper edge of the LiDAR every network here was trained against (the synthetic towns' rigs, +2.0, the
+#: HDL-64E's data sheet); a window's ``ceiling_deg`` is set against it and moves with a map's own edge
+#: (:func:`follow_lidar_edge`)
+TRAINING_LIDAR_EDGE_DEG = 2.0
+
+
+def lidar_upper_edge(points: np.ndarray, config: BevConfig, min_range_m: float = 5.0) -> float | None:
+    """Degrees: where a LiDAR scan's points end upwards, seen from the window's ``ceiling_origin`` in the BEV frame:
+    the 99.9th percentile of the elevation of its points (float [N, >=3], BEV frame) inside the window's bounds at
+    ``min_range_m`` or more of horizontal range (nearer, the ground's steep angles say nothing of the upper beam);
+    None when it has none there."""
+    pts = np.asarray(points, dtype=np.float64)[:, :3]
+    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    inside = ((x >= config.x_min) & (x < config.x_max) & (y >= config.y_min) & (y < config.y_max)
+              & (z >= config.z_min) & (z < config.z_max))
+    ox, oy, oz = config.ceiling_origin
+    r = np.hypot(x[inside] - ox, y[inside] - oy)
+    far = r >= min_range_m
+    if not far.any():
+        return None
+    return float(np.degrees(np.percentile(np.arctan2(z[inside][far] - oz, r[far]), 99.9)))
+
+
+def follow_lidar_edge(config: BevConfig, edge_deg: float | None) -> BevConfig:
+    """The window with its ceiling moved to a map whose LiDAR ends at ``edge_deg`` (its upper edge, recorded by
+    build-map): ``ceiling_deg`` less :data:`TRAINING_LIDAR_EDGE_DEG` plus the edge, the same margin above what that
+    LiDAR could see. A window without a ceiling, or a map without an edge (None), is kept as it is."""
+    if config.ceiling_deg is None or edge_deg is None:
+        return config
+    return replace(config, ceiling_deg=round(config.ceiling_deg - TRAINING_LIDAR_EDGE_DEG + float(edge_deg), 6))
 
 
 def cut_depth(x: np.ndarray, y: np.ndarray, z: np.ndarray, config: BevConfig) -> tuple[np.ndarray, np.ndarray]:

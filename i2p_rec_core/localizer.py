@@ -18,7 +18,7 @@ import numpy as np
 
 from .bev import BevConfig, bev_counts, bev_from_counts, bev_from_xy, bev_image
 from .calib import CameraModel, CameraMount
-from .cloud import crop_window, cut_depth, depth_window_xyz
+from .cloud import crop_window, cut_depth, depth_window_xyz, follow_lidar_edge
 from .depth.base import DepthEstimator, check_depth
 from .errors import ConfigError, DepthError, FrameRefused
 from .geometry import pose_to_position_quaternion
@@ -336,7 +336,10 @@ class Localizer:
 
         self.database = database
         self.describer = for_queries(describer, runtime, threads=int(torch_threads or 1), parallel=parallel)
-        self.windows = describer_windows(describer)
+        # a window with a ceiling cuts the query at the same margin above the map's own LiDAR edge, when it has one
+        edge = database.lidar_edge_deg
+        self.bev_config = follow_lidar_edge(self.bev_config, edge)
+        self.windows = tuple(follow_lidar_edge(w, edge) for w in describer_windows(describer))
         self.depth = depth if depth is not None else make_depth('sgbm')
         self.mono_depth = mono_depth
         self.top_k = int(top_k)

@@ -199,6 +199,14 @@ class MapDatabase:
         d = self.schema.get('camera_mount')
         return None if d is None else CameraMount.from_dict(d, f'{self.path or "map"} schema camera_mount')
 
+    @property
+    def lidar_edge_deg(self) -> float | None:
+        """Degrees: the upper edge of the map's LiDAR (schema ``source.lidar_edge_deg``, what build-map measures on
+        its scans: :func:`i2p_rec_core.cloud.lidar_upper_edge`), or None (not measured: maps before it, maps built
+        from bags or merged, maps of describers without a ceiling)."""
+        v = (self.schema.get('source') or {}).get('lidar_edge_deg')
+        return None if v is None else float(v)
+
     def check_describer(self, describer: Describer) -> None:
         """Raise DatabaseError unless ``describer`` computes the descriptors this map holds."""
         diff = identity_mismatch(self.describer_identity, describer.identity())
@@ -423,6 +431,10 @@ def _check_schema_types(schema: dict, file: Path) -> None:
         raise bad(_LOCAL, 'null or [h, w, channels] (integers >= 1)')
     if not isinstance(schema.get('source', {}), dict):
         raise bad('source', 'an object')
+    edge = schema.get('source', {}).get('lidar_edge_deg')
+    if edge is not None and (isinstance(edge, bool) or not isinstance(edge, (int, float)) or not -60 <= edge <= 60):
+        msg = f'{file}: schema field source.lidar_edge_deg must be null or an angle of -60 to 60 degrees, got {edge!r}'
+        raise DatabaseError(msg)
     if schema.get('camera_mount') is not None and not isinstance(schema['camera_mount'], dict):
         raise bad('camera_mount', 'null or an object')
     srcs = schema.get(_SOURCES)

@@ -18,7 +18,7 @@ import numpy as np
 
 from .bev import BevConfig, bev_image
 from .calib import CameraMount
-from .cloud import CropMode, cut_lidar_ground, lidar_view_points
+from .cloud import CropMode, cut_lidar_ground, lidar_upper_edge, lidar_view_points, transform
 from .errors import ConfigError, DatabaseError
 from .map import quantize_bevs, write_map
 from .model.base import Describer, has_local_features
@@ -361,6 +361,22 @@ def scan_views(
         bev = images[0] if len(windows) == 1 else np.stack(images)
         out.append(MapScan(bev, view_pose(pose, v, mount), float(stamp), int(frame), v))
     return out
+
+
+def ceiling_window(config: BevConfig | Sequence[BevConfig]) -> BevConfig | None:
+    """The first of a describer's windows (:func:`scan_views`' ``config``) with a ceiling, or None."""
+    windows = (config,) if isinstance(config, BevConfig) else tuple(config)
+    return next((w for w in windows if w.ceiling_deg is not None), None)
+
+
+def kitti_lidar_edges(sequence, frames: Iterable[int], config: BevConfig) -> list[float]:
+    """The upper edge (degrees, :func:`~i2p_rec_core.cloud.lidar_upper_edge` in ``config``) of each of a sequence's
+    LiDAR scans that has points there: what a map of them records (its median, ``source.lidar_edge_deg``), so that
+    a query's ceiling follows the LiDAR the map was made with (:func:`~i2p_rec_core.cloud.follow_lidar_edge`)."""
+    T = sequence.calib.T_bev_velo
+    edges = (lidar_upper_edge(transform(T, sequence.frames[i].read_scan()[:, :3].astype(np.float64)), config)
+             for i in frames)
+    return [e for e in edges if e is not None]
 
 
 def kitti_map_scans(

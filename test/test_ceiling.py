@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -131,3 +132,48 @@ def _counts(depth, cam):
     from i2p_rec_core.bev import bev_counts
 
     return bev_counts(*depth_window_xy(depth, cam, CEIL), CEIL)
+
+
+def test_the_lidar_upper_edge_of_a_real_and_a_synthetic_rig(kitti_seq, tiny_town):
+    """Where a scan's points end upwards: the synthetic rigs' LiDAR at its data sheet's +2.0 deg, KITTI's HDL-64E
+    higher in the level BEV frame (4.28 deg, the median over the sample's 51 scans); a ceiling follows the edge."""
+    from i2p_rec_core.cloud import TRAINING_LIDAR_EDGE_DEG, follow_lidar_edge, lidar_upper_edge
+    from i2p_rec_core.datasets.kitti import KittiOdometry
+    from i2p_rec_core.mapping import ceiling_window, kitti_lidar_edges
+
+    real = kitti_lidar_edges(kitti_seq, range(0, 51, 10), CEIL)
+    assert len(real) == 6 and all(3.0 < e < 5.0 for e in real)
+    synth = kitti_lidar_edges(KittiOdometry(tiny_town, '00'), range(0, 30, 10), CEIL)
+    assert len(synth) == 3 and all(abs(e - TRAINING_LIDAR_EDGE_DEG) < 0.05 for e in synth)
+    assert lidar_upper_edge(np.array([[0.0, 3.0, 0.0], [0.0, 60.0, 0.0]]), CEIL) is None  # none far enough inside
+    assert follow_lidar_edge(CEIL, 4.3).ceiling_deg == 4.8 and follow_lidar_edge(CEIL, None) == CEIL
+    assert follow_lidar_edge(CUT, 4.3) == CUT  # no ceiling to move
+    assert ceiling_window((CUT, CEIL)) == CEIL and ceiling_window(CUT) is None
+
+
+def test_build_map_records_its_lidar_edge_and_the_query_cut_follows_it(kitti_dir, tmp_path):
+    """`build-map` of a describer with a ceiling records the map LiDAR's edge; the Localizer moves the query's
+    ceiling by it; a map of a describer without one records none; a bad edge in a schema is refused by name."""
+    from i2p_rec_core.errors import DatabaseError
+    from i2p_rec_core.jobs.cli import main
+    from i2p_rec_core.localizer import Localizer
+    from i2p_rec_core.map import MapDatabase
+    from i2p_rec_core.model.checkpoint import load_describer, save_checkpoint
+    from i2p_rec_core.model.descriptor import DescriptorNet
+
+    model = save_checkpoint(tmp_path / 'ceil.pt', DescriptorNet(bev_config=CEIL))
+    common = ['--kitti-root', str(kitti_dir), '--sequence', '04', '--frames', '0:12', '--views', '1']
+    assert main(['build-map', *common, '--model', str(model), '--out', str(tmp_path / 'm')]) == 0
+    assert main(['build-map', *common, '--model', 'training-free', '--out', str(tmp_path / 'plain')]) == 0
+    db = MapDatabase.load(tmp_path / 'm')
+    assert 3.0 < db.lidar_edge_deg < 5.0 and round(db.lidar_edge_deg, 1) == db.lidar_edge_deg
+    assert MapDatabase.load(tmp_path / 'plain').lidar_edge_deg is None
+    loc = Localizer(db, load_describer(model))
+    assert loc.bev_config == replace(CEIL, ceiling_deg=round(2.5 - 2.0 + db.lidar_edge_deg, 6))
+    assert loc.windows == (loc.bev_config,)
+    schema = tmp_path / 'm' / 'schema.json'
+    d = json.loads(schema.read_text())
+    d['source']['lidar_edge_deg'] = 'high'
+    schema.write_text(json.dumps(d))
+    with pytest.raises(DatabaseError, match=r'schema\.json: schema field source\.lidar_edge_deg must be'):
+        MapDatabase.load(tmp_path / 'm')

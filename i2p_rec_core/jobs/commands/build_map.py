@@ -246,8 +246,9 @@ def run(args: argparse.Namespace) -> int:
     from ...datasets.kitti import KittiOdometry, parse_frames
     from ...errors import ConfigError, DatabaseError
     from ...map import MapDatabase, is_map_dir
-    from ...mapping import DEFAULT_VIEWS, parse_views, write_scan_rows
+    from ...mapping import DEFAULT_VIEWS, ceiling_window, kitti_lidar_edges, parse_views, write_scan_rows
     from ...model.checkpoint import load_describer
+    from ...model.ensemble import describer_windows
 
     if args.out.exists() and not args.overwrite:
         msg = f'{args.out}: already exists (pass --overwrite to replace it)'
@@ -280,6 +281,11 @@ def run(args: argparse.Namespace) -> int:
                                                       'sequences': [s.sequence for s in seqs]}
     if seq.common_frame is not None:  # a town's drives share it: cross-drive evaluation needs it
         source['common_frame'] = seq.common_frame.to_dict()
+    ceiling = ceiling_window(describer_windows(describer))
+    if ceiling is not None:  # its queries' cut follows this map's LiDAR (docs/model_and_map.md, "ceiling")
+        edges = [e for s, frames in zip(seqs, frame_lists) for e in kitti_lidar_edges(s, frames, ceiling)]
+        if edges:
+            source['lidar_edge_deg'] = round(float(np.median(edges)), 1)
     pca = None
     pca_dim = auto_pca_dim(args.pca_dim, total * len(views), describer.dim, args.pca_from is not None)
     if args.pca_from is not None:
