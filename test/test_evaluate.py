@@ -209,3 +209,30 @@ def test_precision_curve_and_the_gating_panel(tmp_path):
         return int.from_bytes(png.read_bytes()[16:20], 'big')
 
     assert width(gated) > width(plain)
+
+
+def test_per_query_csv_by_hand():
+    """One row a query: a right answer (its own scan first), a wrong one whose positive is 2nd (its own scan not in the
+    map), and a refused frame (empty ranking)."""
+    import csv
+    import io
+
+    from i2p_rec_core.jobs.evaluate import PER_QUERY_COLUMNS, per_query_csv
+
+    map_xyz = np.array([[0.0, 0, 0], [20.0, 0, 0], [40.0, 0, 0]])
+    query_xyz = np.array([[1.0, 0, 0], [41.0, 0, 0], [20.0, 0, 0]])
+    pred = np.array([[0, 1, 2], [1, 2, 0], [-1, -1, -1]])
+    ev = evaluate_retrieval(pred, query_xyz, map_xyz, 10.0, confidence=np.array([0.5, 0.1, np.nan]))
+    text = per_query_csv(ev, np.array([7, 12, 9]), np.array([7, 8, 9]), 10.0, refused=['', '', 'empty BEV'],
+                         query_yaw=np.zeros(3), answer_yaw=np.array([0.1, np.pi, np.nan]), same_time=True)
+    rows = list(csv.DictReader(io.StringIO(text)))
+    assert tuple(rows[0]) == PER_QUERY_COLUMNS and [r['frame'] for r in rows] == ['7', '12', '9']
+    a, b, c = rows
+    assert (a['correct'], a['top1_frame'], a['top1_error_m'], a['first_positive_rank'], a['own_scan_rank']) == \
+        ('1', '7', '1.000', '1', '1')
+    assert a['confidence'] == '0.5000' and float(a['heading_error_deg']) == pytest.approx(math.degrees(0.1), abs=0.01)
+    assert (b['correct'], b['top1_frame'], b['top1_error_m'], b['first_positive_rank'], b['own_scan_rank']) == \
+        ('0', '8', '21.000', '2', '')
+    assert b['heading_error_deg'] == '180.00'
+    assert (c['refused'], c['correct'], c['top1_row'], c['first_positive_rank'], c['confidence']) == \
+        ('empty BEV', '0', '', '', '')

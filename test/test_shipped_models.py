@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from i2p_rec_core.errors import ModelError
@@ -168,8 +169,15 @@ def test_the_default_model_meets_issue_6_kitti_targets(kitti_dir, default_kitti_
     from i2p_rec_core.jobs.cli import main
 
     assert main(['evaluate', '--map', str(default_kitti_map), '--kitti-root', str(kitti_dir), '--sequence', '04',
-                 '--json', str(tmp_path / 'ev.json')]) == 0
+                 '--json', str(tmp_path / 'ev.json'), '--per-query', str(tmp_path / 'q.csv')]) == 0
     r = json.loads((tmp_path / 'ev.json').read_text())
+    import csv
+
+    rows = list(csv.DictReader((tmp_path / 'q.csv').open()))  # the same answers, query by query
+    assert [int(q['frame']) for q in rows] == list(range(51)) and all(q['refused'] == '' for q in rows)
+    assert np.mean([q['correct'] == '1' for q in rows]) == r['recall@1']
+    assert np.mean([q['own_scan_rank'] == '1' for q in rows]) == r['exact@1']
+    assert np.median([float(q['top1_error_m']) for q in rows]) == pytest.approx(r['top1_error_m']['median'], abs=1e-3)
     print(f"\ndefault model on KITTI 04 (51 frames): recall@1 {r['recall@1']:.3f}, at 3 m {r['recall@1_at_3m']:.3f}, "
           f"exact {r['exact@1']:.3f}, check {r['check']}")
     assert r['describer'] == 'ensemble' and r['check']['applied']

@@ -38,6 +38,7 @@ from ..errors import ConfigError
 __all__ = [
     'DIRECTIONS',
     'HEADING_EDGES_DEG',
+    'PER_QUERY_COLUMNS',
     'PRECISIONS',
     'THRESHOLDS',
     'TOP_N',
@@ -54,6 +55,7 @@ __all__ = [
     'heading_recall',
     'motion_history',
     'one_percent_n',
+    'per_query_csv',
     'positives_mask',
     'precision_curve',
     'random_recall_at_1',
@@ -515,6 +517,55 @@ def evaluate_retrieval(
     return Evaluation(report=report, predictions=pred, query_xyz=np.asarray(query_xyz, dtype=np.float64),
                       map_xyz=np.asarray(map_xyz, dtype=np.float64), correct=correct, answerable=pos.any(1),
                       confidence=None if confidence is None else np.asarray(confidence, dtype=np.float64))
+
+
+#: the columns of :func:`per_query_csv`, in order
+PER_QUERY_COLUMNS: tuple[str, ...] = (
+    'frame', 'refused', 'answerable', 'correct', 'top1_row', 'top1_frame', 'top1_error_m', 'first_positive_rank',
+    'own_scan_rank', 'confidence', 'heading_error_deg',
+)
+
+
+def per_query_csv(ev: Evaluation, query_frames: np.ndarray, map_frames: np.ndarray, threshold: float,
+                  candidates: np.ndarray | None = None, refused: Sequence[str] | None = None,
+                  query_yaw: np.ndarray | None = None, answer_yaw: np.ndarray | None = None,
+                  same_time: bool = False) -> str:
+    """CSV text, one row a query of ``ev`` (:data:`PER_QUERY_COLUMNS`): which frame, whether the Localizer refused
+    it (the reason; empty otherwise), whether it had a positive and its top-1 is one, the top-1's map row, frame and
+    distance (m), the rank (1-based, within the ranking's length) of its first positive and, with ``same_time``, of
+    its own scan (empty where none is ranked), its confidence and the answer's heading error (degrees). What a
+    summary cannot say: which frames fail, and how near their right answer was."""
+    import csv
+    import io
+
+    pred = ev.predictions
+    pos = positives_mask(distance_matrix(ev.query_xyz, ev.map_xyz), threshold, candidates)
+    errors = top1_errors(pred, ev.query_xyz, ev.map_xyz)
+    mf = np.asarray(map_frames, dtype=np.int64)
+    out = io.StringIO()
+    w = csv.writer(out, lineterminator='\n')
+    w.writerow(PER_QUERY_COLUMNS)
+
+    def rank(hits: np.ndarray) -> str:
+        where = np.flatnonzero(hits)
+        return str(int(where[0]) + 1) if len(where) else ''
+
+    def num(v: float, digits: int) -> str:
+        return '' if v is None or not np.isfinite(v) else f'{v:.{digits}f}'
+
+    for i, row in enumerate(pred):
+        ok = row >= 0
+        heading = None
+        if query_yaw is not None and answer_yaw is not None and np.isfinite(answer_yaw[i]):
+            heading = float(np.degrees(abs(np.angle(np.exp(1j * (answer_yaw[i] - query_yaw[i]))))))
+        own = rank(ok & (mf[np.clip(row, 0, None)] == int(query_frames[i]))) if same_time else ''
+        conf = None if ev.confidence is None else float(ev.confidence[i])
+        w.writerow([
+            int(query_frames[i]), '' if refused is None else refused[i], int(bool(ev.answerable[i])),
+            int(bool(ev.correct[i])), int(row[0]) if ok[0] else '', int(mf[row[0]]) if ok[0] else '',
+            num(errors[i], 3), rank(ok & pos[i, np.clip(row, 0, None)]), own, num(conf, 4), num(heading, 2),
+        ])
+    return out.getvalue()
 
 
 def replay_metrics(replay, database, threshold_m: float = 10.0) -> dict | None:

@@ -79,6 +79,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='revisit on the map\'s own sequence: ignore map rows this close in time (default: %(default)s)')
     p.add_argument('--json', default='-', help='output JSON path, or - for stdout (default: %(default)s)')
     p.add_argument('--plot', type=Path, default=None, help='output PNG with the curves and the trajectory')
+    p.add_argument('--per-query', type=Path, default=None, metavar='CSV',
+                   help='also write one CSV row a query: frame, refused (the reason), answerable, correct, the '
+                        "top-1's map row, frame and error (m), the rank of the first positive and (same-time) of "
+                        "the query's own scan in the top 25, confidence, heading error (deg)")
     p.add_argument('--sequence-length', type=int, default=1,
                    help='sequence matching over the last N queries of the frame range, in order; it restarts '
                         'where two queries are more than 2 s apart, so use a dense frame range (1 = off; '
@@ -131,7 +135,14 @@ def run(args: argparse.Namespace) -> int:
     from ...geometry import yaw
     from ...localizer import Localizer, Query
     from ...retrieval.sequence import SequenceConfig
-    from ..evaluate import TOP_N, MotionFeed, evaluate_retrieval, exclude_by_time, save_evaluation_plot
+    from ..evaluate import (
+        TOP_N,
+        MotionFeed,
+        evaluate_retrieval,
+        exclude_by_time,
+        per_query_csv,
+        save_evaluation_plot,
+    )
     from .common import check_config, gate_config, write_json
 
     seq = KittiOdometry(args.kitti_root, args.sequence)
@@ -169,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
     answer_yaw = np.full(len(frames), np.nan)
     timings: list[dict] = []
     refused: dict[str, int] = {}
+    reasons = [''] * len(frames)  # each query's, for --per-query
     t0 = time.perf_counter()
     for i, frame in enumerate(tqdm(frames, desc='evaluate', unit='query', disable=None)):
         if motion:
@@ -187,6 +199,7 @@ def run(args: argparse.Namespace) -> int:
             res = loc.localize(query, k, stamp=frame.time, allowed=None if candidates is None else candidates[i])
         except FrameRefused as err:  # no answer: the query counts as missed (its ranking stays empty)
             refused[err.reason] = refused.get(err.reason, 0) + 1
+            reasons[i] = err.reason
             continue
         idx = [c.index for c in res.candidates]
         ranked[i, : len(idx)] = idx
@@ -221,6 +234,12 @@ def run(args: argparse.Namespace) -> int:
         'queries_per_s': len(frames) / elapsed,
     }
     write_json(report, args.json)
+    if args.per_query is not None:
+        from ...io import atomic_write_bytes
+
+        table = per_query_csv(ev, np.array([f.index for f in frames]), db.frame_ids, args.threshold, candidates,
+                              reasons, yaw(query_poses), answer_yaw, same_time)
+        atomic_write_bytes(args.per_query, table.encode())
     if args.plot is not None:
         save_evaluation_plot(ev, args.plot, title=f'{loc.describer.kind}, {args.depth} depth, {args.protocol}, '
                                                   f'seq {seq.sequence}, {args.threshold:g} m')
