@@ -94,3 +94,25 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture
+def stereo_window(kitti_seq):
+    """A function (frame index, BEV window) -> (frame, camera, SGBM depth, x, y, points) of a real frame: the
+    query's fast path (``depth_window_xy``: x, y) checked equal to the cloud path (``crop_window``: points) first."""
+    import numpy as np
+
+    from i2p_rec_core.cloud import crop_window, depth_to_points, depth_window_xy
+    from i2p_rec_core.depth.sgbm import SgbmDepth
+
+    def window(index: int, config):
+        f = kitti_seq.frames[index]
+        cam = kitti_seq.calib.camera
+        depth = SgbmDepth().estimate(*kitti_seq.read_pair(f), cam)
+        x, y = depth_window_xy(depth, cam, config)
+        pts = crop_window(depth_to_points(depth, cam), config)
+        np.testing.assert_array_equal(x, pts[:, 0])
+        np.testing.assert_array_equal(y, pts[:, 1])
+        return f, cam, depth, x, y, pts
+
+    return window

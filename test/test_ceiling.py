@@ -61,18 +61,10 @@ def test_the_ceiling_keeps_what_a_lidar_there_could_see():
     assert len(kept) == int(np.sum((z <= top) & (z > -1.65 + 0.45)))
 
 
-def test_every_path_cuts_a_real_stereo_cloud_alike_and_the_lidar_keeps_its_points(kitti_seq):
+def test_every_path_cuts_a_real_stereo_cloud_alike_and_the_lidar_keeps_its_points(kitti_seq, stereo_window):
     """The query's fast path equals the cloud path with a ceiling; the real LiDAR has little above it, which checks
     the origin and the angle against the HDL-64E; a LiDAR view is not cut."""
-    from i2p_rec_core.depth.sgbm import SgbmDepth
-
-    f = kitti_seq.frames[10]
-    cam = kitti_seq.calib.camera
-    depth = SgbmDepth().estimate(*kitti_seq.read_pair(f), cam)
-    x, y = depth_window_xy(depth, cam, CEIL)
-    pts = crop_window(depth_to_points(depth, cam), CEIL)
-    np.testing.assert_array_equal(x, pts[:, 0])
-    np.testing.assert_array_equal(y, pts[:, 1])
+    f, cam, depth, x, y, pts = stereo_window(10, CEIL)
     np.testing.assert_array_equal(bev_from_xy(x, y, CEIL), bev_image(pts, CEIL))
     full = crop_window(depth_to_points(depth, cam), BevConfig())
     assert 0.02 * len(full) < len(full) - len(pts) < 0.5 * len(full)  # trees and upper walls go, most stays

@@ -73,17 +73,9 @@ def test_a_window_records_its_cut_only_when_it_has_one():
             BevConfig(ground_cut=bad)
 
 
-def test_every_path_cuts_the_ground_alike(kitti_seq):
+def test_every_path_cuts_the_ground_alike(kitti_seq, stereo_window):
     """The query's fast path equals the cloud path, and a map view's cut is the cut of its uncut points."""
-    from i2p_rec_core.depth.sgbm import SgbmDepth
-
-    f = kitti_seq.frames[0]
-    cam = kitti_seq.calib.camera
-    depth = SgbmDepth().estimate(*kitti_seq.read_pair(f), cam)
-    x, y = depth_window_xy(depth, cam, CUT)
-    pts = crop_window(depth_to_points(depth, cam), CUT)
-    np.testing.assert_array_equal(x, pts[:, 0])
-    np.testing.assert_array_equal(y, pts[:, 1])
+    f, cam, depth, x, y, pts = stereo_window(0, CUT)
     full = crop_window(depth_to_points(depth, cam), BevConfig())
     assert 0.2 * len(full) < len(pts) < 0.8 * len(full)  # the real ground is most of a stereo cloud
     h = heights(full, DEPTH_GROUND.quantile)
