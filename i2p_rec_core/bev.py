@@ -20,7 +20,7 @@ a LiDAR sees nothing above its upper beam).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -90,6 +90,12 @@ class BevConfig:
     def shape(self) -> tuple[int, int]:
         """(rows, cols)."""
         return (round((self.y_max - self.y_min) / self.cell), round((self.x_max - self.x_min) / self.cell))
+
+    @property
+    def bounds(self) -> BevConfig:
+        """The window's bounds and cells alone, without its ground cut or ceiling: windows that differ only in those
+        project a cloud to the same points before their cuts, so they share one projection."""
+        return replace(self, ground_cut=None, ceiling_deg=None, ceiling_origin=BevConfig().ceiling_origin)
 
     def to_dict(self) -> dict:
         d = asdict(self)

@@ -220,7 +220,8 @@ def cut_depth_ground(x: np.ndarray, y: np.ndarray, z: np.ndarray, config: BevCon
 def below_ceiling(x: np.ndarray, y: np.ndarray, z: np.ndarray, config: BevConfig) -> np.ndarray:
     """bool [N]: the points at most the window's ``ceiling_deg`` above the horizontal seen from its
     ``ceiling_origin`` (all of them without a ceiling): what a LiDAR there, whose upper beam points that far up,
-    could see of a depth cloud. KITTI's HDL-64E, and the synthetic towns' LiDAR, have their upper beam at +2.0 deg."""
+    could see of a depth cloud. The synthetic towns' LiDAR has its upper beam at +2.0 deg (the HDL-64E's data
+    sheet); KITTI's, seen in the level camera frame, reaches about 4.3 deg (:func:`lidar_upper_edge`)."""
     if config.ceiling_deg is None:
         return np.ones(len(z), dtype=bool)
     ox, oy, oz = (np.float32(v) for v in config.ceiling_origin)
@@ -239,16 +240,13 @@ def lidar_upper_edge(points: np.ndarray, config: BevConfig, min_range_m: float =
     the 99.9th percentile of the elevation of its points (float [N, >=3], BEV frame) inside the window's bounds at
     ``min_range_m`` or more of horizontal range (nearer, the ground's steep angles say nothing of the upper beam);
     None when it has none there."""
-    pts = np.asarray(points, dtype=np.float64)[:, :3]
-    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
-    inside = ((x >= config.x_min) & (x < config.x_max) & (y >= config.y_min) & (y < config.y_max)
-              & (z >= config.z_min) & (z < config.z_max))
+    x, y, z = crop_window(np.asarray(points, dtype=np.float64)[:, :3], config.bounds).T
     ox, oy, oz = config.ceiling_origin
-    r = np.hypot(x[inside] - ox, y[inside] - oy)
+    r = np.hypot(x - ox, y - oy)
     far = r >= min_range_m
     if not far.any():
         return None
-    return float(np.degrees(np.percentile(np.arctan2(z[inside][far] - oz, r[far]), 99.9)))
+    return float(np.degrees(np.percentile(np.arctan2(z[far] - oz, r[far]), 99.9)))
 
 
 def follow_lidar_edge(config: BevConfig, edge_deg: float | None) -> BevConfig:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -197,12 +197,6 @@ class LocalizeResult:
         """The JSON of ``i2p-rec localize``: ``{"candidates": [...], "confidence": c, "timing_ms": {...}}``."""
         return {'candidates': [c.to_dict() for c in self.candidates], 'confidence': self.confidence,
                 'timing_ms': {k: round(v, 3) for k, v in self.timing_ms.items()}}
-
-
-def _bounds(w: BevConfig) -> BevConfig:
-    """The window's bounds and cells alone: windows that differ only in their ground cut or ceiling project a depth
-    map to the same points before those cuts (:func:`~i2p_rec_core.cloud.depth_window_xyz`)."""
-    return replace(w, ground_cut=None, ceiling_deg=None, ceiling_origin=BevConfig().ceiling_origin)
 
 
 def _follow(rows: np.ndarray, values: np.ndarray, reordered: np.ndarray) -> np.ndarray:
@@ -468,10 +462,10 @@ class Localizer:
         bev = bev_from_counts(counts)
         self.gate.check_bev(bev)
         check_bev = self._check_bev(depth, camera, band, counts) if band and self.checks else None
-        uncut = {_bounds(self.bev_config): xyz}
+        uncut = {self.bev_config.bounds: xyz}
 
         def project(w: BevConfig) -> np.ndarray:
-            base = _bounds(w)
+            base = w.bounds
             if base not in uncut:
                 uncut[base] = depth_window_xyz(depth, camera, w)
             return bev_from_xy(*cut_depth(*uncut[base], w), w)

@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -354,7 +354,7 @@ def scan_views(
         uncut: dict[BevConfig, np.ndarray] = {}
         images = []
         for w in windows:
-            base = replace(w, ground_cut=None, ceiling_deg=None, ceiling_origin=BevConfig().ceiling_origin)
+            base = w.bounds
             if base not in uncut:
                 uncut[base] = view_points(points, T_bev_velo, base, camera, crop, v)
             images.append(bev_image(cut_lidar_ground(uncut[base], w), w))

@@ -72,8 +72,8 @@ def test_every_path_cuts_a_real_stereo_cloud_alike_and_the_lidar_keeps_its_point
     lidar = transform(T, scan[:, :3].astype(np.float64))
     inside = crop_window(lidar, BevConfig())
     above = ~below_ceiling(*inside.T.astype(np.float32), CEIL)
-    # KITTI's HDL-64E: the upper beam is +2.0 deg nominally, but in the level BEV frame its highest returns reach
-    # +3 to +4.5 deg (per-laser angles, the mount's tilt): 1.6 % of this frame's window points lie above 2.5 deg
+    # KITTI's HDL-64E: the upper beam is +2.0 deg on its data sheet, but in the level BEV frame each scan's highest
+    # return lies at +3.2 to +5.1 deg over the sample: 1.6 % of this frame's window points lie above 2.5 deg
     assert 0.001 < above.mean() < 0.05
     for yaw, left in ((0.0, 0.0), (np.pi, 3.5)):
         np.testing.assert_array_equal(lidar_view_points(scan, T, CEIL, cam, 'frustum', yaw, left),

@@ -223,7 +223,7 @@ def test_per_query_csv_by_hand():
     query_xyz = np.array([[1.0, 0, 0], [41.0, 0, 0], [20.0, 0, 0]])
     pred = np.array([[0, 1, 2], [1, 2, 0], [-1, -1, -1]])
     ev = evaluate_retrieval(pred, query_xyz, map_xyz, 10.0, confidence=np.array([0.5, 0.1, np.nan]))
-    text = per_query_csv(ev, np.array([7, 12, 9]), np.array([7, 8, 9]), 10.0, refused=['', '', 'empty BEV'],
+    text = per_query_csv(ev, np.array([7, 12, 9]), np.array([7, 8, 9]), refused=['', '', 'empty BEV'],
                          query_yaw=np.zeros(3), answer_yaw=np.array([0.1, np.pi, np.nan]), same_time=True)
     rows = list(csv.DictReader(io.StringIO(text)))
     assert tuple(rows[0]) == PER_QUERY_COLUMNS and [r['frame'] for r in rows] == ['7', '12', '9']

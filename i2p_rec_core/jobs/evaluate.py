@@ -236,6 +236,11 @@ def _curve(cs: np.ndarray, ys: np.ndarray, kept_right: np.ndarray) -> tuple[np.n
     return cs[ends], kept_right[ends] / (ends + 1), kept_right[ends] / max(n, 1)
 
 
+def _turn_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Degrees in [0, 180]: how far heading ``a`` is turned from ``b`` (radians)."""
+    return np.degrees(np.abs(np.angle(np.exp(1j * (np.asarray(a) - np.asarray(b))))))
+
+
 def heading_recall(
     predictions: np.ndarray, positives: np.ndarray, query_yaw: np.ndarray, map_yaw: np.ndarray,
     edges_deg: Sequence[float] = HEADING_EDGES_DEG,
@@ -259,7 +264,7 @@ def heading_recall(
     if len(edges) < 2 or edges[0] != 0 or edges[-1] != 180 or np.any(np.diff(edges) <= 0):
         msg = f'heading bucket edges must rise from 0 to 180 degrees, got {list(edges_deg)}'
         raise ConfigError(msg)
-    turn = np.degrees(np.abs(np.angle(np.exp(1j * (qy[:, None] - my[None, :])))))  # [Q, N] in [0, 180]
+    turn = _turn_deg(qy[:, None], my[None, :])  # [Q, N] in [0, 180]
     best = np.where(pos, turn, np.inf).min(axis=1)
     bucket = np.clip(np.searchsorted(edges, best, side='right') - 1, 0, len(edges) - 2)
     pred = np.asarray(predictions, dtype=np.int64)
@@ -295,7 +300,7 @@ def direction_recall(
     dist = distance_matrix(query_xyz, map_xyz)
     qy = np.asarray(query_yaw, dtype=np.float64)
     my = np.asarray(map_yaw, dtype=np.float64)
-    turn = np.degrees(np.abs(np.angle(np.exp(1j * (qy[:, None] - my[None, :])))))
+    turn = _turn_deg(qy[:, None], my[None, :])
     pos0 = positives_mask(dist, thresholds[0], candidates)
     best = np.where(pos0, turn, np.inf).min(axis=1)
     pred = np.asarray(predictions, dtype=np.int64)
@@ -324,7 +329,7 @@ def heading_errors(answer_yaw: np.ndarray, query_yaw: np.ndarray, correct: np.nd
     a = np.asarray(answer_yaw, dtype=np.float64)
     q = np.asarray(query_yaw, dtype=np.float64)
     ok = np.asarray(correct, dtype=bool) & np.isfinite(a)
-    err = np.degrees(np.abs(np.angle(np.exp(1j * (a[ok] - q[ok])))))
+    err = _turn_deg(a[ok], q[ok])
     key = f'within_{within_deg:g}deg'
     if not len(err):
         return {'median': float('nan'), 'p90': float('nan'), key: None}
@@ -436,6 +441,7 @@ class Evaluation:
     map_xyz: np.ndarray  # float64 [N, 3]
     correct: np.ndarray  # bool [Q] top-1 within the threshold
     answerable: np.ndarray  # bool [Q] some positive exists
+    positives: np.ndarray | None = None  # bool [Q, N] the rows within the threshold the protocol allows
     confidence: np.ndarray | None = None  # float [Q] each answer's confidence, when it was given
 
 
@@ -516,6 +522,7 @@ def evaluate_retrieval(
             report['exact@1'] = float(hit[own].mean())
     return Evaluation(report=report, predictions=pred, query_xyz=np.asarray(query_xyz, dtype=np.float64),
                       map_xyz=np.asarray(map_xyz, dtype=np.float64), correct=correct, answerable=pos.any(1),
+                      positives=pos,
                       confidence=None if confidence is None else np.asarray(confidence, dtype=np.float64))
 
 
@@ -526,10 +533,9 @@ PER_QUERY_COLUMNS: tuple[str, ...] = (
 )
 
 
-def per_query_csv(ev: Evaluation, query_frames: np.ndarray, map_frames: np.ndarray, threshold: float,
-                  candidates: np.ndarray | None = None, refused: Sequence[str] | None = None,
-                  query_yaw: np.ndarray | None = None, answer_yaw: np.ndarray | None = None,
-                  same_time: bool = False) -> str:
+def per_query_csv(ev: Evaluation, query_frames: np.ndarray, map_frames: np.ndarray,
+                  refused: Sequence[str] | None = None, query_yaw: np.ndarray | None = None,
+                  answer_yaw: np.ndarray | None = None, same_time: bool = False) -> str:
     """CSV text, one row a query of ``ev`` (:data:`PER_QUERY_COLUMNS`): which frame, whether the Localizer refused
     it (the reason; empty otherwise), whether it had a positive and its top-1 is one, the top-1's map row, frame and
     distance (m), the rank (1-based, within the ranking's length) of its first positive and, with ``same_time``, of
@@ -538,8 +544,7 @@ def per_query_csv(ev: Evaluation, query_frames: np.ndarray, map_frames: np.ndarr
     import csv
     import io
 
-    pred = ev.predictions
-    pos = positives_mask(distance_matrix(ev.query_xyz, ev.map_xyz), threshold, candidates)
+    pred, pos = ev.predictions, ev.positives
     errors = top1_errors(pred, ev.query_xyz, ev.map_xyz)
     mf = np.asarray(map_frames, dtype=np.int64)
     out = io.StringIO()
@@ -557,7 +562,7 @@ def per_query_csv(ev: Evaluation, query_frames: np.ndarray, map_frames: np.ndarr
         ok = row >= 0
         heading = None
         if query_yaw is not None and answer_yaw is not None and np.isfinite(answer_yaw[i]):
-            heading = float(np.degrees(abs(np.angle(np.exp(1j * (answer_yaw[i] - query_yaw[i]))))))
+            heading = float(_turn_deg(answer_yaw[i], query_yaw[i]))
         own = rank(ok & (mf[np.clip(row, 0, None)] == int(query_frames[i]))) if same_time else ''
         conf = None if ev.confidence is None else float(ev.confidence[i])
         w.writerow([

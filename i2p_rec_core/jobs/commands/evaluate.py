@@ -237,8 +237,8 @@ def run(args: argparse.Namespace) -> int:
     if args.per_query is not None:
         from ...io import atomic_write_bytes
 
-        table = per_query_csv(ev, np.array([f.index for f in frames]), db.frame_ids, args.threshold, candidates,
-                              reasons, yaw(query_poses), answer_yaw, same_time)
+        table = per_query_csv(ev, np.array([f.index for f in frames]), db.frame_ids, reasons, yaw(query_poses),
+                              answer_yaw, same_time)
         atomic_write_bytes(args.per_query, table.encode())
     if args.plot is not None:
         save_evaluation_plot(ev, args.plot, title=f'{loc.describer.kind}, {args.depth} depth, {args.protocol}, '
