@@ -629,7 +629,8 @@ class Localizer:
         t6 = t5  # a check that does not run takes no time
         if local is not None:
             new, _ = rerank_by_matches(idx, local[0], db.local, self.verify.rerank_k,
-                                       min_lead=self.verify.rerank_lead)
+                                       min_lead=self.verify.rerank_lead, distances=dist,
+                                       weight=self.verify.rerank_weight)
             idx, dist = new, _follow(idx, dist, new)
             t6 = self.clock()
         if self.checks:

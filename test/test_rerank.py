@@ -77,6 +77,36 @@ def test_rerank_moves_only_on_a_clear_lead():
         rerank_by_matches(ranked, q, local, k=3, min_lead=-1)
 
 
+def test_rerank_weighs_the_matches_against_the_descriptor_distance():
+    local = _cells(3, seed=6)
+    q = local[2].copy()
+    near = q.copy()
+    near[:, :2] = local[0][:, :2]
+    local[0] = near
+    ranked = np.array([0, 1, 2])
+    _, matches = rerank_by_matches(ranked, q, local, k=3, min_lead=0)
+    lead = int(matches[2] - matches[0])
+    dist = np.array([0.8, 0.85, 0.9], np.float32)  # the query's own copy is ranked 0.1 behind
+    # A match is worth 1 / weight of distance: the own copy moves while its lead outweighs the 0.1 gap.
+    below = (lead - 1) / 0.1
+    above = (lead + 1) / 0.1
+    assert rerank_by_matches(ranked, q, local, k=3, min_lead=0, distances=dist, weight=below)[0].tolist() == [2, 0, 1]
+    out, counts = rerank_by_matches(ranked, q, local, k=3, min_lead=0, distances=dist, weight=above)
+    assert out.tolist() == [0, 1, 2] and np.array_equal(counts, matches)  # the counts, not the weighed scores
+    # Weight 0 is the matches alone, whatever the distances; -1 pads beyond the valid rows are skipped.
+    assert rerank_by_matches(ranked, q, local, k=3, min_lead=0, distances=dist)[0].tolist() == [2, 0, 1]
+    padded = np.array([0, 2, -1])
+    assert rerank_by_matches(padded, q, local, k=3, min_lead=0, distances=np.array([0.8, 0.9, np.inf]),
+                             weight=below)[0].tolist() == [2, 0, -1]
+    with pytest.raises(ConfigError, match='one descriptor distance per ranked row'):
+        rerank_by_matches(ranked, q, local, k=3, weight=1.0)
+    with pytest.raises(ConfigError, match='one descriptor distance per ranked row'):
+        rerank_by_matches(ranked, q, local, k=3, distances=dist[:2], weight=1.0)
+    for bad in (-1.0, np.nan, np.inf):
+        with pytest.raises(ConfigError, match='weight must be a number >= 0'):
+            rerank_by_matches(ranked, q, local, k=3, distances=dist, weight=bad)
+
+
 def test_config_validates_rerank_k_and_lead():
     default = VerifyConfig()
     assert default.rerank_k == 10 and default.rerank_lead == MIN_LEAD == 25
@@ -87,6 +117,10 @@ def test_config_validates_rerank_k_and_lead():
     for bad in (-1, 2.5, True):
         with pytest.raises(ConfigError, match='re-ranking lead'):
             VerifyConfig(rerank_lead=bad)
+    assert default.rerank_weight == 0.0 and VerifyConfig(rerank_weight=443.0).rerank_weight == 443.0
+    for bad in (-1.0, np.nan, np.inf, True):
+        with pytest.raises(ConfigError, match='re-ranking weight'):
+            VerifyConfig(rerank_weight=bad)
 
 
 @pytest.fixture(scope='module')
@@ -195,19 +229,21 @@ def test_localizer_reranks_real_queries(kitti_seq, network, local_maps):
         assert set(r_on.timing_ms) == set(r_off.timing_ms) and r_on.confidence is not None
     # With the BEV check off, the answer is exactly the re-ranking of the descriptor's first 10, at the default
     # lead and at none (on any lead, which moves some answers here, so the comparison is not vacuous).
+    # With a weight (docs/design.md, "F"), the distances the search gave are the ones weighed.
     bare_off = Localizer(db, network, verify=VerifyConfig(k=0, rerank_k=0))
-    moved = {0: 0, MIN_LEAD: 0}
-    for lead in moved:
-        bare_on = Localizer(db, network, verify=VerifyConfig(k=0, rerank_lead=lead))
+    moved = {(0, 0.0): 0, (MIN_LEAD, 0.0): 0, (0, 443.0): 0}
+    for lead, weight in moved:
+        bare_on = Localizer(db, network, verify=VerifyConfig(k=0, rerank_lead=lead, rerank_weight=weight))
         for frame in kitti_seq.frames[:12]:
             query = Query.stereo(*kitti_seq.read_pair(frame), cam)
             r_on, r_off = bare_on.localize(query), bare_off.localize(query, top_k=10)
             ranked = np.array([c.index for c in r_off.candidates])
+            dist = np.array([c.distance for c in r_off.candidates])
             want, _ = rerank_by_matches(ranked, network.describe_local(r_off.bev[None])[1][0], db.local, 10,
-                                        min_lead=lead)
+                                        min_lead=lead, distances=dist, weight=weight)
             assert [c.index for c in r_on.candidates] == want.tolist()
-            moved[lead] += int(want[0] != ranked[0])
-    assert moved[0] > 0 and moved[MIN_LEAD] <= moved[0]
+            moved[lead, weight] += int(want[0] != ranked[0])
+    assert moved[0, 0.0] > 0 and moved[MIN_LEAD, 0.0] <= moved[0, 0.0] and moved[0, 443.0] <= moved[0, 0.0]
 
 
 def test_build_map_cli_stores_local_features_by_default(kitti_dir, network, tmp_path):
@@ -225,3 +261,16 @@ def test_build_map_cli_stores_local_features_by_default(kitti_dir, network, tmp_
     # The training-free describer's map, by default: no local features, no error.
     assert main([*common, '--descriptor', 'training-free', '--out', str(tmp_path / 'tf')]) == 0
     assert MapDatabase.load(tmp_path / 'tf').local is None
+
+
+def test_paper_table_weighs_the_distances_the_search_gives():
+    from i2p_rec_core.jobs.commands.paper_table import _ranked_distances
+    from i2p_rec_core.retrieval.search import search
+
+    rng = np.random.default_rng(3)
+    m, q = rng.normal(size=(20, 8)).astype(np.float32), rng.normal(size=(4, 8)).astype(np.float32)
+    idx, dist = search(q, m, 5)
+    ranked = idx.copy()
+    ranked[0, 4] = -1
+    got = _ranked_distances(q, m, ranked)
+    assert np.allclose(got[ranked >= 0], dist[ranked >= 0], atol=1e-5) and np.isinf(got[0, 4])

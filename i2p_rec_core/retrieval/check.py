@@ -42,6 +42,9 @@ class VerifyConfig:
     rerank_k: int = 10
     #: the re-ranking moves the top-1 only to a candidate with at least this many more matches than it
     rerank_lead: int = MIN_LEAD
+    #: the re-ranking scores a candidate by its matches less this many times its descriptor distance (0 = the
+    #: matches alone; :func:`~i2p_rec_core.retrieval.rerank.rerank_by_matches`)
+    rerank_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.k, int) or isinstance(self.k, bool) or self.k < 0:
@@ -55,6 +58,10 @@ class VerifyConfig:
             raise ConfigError(msg)
         if not isinstance(self.rerank_lead, int) or isinstance(self.rerank_lead, bool) or self.rerank_lead < 0:
             msg = f're-ranking lead must be an integer >= 0 matches, got {self.rerank_lead!r}'
+            raise ConfigError(msg)
+        if isinstance(self.rerank_weight, bool) or not (np.isfinite(self.rerank_weight) and self.rerank_weight >= 0):
+            msg = (f're-ranking weight must be a number >= 0 (matches per unit of descriptor distance), '
+                   f'got {self.rerank_weight!r}')
             raise ConfigError(msg)
         if not np.isfinite(self.shift_m) or not 0 <= self.shift_m <= 20:
             msg = f'BEV check shift must be 0 to 20 m, got {self.shift_m!r}'

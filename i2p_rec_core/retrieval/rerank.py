@@ -75,34 +75,51 @@ def mutual_matches(query: np.ndarray, candidates: np.ndarray, tolerance: int | N
 
 
 def rerank_by_matches(ranked: np.ndarray, query_local: np.ndarray, map_local: np.ndarray, k: int,
-                      tolerance: int | None = TOLERANCE_CELLS, min_lead: int = MIN_LEAD
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """One query's ranking with the best-matched of its first ``k`` rows moved to the front, when it leads.
+                      tolerance: int | None = TOLERANCE_CELLS, min_lead: int = MIN_LEAD,
+                      distances: np.ndarray | None = None, weight: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """One query's ranking with the best-scored of its first ``k`` rows moved to the front, when it leads.
+
+    A row's score is its matches, less ``weight`` times its descriptor distance when ``weight`` > 0 (the
+    matches a unit of distance is worth: the descriptor's evidence against the local features', docs/design.md,
+    "F"); the best-scored row moves to the front when it leads the first row's score by ``min_lead``.
 
     Args:
         ranked: int [K] map rows best first (-1 pads at the end).
         query_local: [h, w, C] the query's local features.  map_local: [N, h, w, C] the map's (memory-mapped is
             fine).
         k: how many of the first rows compete (< 2 = no re-ranking).  tolerance: as :func:`mutual_matches`.
-        min_lead: the best-matched row moves to the front only with at least this many more matches than the
-            first row (0 = whenever it has more).
+        min_lead: the best-scored row moves to the front only with a score at least this much above the first
+            row's (0 = whenever it is higher).
+        distances: float [K] the descriptor distance of each row of ``ranked`` (needed when ``weight`` > 0).
+        weight: matches per unit of descriptor distance (0 = the matches alone).
     Returns:
-        (int64 [K] the new ranking, int64 [min(k, valid rows)] the scores of the competing rows, in their old
-        order). Ties go to the earlier row (the descriptor's order).
+        (int64 [K] the new ranking, int64 [min(k, valid rows)] the match counts of the competing rows, in their
+        old order). Ties go to the earlier row (the descriptor's order).
     """
     if min_lead < 0:
         msg = f're-ranking lead must be >= 0 matches, got {min_lead!r}'
+        raise ConfigError(msg)
+    if not (np.isfinite(weight) and weight >= 0):
+        msg = f're-ranking weight must be a number >= 0 (matches per unit of descriptor distance), got {weight!r}'
+        raise ConfigError(msg)
+    if weight > 0 and (distances is None or np.shape(distances) != np.shape(ranked)):
+        msg = (f'a re-ranking weight needs one descriptor distance per ranked row, got '
+               f'{None if distances is None else list(np.shape(distances))} for {list(np.shape(ranked))}')
         raise ConfigError(msg)
     out = np.array(ranked, dtype=np.int64, copy=True)
     if out.ndim != 1:
         msg = f'a ranking must be one row of map rows, got {list(out.shape)}'
         raise ConfigError(msg)
-    top = out[:max(int(k), 0)]
-    top = top[top >= 0]
+    first = out[:max(int(k), 0)]
+    valid = first >= 0
+    top = first[valid]
     if len(top) < 2:
         return out, np.zeros(len(top), dtype=np.int64)
-    scores = mutual_matches(query_local, np.asarray(map_local[top]), tolerance)
+    matches = mutual_matches(query_local, np.asarray(map_local[top]), tolerance)
+    scores = matches.astype(np.float64)
+    if weight > 0:
+        scores = scores - weight * np.asarray(distances, dtype=np.float64)[:len(first)][valid]
     best = int(np.argmax(scores))  # the first of the highest
     if best and scores[best] - scores[0] >= min_lead:
         out[:best + 1] = np.r_[top[best], top[:best]]
-    return out, scores
+    return out, matches

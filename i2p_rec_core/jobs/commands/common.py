@@ -66,6 +66,10 @@ def add_check_arguments(parser: argparse.ArgumentParser, rerank: bool = True) ->
     parser.add_argument('--rerank-lead', type=int, default=VerifyConfig().rerank_lead,
                         help='the re-ranking moves the top-1 only to a scan with at least this many more such '
                              'matches than it (0 = on any lead; default: %(default)s)')
+    parser.add_argument('--rerank-weight', type=float, default=VerifyConfig().rerank_weight,
+                        help='the re-ranking scores each scan by its matches less this many times its descriptor '
+                             'distance, so a scan the descriptor ranks far behind needs more matches (0 = the '
+                             'matches alone; default: %(default)s)')
 
 
 def add_index_argument(parser: argparse.ArgumentParser) -> None:
@@ -104,12 +108,14 @@ def gate_config(args: argparse.Namespace):
 
 
 def check_config(args: argparse.Namespace):
-    """The VerifyConfig of --check-k / --check-radius / --check-shift / --rerank-k / --rerank-lead."""
+    """The VerifyConfig of --check-k / --check-radius / --check-shift / --rerank-k / --rerank-lead /
+    --rerank-weight."""
     from ...retrieval.check import VerifyConfig
 
     return VerifyConfig(int(args.check_k), float(args.check_radius), float(getattr(args, 'check_shift', 0.0)),
                         int(getattr(args, 'rerank_k', VerifyConfig().rerank_k)),
-                        int(getattr(args, 'rerank_lead', VerifyConfig().rerank_lead)))
+                        int(getattr(args, 'rerank_lead', VerifyConfig().rerank_lead)),
+                        float(getattr(args, 'rerank_weight', VerifyConfig().rerank_weight)))
 
 
 def write_json(obj: object, path: str | Path) -> None:

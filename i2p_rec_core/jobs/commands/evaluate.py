@@ -224,6 +224,7 @@ def run(args: argparse.Namespace) -> int:
         'check': {'applied': loc.checks, 'k': check.k,
                   'radius_m': check.radius_m if np.isfinite(check.radius_m) else None,  # None: unlimited
                   'shift_m': check.shift_m, 'rerank_k': check.rerank_k, 'rerank_lead': check.rerank_lead,
+                  'rerank_weight': check.rerank_weight,
                   'reranked': loc.reranks},
         'sequence_length': args.sequence_length,
         'odometry_noise': args.odometry_noise.describe() if motion else None,

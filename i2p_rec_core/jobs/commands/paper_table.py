@@ -37,7 +37,7 @@ BEV check of the node and `evaluate` (the first K candidates within --check-radi
 re-ranked by full-resolution BEV similarity against the map's uint8 BEVs, after the protocol's
 exclusions). The rows without it are the descriptors alone, the paper's comparison. A network
 describer (I2P) also gets a "+ re-ranking + BEV check" row: the default query of the node and
-`evaluate`, the re-ranking by local-feature matches (--rerank-k, --rerank-lead) before the check
+`evaluate`, the re-ranking by local-feature matches (--rerank-k, --rerank-lead, --rerank-weight) before the check
 (i2p_rec_core.retrieval.rerank); --rerank-k 0 leaves it out.
 Also writes --json with every metric of every cell.
 """
@@ -97,6 +97,15 @@ class _Described:
         got = [self._rows[k] for k in keys]
         desc = np.stack([g[0] for g in got])
         return desc, (np.stack([g[1] for g in got]) if local else None)
+
+
+def _ranked_distances(query_desc, map_desc, ranked):
+    """float [Q, K] each ranked row's descriptor distance to its query (inf at -1 pads), as the search gives it."""
+    import numpy as np
+
+    rows = np.clip(ranked, 0, None)
+    d = np.linalg.norm(np.asarray(map_desc)[rows] - np.asarray(query_desc)[:, None], axis=2)
+    return np.where(ranked >= 0, d, np.inf)
 
 
 def _label(spec, query=None) -> str:
@@ -224,8 +233,11 @@ def run(args: argparse.Namespace) -> int:
                         rankings.append((f'{name} + BEV check', checked))
                     t2 = time.perf_counter()
                     if local:
+                        dist = _ranked_distances(q_desc, m_desc, ranked) if check.rerank_weight > 0 else None
                         rr = np.stack([rerank_by_matches(r, q_local[i], m_local, check.rerank_k,
-                                                         min_lead=check.rerank_lead)[0]
+                                                         min_lead=check.rerank_lead,
+                                                         distances=None if dist is None else dist[i],
+                                                         weight=check.rerank_weight)[0]
                                        for i, r in enumerate(ranked)])
                         t3 = time.perf_counter()
                         if check.enabled:
