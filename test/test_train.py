@@ -247,7 +247,7 @@ def test_train_and_evaluate_cli(tiny_town, tmp_path, capsys):
     assert r['exclude_seconds'] == 0.5 and r['protocol'] == 'revisit' and 'exact@1' not in r
     # the map of a network describer stores its local features, so the default re-ranking runs too
     assert r['check'] == {'applied': True, 'k': 10, 'radius_m': 5.0, 'shift_m': 0.0, 'rerank_k': 10,
-                          'rerank_lead': 25, 'reranked': True} and r['timing_ms']['check'] > 0
+                          'rerank_lead': 25, 'rerank_weight': 0.0, 'reranked': True} and r['timing_ms']['check'] > 0
     # the descriptor ranking alone: no check, no re-ranking, and no time spent on them
     assert main([*evaluate, '--frames', '0:30:3', '--check-k', '0', '--rerank-k', '0', '--json', str(report)]) == 0
     r = json.loads(report.read_text())
