@@ -538,3 +538,90 @@ def test_cross_drive_pairs_train_the_other_way_against_the_rear_views(drives, ki
     assert meta['training']['cross_drive'] == [[str(q_spec), str(m_spec)]]
     assert main(['train', '--train', f'{drives}:10', '--cross-drive', f'{q_spec}', '--out', str(tmp_path / 'bad'),
                  '--epochs', '1']) == 2
+
+
+# ------------------------------------------------------------------------------- real drives, one frame
+
+
+def _real_drive(root, name: str, sample: KittiOdometry, first: int, common: dict | None):
+    """The sample's frames from ``first`` on as a KITTI-format drive of its own (files linked, poses from its own
+    first frame, KITTI's convention), declaring ``common`` as its common_frame.json."""
+    seq = root / 'sequences' / name
+    for sub, ext in (('image_2', 'png'), ('image_3', 'png'), ('velodyne', 'bin')):
+        (seq / sub).mkdir(parents=True)
+        for j, i in enumerate(range(first, len(sample))):
+            (seq / sub / f'{j:06d}.{ext}').symlink_to(sample.seq_dir / sub / f'{i:06d}.{ext}')
+    (seq / 'calib.txt').symlink_to(sample.seq_dir / 'calib.txt')
+    times = np.loadtxt(sample.seq_dir / 'times.txt')[first:]
+    np.savetxt(seq / 'times.txt', times - times[0])
+    raw = np.loadtxt(sample.root / 'poses' / f'{sample.sequence}.txt').reshape(-1, 3, 4)
+    cam = np.tile(np.eye(4), (len(raw), 1, 1))
+    cam[:, :3] = raw
+    rel = np.linalg.inv(cam[first]) @ cam[first:]
+    (root / 'poses').mkdir(exist_ok=True)
+    np.savetxt(root / 'poses' / f'{name}.txt', rel[:, :3].reshape(len(rel), 12))
+    if common is not None:
+        (seq / 'common_frame.json').write_text(json.dumps(common))
+
+
+def test_real_drives_share_a_frame_through_common_frame_json(kitti_dir, kitti_seq, tmp_path):
+    """A real drive declares its common frame in common_frame.json: the sample split into two drives (frames 0-50
+    and 10-50, each posed from its own first frame) gives, through `evaluate --protocol cross-drive`, exactly the
+    same-time figures of those frames, so the queries' ground truth is right in the map's frame."""
+    from i2p_rec_core.jobs.cli import main
+
+    root = tmp_path / 'real'
+    _real_drive(root, '40', kitti_seq, 0, {'name': 'KITTI 04 sample', 'T_common_base0': np.eye(4)[:3].ravel().tolist()})
+    a = KittiOdometry(root, '40')
+    pose10 = a.frames[10].pose  # drive 41's first base_link in drive 40's frame
+    _real_drive(root, '41', kitti_seq, 10, CommonFrame('KITTI 04 sample', pose10).to_dict())
+    b = KittiOdometry(root, '41')
+    assert np.allclose(b.common_frame.T_common_base0 @ b.poses, a.poses[10:], atol=1e-6)
+    assert not np.allclose(b.poses, a.poses[10:])  # each drive is posed from its own first frame
+    assert main(['build-map', '--kitti-root', str(root), '--sequence', '40', '--out', str(tmp_path / 'm')]) == 0
+    assert MapDatabase.load(tmp_path / 'm').schema['source']['common_frame']['name'] == 'KITTI 04 sample'
+    reports = {}
+    for name, seq, protocol in (('cross', '41', 'cross-drive'), ('same', '40', 'same-time')):
+        out = tmp_path / f'{name}.json'
+        frames = '::1' if name == 'cross' else '10:51:1'
+        assert main(['evaluate', '--map', str(tmp_path / 'm'), '--kitti-root', str(root), '--sequence', seq,
+                     '--frames', frames, '--protocol', protocol, '--json', str(out)]) == 0
+        reports[name] = json.loads(out.read_text())
+    cross, same = reports['cross'], reports['same']
+    assert cross['queries'] == same['queries'] == 41 and cross['recall@1'] == same['recall@1'] > 0.9
+    assert cross['top1_error_m'] == pytest.approx(same['top1_error_m'], abs=1e-6)
+    assert cross['recall_at_n'] == same['recall_at_n']
+    # A drive that declares no common frame cannot be scored against the map across drives.
+    (root / 'sequences/41/common_frame.json').unlink()
+    assert main(['evaluate', '--map', str(tmp_path / 'm'), '--kitti-root', str(root), '--sequence', '41',
+                 '--protocol', 'cross-drive', '--json', str(tmp_path / 'x.json')]) == 2
+
+
+@pytest.mark.parametrize(('content', 'message'), [
+    ('{"name": "x", "T_common_base0": [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]}', 'expected'),
+    ('{"name": "x", "T_common_base0": [2, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0]}', 'is not a rotation'),
+    ('{"name": " ", "T_common_base0": [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0]}', 'non-empty'),
+    ('{"name": "x", "T_common_base0": [true, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0]}', 'expected'),
+    ('[1, 2]', 'expected a JSON object'),
+    ('{"name": ', 'not a readable JSON file'),
+])
+def test_a_bad_common_frame_json_is_named(tmp_path, content, message):
+    from i2p_rec_core.datasets.kitti import read_common_frame
+
+    (tmp_path / 'common_frame.json').write_text(content)
+    with pytest.raises(DataError, match=message) as err:
+        read_common_frame(tmp_path / 'common_frame.json')
+    assert 'common_frame.json' in str(err.value)
+
+
+def test_two_declared_common_frames_are_an_error(tmp_path):
+    seq = tmp_path / 'sequences' / '00'
+    seq.mkdir(parents=True)
+    (seq / 'times.txt').write_text('0.0\n')
+    eye = np.eye(4)[:3].ravel().tolist()
+    (seq / 'common_frame.json').write_text(json.dumps({'name': 'x', 'T_common_base0': eye}))
+    (seq / 'synth.json').write_text(json.dumps({'T_town_base0': eye}))
+    with pytest.raises(DataError, match='declares two common frames'):
+        _ = KittiOdometry(tmp_path, '00').common_frame
+    (seq / 'synth.json').write_text(json.dumps({'town_seed': 1}))  # a synth.json without a town pose: no conflict
+    assert KittiOdometry(tmp_path, '00').common_frame.name == 'x'

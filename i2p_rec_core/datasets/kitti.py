@@ -29,6 +29,7 @@ __all__ = [
     'KittiFrame',
     'KittiOdometry',
     'parse_frames',
+    'read_common_frame',
     'read_depth_png',
     'read_image',
     'read_velodyne',
@@ -186,12 +187,43 @@ class CommonFrame:
     def from_dict(cls, d: dict, where: str = 'common_frame') -> CommonFrame:
         values = d.get('T_common_base0') if isinstance(d, dict) else None
         if (not isinstance(d, dict) or not isinstance(d.get('name'), str) or not isinstance(values, list)
-                or len(values) != 12 or not all(isinstance(v, (int, float)) for v in values)):
+                or len(values) != 12
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)):
             msg = f'{where}: expected {{"name": str, "T_common_base0": 12 numbers}}, got {d!r}'
             raise DataError(msg)
         T = np.eye(4)
         T[:3] = np.asarray(values, dtype=np.float64).reshape(3, 4)
         return cls(d['name'], T)
+
+
+def _read_json(path: Path) -> dict:
+    """A JSON object from ``path``; DataError naming the file when it is not one."""
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        msg = f'{path}: not a readable JSON file ({err})'
+        raise DataError(msg) from None
+    if not isinstance(meta, dict):
+        msg = f'{path}: expected a JSON object, got {type(meta).__name__}'
+        raise DataError(msg)
+    return meta
+
+
+def read_common_frame(path: str | Path) -> CommonFrame:
+    """A drive's ``common_frame.json``: its first base_link in a frame other drives of the place share.
+    DataError naming the file when it is not ``{"name": non-empty str, "T_common_base0": 12 finite numbers}``
+    with a rotation (orthonormal, determinant 1, to 1e-3) in its first 3 x 3."""
+    path = Path(path)
+    frame = CommonFrame.from_dict(_read_json(path), str(path))
+    T = frame.T_common_base0
+    if not frame.name.strip() or not np.all(np.isfinite(T)):
+        msg = f'{path}: "name" must be non-empty and "T_common_base0" finite'
+        raise DataError(msg)
+    R = T[:3, :3]
+    if not (np.allclose(R @ R.T, np.eye(3), atol=1e-3) and abs(np.linalg.det(R) - 1.0) < 1e-3):
+        msg = f'{path}: the first 3 x 3 of "T_common_base0" (row-major 3 x 4) is not a rotation'
+        raise DataError(msg)
+    return frame
 
 
 class KittiOdometry:
@@ -277,18 +309,21 @@ class KittiOdometry:
 
     @cached_property
     def common_frame(self) -> CommonFrame | None:
-        """The frame this sequence shares with other drives of the same place, when it declares one: a
-        synthetic town's (synth.json ``T_town_base0``, the first frame's base_link in the town). None otherwise
-        (a KITTI sequence's poses start at its own first frame)."""
+        """The frame this sequence shares with other drives of the same place, when it declares one: any drive's
+        ``common_frame.json`` (``{"name": ..., "T_common_base0": 12 numbers}``, the first frame's base_link in
+        the frame ``name``, 3 x 4 row-major: a real drive's, e.g. from its GNSS), or a synthetic town's
+        (synth.json ``T_town_base0``). None otherwise (a KITTI sequence's poses start at its own first frame)."""
+        declared = self.seq_dir / 'common_frame.json'
         path = self.seq_dir / 'synth.json'
+        if declared.is_file():
+            if path.is_file() and 'T_town_base0' in _read_json(path):
+                msg = f'{self.seq_dir}: declares two common frames (common_frame.json and synth.json T_town_base0)'
+                raise DataError(msg)
+            return read_common_frame(declared)
         if not path.is_file():
             return None
-        try:
-            meta = json.loads(path.read_text())
-        except (OSError, ValueError) as err:
-            msg = f'{path}: not a readable JSON file ({err})'
-            raise DataError(msg) from None
-        if not isinstance(meta, dict) or 'T_town_base0' not in meta:
+        meta = _read_json(path)
+        if 'T_town_base0' not in meta:
             return None
         values = meta['T_town_base0']
         if (not isinstance(values, list) or len(values) != 12

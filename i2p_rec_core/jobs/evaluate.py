@@ -346,8 +346,8 @@ def cross_drive_transform(map_frame, query_frame, map_where: str, query_where: s
 
     for frame, where in ((map_frame, map_where), (query_frame, query_where)):
         if frame is None:
-            msg = (f'cross-drive: {where} declares no common frame (a synthetic town\'s synth.json T_town_base0; '
-                   'regenerate it, and build its map, with this version)')
+            msg = (f'cross-drive: {where} declares no common frame (a real drive\'s common_frame.json, a synthetic '
+                   'town\'s synth.json T_town_base0; add it, or regenerate the town, and build its map again)')
             raise DataError(msg)
     if query_frame.name != map_frame.name:
         msg = (f'cross-drive: the map is of "{map_frame.name}" ({map_where}), the queries of '

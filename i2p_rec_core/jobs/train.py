@@ -619,7 +619,7 @@ def cross_drive_set(queries: FrameSet, query_spec: DataSpec, map_spec: DataSpec)
     if fa is None or fb is None or fa.name != fb.name:
         names = (None if fa is None else fa.name, None if fb is None else fb.name)
         msg = (f'--cross-drive {query_spec},{map_spec}: the two drives share no common frame (theirs: {names[0]!r}, '
-               f'{names[1]!r}); pairs need two drives of one place, e.g. synth --route-seed')
+               f'{names[1]!r}); pairs need two drives of one place (common_frame.json, or synth --route-seed)')
         raise ConfigError(msg)
     return replace(queries, poses=fa.into(fb) @ queries.poses)
 

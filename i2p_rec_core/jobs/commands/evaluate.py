@@ -26,10 +26,11 @@ Protocols:
   revisit    a place seen again later: the map comes from another drive/pass of the same town
              (then every map row is a candidate), or from the same sequence, when map rows within
              --exclude-seconds of the query are removed from its ranking.
-  cross-drive  the map is another drive of the same place (a synthetic town's drives, `i2p-rec synth
-             --route-seed/--reverse`): the query poses are brought into the map's frame through the
-             frame both sequences declare (synth.json T_town_base0, recorded in the map's schema);
-             every map row is a candidate.
+  cross-drive  the map is another drive of the same place (real drives, or a synthetic town's: `i2p-rec
+             synth --route-seed/--reverse`): the query poses are brought into the map's frame through the
+             frame both sequences declare (sequences/XX/common_frame.json {"name", "T_common_base0": the
+             first frame's base_link there, 12 numbers}, or synth.json T_town_base0; recorded in the map's
+             schema); every map row is a candidate.
 A map row is a positive when it lies within --threshold m of the query (default 10 m).
 Queries with no positive in the map are left out of the recalls (counted in the JSON).
 
