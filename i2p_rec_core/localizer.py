@@ -33,7 +33,7 @@ from .retrieval.search import SearchIndex, squared_distances
 from .retrieval.sequence import SequenceConfig, SequenceMatcher
 
 __all__ = ['DEFAULT_MIN_BEV_CELLS', 'INDEX_CHOICES', 'Candidate', 'FrameGate', 'LocalizeResult', 'Localizer', 'Query',
-           'QueryKind', 'limit_query_threads', 'make_depth']
+           'QueryKind', 'lateral_average', 'lateral_shifts', 'limit_query_threads', 'make_depth']
 
 QueryKind = Literal['stereo', 'mono', 'depth', 'cloud', 'bev']
 
@@ -199,6 +199,25 @@ class LocalizeResult:
                 'timing_ms': {k: round(v, 3) for k, v in self.timing_ms.items()}}
 
 
+def lateral_shifts(bev: np.ndarray, cells: int) -> np.ndarray:
+    """float32 [3, ...] a query's BEV (or its windows, [W, rows, cols]) as it is and shifted ``cells`` columns to
+    each side (x, across the camera's view), the columns that come in at the edge empty."""
+    b = np.asarray(bev, dtype=np.float32)
+    out = np.zeros((3, *b.shape), dtype=np.float32)
+    out[0] = b
+    out[1][..., cells:] = b[..., :-cells]
+    out[2][..., :-cells] = b[..., cells:]
+    return out
+
+
+def lateral_average(descriptors: np.ndarray) -> np.ndarray:
+    """float32 [1, D]: the mean of :func:`lateral_shifts`' descriptors, scaled to the unshifted one's norm."""
+    d = np.asarray(descriptors, dtype=np.float32)
+    mean = d.mean(axis=0, keepdims=True)
+    norm = float(np.linalg.norm(mean))
+    return mean * (float(np.linalg.norm(d[0])) / norm) if norm > 0 else d[:1]
+
+
 def _follow(rows: np.ndarray, values: np.ndarray, reordered: np.ndarray) -> np.ndarray:
     """``values`` (one per row of ``rows``) in the order of ``reordered``, a permutation of ``rows``."""
     where = {int(i): j for j, i in enumerate(rows)}
@@ -294,6 +313,11 @@ class Localizer:
             then gravity-aligned, and the candidates' poses are this robot's base_link (the map's rig mount is
             in its schema). None: the camera is taken to sit as the mapping camera did (level at base_link),
             and the poses are the map scans'.
+        lateral_cells: the query's BEV windows are also described shifted this many cells left and right (the
+            columns that come in empty), and its descriptor is the mean of the three, scaled to the unshifted one's
+            norm (:func:`lateral_average`): a second drive keeps to its lane but not to the mapping vehicle's line
+            in it (docs/design.md, "J"). The re-ranking's local features and the BEV check use the unshifted BEV.
+            0 = off.
     """
 
     #: the timer behind ``timing_ms`` (wall clock; a benchmark may set ``time.thread_time`` for CPU time)
@@ -315,8 +339,13 @@ class Localizer:
         mount: CameraMount | None = None,
         runtime: str = 'auto',
         parallel: bool = True,
+        lateral_cells: int = 0,
     ) -> None:
         database.check_describer(describer)
+        if not isinstance(lateral_cells, int) or isinstance(lateral_cells, bool) or not 0 <= lateral_cells <= 5:
+            msg = f'lateral_cells must be an integer 0 to 5 BEV cells, got {lateral_cells!r}'
+            raise ConfigError(msg)
+        self.lateral_cells = lateral_cells
         if torch_threads is not None:
             limit_query_threads(int(torch_threads))
         self.bev_config = bev_config or describer.bev_config
@@ -376,6 +405,7 @@ class Localizer:
         mount: CameraMount | None = None,
         runtime: str = 'auto',
         parallel: bool = True,
+        lateral_cells: int = 0,
     ) -> Localizer:
         """Load a map and its describer.
 
@@ -393,6 +423,7 @@ class Localizer:
             gate: the refusal of frames that carry no place (see the class).
             mount: the query camera's mount on its robot (see the class).
             runtime, parallel: what runs the describer's networks (see the class).
+            lateral_cells: the query also described shifted sideways (see the class).
         """
         from .model.checkpoint import describer_for_map
 
@@ -400,7 +431,7 @@ class Localizer:
         describer = describer_for_map(database.describer_identity, model_path)
         return cls(database, describer, make_depth(depth), make_depth(mono_depth, 'mono'), top_k, index=index,
                    torch_threads=torch_threads, verify=verify, sequence=sequence, gate=gate, mount=mount,
-                   runtime=runtime, parallel=parallel)
+                   runtime=runtime, parallel=parallel, lateral_cells=lateral_cells)
 
     # The one entry point -----------------------------------------------------------------------------
 
@@ -610,10 +641,15 @@ class Localizer:
         t3 = self.clock()
         local = None
         described = (bev if windows is None else windows)[None]
+        if self.lateral_cells:
+            described = lateral_shifts(described[0], self.lateral_cells)
         if self.reranks:
             desc, local = self.describer.describe_local(described)
+            local = local[:1]
         else:
             desc = self.describer.describe(described)
+        if self.lateral_cells:
+            desc = lateral_average(desc)
         query = self.database.project_queries(desc)
         t4 = self.clock()
         k = self.top_k if top_k is None else int(top_k)

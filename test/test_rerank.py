@@ -274,3 +274,41 @@ def test_paper_table_weighs_the_distances_the_search_gives():
     ranked[0, 4] = -1
     got = _ranked_distances(q, m, ranked)
     assert np.allclose(got[ranked >= 0], dist[ranked >= 0], atol=1e-5) and np.isinf(got[0, 4])
+
+
+def test_lateral_shifts_and_their_average():
+    from i2p_rec_core.localizer import lateral_average, lateral_shifts
+
+    bev = np.arange(12, dtype=np.float32).reshape(3, 4)
+    s = lateral_shifts(bev, 1)
+    assert s.shape == (3, 3, 4) and np.array_equal(s[0], bev)
+    assert np.array_equal(s[1], [[0, 0, 1, 2], [0, 4, 5, 6], [0, 8, 9, 10]])  # moved one column on, the edge empty
+    assert np.array_equal(s[2], [[1, 2, 3, 0], [5, 6, 7, 0], [9, 10, 11, 0]])
+    windows = np.stack([bev, bev + 1])  # an ensemble's windows shift alike
+    assert np.array_equal(lateral_shifts(windows, 2)[1][:, :, 2:], windows[:, :, :2])
+    d = np.array([[3.0, 4.0], [0.0, 5.0], [5.0, 0.0]], np.float32)
+    avg = lateral_average(d)
+    assert avg.shape == (1, 2) and np.isclose(np.linalg.norm(avg), 5.0) and np.allclose(avg[0] / avg[0, 0], [1, 1.125])
+
+
+def test_localizer_describes_the_query_also_shifted_sideways(kitti_seq, network, local_maps):
+    from i2p_rec_core.localizer import Localizer, Query, lateral_average, lateral_shifts
+
+    db = MapDatabase.load(local_maps[0])
+    plain = Localizer(db, network, verify=VerifyConfig(k=0, rerank_k=0))
+    shifted = Localizer(db, network, verify=VerifyConfig(k=0, rerank_k=0), lateral_cells=1)
+    both = Localizer(db, network, lateral_cells=1)  # with the re-ranking and the check: they run as ever
+    cam = kitti_seq.calib.camera
+    frame = kitti_seq.frames[5]
+    query = Query.stereo(*kitti_seq.read_pair(frame), cam)
+    r0, r1 = plain.localize(query, top_k=10), shifted.localize(query, top_k=10)
+    assert np.array_equal(r0.bev, r1.bev)  # the result's BEV is the unshifted one
+    want = db.project_queries(lateral_average(network.describe(lateral_shifts(r0.bev, 1))))[0]
+    got = [c.distance for c in r1.candidates]
+    assert np.allclose(got, np.linalg.norm(db.descriptors[[c.index for c in r1.candidates]] - want, axis=1),
+                       atol=1e-4)
+    assert not np.allclose(got, [c.distance for c in r0.candidates[:len(got)]], atol=1e-4)  # it is not a no-op
+    assert abs(both.localize(query).candidates[0].frame - frame.index) <= 2
+    for bad in (-1, 6, 1.0, True):
+        with pytest.raises(ConfigError, match='lateral_cells'):
+            Localizer(db, network, lateral_cells=bad)

@@ -10,7 +10,7 @@ from pathlib import Path
 from ...io import atomic_write_bytes
 
 __all__ = ['add_check_arguments', 'add_gate_arguments', 'add_index_argument', 'add_kitti_arguments',
-           'add_odometry_noise_argument', 'check_config', 'gate_config', 'write_json']
+           'add_lateral_argument', 'add_odometry_noise_argument', 'check_config', 'gate_config', 'write_json']
 
 
 def add_kitti_arguments(parser: argparse.ArgumentParser, frames_default: str | None = None,
@@ -70,6 +70,14 @@ def add_check_arguments(parser: argparse.ArgumentParser, rerank: bool = True) ->
                         help='the re-ranking scores each scan by its matches less this many times its descriptor '
                              'distance, so a scan the descriptor ranks far behind needs more matches (0 = the '
                              'matches alone; default: %(default)s)')
+
+
+def add_lateral_argument(parser: argparse.ArgumentParser) -> None:
+    """--lateral-cells: the query also described shifted sideways (the Localizer's ``lateral_cells``)."""
+    parser.add_argument('--lateral-cells', type=int, default=0, choices=range(6), metavar='CELLS',
+                        help='also describe the query BEV shifted this many cells (0.4 m each) left and right and '
+                             'average the three descriptors (a second drive keeps to its lane, not to the mapping '
+                             "vehicle's line in it; docs/design.md, \"J\"; 0 = off, up to 5; default: %(default)s)")
 
 
 def add_index_argument(parser: argparse.ArgumentParser) -> None:

@@ -10,6 +10,7 @@ from .common import (
     add_gate_arguments,
     add_index_argument,
     add_kitti_arguments,
+    add_lateral_argument,
     add_odometry_noise_argument,
     add_runtime_argument,
 )
@@ -92,6 +93,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="take the queries' camera as level at base_link even when the sequence declares its mount "
                         '(calib.txt T_base_cam0): no gravity alignment of the BEVs')
     add_check_arguments(p)
+    add_lateral_argument(p)
     add_index_argument(p)
     add_runtime_argument(p)
     add_gate_arguments(p)
@@ -161,7 +163,8 @@ def run(args: argparse.Namespace) -> int:
     loc = Localizer.from_paths(args.map, args.model, index=args.index, depth=None if mono else estimator,
                                mono_depth=estimator if mono else None, verify=check,
                                sequence=SequenceConfig(length=args.sequence_length), gate=gate_config(args),
-                               mount=mount, runtime=args.describer_runtime)
+                               mount=mount, runtime=args.describer_runtime,
+                               lateral_cells=args.lateral_cells)
     db = loc.database
     calib = seq.calib
     camera = calib.camera.with_mount(mount)
@@ -227,7 +230,7 @@ def run(args: argparse.Namespace) -> int:
                   'shift_m': check.shift_m, 'rerank_k': check.rerank_k, 'rerank_lead': check.rerank_lead,
                   'rerank_weight': check.rerank_weight,
                   'reranked': loc.reranks},
-        'sequence_length': args.sequence_length,
+        'sequence_length': args.sequence_length, 'lateral_cells': args.lateral_cells,
         'odometry_noise': args.odometry_noise.describe() if motion else None,
         'camera_mount': None if seq.mount is None else ('ignored' if args.no_mount else seq.mount.to_dict()),
         **ev.report,

@@ -5,7 +5,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import add_check_arguments, add_gate_arguments, add_index_argument, add_runtime_argument
+from .common import (
+    add_check_arguments,
+    add_gate_arguments,
+    add_index_argument,
+    add_lateral_argument,
+    add_runtime_argument,
+)
 
 HELP = 'localize one stereo pair (or, with --mode mono, one image) on a map: top-K map poses as JSON'
 DESCRIPTION = """\
@@ -46,6 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         'onnx:PATH (see docs/depth_backends.md; default: sgbm in stereo mode, mono in mono mode)')
     p.add_argument('--json', default='-', help='output path, or - for stdout (default: %(default)s)')
     add_check_arguments(p)
+    add_lateral_argument(p)
     add_index_argument(p)
     add_runtime_argument(p)
     add_gate_arguments(p)
@@ -86,12 +93,12 @@ def run(args: argparse.Namespace) -> int:
     if mono:
         localizer = Localizer.from_paths(args.map, args.model, index=args.index, mono_depth=args.depth or 'mono',
                                          top_k=args.top_k, verify=check, gate=gate, mount=mount,
-                                         runtime=args.describer_runtime)
+                                         runtime=args.describer_runtime, lateral_cells=args.lateral_cells)
         result = localizer.localize(Query.mono(left, camera))
     else:
         localizer = Localizer.from_paths(args.map, args.model, index=args.index, depth=args.depth or 'sgbm',
                                          top_k=args.top_k, verify=check, gate=gate, mount=mount,
-                                         runtime=args.describer_runtime)
+                                         runtime=args.describer_runtime, lateral_cells=args.lateral_cells)
         result = localizer.localize(Query.stereo(left, right, camera))
     write_json(result.to_dict(), args.json)
     if str(args.json) != '-':

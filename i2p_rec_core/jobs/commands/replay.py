@@ -7,7 +7,13 @@ from pathlib import Path
 
 from msg_tools.handoff import DEFAULT_CONSISTENCY_RADIUS_M, DEFAULT_MIN_CONFIDENCE, HANDOFF_POLICIES
 
-from .common import add_check_arguments, add_gate_arguments, add_index_argument, add_runtime_argument
+from .common import (
+    add_check_arguments,
+    add_gate_arguments,
+    add_index_argument,
+    add_lateral_argument,
+    add_runtime_argument,
+)
 
 HELP = 'localize every frame of a rosbag2 offline and write the node\'s output topics to a results bag'
 DESCRIPTION = """\
@@ -96,6 +102,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         'with --build-map-from-bag and to the queries')
     p.add_argument('--base-frame', default='base_link', help="robot frame of --camera-mount tf (default: %(default)s)")
     add_check_arguments(p)
+    add_lateral_argument(p)
     add_index_argument(p)
     add_runtime_argument(p)
     add_gate_arguments(p)
@@ -147,7 +154,8 @@ def run(args: argparse.Namespace) -> int:
                                      mono_depth=None if stereo else depth, top_k=args.top_k, verify=check,
                                      sequence=sequence, gate=gate,
                                      mount=read_camera_mount(args.bag, topics, args.base_frame) if mount_spec == 'tf'
-                                     else fixed_mount, runtime=args.describer_runtime)
+                                     else fixed_mount, runtime=args.describer_runtime,
+                                     lateral_cells=args.lateral_cells)
     res = replay_bag(args.bag, localizer, args.out, mode=args.mode, top_k=args.top_k, topics=topics,
                      sync_slop_s=args.sync_slop, storage=args.storage,
                      publish_best_pose=not args.no_best_pose, publish_bev=args.bev, progress=progress,
