@@ -34,6 +34,7 @@ COMMANDS: dict[str, str] = {
     'ensemble': 'i2p_rec_core.jobs.commands.ensemble',
     'evaluate': 'i2p_rec_core.jobs.commands.evaluate',
     'paper-table': 'i2p_rec_core.jobs.commands.paper_table',
+    'compare': 'i2p_rec_core.jobs.commands.compare',
     'train-depth': 'i2p_rec_core.jobs.commands.train_depth',
 }
 
