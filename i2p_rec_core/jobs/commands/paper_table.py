@@ -23,9 +23,10 @@ Evaluation sets (repeatable; specs ROOT:SEQUENCE[:a:b[:s]]):
   --same-time SPEC           map = LiDAR scans of SPEC, queries = its images (the paper's protocol)
   --revisit MAP_SPEC=QUERY   map from one drive, queries from another drive of the same town
   --revisit SPEC             one sequence, map rows within --exclude-seconds of a query ignored
-  --cross-drive MAP=QUERY    map from one drive of a synthetic town, queries from another drive
-                             (another day, or the other way: `synth --route-seed/--reverse`), the
-                             queries' ground truth brought into the map's frame through the town's;
+  --cross-drive MAP=QUERY    map from one drive of a place, queries from another drive (another
+                             day, or the other way: `synth --route-seed/--reverse`, or real drives
+                             that declare a common frame, sequences/XX/common_frame.json), the
+                             queries' ground truth brought into the map's frame through it;
                              a second table splits these by direction (same / crossing / opposite,
                              recall@1 at 10 m and 3 m) with the answers' heading error
 Map views (--views, repeatable: one row block each): the views kept of each scan, as build-map's;
@@ -47,7 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--same-time', action='append', default=[], metavar='SPEC', help='same-time evaluation set')
     p.add_argument('--revisit', action='append', default=[], metavar='MAP[=QUERY]', help='revisit evaluation set')
     p.add_argument('--cross-drive', action='append', default=[], metavar='MAP=QUERY',
-                   help='cross-drive evaluation set: map and query drives of one synthetic town')
+                   help='cross-drive evaluation set: map and query drives of one place (a synthetic town, or '
+                        'real drives with common_frame.json)')
     p.add_argument('--views', action='append', default=None, metavar='VIEWS',
                    help='map views (build-map --views); repeat for a row block each (default: 1 for same-time '
                         'and revisit sets, 0,180:3.5 for cross-drive sets)')
