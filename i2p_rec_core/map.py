@@ -77,8 +77,10 @@ __all__ = [
     'MapDatabase',
     'add_index',
     'is_map_dir',
+    'map_common_frame',
     'merge_maps',
     'quantize_bevs',
+    'read_map_schema',
     'remove_index',
     'verify_map',
     'write_map',
@@ -949,16 +951,29 @@ def merge_maps(inputs: list[str | Path], out_dir: str | Path, *, overwrite: bool
 
 
 def _frame_of(db: MapDatabase):
-    from .datasets.kitti import CommonFrame
+    return map_common_frame(db.schema, db.path)
+
+
+def map_common_frame(schema: dict, path: str | Path):
+    """The :class:`~i2p_rec_core.datasets.kitti.CommonFrame` a map's schema records (``source.common_frame``: the
+    frame its drive shares with other drives of the place), or None; DatabaseError naming ``path``'s schema.json
+    when the record is bad."""
+    from .datasets.kitti import checked_common_frame
     from .errors import DataError
 
-    d = (db.schema.get('source') or {}).get('common_frame')
+    d = (schema.get('source') or {}).get('common_frame')
     if d is None:
         return None
     try:
-        return CommonFrame.from_dict(d, f'{db.path}/schema.json source.common_frame')
+        return checked_common_frame(d, f'{Path(path) / _SCHEMA} source.common_frame')
     except DataError as err:
         raise DatabaseError(str(err)) from None
+
+
+def read_map_schema(path: str | Path) -> dict:
+    """A map directory's schema.json, checked as :meth:`MapDatabase.load` checks it (DatabaseError naming the file),
+    without loading its arrays."""
+    return _read_schema(Path(path))
 
 
 def _poses_in_first_frame(dbs: list[MapDatabase]) -> list[np.ndarray]:

@@ -25,10 +25,14 @@ from i2p_rec_core.io import partial_dir
 from .errors import BagError
 from .types import RosbagsTypes, msgtype_of
 
-__all__ = ['STORAGES', 'BagWriter', 'ReadStats', 'custom_data', 'latched_qos', 'open_reader', 'read_messages']
+__all__ = ['COMMON_FRAME_KEY', 'STORAGES', 'BagWriter', 'ReadStats', 'custom_data', 'latched_qos', 'open_reader',
+           'read_messages']
 
 #: --storage choices
 STORAGES = ('mcap', 'sqlite3')
+
+#: the custom_data key of the frame a bag's drive shares with other drives of its place (JSON, kitti2bag writes it)
+COMMON_FRAME_KEY = 'i2p_rec.common_frame'
 
 
 def latched_qos() -> list:

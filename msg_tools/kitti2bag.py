@@ -18,7 +18,9 @@ Once, at the first stamp: ``/tf_static`` (tf2_msgs/TFMessage, latched QoS) with
 
 Stamps: odometry ``times.txt`` seconds + :data:`~msg_tools.topics.ODOMETRY_EPOCH_NS`; raw
 drives their own per-sensor timestamps. Message receive times equal header stamps. The bag's
-``custom_data`` records the source and the frame numbers (``i2p_rec.frames``, JSON, in image order).
+``custom_data`` records the source and the frame numbers (``i2p_rec.frames``, JSON, in image order), and the
+frame the drive shares with other drives of its place when the sequence declares one (``i2p_rec.common_frame``,
+JSON: its common_frame.json, or a synthetic town's T_town_base0), so another drive's map can score the bag.
 """
 
 from __future__ import annotations
@@ -35,12 +37,12 @@ from typing import Any
 import numpy as np
 
 from i2p_rec_core.calib import StereoCalib
-from i2p_rec_core.datasets.kitti import OPTICAL_TO_FLU, KittiOdometry, read_image, read_velodyne
+from i2p_rec_core.datasets.kitti import OPTICAL_TO_FLU, CommonFrame, KittiOdometry, read_image, read_velodyne
 from i2p_rec_core.depth.motion import OdometryNoise
 from i2p_rec_core.errors import DataError, run_command
 
 from . import topics as T
-from .bag import BagWriter, latched_qos
+from .bag import COMMON_FRAME_KEY, BagWriter, latched_qos
 from .camera_info import camera_to_camera_info
 from .image import numpy_to_image
 from .kitti_raw import RawFrame, read_kitti_raw_drive
@@ -123,10 +125,13 @@ def _size(path: Path) -> int:
 def write_kitti_bag(
     frames: Sequence[BagFrame], calib: StereoCalib, out: str | Path, storage: str = 'mcap',
     source: str = 'kitti', progress: bool = True, odometry_noise: Any = _DEFAULT_NOISE,
+    common_frame: CommonFrame | None = None,
 ) -> ConversionResult:
     """Write the frames as a rosbag2 at ``out`` (refused if it exists; atomic).
 
     ``odometry_noise``: an :class:`~i2p_rec_core.depth.OdometryNoise` for ``/odom`` (None: no ``/odom``).
+    ``common_frame``: the frame the drive shares with other drives of the place (its ground truth's ``map`` is the
+    drive's first base_link), recorded as the ``i2p_rec.common_frame`` custom data for a cross-drive replay.
     """
     from tqdm import tqdm
 
@@ -139,6 +144,8 @@ def write_kitti_bag(
     with BagWriter(out, storage, types) as bag:
         bag.set_custom_data('i2p_rec.source', source)
         bag.set_custom_data('i2p_rec.frames', json.dumps([f.index for f in frames]))
+        if common_frame is not None:
+            bag.set_custom_data(COMMON_FRAME_KEY, json.dumps(common_frame.to_dict()))
         first = frames[0].camera_stamp
         tf = types.cls('TFMessage')(transforms=[
             matrix_to_transform_stamped(M, first, T.BASE_FRAME, child, types)
@@ -186,7 +193,7 @@ def convert_odometry(
         for stamp in [T.ODOMETRY_EPOCH_NS + round(f.time * 1e9)]
     ]
     return write_kitti_bag(selected, seq.calib, out, storage, f'kitti_odometry:{seq.sequence}', progress,
-                           odometry_noise)
+                           odometry_noise, seq.common_frame)
 
 
 def convert_raw(
@@ -212,6 +219,10 @@ Writes a rosbag2 (format version 9, as Jazzy's `ros2 bag` writes) with, per fram
   /odom                            nav_msgs/Odometry of base_link in odom (if poses exist): the ground
                                    truth with an odometry's error per frame step (--odometry-noise)
 and once /tf_static (base_link -> camera_left_optical_frame, camera_right_optical_frame, velodyne).
+The metadata's custom_data records the source, the frame numbers and, when the sequence declares a
+frame other drives of the place share (common_frame.json, or a synthetic town's synth.json), that
+frame (i2p_rec.common_frame), so `i2p-rec replay --protocol cross-drive` can score the bag against a
+map of another drive.
 Odometry stamps are times.txt seconds + 1317000000 s (a fixed epoch, so no stamp is 0); raw
 drives keep their own timestamps. The output must not exist; the bag is written under a
 temporary name beside it and renamed when complete, so an interrupted run leaves no bag.

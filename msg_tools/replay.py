@@ -49,7 +49,7 @@ import numpy as np
 from i2p_rec_core.errors import FrameRefused, I2PRecError
 
 from . import topics as T
-from .bag import BagWriter, ReadStats, custom_data, open_reader, read_messages
+from .bag import COMMON_FRAME_KEY, BagWriter, ReadStats, custom_data, open_reader, read_messages
 from .camera_info import camera_info_to_camera
 from .errors import BagError
 from .handoff import HandOff, HandOffConfig
@@ -64,8 +64,10 @@ __all__ = [
     'ReplayResult',
     'ReplayTopics',
     'bag_camera_mount',
+    'bag_common_frame',
     'bag_frame_ids',
     'build_map_from_bag',
+    'read_bag_common_frame',
     'read_camera_mount',
     'replay_bag',
 ]
@@ -173,6 +175,35 @@ def bag_frame_ids(reader: Any) -> list[int] | None:
     return ids
 
 
+def bag_common_frame(reader: Any, where: str) -> Any:
+    """The :class:`~i2p_rec_core.datasets.kitti.CommonFrame` a bag's drive declares (its ``i2p_rec.common_frame``
+    custom data, JSON ``{"name", "T_common_base0": 12 numbers}``: the first ground-truth frame's base_link in a
+    frame other drives of the place share), or None. ``where`` names the bag in errors (BagError)."""
+    from i2p_rec_core.datasets.kitti import checked_common_frame
+    from i2p_rec_core.errors import DataError
+
+    raw = custom_data(reader).get(COMMON_FRAME_KEY)
+    if raw is None:
+        return None
+    label = f'{where}: custom_data {COMMON_FRAME_KEY}'
+    try:
+        return checked_common_frame(json.loads(raw), label)
+    except ValueError as err:  # not JSON
+        msg = f'{label}: not JSON ({err})'
+        raise BagError(msg) from None
+    except DataError as err:
+        raise BagError(str(err)) from None
+
+
+def read_bag_common_frame(bag: str | Path) -> Any:
+    """:func:`bag_common_frame` of the bag at ``bag`` (None when it declares none)."""
+    reader = open_reader(bag)
+    try:
+        return bag_common_frame(reader, str(bag))
+    finally:
+        reader.close()
+
+
 def _check_topics(reader: Any, needed: dict[str, str], bag: Path) -> None:
     have = {c.topic: c.msgtype for c in reader.connections}
     missing = [f'{t} ({what})' for t, what in needed.items() if t not in have]
@@ -266,6 +297,7 @@ def build_map_from_bag(
                                topics.tf_static: 'static transforms', topics.left_info: 'left CameraInfo'}, bag)
         n_clouds = sum(c.msgcount for c in reader.connections if c.topic == topics.cloud)
         frame_ids = bag_frame_ids(reader)
+        common = bag_common_frame(reader, str(bag))
     finally:
         reader.close()
     small, _ = _read_small(bag, topics, (topics.tf_static, topics.left_info, topics.ground_truth))
@@ -313,7 +345,9 @@ def build_map_from_bag(
             reader.close()
 
     source = {'dataset': 'rosbag2', 'bag': str(bag), 'cloud_topic': topics.cloud,
-              'pose_topic': topics.ground_truth, 'camera_frame': str(info.header.frame_id)}
+              'pose_topic': topics.ground_truth, 'camera_frame': str(info.header.frame_id),
+              # the drives of one place share it: the map answers another drive's bag across drives
+              **({'common_frame': common.to_dict()} if common is not None else {})}
     t0 = time.perf_counter()
     it = tqdm(scans(), total=n_clouds * len(views), desc='map from bag', unit='view', disable=not progress,
               file=sys.stderr)

@@ -625,3 +625,103 @@ def test_two_declared_common_frames_are_an_error(tmp_path):
         _ = KittiOdometry(tmp_path, '00').common_frame
     (seq / 'synth.json').write_text(json.dumps({'town_seed': 1}))  # a synth.json without a town pose: no conflict
     assert KittiOdometry(tmp_path, '00').common_frame.name == 'x'
+
+
+def test_a_bag_of_another_drive_is_scored_across_drives(kitti_dir, kitti_seq, tmp_path, capsys):
+    """`replay --protocol cross-drive`: kitti2bag records the drive's common frame in the bag, and the replay of
+    drive 41's bag against drive 40's map (the sample split as above; built from the KITTI files or from drive 40's
+    own bag) gives exactly `evaluate --protocol cross-drive`'s figures. Refused: the map's own bag, a bag that
+    declares no frame (unless --common-frame names it), a frame of another place."""
+    from i2p_rec_core.jobs.cli import main
+    from msg_tools.bag import COMMON_FRAME_KEY, custom_data, open_reader
+
+    root = tmp_path / 'real'
+    eye = np.eye(4)[:3].ravel().tolist()
+    _real_drive(root, '40', kitti_seq, 0, {'name': 'KITTI 04 sample', 'T_common_base0': eye})
+    pose10 = KittiOdometry(root, '40').frames[10].pose
+    _real_drive(root, '41', kitti_seq, 10, CommonFrame('KITTI 04 sample', pose10).to_dict())
+    assert main(['build-map', '--kitti-root', str(root), '--sequence', '40', '--out', str(tmp_path / 'm')]) == 0
+    out = tmp_path / 'e.json'
+    assert main(['evaluate', '--map', str(tmp_path / 'm'), '--kitti-root', str(root), '--sequence', '41',
+                 '--protocol', 'cross-drive', '--depth', 'sgbm', '--json', str(out)]) == 0
+    want = json.loads(out.read_text())
+    bags = {}
+    for seq in ('40', '41'):
+        bags[seq] = tmp_path / f'bag{seq}'
+        assert main(['kitti2bag', '--kitti-root', str(root), '--sequence', seq, '--out', str(bags[seq]),
+                     '--no-progress']) == 0
+    reader = open_reader(bags['41'])
+    try:
+        recorded = json.loads(custom_data(reader)[COMMON_FRAME_KEY])
+    finally:
+        reader.close()
+    assert recorded['name'] == 'KITTI 04 sample' and np.allclose(recorded['T_common_base0'], pose10[:3].ravel())
+
+    def replay(name: str, *extra: str, bag: str = '41') -> dict | int:
+        js = tmp_path / f'{name}.json'
+        rc = main(['replay', '--bag', str(bags[bag]), '--out', str(tmp_path / f'{name}_out'), '--depth-backend',
+                   'sgbm', '--no-progress', '--json', str(js), *extra])
+        return json.loads(js.read_text())['metrics'] if rc == 0 else rc
+
+    keys = ('queries', 'recall@1', 'recall_at_n', 'recall@1_at_3m', 'top1_error_m', 'recall@1_by_direction',
+            'top1_heading_error_deg')
+
+    def leaves(report: dict) -> dict:  # the figures evaluate and replay share, flat (poses pass through messages)
+        out, todo = {}, [(k, report[k]) for k in keys]
+        while todo:
+            k, v = todo.pop()
+            todo += [(f'{k}.{kk}', vv) for kk, vv in v.items()] if isinstance(v, dict) else []
+            out |= {} if isinstance(v, dict) else {k: v}
+        return out
+
+    got = replay('cross', '--map', str(tmp_path / 'm'), '--protocol', 'cross-drive')
+    assert want['queries'] == 41 and want['recall@1'] > 0.9 and 'exact@1' not in got
+    assert leaves(got) == pytest.approx(leaves(want), abs=1e-6)
+    assert 'cross-drive' in capsys.readouterr().out
+    # the map built from drive 40's bag records the bag's frame and answers as well
+    bag_map = tmp_path / 'bag_map'
+    got = replay('from_bag', '--map', str(bag_map), '--build-map-from-bag', str(bags['40']), '--protocol',
+                 'cross-drive')
+    assert MapDatabase.load(bag_map).schema['source']['common_frame'] == {'name': 'KITTI 04 sample',
+                                                                          'T_common_base0': eye}
+    assert got['queries'] == 41 and got['recall@1'] > 0.9
+    # without the frame change the ground truth is in the wrong frame: 10 scans off, the answers look wrong
+    assert replay('same', '--map', str(tmp_path / 'm'))['recall@1'] < want['recall@1']
+    capsys.readouterr()
+    assert replay('own', '--map', str(bag_map), '--protocol', 'cross-drive', bag='40') == 2
+    assert 'built from this very bag' in capsys.readouterr().err
+    # a bag recorded without the frame (a KITTI sequence) is refused, unless --common-frame names its drive's
+    bags['04'] = tmp_path / 'bag04'
+    assert main(['kitti2bag', '--kitti-root', str(kitti_dir), '--sequence', '04', '--frames', '10:51',
+                 '--out', str(bags['04']), '--no-progress']) == 0
+    assert replay('nofr', '--map', str(tmp_path / 'm'), '--protocol', 'cross-drive', bag='04') == 2
+    assert 'declares no common frame' in capsys.readouterr().err
+    named = tmp_path / 'named.json'  # the sample's frames 10-50, posed from its frame 0, which is drive 40's first
+    named.write_text(json.dumps({'name': 'KITTI 04 sample', 'T_common_base0': eye}))
+    got = replay('named', '--map', str(tmp_path / 'm'), '--protocol', 'cross-drive', '--common-frame', str(named),
+                 bag='04')
+    assert leaves(got) == pytest.approx(leaves(want), abs=1e-6)
+    other = tmp_path / 'other.json'
+    other.write_text(json.dumps({'name': 'another town', 'T_common_base0': eye}))
+    assert replay('other', '--map', str(tmp_path / 'm'), '--protocol', 'cross-drive', '--common-frame',
+                  str(other)) == 2
+    assert 'not the same place' in capsys.readouterr().err
+    assert replay('flag', '--map', str(tmp_path / 'm'), '--common-frame', str(other)) == 2
+
+
+@pytest.mark.parametrize(('value', 'message'), [
+    ('{"name": ', 'not JSON'),
+    ('{"name": "x", "T_common_base0": [2, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0]}', 'is not a rotation'),
+    ('[1, 2]', 'expected'),
+])
+def test_a_bad_common_frame_in_a_bag_is_named(tmp_path, value, message):
+    from msg_tools.bag import COMMON_FRAME_KEY, BagWriter
+    from msg_tools.errors import BagError
+    from msg_tools.replay import read_bag_common_frame
+
+    bag = tmp_path / 'bag'
+    with BagWriter(bag) as writer:
+        writer.set_custom_data(COMMON_FRAME_KEY, value)
+    with pytest.raises(BagError, match=message) as err:
+        read_bag_common_frame(bag)
+    assert f'{bag}: custom_data {COMMON_FRAME_KEY}' in str(err.value)

@@ -16,6 +16,7 @@ import json
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -28,6 +29,7 @@ __all__ = [
     'CommonFrame',
     'KittiFrame',
     'KittiOdometry',
+    'checked_common_frame',
     'parse_frames',
     'read_common_frame',
     'read_depth_png',
@@ -211,17 +213,23 @@ def _read_json(path: Path) -> dict:
 
 def read_common_frame(path: str | Path) -> CommonFrame:
     """A drive's ``common_frame.json``: its first base_link in a frame other drives of the place share.
-    DataError naming the file when it is not ``{"name": non-empty str, "T_common_base0": 12 finite numbers}``
-    with a rotation (orthonormal, determinant 1, to 1e-3) in its first 3 x 3."""
+    DataError naming the file when it is not a valid frame (:func:`checked_common_frame`)."""
     path = Path(path)
-    frame = CommonFrame.from_dict(_read_json(path), str(path))
+    return checked_common_frame(_read_json(path), str(path))
+
+
+def checked_common_frame(d: Any, where: str) -> CommonFrame:
+    """The :class:`CommonFrame` of a declaration ``d``; DataError naming ``where`` when it is not
+    ``{"name": non-empty str, "T_common_base0": 12 finite numbers}`` with a rotation (orthonormal, determinant 1,
+    to 1e-3) in its first 3 x 3."""
+    frame = CommonFrame.from_dict(d, where)
     T = frame.T_common_base0
     if not frame.name.strip() or not np.all(np.isfinite(T)):
-        msg = f'{path}: "name" must be non-empty and "T_common_base0" finite'
+        msg = f'{where}: "name" must be non-empty and "T_common_base0" finite'
         raise DataError(msg)
     R = T[:3, :3]
     if not (np.allclose(R @ R.T, np.eye(3), atol=1e-3) and abs(np.linalg.det(R) - 1.0) < 1e-3):
-        msg = f'{path}: the first 3 x 3 of "T_common_base0" (row-major 3 x 4) is not a rotation'
+        msg = f'{where}: the first 3 x 3 of "T_common_base0" (row-major 3 x 4) is not a rotation'
         raise DataError(msg)
     return frame
 

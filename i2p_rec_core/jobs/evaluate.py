@@ -573,13 +573,16 @@ def per_query_csv(ev: Evaluation, query_frames: np.ndarray, map_frames: np.ndarr
     return out.getvalue()
 
 
-def replay_metrics(replay, database, threshold_m: float = 10.0) -> dict | None:
+def replay_metrics(replay, database, threshold_m: float = 10.0, T_map_truth: np.ndarray | None = None) -> dict | None:
     """The recall report of a bag replay (:class:`msg_tools.replay.ReplayResult`) against its ground truth.
 
     Every localized frame with a ground-truth pose is a query; its ranking is the deeper one the replay
     kept (``FrameResult.ranking``). Frame ids are the bag's, so ``exact@1`` tells whether the top-1 is the
-    query's own scan. Adds ``frames_with_ground_truth`` and ``correct_top1`` (per scored frame) to
-    :func:`evaluate_retrieval`'s report; None when the bag has no ground truth for any localized frame.
+    query's own scan. ``T_map_truth`` float64 [4, 4]: the ground truth's frame -> the map's, for a bag of another
+    drive (:func:`cross_drive_transform`; then there is no own scan and no ``exact@1``); None = the map's frame.
+    Adds ``frames_with_ground_truth`` and ``correct_top1`` (per scored frame) to :func:`evaluate_retrieval`'s
+    report, which has ``evaluate``'s keys (``recall@1_at_3m``, by direction, the answers' heading errors); None
+    when the bag has no ground truth for any localized frame.
     """
     from ..geometry import yaw
 
@@ -590,15 +593,21 @@ def replay_metrics(replay, database, threshold_m: float = 10.0) -> dict | None:
     ok = np.all(np.isfinite(gt[:, :3, 3]), axis=1)
     if not ok.any():
         return None
+    gt = gt[ok] if T_map_truth is None else np.asarray(T_map_truth, dtype=np.float64) @ gt[ok]
     depth = max(len(f.ranking) for f in frames)
     pred = np.full((len(frames), depth), -1, dtype=np.int64)
+    answer_yaw = np.full(len(frames), np.nan)
     for i, f in enumerate(frames):
         pred[i, :len(f.ranking)] = f.ranking
+        if f.candidates:
+            answer_yaw[i] = yaw(f.candidates[0].pose[None])[0]
     qf = np.array([f.frame for f in frames], dtype=np.int64)
     conf = np.array([np.nan if f.confidence is None else f.confidence for f in frames])
-    ev = evaluate_retrieval(pred[ok], gt[ok, :3, 3], database.positions, threshold=threshold_m,
-                            query_frames=qf[ok], map_frames=database.frame_ids,
-                            query_yaw=yaw(gt[ok]), map_yaw=database.scan_yaw, confidence=conf[ok])
+    own = T_map_truth is None
+    ev = evaluate_retrieval(pred[ok], gt[:, :3, 3], database.positions, threshold=threshold_m,
+                            query_frames=qf[ok] if own else None, map_frames=database.frame_ids if own else None,
+                            extra_thresholds=(3.0,), query_yaw=yaw(gt), map_yaw=database.scan_yaw,
+                            confidence=conf[ok], answer_yaw=answer_yaw[ok])
     report = dict(ev.report)
     report['frames_with_ground_truth'] = int(ok.sum())
     report['correct_top1'] = [bool(c) for c in ev.correct]

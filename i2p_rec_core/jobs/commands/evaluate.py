@@ -110,17 +110,15 @@ def _same_sequence(schema: dict, root: Path, sequence: str) -> bool:
 
 def cross_drive_poses(schema: dict, seq, poses, same_seq: bool, map_dir: Path):
     """The query sequence's poses in the map's frame, through the frame both drives declare (a town's)."""
-    from ...datasets.kitti import CommonFrame
     from ...errors import DataError
+    from ...map import map_common_frame
     from ..evaluate import cross_drive_transform
 
     if same_seq:
         msg = (f'--protocol cross-drive: {map_dir} was built from this very sequence ({seq.sequence}); '
                'use a map of another drive (or --protocol revisit)')
         raise DataError(msg)
-    recorded = (schema.get('source') or {}).get('common_frame')
-    map_frame = None if recorded is None else CommonFrame.from_dict(
-        recorded, f'{map_dir}/schema.json source.common_frame')
+    map_frame = map_common_frame(schema, map_dir)
     return cross_drive_transform(map_frame, seq.common_frame, f'the map {map_dir}', str(seq.seq_dir)) @ poses
 
 

@@ -31,7 +31,16 @@ frame and writes a results bag with the topics and types place_node publishes:
 Frames that carry no place (blank, too small, an empty BEV) are refused and counted, and a jump of the
 image stamps (a looped recording) starts the pairing and the hand-off over, as in the node.
 If the input bag has ground-truth poses (/kitti/ground_truth/pose), recall@1, recall@1 %, the
-recall@N curve and top-1 errors against the map's poses are printed and written to --json.
+recall@N curve, top-1 errors, recall@1 by direction (same / crossing / opposite) and the answers'
+heading errors against the map's poses are printed and written to --json (evaluate's keys).
+--protocol says which frame that ground truth is in:
+  same-frame   the map's (default): the map is of this bag's drive, or of a drive posed in one frame
+               with it; exact@1 tells whether the top-1 is the frame's own scan.
+  cross-drive  the bag is another drive of the map's place, its ground truth posed from its own first
+               frame: it is brought into the map's frame through the frame both drives declare (the
+               bag's custom_data i2p_rec.common_frame, which kitti2bag writes from the sequence's
+               common_frame.json or synth.json, or --common-frame FILE; the map's schema
+               source.common_frame, which build-map and --build-map-from-bag record).
 
 --build-map-from-bag [BAG] first builds the map directory --map (which must not exist, unless
 --overwrite-map) from BAG's (default: --bag's) PointCloud2 + ground-truth pose topics, with the
@@ -69,6 +78,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='LiDAR crop when building the map (default: %(default)s)')
     p.add_argument('--sync-slop', type=float, default=0.01,
                    help='largest left/right stamp difference of a stereo pair, seconds (default: %(default)s)')
+    p.add_argument('--protocol', default='same-frame', choices=['same-frame', 'cross-drive'],
+                   help="the frame of the bag's ground truth: the map's, or another drive's (see above; default: "
+                        '%(default)s)')
+    p.add_argument('--common-frame', type=Path, default=None, metavar='FILE',
+                   help='with --protocol cross-drive: the bag\'s drive\'s common_frame.json ({"name", '
+                        '"T_common_base0": 12 numbers}), for a bag that does not record one (a recording of a real '
+                        'robot); it replaces the bag\'s')
     p.add_argument('--threshold', type=float, default=10.0,
                    help='positive radius of the recall metrics, metres (default: %(default)s)')
     p.add_argument('--bev', action='store_true', help='also write the query BEV images on /bev')
@@ -108,11 +124,43 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_gate_arguments(p)
 
 
+def cross_drive_truth(map_dir: Path, bag: Path, query_frame=None):
+    """float64 [4, 4] the bag's ground-truth frame -> the map's, through the frame both drives declare (the bag's
+    ``query_frame``, else its custom_data; the map's schema). DataError when either declares none, they are not
+    one place, or the map was built from this very bag."""
+    from msg_tools.replay import read_bag_common_frame
+
+    from ...errors import DataError
+    from ...map import map_common_frame, read_map_schema
+    from ..evaluate import cross_drive_transform
+
+    db_schema = read_map_schema(map_dir)
+    source = db_schema.get('source') or {}
+    if source.get('dataset') == 'rosbag2' and _same_path(source.get('bag'), bag):
+        msg = (f'--protocol cross-drive: {map_dir} was built from this very bag ({bag}); use a map of another '
+               'drive (or --protocol same-frame)')
+        raise DataError(msg)
+    bag_where = f'the bag {bag}'
+    if query_frame is None:
+        query_frame = read_bag_common_frame(bag)
+    else:
+        bag_where = f'the bag {bag} (--common-frame)'
+    return cross_drive_transform(map_common_frame(db_schema, map_dir), query_frame, f'the map {map_dir}', bag_where)
+
+
+def _same_path(a, b) -> bool:
+    try:
+        return a is not None and Path(a).resolve() == Path(b).resolve()
+    except OSError:
+        return False
+
+
 def run(args: argparse.Namespace) -> int:
     from msg_tools.handoff import HandOffConfig
     from msg_tools.replay import ReplayTopics, build_map_from_bag, read_camera_mount, replay_bag
 
     from ...calib import CameraMount
+    from ...datasets.kitti import read_common_frame
     from ...depth.factory import build_depth, default_backend
     from ...errors import ConfigError
     from ...localizer import Localizer
@@ -124,6 +172,10 @@ def run(args: argparse.Namespace) -> int:
     if args.top_k < 1:
         msg = f'--top-k must be >= 1, got {args.top_k}'
         raise ConfigError(msg)
+    if args.common_frame is not None and args.protocol != 'cross-drive':
+        msg = '--common-frame is the bag\'s drive\'s frame for --protocol cross-drive; name that protocol too'
+        raise ConfigError(msg)
+    query_frame = read_common_frame(args.common_frame) if args.common_frame is not None else None
     # bad values fail before any work
     handoff = HandOffConfig(args.initialpose_policy, args.min_confidence, args.consistency_frames,
                             args.consistency_radius)
@@ -146,6 +198,7 @@ def run(args: argparse.Namespace) -> int:
         print(f'built map {args.map} from {source}: {report["scans_in_bag"] - skipped} scans '
               f'({describer.kind} descriptor), {report["seconds"]:.1f} s'
               + (f'; skipped {report["skipped"]}' if skipped else ''))
+    T_map_truth = (cross_drive_truth(args.map, args.bag, query_frame) if args.protocol == 'cross-drive' else None)
     spec = args.depth_backend or default_backend(args.mode)
     depth = build_depth(spec, require=args.mode)
     check = check_config(args)
@@ -160,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
                      sync_slop_s=args.sync_slop, storage=args.storage,
                      publish_best_pose=not args.no_best_pose, publish_bev=args.bev, progress=progress,
                      handoff=handoff)
-    print(f'replayed {args.bag}: {len(res.frames)} frames localized on a {len(localizer.database)}-scan map, '
+    print(f'replayed {args.bag}: {len(res.frames)} frames localized on a {len(localizer.database)}-row map, '
           f'{res.messages_written} messages -> {res.out} ({res.seconds:.1f} s)')
     for reason, n in res.skipped.items():
         print(f'  skipped {n}: {reason}')
@@ -170,11 +223,15 @@ def run(args: argparse.Namespace) -> int:
         print(f'  /initialpose written {res.extra["initialposes"]} time(s) (policy {handoff.policy}, '
               f'min_confidence {handoff.min_confidence:g}, {handoff.consistency_frames} answers within '
               f'{handoff.consistency_radius_m:g} m)')
-    metrics = replay_metrics(res, localizer.database, args.threshold)
+    metrics = replay_metrics(res, localizer.database, args.threshold, T_map_truth)
     if metrics is not None:
         m = metrics
         print(f'  recall@1 {m["recall@1"]:.3f}, recall@1% (N={m["recall@1%_n"]}) {m["recall@1%"]:.3f} '
-              f'at {m["threshold_m"]:g} m over {m["queries"]} queries')
+              f'at {m["threshold_m"]:g} m over {m["queries"]} queries ({args.protocol})')
+        by = m.get('recall@1_by_direction') or {}
+        print('  by direction: ' + ', '.join(
+            f'{name} {"-" if d["recall@1"] is None else format(d["recall@1"], ".3f")} ({d["queries"]})'
+            for name, d in by.items()))
     if res.timing_ms:
         print('  mean ms per frame: ' + ', '.join(f'{k} {v:.1f}' for k, v in res.timing_ms.items()))
     if args.json is not None:
