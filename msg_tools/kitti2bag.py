@@ -39,7 +39,7 @@ import numpy as np
 from i2p_rec_core.calib import StereoCalib
 from i2p_rec_core.datasets.kitti import OPTICAL_TO_FLU, CommonFrame, KittiOdometry, read_image, read_velodyne
 from i2p_rec_core.depth.motion import OdometryNoise
-from i2p_rec_core.errors import DataError, run_command
+from i2p_rec_core.errors import ConfigError, DataError, run_command
 
 from . import topics as T
 from .bag import COMMON_FRAME_KEY, BagWriter, latched_qos
@@ -198,11 +198,13 @@ def convert_odometry(
 
 def convert_raw(
     drive: str | Path, out: str | Path, frames: str | None = None, storage: str = 'mcap', progress: bool = True,
-    odometry_noise: Any = _DEFAULT_NOISE,
+    odometry_noise: Any = _DEFAULT_NOISE, common_latitude_deg: float | None = None,
 ) -> ConversionResult:
-    """A KITTI raw synced drive (frame range ``a:b[:s]``) -> rosbag2."""
-    raw, calib = read_kitti_raw_drive(drive, frames)
-    return write_kitti_bag(raw, calib, out, storage, f'kitti_raw:{Path(drive).name}', progress, odometry_noise)
+    """A KITTI raw synced drive (frame range ``a:b[:s]``) -> rosbag2; ``common_latitude_deg``: record the frame
+    drives projected at that latitude's Mercator scale share (:func:`~msg_tools.kitti_raw.read_kitti_raw_drive`)."""
+    raw, calib, common = read_kitti_raw_drive(drive, frames, common_latitude_deg)
+    return write_kitti_bag(raw, calib, out, storage, f'kitti_raw:{Path(drive).name}', progress, odometry_noise,
+                           common)
 
 
 # The command line (``i2p-rec kitti2bag`` registers this module as its subcommand) ------------------------
@@ -219,10 +221,10 @@ Writes a rosbag2 (format version 9, as Jazzy's `ros2 bag` writes) with, per fram
   /odom                            nav_msgs/Odometry of base_link in odom (if poses exist): the ground
                                    truth with an odometry's error per frame step (--odometry-noise)
 and once /tf_static (base_link -> camera_left_optical_frame, camera_right_optical_frame, velodyne).
-The metadata's custom_data records the source, the frame numbers and, when the sequence declares a
-frame other drives of the place share (common_frame.json, or a synthetic town's synth.json), that
-frame (i2p_rec.common_frame), so `i2p-rec replay --protocol cross-drive` can score the bag against a
-map of another drive.
+The metadata's custom_data records the source, the frame numbers and, when the drive declares a
+frame other drives of the place share (an odometry sequence's common_frame.json or a synthetic
+town's synth.json; a raw drive converted with --common-latitude), that frame (i2p_rec.common_frame),
+so `i2p-rec replay --protocol cross-drive` can score the bag against a map of another drive.
 Odometry stamps are times.txt seconds + 1317000000 s (a fixed epoch, so no stamp is 0); raw
 drives keep their own timestamps. The output must not exist; the bag is written under a
 temporary name beside it and renamed when complete, so an interrupted run leaves no bag.
@@ -230,6 +232,7 @@ temporary name beside it and renamed when complete, so an interrupted run leaves
 Examples:
   i2p-rec kitti2bag --kitti-root ../shared/data/kitti_odometry --sequence 04 --out kitti04_bag
   i2p-rec kitti2bag --raw-drive 2011_09_26/2011_09_26_drive_0001_sync --storage sqlite3 --out raw_bag
+  i2p-rec kitti2bag --raw-drive 2011_09_26/2011_09_26_drive_0019_sync --common-latitude 49.0 --out map_bag
 """
 
 
@@ -238,6 +241,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument('--kitti-root', type=Path, help='KITTI odometry root (holds sequences/ and poses/)')
     src.add_argument('--raw-drive', type=Path,
                      help='KITTI raw synced drive directory (<date>/<date>_drive_NNNN_sync; calib files in <date>/)')
+    p.add_argument('--common-latitude', type=float, default=None, metavar='DEG',
+                   help="raw drives: project the OXTS poses with this latitude's Mercator scale (instead of the "
+                        "drive's first latitude, the devkit's) and record the drive's first pose in that projection "
+                        'as its common frame, so drives converted with the same DEG (within 0.1 deg of each one\'s '
+                        'start, e.g. 49.0 around Karlsruhe) can be a map and its queries (replay --protocol '
+                        'cross-drive)')
     p.add_argument('--sequence', default='04', help='odometry sequence (default: %(default)s)')
     p.add_argument('--frames', default=None, help='frame range a:b[:s] (Python slice; default: all)')
     p.add_argument('--out', required=True, type=Path, help='output bag directory (must not exist)')
@@ -252,7 +261,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _noise(text: str):
     from i2p_rec_core.depth import OdometryNoise
-    from i2p_rec_core.errors import ConfigError
 
     if text.strip().lower() == 'off':
         return None
@@ -264,9 +272,13 @@ def _noise(text: str):
 
 def run(args: argparse.Namespace) -> int:
     """``i2p-rec kitti2bag`` / ``python -m msg_tools.kitti2bag``: convert, then print what was written."""
+    if args.common_latitude is not None and args.raw_drive is None:
+        msg = ('--common-latitude is for raw drives (--raw-drive); an odometry sequence declares its frame in '
+               'sequences/XX/common_frame.json')
+        raise ConfigError(msg)
     if args.raw_drive is not None:
         res = convert_raw(args.raw_drive, args.out, args.frames, args.storage, progress=not args.no_progress,
-                          odometry_noise=args.odometry_noise)
+                          odometry_noise=args.odometry_noise, common_latitude_deg=args.common_latitude)
     else:
         res = convert_odometry(args.kitti_root, args.sequence, args.out, args.frames, args.storage,
                                progress=not args.no_progress, odometry_noise=args.odometry_noise)

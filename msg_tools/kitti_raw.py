@@ -12,6 +12,12 @@ Timestamps (``2011-09-26 13:02:25.964389445``) are read as UTC nanoseconds. Grou
 poses come from OXTS as in the KITTI devkit's ``convertOxtsToPose``: a Mercator projection
 with the scale of the first latitude, ``R = Rz(yaw) Ry(pitch) Rx(roll)``, then expressed as
 the project's ``base_link`` (rectified cam0, forward-left-up) relative to the first frame.
+
+Drives of one place share a frame when they are projected alike: with ``common_latitude_deg`` every drive takes
+the Mercator scale of that latitude instead of its own first one, and its first base_link in that projection is
+its :class:`~i2p_rec_core.datasets.kitti.CommonFrame` (named by the latitude), so a map of one drive can score
+another (``replay --protocol cross-drive``). The scale is exact at that latitude and off by about
+tan(latitude) x the difference (in radians) elsewhere: 0.2 % at 49 deg, 0.1 deg away, the most allowed.
 """
 
 from __future__ import annotations
@@ -23,13 +29,16 @@ from pathlib import Path
 import numpy as np
 
 from i2p_rec_core.calib import StereoCalib, read_kitti_raw_calib
-from i2p_rec_core.datasets.kitti import OPTICAL_TO_FLU, parse_frames
+from i2p_rec_core.datasets.kitti import OPTICAL_TO_FLU, CommonFrame, parse_frames
 from i2p_rec_core.errors import DataError
 
-__all__ = ['EARTH_RADIUS', 'RawFrame', 'oxts_to_poses', 'read_kitti_raw_drive', 'read_raw_timestamps']
+__all__ = ['EARTH_RADIUS', 'MAX_LATITUDE_OFF_DEG', 'RawFrame', 'oxts_to_poses', 'raw_common_frame_name',
+           'read_kitti_raw_drive', 'read_raw_timestamps']
 
 #: equatorial radius used by the KITTI devkit's Mercator projection [m]
 EARTH_RADIUS = 6378137.0
+#: the farthest a drive's first latitude may lie from the common Mercator scale's (degrees)
+MAX_LATITUDE_OFF_DEG = 0.1
 
 
 @dataclass(frozen=True)
@@ -88,14 +97,15 @@ def _rt(path: Path) -> np.ndarray:
     return T
 
 
-def oxts_to_poses(oxts: np.ndarray) -> np.ndarray:
+def oxts_to_poses(oxts: np.ndarray, scale_latitude_deg: float | None = None) -> np.ndarray:
     """float64 [N, 4, 4] IMU -> world (local Mercator, x east, y north, z up) from OXTS rows.
 
-    ``oxts``: float [N, >=6] with lat, lon [deg], alt [m], roll, pitch, yaw [rad] first.
+    ``oxts``: float [N, >=6] with lat, lon [deg], alt [m], roll, pitch, yaw [rad] first. The projection's scale is
+    that of ``scale_latitude_deg`` (None: the first row's latitude, as the devkit does).
     """
     lat, lon, alt = oxts[:, 0], oxts[:, 1], oxts[:, 2]
     roll, pitch, yaw = oxts[:, 3], oxts[:, 4], oxts[:, 5]
-    scale = np.cos(np.deg2rad(lat[0]))
+    scale = np.cos(np.deg2rad(lat[0] if scale_latitude_deg is None else scale_latitude_deg))
     tx = scale * np.deg2rad(lon) * EARTH_RADIUS
     ty = scale * EARTH_RADIUS * np.log(np.tan(np.deg2rad(90.0 + lat) / 2.0))
     cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
@@ -135,9 +145,24 @@ def _files(directory: Path, suffix: str) -> list[Path]:
     return files
 
 
-def read_kitti_raw_drive(drive: str | Path, spec: str | None = None) -> tuple[list[RawFrame], StereoCalib]:
-    """Frames (a ``a:b:s`` selection) and calibration of a synced raw drive directory."""
+def raw_common_frame_name(latitude_deg: float) -> str:
+    """The name of the frame raw drives projected with the Mercator scale of ``latitude_deg`` share."""
+    return f'KITTI raw OXTS, Mercator scaled at {latitude_deg:.6f} deg'
+
+
+def read_kitti_raw_drive(
+    drive: str | Path, spec: str | None = None, common_latitude_deg: float | None = None,
+) -> tuple[list[RawFrame], StereoCalib, CommonFrame | None]:
+    """Frames (a ``a:b:s`` selection), calibration and common frame of a synced raw drive directory.
+
+    ``common_latitude_deg``: project with that latitude's Mercator scale (the module docstring) and return the
+    drive's :class:`~i2p_rec_core.datasets.kitti.CommonFrame`; None: the devkit's scale and no common frame.
+    DataError when it is not a latitude, the drive has no OXTS, or its first latitude is more than
+    :data:`MAX_LATITUDE_OFF_DEG` from it."""
     drive = Path(drive)
+    if common_latitude_deg is not None and not (np.isfinite(common_latitude_deg) and abs(common_latitude_deg) < 85):
+        msg = f'common latitude must be a latitude in degrees (|x| < 85), got {common_latitude_deg!r}'
+        raise DataError(msg)
     if not (drive / 'image_02').is_dir():
         msg = f'{drive}: not a KITTI raw drive (no image_02/; expected .../<date>/<date>_drive_NNNN_sync)'
         raise DataError(msg)
@@ -156,7 +181,10 @@ def read_kitti_raw_drive(drive: str | Path, spec: str | None = None) -> tuple[li
     if len(set(counts.values())) != 1:
         msg = f'{drive}: sensors disagree on the number of frames: {counts}'
         raise DataError(msg)
-    poses = None
+    poses, common = None, None
+    if common_latitude_deg is not None and not (drive / 'oxts' / 'data').is_dir():
+        msg = f'{drive}: no oxts/ (GPS/IMU): the drive has no pose to share a frame with other drives'
+        raise DataError(msg)
     if (drive / 'oxts' / 'data').is_dir():
         oxts = _read_oxts(_files(drive / 'oxts', '.txt'))
         if len(oxts) != len(left):
@@ -167,10 +195,17 @@ def read_kitti_raw_drive(drive: str | Path, spec: str | None = None) -> tuple[li
         # at the left camera's T_cam_velo; rect0 = T_cam0_cam @ left camera.
         T_rect0_velo = calib.T_cam0_cam @ calib.T_cam_velo
         T_imu_base = T_imu_velo @ np.linalg.inv(T_rect0_velo) @ OPTICAL_TO_FLU.T
-        T_world_base = oxts_to_poses(oxts) @ T_imu_base
+        if common_latitude_deg is not None and abs(oxts[0, 0] - common_latitude_deg) > MAX_LATITUDE_OFF_DEG:
+            msg = (f'{drive / "oxts"}: the drive starts at latitude {oxts[0, 0]:.4f} deg, more than '
+                   f'{MAX_LATITUDE_OFF_DEG:g} deg from the common latitude {common_latitude_deg:g}: its distances '
+                   'would be scaled wrongly; name a latitude near it (the same for every drive of the place)')
+            raise DataError(msg)
+        T_world_base = oxts_to_poses(oxts, common_latitude_deg) @ T_imu_base
         poses = np.linalg.inv(T_world_base[0]) @ T_world_base
+        if common_latitude_deg is not None:
+            common = CommonFrame(raw_common_frame_name(common_latitude_deg), T_world_base[0])
     frames = [
         RawFrame(i, left[i], right[i], velo[i], int(cam_t[i]), int(velo_t[i]), None if poses is None else poses[i])
         for i in parse_frames(spec, len(left))
     ]
-    return frames, calib
+    return frames, calib, common

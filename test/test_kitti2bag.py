@@ -158,15 +158,16 @@ def test_interrupted_conversion_leaves_nothing(kitti_dir, tmp_path, monkeypatch)
     assert list(tmp_path.iterdir()) == []
 
 
-def make_raw_drive(kitti_dir, root, n: int = 4):
-    """A KITTI-raw-layout drive from the sample's first frames (symlinked files, calib from calib.txt)."""
+def make_raw_drive(kitti_dir, root, n: int = 4, first: int = 0, name: str = '0001'):
+    """A KITTI-raw-layout drive from the sample's frames ``first`` ... ``first + n - 1`` (symlinked files, calib
+    from calib.txt), its OXTS 1 m east per sample frame from longitude 8.4 at the sample's frame 0."""
     date = root / '2011_09_26'
-    drive = date / '2011_09_26_drive_0001_sync'
+    drive = date / f'2011_09_26_drive_{name}_sync'
     P = calib_txt(kitti_dir)
     def fmt(values):
         return ' '.join(repr(float(v)) for v in values)
 
-    (date).mkdir(parents=True)
+    date.mkdir(parents=True, exist_ok=True)
     (date / 'calib_cam_to_cam.txt').write_text(
         'calib_time: 09-Jan-2012 13:57:47\n'
         f'S_rect_02: 1226 370\nR_rect_00: {fmt(np.eye(3).ravel())}\n'
@@ -185,9 +186,10 @@ def make_raw_drive(kitti_dir, root, n: int = 4):
         for i in range(n):
             dst = drive / sub / 'data' / f'{i:010d}{ext}'
             if src is None:
-                dst.write_text(' '.join(['49.0', repr(float(8.4 + i * dlon)), '110.0', '0', '0', '0'] + ['0'] * 24))
+                lon = repr(float(8.4 + (first + i) * dlon))
+                dst.write_text(' '.join(['49.0', lon, '110.0', '0', '0', '0'] + ['0'] * 24))
             else:
-                dst.symlink_to(seq / src / f'{i:06d}{ext}')
+                dst.symlink_to(seq / src / f'{first + i:06d}{ext}')
     return drive, stamps
 
 
@@ -210,3 +212,38 @@ def test_raw_drive(kitti_dir, tmp_path):
     xyz = np.array([pose_to_matrix(m)[:3, 3] for _, m in msgs[T.GROUND_TRUTH_TOPIC]])
     assert np.allclose(xyz[0], 0, atol=1e-9)
     assert np.allclose(xyz[:, 0], np.arange(4), atol=0.05) and np.all(np.abs(xyz[:, 1:]) < 0.05)
+
+
+def test_raw_drives_of_one_place_share_a_frame(kitti_dir, tmp_path, capsys):
+    """kitti2bag --raw-drive --common-latitude: two raw drives of one road (the sample's frames 0-19 and 8-19, their
+    OXTS 1 m east a frame) record frames that put the second's ground truth onto the first's, and a map of the
+    first's bag answers the second's across drives. Refused: a latitude the drive is far from, an odometry root."""
+    from i2p_rec_core.jobs.evaluate import cross_drive_transform
+    from msg_tools.replay import read_bag_common_frame
+
+    bags = {}
+    for name, first, n in (('0001', 0, 20), ('0002', 8, 12)):
+        drive, _ = make_raw_drive(kitti_dir, tmp_path / 'raw', n=n, first=first, name=name)
+        bags[name] = tmp_path / f'bag{name}'
+        assert cli_main(['kitti2bag', '--raw-drive', str(drive), '--common-latitude', '49.0', '--out',
+                         str(bags[name]), '--no-progress']) == 0
+    frames = {k: read_bag_common_frame(b) for k, b in bags.items()}
+    assert frames['0001'].name == frames['0002'].name == 'KITTI raw OXTS, Mercator scaled at 49.000000 deg'
+    into_first = cross_drive_transform(frames['0001'], frames['0002'], 'a', 'b')
+    poses = {k: np.stack([pose_to_matrix(m) for _, m in read_bag(b)[0][T.GROUND_TRUTH_TOPIC]]) for k, b in bags.items()}
+    assert np.allclose(poses['0002'][:, 0, 3], np.arange(12), atol=0.05)  # posed from its own first frame
+    assert np.allclose((into_first @ poses['0002'])[:, :3, 3], poses['0001'][8:, :3, 3], atol=1e-6)
+    out = tmp_path / 'r.json'
+    assert cli_main(['replay', '--bag', str(bags['0002']), '--map', str(tmp_path / 'map'), '--build-map-from-bag',
+                     str(bags['0001']), '--protocol', 'cross-drive', '--out', str(tmp_path / 'res'), '--json',
+                     str(out), '--no-progress']) == 0
+    m = json.loads(out.read_text())['metrics']
+    assert m['queries'] == 12 and m['recall@1'] > 0.9 and m['top1_error_m']['median'] < 1.0
+    drive, _ = make_raw_drive(kitti_dir, tmp_path / 'far', n=2, name='0003')
+    capsys.readouterr()
+    assert cli_main(['kitti2bag', '--raw-drive', str(drive), '--common-latitude', '48.5', '--out',
+                     str(tmp_path / 'x'), '--no-progress']) == 2
+    assert 'more than 0.1 deg from the common latitude 48.5' in capsys.readouterr().err
+    assert cli_main(['kitti2bag', '--kitti-root', str(kitti_dir), '--common-latitude', '49', '--out',
+                     str(tmp_path / 'y'), '--no-progress']) == 2
+    assert not (tmp_path / 'x').exists() and not (tmp_path / 'y').exists()
