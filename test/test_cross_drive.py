@@ -690,12 +690,17 @@ def test_a_bag_of_another_drive_is_scored_across_drives(kitti_dir, kitti_seq, tm
     capsys.readouterr()
     assert replay('own', '--map', str(bag_map), '--protocol', 'cross-drive', bag='40') == 2
     assert 'built from this very bag' in capsys.readouterr().err
+    assert replay('own2', '--map', str(tmp_path / 'm2'), '--build-map-from-bag', '--protocol', 'cross-drive') == 2
+    assert 'built from this very bag' in capsys.readouterr().err and not (tmp_path / 'm2').exists()
     # a bag recorded without the frame (a KITTI sequence) is refused, unless --common-frame names its drive's
     bags['04'] = tmp_path / 'bag04'
     assert main(['kitti2bag', '--kitti-root', str(kitti_dir), '--sequence', '04', '--frames', '10:51',
                  '--out', str(bags['04']), '--no-progress']) == 0
     assert replay('nofr', '--map', str(tmp_path / 'm'), '--protocol', 'cross-drive', bag='04') == 2
     assert 'declares no common frame' in capsys.readouterr().err
+    assert replay('nofr2', '--map', str(tmp_path / 'm3'), '--build-map-from-bag', str(bags['04']), '--protocol',
+                  'cross-drive') == 2
+    assert 'declares no common frame' in capsys.readouterr().err and not (tmp_path / 'm3').exists()
     named = tmp_path / 'named.json'  # the sample's frames 10-50, posed from its frame 0, which is drive 40's first
     named.write_text(json.dumps({'name': 'KITTI 04 sample', 'T_common_base0': eye}))
     got = replay('named', '--map', str(tmp_path / 'm'), '--protocol', 'cross-drive', '--common-frame', str(named),

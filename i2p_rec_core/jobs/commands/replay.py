@@ -124,28 +124,49 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_gate_arguments(p)
 
 
-def cross_drive_truth(map_dir: Path, bag: Path, query_frame=None):
-    """float64 [4, 4] the bag's ground-truth frame -> the map's, through the frame both drives declare (the bag's
-    ``query_frame``, else its custom_data; the map's schema). DataError when either declares none, they are not
-    one place, or the map was built from this very bag."""
+def bag_truth_frame(bag: Path, common_frame_file: Path | None, map_source: Path | None):
+    """(the CommonFrame of the bag's drive, where it came from) for ``--protocol cross-drive``: ``common_frame_file``
+    when given, else the bag's custom_data. DataError, before any work, when it declares none, or the map is to be
+    built (``map_source``) from this very bag or from one that declares none."""
     from msg_tools.replay import read_bag_common_frame
 
+    from ...datasets.kitti import read_common_frame
+    from ...errors import DataError
+
+    if map_source is not None and _same_path(map_source, bag):
+        msg = (f'--protocol cross-drive: the map would be built from this very bag ({bag}); use a map of another '
+               'drive (or --protocol same-frame)')
+        raise DataError(msg)
+    if map_source is not None and read_bag_common_frame(map_source) is None:
+        msg = (f'cross-drive: the mapping bag {map_source} declares no common frame, so a map built from it could '
+               'not score another drive (convert it with kitti2bag from a drive that declares one)')
+        raise DataError(msg)
+    if common_frame_file is not None:
+        return read_common_frame(common_frame_file), f'the bag {bag} (--common-frame {common_frame_file})'
+    frame = read_bag_common_frame(bag)
+    if frame is None:
+        msg = (f'cross-drive: the bag {bag} declares no common frame (kitti2bag records a sequence\'s '
+               'common_frame.json or synth.json, a raw drive\'s with --common-latitude; or name the drive\'s with '
+               '--common-frame FILE)')
+        raise DataError(msg)
+    return frame, f'the bag {bag}'
+
+
+def cross_drive_truth(map_dir: Path, bag: Path, query_frame, bag_where: str):
+    """float64 [4, 4] the bag's ground-truth frame -> the map's, through the frame both drives declare (the bag's
+    ``query_frame``; the map's schema). DataError when the map declares none, they are not one place, or the map
+    was built from this very bag."""
     from ...errors import DataError
     from ...map import map_common_frame, read_map_schema
     from ..evaluate import cross_drive_transform
 
-    db_schema = read_map_schema(map_dir)
-    source = db_schema.get('source') or {}
+    schema = read_map_schema(map_dir)
+    source = schema.get('source') or {}
     if source.get('dataset') == 'rosbag2' and _same_path(source.get('bag'), bag):
         msg = (f'--protocol cross-drive: {map_dir} was built from this very bag ({bag}); use a map of another '
                'drive (or --protocol same-frame)')
         raise DataError(msg)
-    bag_where = f'the bag {bag}'
-    if query_frame is None:
-        query_frame = read_bag_common_frame(bag)
-    else:
-        bag_where = f'the bag {bag} (--common-frame)'
-    return cross_drive_transform(map_common_frame(db_schema, map_dir), query_frame, f'the map {map_dir}', bag_where)
+    return cross_drive_transform(map_common_frame(schema, map_dir), query_frame, f'the map {map_dir}', bag_where)
 
 
 def _same_path(a, b) -> bool:
@@ -160,7 +181,6 @@ def run(args: argparse.Namespace) -> int:
     from msg_tools.replay import ReplayTopics, build_map_from_bag, read_camera_mount, replay_bag
 
     from ...calib import CameraMount
-    from ...datasets.kitti import read_common_frame
     from ...depth.factory import build_depth, default_backend
     from ...errors import ConfigError
     from ...localizer import Localizer
@@ -175,7 +195,10 @@ def run(args: argparse.Namespace) -> int:
     if args.common_frame is not None and args.protocol != 'cross-drive':
         msg = '--common-frame is the bag\'s drive\'s frame for --protocol cross-drive; name that protocol too'
         raise ConfigError(msg)
-    query_frame = read_common_frame(args.common_frame) if args.common_frame is not None else None
+    map_source = None
+    if args.build_map_from_bag is not None:
+        map_source = Path(args.build_map_from_bag) if args.build_map_from_bag else args.bag
+    truth = (bag_truth_frame(args.bag, args.common_frame, map_source) if args.protocol == 'cross-drive' else None)
     # bad values fail before any work
     handoff = HandOffConfig(args.initialpose_policy, args.min_confidence, args.consistency_frames,
                             args.consistency_radius)
@@ -187,8 +210,8 @@ def run(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     mount_spec = args.camera_mount.strip()
     fixed_mount = None if mount_spec in ('', 'tf') else CameraMount.parse(mount_spec)
-    if args.build_map_from_bag is not None:
-        source = Path(args.build_map_from_bag) if args.build_map_from_bag else args.bag
+    if map_source is not None:
+        source = map_source
         describer = load_describer(args.model if args.model is not None else 'default')
         _, report = build_map_from_bag(source, args.map, describer, topics=topics, crop=args.crop,
                                        overwrite=args.overwrite_map, progress=progress,
@@ -198,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
         print(f'built map {args.map} from {source}: {report["scans_in_bag"] - skipped} scans '
               f'({describer.kind} descriptor), {report["seconds"]:.1f} s'
               + (f'; skipped {report["skipped"]}' if skipped else ''))
-    T_map_truth = (cross_drive_truth(args.map, args.bag, query_frame) if args.protocol == 'cross-drive' else None)
+    T_map_truth = None if truth is None else cross_drive_truth(args.map, args.bag, *truth)
     spec = args.depth_backend or default_backend(args.mode)
     depth = build_depth(spec, require=args.mode)
     check = check_config(args)
