@@ -19,8 +19,9 @@ Once, at the first stamp: ``/tf_static`` (tf2_msgs/TFMessage, latched QoS) with
 Stamps: odometry ``times.txt`` seconds + :data:`~msg_tools.topics.ODOMETRY_EPOCH_NS`; raw
 drives their own per-sensor timestamps. Message receive times equal header stamps. The bag's
 ``custom_data`` records the source and the frame numbers (``i2p_rec.frames``, JSON, in image order), and the
-frame the drive shares with other drives of its place when the sequence declares one (``i2p_rec.common_frame``,
-JSON: its common_frame.json, or a synthetic town's T_town_base0), so another drive's map can score the bag.
+frame the drive shares with other drives of its place when it declares one (``i2p_rec.common_frame``, JSON: a
+sequence's common_frame.json or a synthetic town's T_town_base0; a raw drive's with ``--common-latitude``), so
+another drive's map can score the bag.
 """
 
 from __future__ import annotations
