@@ -14,7 +14,8 @@ features in the map; counted in the check column) on the two-view map; ``2+r10``
 is the same query with --model (default: the shipped default describer; an ensemble projects the query into each
 of its windows and describes it with each member, docs/design.md, "Two describers, two windows"), handed the depth as
 `sgbm` hands it since 2026-12-24: its leftmost ``band_columns`` (96) left out of the BEV check's query BEV
-(docs/design.md, "Q").
+(docs/design.md, "Q"). Below it, when the map is large enough for build-map to whiten it (1,792 rows or more,
+docs/design.md, "W4"), the same query on that map: rows of 256 dimensions, the query through the map's PCA.
 The rows are timed in turn, a round at a time, so a machine that slows down slows every row alike. The stereo depth
 added in the "with depth" columns is timed in the same rounds on the KITTI sample (found as the demo finds it; one
 of five pairs a round, the two estimators in turn): `sgbm` as it was before issue 19 (the band masked) for the
@@ -38,8 +39,10 @@ from i2p_rec_core.depth import SgbmConfig, SgbmDepth
 from i2p_rec_core.jobs.demo import find_kitti
 from i2p_rec_core.localizer import Localizer, Query
 from i2p_rec_core.map import MapDatabase
+from i2p_rec_core.mapping import AUTO_WHITEN_POWER, auto_whitening
 from i2p_rec_core.model.checkpoint import DEFAULT_MODEL_PATH, load_describer
 from i2p_rec_core.retrieval.check import VerifyConfig
+from i2p_rec_core.retrieval.search import PcaWhitening
 
 
 def street_depth(rng: np.random.Generator) -> tuple[np.ndarray, CameraModel]:
@@ -55,16 +58,23 @@ def street_depth(rng: np.random.Generator) -> tuple[np.ndarray, CameraModel]:
     return (depth * (1 + 0.01 * rng.normal(size=depth.shape))).astype(np.float32), camera
 
 
-def random_map(scans: int, views: int, describer, rng: np.random.Generator, local: bool = False) -> MapDatabase:
+def random_map(scans: int, views: int, describer, rng: np.random.Generator, local: bool = False,
+               pca_dim: int | None = None) -> MapDatabase:
+    """A map of random rows (``pca_dim``: rows of that size behind a random PCA of the describer's, as a whitened
+    map's; the search and the projection cost what they cost whatever their content)."""
     n = scans * views
-    desc = rng.normal(size=(n, describer.dim)).astype(np.float32)
+    pca = None
+    if pca_dim is not None:
+        pca = PcaWhitening(rng.normal(size=describer.dim).astype(np.float32) * 1e-3,
+                           rng.normal(size=(describer.dim, pca_dim)).astype(np.float32), True, AUTO_WHITEN_POWER)
+    desc = rng.normal(size=(n, pca_dim or describer.dim)).astype(np.float32)
     desc /= np.linalg.norm(desc, axis=1, keepdims=True)
     poses = np.repeat(np.eye(4)[None], n, axis=0)
     poses[:, 0, 3] = np.repeat(np.arange(scans) * 1.0, views)
     bevs = (rng.random((n, *BevConfig().shape)) ** 8 * 255).astype(np.uint8)
     return MapDatabase(desc, poses, np.repeat(np.arange(scans) * 0.1, views), np.repeat(np.arange(scans), views),
                        {'descriptor': describer.identity(), 'views': [[360.0 * k / views, 0.0] for k in range(views)]},
-                       bevs=bevs, view_yaw=np.tile(np.arange(views) * 2 * np.pi / views, scans),
+                       pca=pca, bevs=bevs, view_yaw=np.tile(np.arange(views) * 2 * np.pi / views, scans),
                        local=rng.integers(-127, 128, size=(n, 16, 16, 128), dtype=np.int8) if local else None)
 
 
@@ -98,11 +108,14 @@ def main() -> None:
     print(f'load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs; {args.scans} scans; '
           f'ms per query, median of {args.repeats}, the rows in turn')
     band = SgbmDepth().band_columns  # the default query's: what `sgbm` hands the Localizer
-    specs = [(v7, 1, 0, '', 0), (v7, 2, 0, '', 0), (v7, 4, 0, '', 0), (v7, 2, 10, '', 0), (v7, 2, 20, '', 0),
-             (model, 2, 10, f' {model.kind}', band)]
+    white = auto_whitening(args.scans * 2, model.dim)  # the default map's rows, whitened from 1,792 rows on
+    specs = [(v7, 1, 0, '', 0, None), (v7, 2, 0, '', 0, None), (v7, 4, 0, '', 0, None), (v7, 2, 10, '', 0, None),
+             (v7, 2, 20, '', 0, None), (model, 2, 10, f' {model.kind}', band, None)]
+    if white is not None:
+        specs.append((model, 2, 10, f' {model.kind} w{white}', band, white))
     rows = []
-    for describer, views, rerank, name, band_columns in specs:
-        db = random_map(args.scans, views, describer, rng, local=rerank > 0)
+    for describer, views, rerank, name, band_columns, pca_dim in specs:
+        db = random_map(args.scans, views, describer, rng, local=rerank > 0, pca_dim=pca_dim)
         loc = Localizer(db, describer, top_k=10, verify=VerifyConfig(rerank_k=rerank))
         label = (f'{views}' if not rerank else f'{views}+r{rerank}') + name
         rows.append((label, db, loc, band_columns, {}))

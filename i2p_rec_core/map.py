@@ -83,6 +83,7 @@ __all__ = [
     'read_map_schema',
     'remove_index',
     'verify_map',
+    'whiten_map',
     'write_map',
 ]
 
@@ -418,9 +419,12 @@ def _check_schema_types(schema: dict, file: Path) -> None:
             msg = f'{file}: schema files[{name!r}] must be {{"bytes": integer, "sha256": string}}, got {meta!r:.80}'
             raise DatabaseError(msg)
     pca = schema['pca']
+    power = pca.get('power', 0.5) if isinstance(pca, dict) else None
     if pca is not None and not (isinstance(pca, dict) and _is_int(pca.get('dim_in'), 1)
-                                and isinstance(pca.get('whiten'), bool)):
-        raise bad('pca', 'null or {"dim_in": integer, "dim_out": integer, "whiten": bool}')
+                                and isinstance(pca.get('whiten'), bool)
+                                and isinstance(power, (int, float)) and not isinstance(power, bool)
+                                and 0 <= power <= 0.5):
+        raise bad('pca', 'null or {"dim_in": integer, "dim_out": integer, "whiten": bool[, "power": 0..0.5]}')
     if not isinstance(schema.get('bevs', False), bool):
         raise bad('bevs', 'true or false')
     views = schema.get('views', [[0.0, 0.0]])
@@ -523,8 +527,9 @@ def _load_pca(path: Path, schema: dict) -> PcaWhitening | None:
     if not meta:
         return None
     try:
-        pca = PcaWhitening(_load_array(path / 'pca_mean.npy'), _load_array(path / 'pca_projection.npy'),
-                           bool(meta['whiten']))
+        whiten = bool(meta['whiten'])
+        pca = PcaWhitening(_load_array(path / 'pca_mean.npy'), _load_array(path / 'pca_projection.npy'), whiten,
+                           float(meta.get('power', 0.5)) if whiten else 0.0)  # maps before 2026-12-24: full
     except (ConfigError, KeyError, TypeError) as err:
         msg = f'{path}: bad PCA files ({err})'
         raise DatabaseError(msg) from None
@@ -713,7 +718,8 @@ def write_map(
         'descriptor': identity,
         'bev': identity.get('bev'),
         'crop': str(CropMode(crop)),
-        'pca': None if pca is None else {'dim_in': pca.dim_in, 'dim_out': pca.dim_out, 'whiten': pca.whiten},
+        'pca': None if pca is None else {'dim_in': pca.dim_in, 'dim_out': pca.dim_out, 'whiten': pca.whiten,
+                                         **({'power': pca.power} if pca.whiten else {})},
         'source': source or {},
         'bevs': bevs is not None,
         'files': {},
@@ -987,6 +993,26 @@ def _poses_in_first_frame(dbs: list[MapDatabase]) -> list[np.ndarray]:
                    'are not in one frame')
             raise DatabaseError(msg)
     return [f.into(frames[0]) @ db.poses for f, db in zip(frames, dbs)]
+
+
+def whiten_map(path: str | Path, dim: int, power: float = 0.5) -> Path:
+    """Replace the map at ``path`` (unwhitened, unindexed) by the same map with its rows PCA-whitened to ``dim``
+    dimensions, fitted on its own rows (:func:`~i2p_rec_core.retrieval.search.fit_pca`, ``power``); atomic, as
+    :func:`write_map`. The way ``build-map --pca-dim auto`` treats a map built from bags (docs/design.md, "W4")."""
+    from .retrieval.search import fit_pca
+
+    db = MapDatabase.load(path)
+    if db.pca is not None or db.index is not None:
+        msg = f'{path}: already {"whitened" if db.pca is not None else "indexed"}; whiten a plain map, before indexing'
+        raise DatabaseError(msg)
+    desc = np.asarray(db.descriptors, np.float32)
+    pca = fit_pca(desc, dim, True, power=power)
+    s = db.schema
+    sources = None if db.sources is None else (s[_SOURCES], db.sources)
+    return write_map(path, pca.apply(desc), db.poses, db.stamps, db.frame_ids, db.describer_identity,
+                     crop=s['crop'], source=s.get('source'), pca=pca, dtype=s['dtype'], overwrite=True,
+                     bevs=db.bevs, camera_mount=db.camera_mount, skipped=s.get('scans_skipped'),
+                     view_yaw=db.view_yaw, views=s.get('views'), sources=sources, local=db.local)
 
 
 def _same_pca(a: PcaWhitening | None, b: PcaWhitening | None) -> bool:

@@ -24,8 +24,9 @@ from .map import quantize_bevs, write_map
 from .model.base import Describer, has_local_features
 from .retrieval.search import PcaWhitening, fit_pca
 
-__all__ = ['DEFAULT_VIEWS', 'MapScan', 'ScanRows', 'View', 'build_map', 'describe_scans', 'kitti_map_scans',
-           'parse_views', 'scan_views', 'view_points', 'view_pose', 'write_scan_rows']
+__all__ = ['AUTO_PCA_DIM', 'AUTO_WHITEN_POWER', 'AUTO_WHITEN_ROWS', 'DEFAULT_VIEWS', 'MapScan', 'ScanRows', 'View',
+           'auto_whitening', 'build_map', 'describe_scans', 'kitti_map_scans', 'parse_views', 'scan_views',
+           'view_points', 'view_pose', 'write_scan_rows']
 
 
 @dataclass(frozen=True)
@@ -102,6 +103,7 @@ def build_map(
     batch_size: int = 32,
     pca_dim: int | None = None,
     whiten: bool = True,
+    whiten_power: float = 0.5,
     dtype: str = 'float32',
     crop: CropMode | str = CropMode.FRUSTUM,
     source: dict | None = None,
@@ -119,7 +121,8 @@ def build_map(
     Args:
         scans: MapScan records (e.g. :func:`kitti_map_scans`); wrap in tqdm for progress.
         describer: what computes the descriptors (its identity goes into the schema).
-        pca_dim: fit PCA(-whitening) on the map's descriptors down to this many dimensions.
+        pca_dim: fit PCA(-whitening) on the map's descriptors down to this many dimensions (``whiten_power``: each
+            axis scaled by its variance^-power, :func:`~i2p_rec_core.retrieval.search.fit_pca`).
         pca: apply this PCA-whitening instead of fitting one (another map's, so that the two can be merged).
         store_bevs: keep each scan's BEV (uint8) in the map for the BEV check
             (:mod:`i2p_rec_core.retrieval.check`).
@@ -131,8 +134,25 @@ def build_map(
             in the schema; :func:`kitti_map_scans` uses the sequence's).
     """
     rows = describe_scans(scans, describer, batch_size=batch_size, store_bevs=store_bevs, store_local=store_local)
-    return write_scan_rows([rows], describer.identity(), out_dir, pca_dim=pca_dim, whiten=whiten, dtype=dtype,
-                           crop=crop, source=source, overwrite=overwrite, camera_mount=camera_mount, pca=pca)
+    return write_scan_rows([rows], describer.identity(), out_dir, pca_dim=pca_dim, whiten=whiten,
+                           whiten_power=whiten_power, dtype=dtype, crop=crop, source=source, overwrite=overwrite,
+                           camera_mount=camera_mount, pca=pca)
+
+
+#: ``build-map --pca-dim auto`` (the default) whitens the rows of every map of at least this many rows: 7 rows a
+#: dimension, as many as the fits that lost nothing on validation had (docs/design.md, "W" and "W4")
+AUTO_WHITEN_ROWS = 1_792
+#: ... to this many dimensions (also what keeps a large map's rows compact: 1 kB instead of 72 kB)
+AUTO_PCA_DIM = 256
+#: ... with each principal axis scaled by its variance to this power (partial whitening; 0.5 would be full)
+AUTO_WHITEN_POWER = 0.25
+
+
+def auto_whitening(rows: int, dim: int) -> int | None:
+    """The dimension ``--pca-dim auto`` whitens a map of ``rows`` rows of a ``dim``-D describer to (with
+    :data:`AUTO_WHITEN_POWER`), or None: the rows stay as described (fewer than :data:`AUTO_WHITEN_ROWS`, or a
+    describer no wider than :data:`AUTO_PCA_DIM`)."""
+    return AUTO_PCA_DIM if rows >= AUTO_WHITEN_ROWS and dim > AUTO_PCA_DIM else None
 
 
 @dataclass
@@ -222,7 +242,7 @@ def _primary(bev: np.ndarray, batch: bool = False) -> np.ndarray:
 
 def write_scan_rows(
     parts: Sequence[ScanRows], identity: dict, out_dir: str | Path, *, pca_dim: int | None = None,
-    whiten: bool = True, dtype: str = 'float32', crop: CropMode | str = CropMode.FRUSTUM,
+    whiten: bool = True, whiten_power: float = 0.5, dtype: str = 'float32', crop: CropMode | str = CropMode.FRUSTUM,
     source: dict | None = None, overwrite: bool = False, camera_mount: CameraMount | None = None,
     pca: PcaWhitening | None = None, sources: list[dict] | None = None,
 ) -> Path:
@@ -248,7 +268,7 @@ def write_scan_rows(
         msg = 'give pca_dim (fit a PCA) or pca (apply one), not both'
         raise ConfigError(msg)
     if pca_dim is not None:
-        pca = fit_pca(descriptors, pca_dim, whiten)
+        pca = fit_pca(descriptors, pca_dim, whiten, power=whiten_power)
     if pca is not None:
         descriptors = pca.apply(descriptors)
     yaws = [v for p in parts for v in p.views]

@@ -266,7 +266,7 @@ def build_map_from_bag(
     bag: str | Path, out_map: str | Path, describer: Any, *, topics: ReplayTopics = ReplayTopics(),
     crop: str = 'frustum', pose_slop_s: float = 0.05, overwrite: bool = False, progress: bool = True,
     bev_sink: dict[int, np.ndarray] | None = None, camera_mount: Any = None, base_frame: str = T.BASE_FRAME,
-    views: Any = None, store_local: bool | None = None,
+    views: Any = None, store_local: bool | None = None, whiten: bool = True,
 ) -> tuple[Path, dict]:
     """A map directory from a bag's LiDAR scans and ground-truth poses; returns (path, report).
 
@@ -281,7 +281,8 @@ def build_map_from_bag(
     :func:`~i2p_rec_core.mapping.parse_views` spec or Views; None = the default,
     :data:`~i2p_rec_core.mapping.DEFAULT_VIEWS`); ``bev_sink`` gets the camera's own view. ``store_local``: the
     rows' local features for the re-ranking, as :func:`~i2p_rec_core.mapping.build_map` (None = whenever the
-    describer has them).
+    describer has them). ``whiten``: whiten the rows as ``build-map --pca-dim auto`` does
+    (:func:`~i2p_rec_core.mapping.auto_whitening`: maps of 1,792 rows or more); False = keep them as described.
     """
     from tqdm import tqdm
 
@@ -353,8 +354,16 @@ def build_map_from_bag(
               file=sys.stderr)
     out = build_map(it, describer, out_map, crop=crop, source=source, overwrite=overwrite, camera_mount=mount,
                     store_local=store_local)
+    dim = None
+    if whiten:
+        from i2p_rec_core.map import read_map_schema, whiten_map
+        from i2p_rec_core.mapping import AUTO_WHITEN_POWER, auto_whitening
+
+        dim = auto_whitening(int(read_map_schema(out)['count']), describer.dim)
+        if dim is not None:
+            whiten_map(out, dim, AUTO_WHITEN_POWER)
     report = {'map': str(out), 'scans_in_bag': n_clouds, 'skipped': dict(skipped), 'truncated': stats.truncated,
-              'seconds': round(time.perf_counter() - t0, 3)}
+              'whitened_to': dim, 'seconds': round(time.perf_counter() - t0, 3)}
     return out, report
 
 

@@ -205,7 +205,44 @@ def test_pca_map(tmp_path):
     idx, dist = db.search(q, 1)
     assert idx[:, 0].tolist() == [5, 17] and np.all(dist < 1e-3)
     schema = json.loads((out / 'schema.json').read_text())
-    assert schema['pca'] == {'dim_in': 1024, 'dim_out': 8, 'whiten': True}
+    assert schema['pca'] == {'dim_in': 1024, 'dim_out': 8, 'whiten': True, 'power': 0.5}
+    assert db.pca.power == 0.5
+    # A schema's whitening power outside 0..0.5 is named; a map written before the power was recorded loads as full.
+    bad = dict(schema, pca={'dim_in': 1024, 'dim_out': 8, 'whiten': True, 'power': 0.7})
+    (out / 'schema.json').write_text(json.dumps(bad))
+    with pytest.raises(DatabaseError, match="schema field 'pca'"):
+        MapDatabase.load(out, verify=False)
+    (out / 'schema.json').write_text(json.dumps(dict(schema, pca={'dim_in': 1024, 'dim_out': 8, 'whiten': True})))
+    assert MapDatabase.load(out, verify=False).pca.power == 0.5
+
+
+def test_whiten_map_rewrites_a_plain_map(tmp_path):
+    """whiten_map: the same map with its rows through a PCA fitted on them (partly whitened, var^-1/4), every other
+    array kept; a whitened map is not whitened again."""
+    from i2p_rec_core.map import whiten_map
+
+    scans = list(_synthetic_scans(40))
+    out = build_map(scans, TrainingFreeDescriptor(), tmp_path / 'm')
+    plain = MapDatabase.load(out)
+    desc = np.array(plain.descriptors)
+    before = {k: np.array(getattr(plain, k)) for k in ('poses', 'stamps', 'frame_ids', 'bevs')}
+    whiten_map(out, 8, 0.25)
+    db = MapDatabase.load(out)
+    assert db.dim == 8 and db.pca.dim_in == 32 * 32 and db.pca.power == 0.25 and db.schema['pca']['power'] == 0.25
+    assert np.allclose(db.descriptors, fit_pca(desc, 8, power=0.25).apply(desc), atol=1e-5)
+    assert all(np.array_equal(np.asarray(getattr(db, k)), v) for k, v in before.items())
+    q = db.project_queries(TrainingFreeDescriptor().describe(np.stack([s.bev for s in scans])[[3, 30]]))
+    assert db.search(q, 1)[0][:, 0].tolist() == [3, 30]
+    with pytest.raises(DatabaseError, match='already whitened'):
+        whiten_map(out, 8)
+
+
+def test_auto_whitening_from_1792_rows():
+    from i2p_rec_core.mapping import AUTO_WHITEN_POWER, auto_whitening
+
+    assert auto_whitening(1791, 18432) is None and auto_whitening(1792, 18432) == 256
+    assert auto_whitening(10**6, 256) is None  # a describer no wider than the whitening keeps its rows
+    assert AUTO_WHITEN_POWER == 0.25
 
 
 def test_kitti_map_scans(kitti_seq, tmp_path):
@@ -269,6 +306,13 @@ def test_pca_fit_properties():
     cov = np.cov(y.T)
     assert np.allclose(cov, np.eye(6), atol=1e-3)  # whitened: unit variance, uncorrelated
     assert np.allclose(np.linalg.norm(pca.apply(x), axis=1), 1.0, atol=1e-5)
+    plain = fit_pca(x, 6, whiten=False)
+    var = np.var((x - plain.mean) @ plain.projection, axis=0, ddof=1)
+    part = fit_pca(x, 6, power=0.25)  # partial: each axis scaled by var^-1/4, so its variance becomes var^(1/2)
+    assert np.allclose(np.cov(((x - part.mean) @ part.projection).T), np.diag(np.sqrt(var)), atol=1e-3)
+    assert part.power == 0.25 and plain.power == 0.0 and pca.power == 0.5
+    with pytest.raises(ConfigError, match='whitening power'):
+        fit_pca(x, 6, power=0.75)
     small = fit_pca(x[:10], 6, whiten=False)  # SVD branch (N <= D)
     assert small.dim_out == 6 and not small.whiten
     with pytest.raises(ConfigError, match='PCA to 30 dimensions'):

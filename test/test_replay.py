@@ -12,6 +12,7 @@ from i2p_rec_core.datasets.kitti import KittiOdometry
 from i2p_rec_core.jobs.cli import main as cli_main
 from i2p_rec_core.localizer import Localizer, Query
 from i2p_rec_core.map import MapDatabase
+from i2p_rec_core.retrieval.search import fit_pca
 from i2p_rec_core.retrieval.sequence import SequenceConfig
 from msg_tools import RosbagsTypes, pose_array_to_matrices, pose_to_matrix, scored_candidates_to_numpy, stamp_to_ns
 from msg_tools import topics as T
@@ -254,3 +255,15 @@ def test_build_map_from_several_bags(sample, tmp_path):
     assert [s['dataset'] for s in m.schema['sources']] == ['rosbag2', 'rosbag2']
     assert sorted(p.name for p in tmp_path.iterdir()) == ['one', 'two']  # no partial maps left behind
     assert cli_main(['build-map', '--bag', str(bag), '--kitti-root', str(root), '--out', str(tmp_path / 'x')]) == 2
+    # Whitened once, after the merge: --pca-dim N fits one PCA on the two bags' rows (partly whitened: --whiten-power)
+    white = tmp_path / 'white'
+    assert cli_main(['build-map', '--bag', str(bag), '--bag', str(bag), '--descriptor', 'training-free', '--pca-dim',
+                     '16', '--whiten-power', '0.25', '--out', str(white)]) == 0
+    w = MapDatabase.load(white)
+    assert w.dim == 16 and w.pca.power == 0.25 and w.sources.tolist() == m.sources.tolist()
+    assert np.allclose(w.descriptors, fit_pca(np.asarray(m.descriptors), 16, power=0.25).apply(m.descriptors),
+                       atol=1e-5)
+    for bad in (['--whiten-power', '0.7'], ['--pca-dim', 'many'], ['--no-whiten']):
+        assert cli_main(['build-map', '--bag', str(bag), '--descriptor', 'training-free', *bad, '--out',
+                         str(tmp_path / 'y')]) == 2
+    assert not (tmp_path / 'y').exists()

@@ -315,13 +315,15 @@ class PcaWhitening:
 
     Attributes:
         mean: float32 [D] of the descriptors it was fitted on.
-        projection: float32 [D, d], principal axes (scaled by 1/sqrt(eigenvalue) when whitening).
+        projection: float32 [D, d], principal axes (scaled by eigenvalue^-power when whitening).
         whiten: whether the axes were scaled.
+        power: the scaling's power (0.5 = full whitening, 0.25 = partial; recorded, the projection holds it).
     """
 
     mean: np.ndarray
     projection: np.ndarray
     whiten: bool = True
+    power: float = 0.5
 
     def __post_init__(self) -> None:
         m = np.asarray(self.mean, dtype=np.float32)
@@ -355,8 +357,15 @@ class PcaWhitening:
 _PCA_BLOCK_VALUES = 2**25
 
 
-def fit_pca(descriptors: np.ndarray, dim: int, whiten: bool = True, eps: float = 1e-6) -> PcaWhitening:
-    """PCA(-whitening) to ``dim`` dimensions fitted on float [N, D] descriptors (N > dim needed)."""
+def fit_pca(descriptors: np.ndarray, dim: int, whiten: bool = True, eps: float = 1e-6,
+            power: float = 0.5) -> PcaWhitening:
+    """PCA(-whitening) to ``dim`` dimensions fitted on float [N, D] descriptors (N > dim needed).
+
+    ``power``: with ``whiten``, each axis is scaled by its variance^-power: 0.5 whitens fully (unit variance), 0.25
+    partly (the least-variance axes, the least reliably estimated, amplified less; docs/design.md, "W4")."""
+    if whiten and not 0 < power <= 0.5:
+        msg = f'whitening power must be in (0, 0.5], got {power!r}'
+        raise ConfigError(msg)
     x = _check_matrix(descriptors, 'descriptors')
     n, d = x.shape
     if not 1 <= dim <= min(d, n - 1):
@@ -382,5 +391,5 @@ def fit_pca(descriptors: np.ndarray, dim: int, whiten: bool = True, eps: float =
     signs = np.sign(axes[np.argmax(np.abs(axes), axis=0), np.arange(dim)])
     axes = axes * np.where(signs == 0, 1.0, signs)
     if whiten:
-        axes = axes / np.sqrt(np.maximum(var, 0.0) + eps)
-    return PcaWhitening(mean.astype(np.float32), axes.astype(np.float32), whiten)
+        axes = axes / (np.maximum(var, 0.0) + eps) ** power
+    return PcaWhitening(mean.astype(np.float32), axes.astype(np.float32), whiten, float(power) if whiten else 0.0)

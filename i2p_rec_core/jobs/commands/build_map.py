@@ -56,6 +56,8 @@ stored. For such maps make the rows compact first: --pca-dim 256 (9216-D rows ar
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from ...mapping import AUTO_WHITEN_POWER, AUTO_WHITEN_ROWS
+
     add_kitti_arguments(p, required=False)
     p.add_argument('--bag', action='append', type=Path, default=None, metavar='BAG',
                    help='instead of --kitti-root: a rosbag2 with LiDAR scans, ground-truth poses, /tf_static and the '
@@ -77,8 +79,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='threads computing scan BEVs ahead of the describer (default: %(default)s)')
     p.add_argument('--pca-dim', default='auto',
                    help='fit PCA-whitening on the map descriptors down to this dimension; auto = 256 for a map of '
-                        f'{AUTO_PCA_ROWS:,} rows or more (compact rows for a large map), none below; none = never '
+                        f'{AUTO_WHITEN_ROWS:,} rows or more, each axis scaled by its variance^-{AUTO_WHITEN_POWER:g} '
+                        '(partial whitening: it lifts recall on validation, and keeps a large map\'s rows compact), '
+                        'none below; none = never; N = N dimensions, fully whitened unless --whiten-power '
                         '(default: %(default)s)')
+    p.add_argument('--whiten-power', type=float, default=None,
+                   help=f'the whitening\'s power, in (0, 0.5]: 0.5 = full (unit variance), {AUTO_WHITEN_POWER:g} = '
+                        f'partial (default: {AUTO_WHITEN_POWER:g} with --pca-dim auto, 0.5 with --pca-dim N)')
     p.add_argument('--no-whiten', action='store_true', help='with --pca-dim: plain PCA, no whitening')
     p.add_argument('--index', default='auto', choices=('auto', 'none', 'flat', 'ivf', 'ivfsq', 'hnsw'),
                    help='the persisted FAISS index built after the map (as i2p-rec map-index --kind; auto = none '
@@ -114,25 +121,34 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         'traffic). A view keeps what a camera there would see; :all keeps every LiDAR point of it')
 
 
-#: from this many rows build-map --pca-dim auto makes the rows compact (256-D), as a large map needs
-AUTO_PCA_ROWS = 50_000
-AUTO_PCA_DIM = 256
-
-
 def auto_pca_dim(spec: str | int | None, rows: int, dim: int, pca_from: bool = False) -> int | None:
-    """--pca-dim: an integer, ``none``, or ``auto`` (:data:`AUTO_PCA_DIM` for :data:`AUTO_PCA_ROWS` rows or more
-    of a wider describer, else none; none when ``--pca-from`` gives the PCA)."""
+    """--pca-dim: an integer, ``none``, or ``auto`` (:func:`~i2p_rec_core.mapping.auto_whitening`: 256 from 1,792
+    rows on of a wider describer, else none; none when ``--pca-from`` gives the PCA)."""
     from ...errors import ConfigError
+    from ...mapping import auto_whitening
 
     text = 'none' if spec is None else str(spec).strip().lower()
     if text == 'none':
         return None
     if text == 'auto':
-        return AUTO_PCA_DIM if rows >= AUTO_PCA_ROWS and dim > AUTO_PCA_DIM and not pca_from else None
+        return None if pca_from else auto_whitening(rows, dim)
     if not text.isdigit() or int(text) < 1:
         msg = f'--pca-dim: a positive integer, auto or none, got {spec!r}'
         raise ConfigError(msg)
     return int(text)
+
+
+def whiten_power(args: argparse.Namespace) -> float:
+    """--whiten-power, or its default: partial with ``--pca-dim auto``, full with an explicit dimension."""
+    from ...errors import ConfigError
+    from ...mapping import AUTO_WHITEN_POWER
+
+    if args.whiten_power is None:
+        return AUTO_WHITEN_POWER if str(args.pca_dim).strip().lower() == 'auto' else 0.5
+    if not 0 < args.whiten_power <= 0.5:
+        msg = f'--whiten-power must be in (0, 0.5], got {args.whiten_power!r}'
+        raise ConfigError(msg)
+    return float(args.whiten_power)
 
 
 def _poses_into_first(seqs) -> list:
@@ -179,29 +195,36 @@ def _run_bags(args: argparse.Namespace) -> int:
 
     from ...errors import ConfigError
     from ...io import partial_dir
-    from ...map import add_index, merge_maps
+    from ...map import add_index, merge_maps, read_map_schema, whiten_map
     from ...mapping import DEFAULT_VIEWS
     from ...model.checkpoint import load_describer
 
-    if args.engine != 'serial' or args.pca_from is not None or str(args.pca_dim).lower() not in ('auto', 'none'):
-        msg = ('--bag builds with the serial engine and no PCA (--engine, --pca-dim N and --pca-from are for '
-               '--kitti-root)')
+    if args.engine != 'serial' or args.pca_from is not None or args.no_whiten:
+        msg = ('--bag builds with the serial engine and fits its own whitening (--engine, --pca-from and '
+               '--no-whiten are for --kitti-root)')
         raise ConfigError(msg)
+    power = whiten_power(args)  # both checked before any work
+    auto_pca_dim(args.pca_dim, 0, 0)
     describer = load_describer(_describer_spec(args))
     views = DEFAULT_VIEWS if args.views is None else args.views
     t0 = time.perf_counter()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if len(args.bag) == 1:
         out, _ = build_map_from_bag(args.bag[0], args.out, describer, crop=args.crop, views=views,
-                                    overwrite=args.overwrite, store_local=args.local_features)
+                                    overwrite=args.overwrite, store_local=args.local_features, whiten=False)
     else:
         work = partial_dir(args.out, 'bags')
         try:
             parts = [build_map_from_bag(bag, work / f'{i:03d}', describer, crop=args.crop, views=views,
-                                        store_local=args.local_features)[0] for i, bag in enumerate(args.bag)]
+                                        store_local=args.local_features, whiten=False)[0]
+                     for i, bag in enumerate(args.bag)]
             out = merge_maps(parts, args.out, overwrite=args.overwrite)
         finally:
             shutil.rmtree(work, ignore_errors=True)  # the bags' maps this command made
+    # whitened once, the whole map (the bags' maps were merged plain, so they need no common PCA)
+    dim = auto_pca_dim(args.pca_dim, int(read_map_schema(out)['count']), describer.dim)
+    if dim is not None:
+        whiten_map(out, dim, power)
     index = None if args.index == 'none' else add_index(out, args.index)
     from ...map import MapDatabase
 
@@ -313,6 +336,7 @@ def run(args: argparse.Namespace) -> int:
                  for s, frames, T in zip(seqs, frame_lists, to_first)]
     sources = records if len(seqs) > 1 else None  # each row keeps its sequence
     out = write_scan_rows(parts, describer.identity(), args.out, pca_dim=pca_dim, whiten=not args.no_whiten,
+                          whiten_power=whiten_power(args),
                           dtype='float16' if args.float16 else 'float32', crop=args.crop, source=source,
                           overwrite=args.overwrite, camera_mount=seq.mount, pca=pca, sources=sources)
     frames = [f for fl in frame_lists for f in fl]
