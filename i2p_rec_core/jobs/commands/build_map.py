@@ -46,12 +46,18 @@ serial build (descriptors equal to 1e-5): on this machine by default (Ray starte
 address with the machine's cores, stopped after), or on a cluster with --address (ray://HOST:10001 or
 HOST:6379; every machine must see --kitti-root at the same path; the describer is shipped to the
 workers by Ray; Ray pays from about a thousand scans on 2 cores: docs/model_and_map.md). Maps of several
-drives: --sequence 70,71 (drives that declare a common frame, one Ray start for all), or build each
-(--pca-from the first when using PCA) and join them with i2p-rec map-merge.
+drives: --sequence 70,71 (drives that declare a common frame, one Ray start for all; one whitening fitted
+on all their rows), or build each (--pca-from the first when the first is whitened) and join them with
+i2p-rec map-merge.
+
+--pca-dim auto (the default): a map of 1,792 rows or more (900 scans of two views) has its rows whitened,
+fitted on the map itself, to 256 dimensions (each principal axis scaled by its variance^-1/4): on validation
+towns it answered more queries across drives, and its rows are 1 kB instead of 72 kB. It moves the answers'
+confidence scale: calibrate place_node's min_confidence on the map (README). --pca-dim none keeps the rows.
 
 --index: a map of 50,000 rows or more gets a persisted FAISS index (i2p-rec map-index; auto), searched
 by localize, evaluate, replay and place_node; below that the exact search is the fastest and none is
-stored. For such maps make the rows compact first: --pca-dim 256 (9216-D rows are 36 kB each).
+stored.
 """
 
 
