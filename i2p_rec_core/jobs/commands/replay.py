@@ -218,9 +218,10 @@ def run(args: argparse.Namespace) -> int:
                                        camera_mount='tf' if mount_spec == 'tf' else fixed_mount,
                                        base_frame=args.base_frame, views=args.views)
         skipped = sum(report['skipped'].values())
+        white = report.get('whitened_to')
         print(f'built map {args.map} from {source}: {report["scans_in_bag"] - skipped} scans '
-              f'({describer.kind} descriptor), {report["seconds"]:.1f} s'
-              + (f'; skipped {report["skipped"]}' if skipped else ''))
+              f'({describer.kind} descriptor' + (f', rows whitened to {white}' if white else '')
+              + f'), {report["seconds"]:.1f} s' + (f'; skipped {report["skipped"]}' if skipped else ''))
     T_map_truth = None if truth is None else cross_drive_truth(args.map, args.bag, *truth)
     spec = args.depth_backend or default_backend(args.mode)
     depth = build_depth(spec, require=args.mode)
