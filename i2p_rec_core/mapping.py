@@ -25,8 +25,8 @@ from .model.base import Describer, has_local_features
 from .retrieval.search import PcaWhitening, fit_pca
 
 __all__ = ['AUTO_PCA_DIM', 'AUTO_WHITEN_POWER', 'AUTO_WHITEN_ROWS', 'DEFAULT_VIEWS', 'MapScan', 'ScanRows', 'View',
-           'auto_whitening', 'build_map', 'describe_scans', 'kitti_map_scans', 'parse_views', 'scan_views',
-           'view_points', 'view_pose', 'write_scan_rows']
+           'auto_whitened', 'auto_whitening', 'build_map', 'describe_scans', 'kitti_map_scans', 'parse_views',
+           'scan_views', 'view_points', 'view_pose', 'write_scan_rows']
 
 
 @dataclass(frozen=True)
@@ -153,6 +153,17 @@ def auto_whitening(rows: int, dim: int) -> int | None:
     :data:`AUTO_WHITEN_POWER`), or None: the rows stay as described (fewer than :data:`AUTO_WHITEN_ROWS`, or a
     describer no wider than :data:`AUTO_PCA_DIM`)."""
     return AUTO_PCA_DIM if rows >= AUTO_WHITEN_ROWS and dim > AUTO_PCA_DIM else None
+
+
+def auto_whitened(map_desc: np.ndarray, query_desc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A map's rows and its queries' descriptors as a map ``build-map`` makes by default holds and searches them:
+    whitened by a PCA fitted on the rows (:func:`auto_whitening`, :data:`AUTO_WHITEN_POWER`) when the map is large
+    enough, else as they are (for jobs that describe a map in memory, such as ``paper-table``)."""
+    dim = auto_whitening(len(map_desc), np.shape(map_desc)[1])
+    if dim is None:
+        return map_desc, query_desc
+    pca = fit_pca(map_desc, dim, power=AUTO_WHITEN_POWER)
+    return pca.apply(map_desc), pca.apply(query_desc)
 
 
 @dataclass

@@ -245,6 +245,21 @@ def test_auto_whitening_from_1792_rows():
     assert AUTO_WHITEN_POWER == 0.25
 
 
+def test_auto_whitened_is_what_build_map_does():
+    """auto_whitened (paper-table's map in memory): rows and queries through the PCA build-map's default fits on a
+    map of 1,792 rows or more, and left as they are below."""
+    from i2p_rec_core.mapping import AUTO_WHITEN_POWER, auto_whitened
+
+    rng = np.random.default_rng(4)
+    rows, queries = _unit(rng.normal(size=(1792, 300))), _unit(rng.normal(size=(5, 300)))
+    m, q = auto_whitened(rows, queries)
+    pca = fit_pca(rows, 256, power=AUTO_WHITEN_POWER)
+    assert m.shape == (1792, 256) and np.allclose(m, pca.apply(rows), atol=1e-5)
+    assert np.allclose(q, pca.apply(queries), atol=1e-5)
+    m, q = auto_whitened(rows[:1791], queries)
+    assert np.array_equal(m, rows[:1791]) and q is queries
+
+
 def test_kitti_map_scans(kitti_seq, tmp_path):
     out = build_map(kitti_map_scans(kitti_seq, range(0, 51, 10)), TrainingFreeDescriptor(), tmp_path / 'k',
                     source={'dataset': 'kitti_odometry', 'sequence': '04'})

@@ -129,14 +129,13 @@ def run(args: argparse.Namespace) -> int:
     from ...geometry import yaw
     from ...io import atomic_write_bytes
     from ...map import quantize_bevs
-    from ...mapping import AUTO_PCA_DIM, AUTO_WHITEN_POWER, AUTO_WHITEN_ROWS, DEFAULT_VIEWS, auto_whitening, parse_views
+    from ...mapping import AUTO_PCA_DIM, AUTO_WHITEN_POWER, AUTO_WHITEN_ROWS, DEFAULT_VIEWS, auto_whitened, parse_views
     from ...model.base import has_local_features
     from ...model.checkpoint import default_describer_name, load_describer
     from ...model.ensemble import describer_windows
     from ...model.training_free import TrainingFreeDescriptor
     from ...retrieval.check import verify_ranking
     from ...retrieval.rerank import rerank_by_matches
-    from ...retrieval.search import fit_pca
     from ..evaluate import cross_drive_transform, evaluate_retrieval, exclude_by_time, retrieve
     from ..train import DataSpec, load_frame_set, map_views
     from .common import check_config
@@ -227,10 +226,8 @@ def run(args: argparse.Namespace) -> int:
                     local = rep == 'bev' and check.rerank_k > 1 and has_local_features(model)
                     m_desc, m_local = described(model, rep, m_data, local)
                     q_desc, q_local = described(model, rep, q_data, local)
-                    if own and (dim := auto_whitening(len(m_desc), m_desc.shape[1])) is not None:
-                        # the product's map: its rows whitened as build-map --pca-dim auto whitens them
-                        pca = fit_pca(m_desc, dim, power=AUTO_WHITEN_POWER)
-                        m_desc, q_desc = pca.apply(m_desc), pca.apply(q_desc)
+                    if own:  # the product's map: its rows whitened as build-map --pca-dim auto whitens them
+                        m_desc, q_desc = auto_whitened(m_desc, q_desc)
                     t0 = time.perf_counter()
                     ranked = retrieve(q_desc, m_desc, 25, cand)
                     t1 = time.perf_counter()
