@@ -998,7 +998,7 @@ def _poses_in_first_frame(dbs: list[MapDatabase]) -> list[np.ndarray]:
 def whiten_map(path: str | Path, dim: int, power: float = 0.5) -> Path:
     """Replace the map at ``path`` (unwhitened, unindexed) by the same map with its rows PCA-whitened to ``dim``
     dimensions, fitted on its own rows (:func:`~i2p_rec_core.retrieval.search.fit_pca`, ``power``); atomic, as
-    :func:`write_map`. The way ``build-map --pca-dim auto`` treats a map built from bags (docs/design.md, "W4")."""
+    :func:`write_map`. How ``build-map --bag`` whitens the map it merged from several bags (docs/design.md, "W4")."""
     from .retrieval.search import fit_pca
 
     db = MapDatabase.load(path)

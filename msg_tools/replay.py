@@ -266,7 +266,8 @@ def build_map_from_bag(
     bag: str | Path, out_map: str | Path, describer: Any, *, topics: ReplayTopics = ReplayTopics(),
     crop: str = 'frustum', pose_slop_s: float = 0.05, overwrite: bool = False, progress: bool = True,
     bev_sink: dict[int, np.ndarray] | None = None, camera_mount: Any = None, base_frame: str = T.BASE_FRAME,
-    views: Any = None, store_local: bool | None = None, whiten: bool = True,
+    views: Any = None, store_local: bool | None = None, pca_dim: int | str | None = 'auto',
+    whiten_power: float | None = None,
 ) -> tuple[Path, dict]:
     """A map directory from a bag's LiDAR scans and ground-truth poses; returns (path, report).
 
@@ -281,12 +282,23 @@ def build_map_from_bag(
     :func:`~i2p_rec_core.mapping.parse_views` spec or Views; None = the default,
     :data:`~i2p_rec_core.mapping.DEFAULT_VIEWS`); ``bev_sink`` gets the camera's own view. ``store_local``: the
     rows' local features for the re-ranking, as :func:`~i2p_rec_core.mapping.build_map` (None = whenever the
-    describer has them). ``whiten``: whiten the rows as ``build-map --pca-dim auto`` does
-    (:func:`~i2p_rec_core.mapping.auto_whitening`: maps of 1,792 rows or more); False = keep them as described.
+    describer has them). ``pca_dim``: ``'auto'`` whitens the rows as ``build-map --pca-dim auto`` does
+    (:func:`~i2p_rec_core.mapping.auto_whitening`: maps of 1,792 rows or more, variance^-1/4), an integer to that
+    many dimensions (``whiten_power``, default 0.5: full), None keeps them as described; fitted while the map is
+    written.
     """
     from tqdm import tqdm
 
-    from i2p_rec_core.mapping import DEFAULT_VIEWS, MapScan, View, build_map, parse_views, scan_views
+    from i2p_rec_core.mapping import (
+        AUTO_WHITEN_POWER,
+        DEFAULT_VIEWS,
+        MapScan,
+        View,
+        auto_whitening,
+        build_map,
+        parse_views,
+        scan_views,
+    )
     from i2p_rec_core.model.ensemble import describer_windows
 
     views = views if isinstance(views, tuple) else parse_views(DEFAULT_VIEWS if views is None else views)
@@ -352,16 +364,11 @@ def build_map_from_bag(
     t0 = time.perf_counter()
     it = tqdm(scans(), total=n_clouds * len(views), desc='map from bag', unit='view', disable=not progress,
               file=sys.stderr)
+    auto = pca_dim == 'auto'
+    dim = auto_whitening(n_clouds * len(views), describer.dim) if auto else pca_dim  # rows before skips, as build-map
+    power = whiten_power if whiten_power is not None else (AUTO_WHITEN_POWER if auto else 0.5)
     out = build_map(it, describer, out_map, crop=crop, source=source, overwrite=overwrite, camera_mount=mount,
-                    store_local=store_local)
-    dim = None
-    if whiten:
-        from i2p_rec_core.map import read_map_schema, whiten_map
-        from i2p_rec_core.mapping import AUTO_WHITEN_POWER, auto_whitening
-
-        dim = auto_whitening(int(read_map_schema(out)['count']), describer.dim)
-        if dim is not None:
-            whiten_map(out, dim, AUTO_WHITEN_POWER)
+                    store_local=store_local, pca_dim=dim, whiten_power=power)
     report = {'map': str(out), 'scans_in_bag': n_clouds, 'skipped': dict(skipped), 'truncated': stats.truncated,
               'whitened_to': dim, 'seconds': round(time.perf_counter() - t0, 3)}
     return out, report

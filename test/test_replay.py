@@ -263,7 +263,15 @@ def test_build_map_from_several_bags(sample, tmp_path):
     assert w.dim == 16 and w.pca.power == 0.25 and w.sources.tolist() == m.sources.tolist()
     assert np.allclose(w.descriptors, fit_pca(np.asarray(m.descriptors), 16, power=0.25).apply(m.descriptors),
                        atol=1e-5)
+    single = tmp_path / 'single'  # one bag: whitened as it is written, the same fit on its rows
+    assert cli_main(['build-map', '--bag', str(bag), '--descriptor', 'training-free', '--pca-dim', '16',
+                     '--whiten-power', '0.25', '--out', str(single)]) == 0
+    w1 = MapDatabase.load(single)
+    assert w1.dim == 16 and w1.pca.power == 0.25
+    assert np.allclose(w1.descriptors, fit_pca(np.asarray(a.descriptors), 16, power=0.25).apply(a.descriptors),
+                       atol=1e-5)
     for bad in (['--whiten-power', '0.7'], ['--pca-dim', 'many'], ['--no-whiten']):
         assert cli_main(['build-map', '--bag', str(bag), '--descriptor', 'training-free', *bad, '--out',
                          str(tmp_path / 'y')]) == 2
     assert not (tmp_path / 'y').exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['one', 'single', 'two', 'white']

@@ -210,27 +210,30 @@ def _run_bags(args: argparse.Namespace) -> int:
                '--no-whiten are for --kitti-root)')
         raise ConfigError(msg)
     power = whiten_power(args)  # both checked before any work
-    auto_pca_dim(args.pca_dim, 0, 0)
+    auto = str(args.pca_dim).strip().lower() == 'auto'
+    dim = 'auto' if auto else auto_pca_dim(args.pca_dim, 0, 0)
     describer = load_describer(_describer_spec(args))
     views = DEFAULT_VIEWS if args.views is None else args.views
     t0 = time.perf_counter()
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    if len(args.bag) == 1:
+    if len(args.bag) == 1:  # whitened as it is written
         out, _ = build_map_from_bag(args.bag[0], args.out, describer, crop=args.crop, views=views,
-                                    overwrite=args.overwrite, store_local=args.local_features, whiten=False)
+                                    overwrite=args.overwrite, store_local=args.local_features, pca_dim=dim,
+                                    whiten_power=power)
     else:
         work = partial_dir(args.out, 'bags')
         try:
             parts = [build_map_from_bag(bag, work / f'{i:03d}', describer, crop=args.crop, views=views,
-                                        store_local=args.local_features, whiten=False)[0]
+                                        store_local=args.local_features, pca_dim=None)[0]
                      for i, bag in enumerate(args.bag)]
             out = merge_maps(parts, args.out, overwrite=args.overwrite)
         finally:
             shutil.rmtree(work, ignore_errors=True)  # the bags' maps this command made
-    # whitened once, the whole map (the bags' maps were merged plain, so they need no common PCA)
-    dim = auto_pca_dim(args.pca_dim, int(read_map_schema(out)['count']), describer.dim)
-    if dim is not None:
-        whiten_map(out, dim, power)
+        # whitened once, the whole map (the bags' maps were merged plain, so they need no common PCA)
+        if auto:
+            dim = auto_pca_dim('auto', int(read_map_schema(out)['count']), describer.dim)
+        if dim is not None:
+            whiten_map(out, dim, power)
     index = None if args.index == 'none' else add_index(out, args.index)
     from ...map import MapDatabase
 
