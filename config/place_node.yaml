@@ -16,6 +16,7 @@
     rerank_k: 10                        # Re-ranking by local-feature matches before the BEV check: the top-1 becomes the one of the first rerank_k retrieved scans whose local features have the most mutual nearest neighbours with the query's that agree on one shift, when it leads by rerank_lead; 0 = off.
     rerank_lead: 25                     # The re-ranking moves the top-1 only to a scan with at least this many more matches than it (of 256 cells; 0 = on any lead).
     sequence_length: 1                  # Sequence matching over the last sequence_length frames; 1 = off.
+    sequence_lines: seconds             # What a sequence line's velocity counts.
     frame_id: map                       # frame_id of the published poses (the map frame).
     camera_mount: ''                    # Where the camera sits on the robot; '' = as the mapping camera did (level at base_link: the poses published are the map scans').
     base_frame: base_link               # The robot frame of camera_mount 'tf' (and of the published poses).

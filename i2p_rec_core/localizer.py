@@ -30,7 +30,7 @@ from .retrieval.check import VerifyConfig, verify_ranking
 from .retrieval.confidence import CONFIDENCE_ROWS, place_confidence
 from .retrieval.rerank import rerank_by_matches
 from .retrieval.search import SearchIndex, squared_distances
-from .retrieval.sequence import SequenceConfig, SequenceMatcher
+from .retrieval.sequence import SequenceConfig, SequenceMatcher, lane_rates
 
 __all__ = ['DEFAULT_MIN_BEV_CELLS', 'INDEX_CHOICES', 'Candidate', 'FrameGate', 'LocalizeResult', 'Localizer', 'Query',
            'QueryKind', 'lateral_average', 'lateral_shifts', 'limit_query_threads', 'make_depth']
@@ -369,7 +369,9 @@ class Localizer:
         self.index = _resolve_index(database, index)
         self.verify = verify or VerifyConfig()
         self.sequence = sequence or SequenceConfig()
-        self._matcher = SequenceMatcher(self.sequence, database.view_lanes() if database.views > 1 else None)
+        lanes = database.view_lanes() if database.views > 1 else None
+        rates = lane_rates(database.stamps, lanes) if self.sequence.lines == 'seconds' else None
+        self._matcher = SequenceMatcher(self.sequence, lanes, rates)
         self.gate = gate or FrameGate()
         self.set_mount(mount)
 

@@ -91,8 +91,11 @@ PARAMETERS: dict[str, Param] = {
                          'matches than it (of 256 cells; 0 = on any lead).', (0, 256)),
     'sequence_length': Param(1, 'integer', 'Sequence matching over the last sequence_length frames; 1 = off. Map '
                              'scans are scored along a line through those frames and the map drive order '
-                             '(SeqSLAM-style; frames must arrive in order, at up to twice the map spacing; see '
-                             '"Sequence matching").', (1, 100)),
+                             '(SeqSLAM-style; frames must arrive in order; see "Sequence matching").', (1, 100)),
+    'sequence_lines': Param('seconds', 'string', "What a sequence line's velocity counts. 'seconds': the robot's "
+                            "speed over the mapping robot's (0.5-2x), from the frames' stamps and the map's, whatever "
+                            "share of the camera's frames the node processes; 'frames': 0.5-2 map rows per processed "
+                            'frame (the lines before 2026-12-24).', ('seconds', 'frames')),
     'frame_id': Param('map', 'string', 'frame_id of the published poses (the map frame).'),
     'camera_mount': Param('', 'string', "Where the camera sits on the robot; '' = as the mapping camera did (level "
                           "at base_link: the poses published are the map scans'). 'x y z roll pitch yaw' (metres, "
@@ -171,6 +174,7 @@ class NodeParams:
     rerank_k: int
     rerank_lead: int
     sequence_length: int
+    sequence_lines: str
     frame_id: str
     camera_mount: str
     base_frame: str

@@ -263,7 +263,7 @@ class PlaceNode(Node):
         from i2p_rec_core.retrieval.sequence import SequenceConfig
 
         check = VerifyConfig(p.check_k, p.check_radius, rerank_k=p.rerank_k, rerank_lead=p.rerank_lead)
-        sequence = SequenceConfig(length=p.sequence_length)
+        sequence = SequenceConfig(length=p.sequence_length, lines=p.sequence_lines)
         gate = FrameGate(min_bev_cells=p.min_bev_cells)
         spec = p.depth_backend or default_backend(p.mode)
         try:

@@ -11,7 +11,7 @@ from i2p_rec_core.localizer import Localizer, Query
 from i2p_rec_core.mapping import build_map, kitti_map_scans
 from i2p_rec_core.model import TrainingFreeDescriptor
 from i2p_rec_core.pipeline import stereo_bev
-from i2p_rec_core.retrieval.sequence import SequenceConfig, SequenceMatcher, sequence_distances
+from i2p_rec_core.retrieval.sequence import SequenceConfig, SequenceMatcher, lane_rates, sequence_distances
 
 
 def test_line_scores_by_hand():
@@ -55,12 +55,64 @@ def test_history_restarts():
     assert not SequenceConfig().enabled and SequenceConfig(length=2).enabled
 
 
+def test_lines_in_seconds_follow_the_stamps_not_the_frames():
+    # A map of 10 rows a second; the stream processed every 3rd frame of a 10 Hz camera at the map's speed, so
+    # each query sits 3 rows after the one before: its diagonal is rows 0, 3, 6 (oldest first) and ends at 6.
+    m = 10
+    h = np.full((3, m), 9.0)
+    h[0, 0] = h[1, 3] = h[2, 6] = 0.0
+    frames = sequence_distances(h, (1.0, 2.0))
+    assert frames[6] > 0  # a line of 1-2 rows a frame misses the 3-row steps
+    ages = np.array([0.6, 0.3, 0.0])  # seconds to the newest, oldest first
+    seconds = sequence_distances(h, (1.0, 2.0), ages=ages, rates=[10.0])
+    assert seconds[6] == 0.0 and np.argmin(seconds) == 6
+    # at half the map drive's speed (v = 0.5) the same stamps put the queries round(1.5) = 2 and 3 rows back
+    h2 = np.full((3, m), 9.0)
+    h2[0, 3] = h2[1, 4] = h2[2, 6] = 0.0
+    assert sequence_distances(h2, (0.5,), ages=ages, rates=[10.0])[6] == 0.0
+    # a lane without a rate, or no ages, keeps the frame lines
+    assert np.array_equal(sequence_distances(h, (1.0, 2.0), ages=ages, rates=[None]), frames)
+    assert np.array_equal(sequence_distances(h, (1.0, 2.0), rates=[10.0]), frames)
+    # per lane: a forward lane of rows 0-4 and a lane of rows 9..5 met backwards, each with its own rate
+    lanes = [np.arange(5), np.arange(9, 4, -1)]
+    two = sequence_distances(np.zeros((2, m)), (1.0,), lanes=lanes, ages=np.array([0.1, 0.0]), rates=[10.0, 20.0])
+    assert two.shape == (m,) and np.all(two == 0)
+    with pytest.raises(ConfigError, match='ages'):
+        sequence_distances(h, (1.0,), ages=np.zeros(2), rates=[10.0])
+    with pytest.raises(ConfigError, match='rates'):
+        sequence_distances(h, (1.0,), lanes=lanes, ages=ages, rates=[10.0])
+    with pytest.raises(ConfigError, match='lines'):
+        SequenceConfig(lines='metres')
+
+
+def test_lane_rates_from_the_map_stamps():
+    stamps = np.repeat(np.arange(6) * 0.2, 2)  # 6 scans at 5 Hz, two views a scan (rows scan-major)
+    lanes = [np.arange(0, 12, 2), np.arange(11, 0, -2)]  # the front view in drive order, the rear one reversed
+    assert lane_rates(stamps, lanes) == pytest.approx([5.0, 5.0])
+    assert lane_rates(stamps) == pytest.approx([5.0])  # one lane: the zero gaps between a scan's views left out
+    assert lane_rates(np.zeros(4)) == [None] and lane_rates(np.zeros(1)) == [None]
+
+
+def test_matcher_with_seconds_lines_uses_the_stream_stamps():
+    h = np.full((3, 10), 9.0)
+    h[0, 0] = h[1, 3] = h[2, 6] = 0.0
+    seconds = SequenceMatcher(SequenceConfig(length=3, velocities=(1.0,), lines='seconds'), rates=[10.0])
+    frames = SequenceMatcher(SequenceConfig(length=3, velocities=(1.0,), lines='frames'), rates=[10.0])
+    for row, stamp in zip(h, (0.0, 0.3, 0.6)):
+        got_s, got_f = seconds.push(row, stamp), frames.push(row, stamp)
+    assert got_s[6] == 0.0 and got_f[6] > 0  # rates are used only with lines='seconds'
+    unstamped = SequenceMatcher(SequenceConfig(length=3, velocities=(1.0,), lines='seconds'), rates=[10.0])
+    for row in h:
+        got_u = unstamped.push(row, None)
+    assert np.array_equal(got_u, got_f)  # a stream without stamps keeps the frame lines
+
+
 @pytest.fixture(scope='module')
 def kitti_loc_setup(kitti_seq, tmp_path_factory):
     path = build_map(kitti_map_scans(kitti_seq), TrainingFreeDescriptor(), tmp_path_factory.mktemp('seq') / 'map')
     cam, config = kitti_seq.calib.camera, TrainingFreeDescriptor().bev_config
     bevs = {i: stereo_bev(*kitti_seq.read_pair(kitti_seq.frames[i]), cam, SgbmDepth(), config)
-            for i in (*range(12), 40)}
+            for i in {*range(12), *range(0, 51, 4), 40}}
     return path, bevs
 
 
@@ -86,3 +138,28 @@ def test_a_glitch_in_the_stream_is_outvoted(kitti_seq, kitti_loc_setup):
     seq.reset_sequence()
     assert seq.localize(Query.from_bev(bevs[11]), stamp=float(times[11])).candidates[0].frame == \
         single.localize(Query.from_bev(bevs[11])).candidates[0].frame
+
+
+def test_a_stream_of_every_4th_frame_is_followed_in_seconds(kitti_seq, kitti_loc_setup):
+    # A node that processes every 4th frame of the camera (5.5 m apart here) against a map of every frame: the
+    # queries sit 4 map rows apart, beyond the frame lines' 0.5-2 rows a frame; the lines in seconds follow them.
+    path, bevs = kitti_loc_setup
+    times, gt = kitti_seq.times, kitti_seq.poses[:, :3, 3]
+    loc = {lines: Localizer.from_paths(path, top_k=5, sequence=SequenceConfig(length=10, lines=lines))
+           for lines in ('seconds', 'frames')}
+    rate = 1.0 / np.median(np.diff(times))
+    assert loc['seconds']._matcher.rates == pytest.approx([rate])  # the map's rows a second, from its stamps
+    assert loc['frames']._matcher.rates is None
+    for i in range(8, 48, 4):
+        for lines, one in loc.items():
+            got = one.localize(Query.from_bev(bevs[i]), stamp=float(times[i])).candidates[0]
+            if lines == 'seconds':
+                assert np.linalg.norm(gt[got.frame] - gt[i]) < 5, i
+    # At frame 48's stamp the image of frame 0 (66 m back): alone it is answered there; the stream keeps frame 48's
+    # place with the lines in seconds, and the frame lines, lagging the stream, follow the wrong image.
+    alone = Localizer.from_paths(path, top_k=5).localize(Query.from_bev(bevs[0])).candidates[0]
+    assert np.linalg.norm(gt[alone.frame] - gt[48]) > 40
+    glitch = {lines: one.localize(Query.from_bev(bevs[0]), stamp=float(times[48])).candidates[0]
+              for lines, one in loc.items()}
+    assert np.linalg.norm(gt[glitch['seconds'].frame] - gt[48]) < 5
+    assert np.linalg.norm(gt[glitch['frames'].frame] - gt[48]) > 40

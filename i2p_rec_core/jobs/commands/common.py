@@ -10,7 +10,8 @@ from pathlib import Path
 from ...io import atomic_write_bytes
 
 __all__ = ['add_check_arguments', 'add_gate_arguments', 'add_index_argument', 'add_kitti_arguments',
-           'add_lateral_argument', 'add_odometry_noise_argument', 'check_config', 'gate_config', 'write_json']
+           'add_lateral_argument', 'add_odometry_noise_argument', 'add_sequence_lines_argument', 'check_config',
+           'gate_config', 'write_json']
 
 
 def add_kitti_arguments(parser: argparse.ArgumentParser, frames_default: str | None = None,
@@ -78,6 +79,15 @@ def add_lateral_argument(parser: argparse.ArgumentParser) -> None:
                         help='also describe the query BEV shifted this many cells (0.4 m each) left and right and '
                              'average the three descriptors (a second drive keeps to its lane, not to the mapping '
                              "vehicle's line in it; docs/design.md, \"J\"; 0 = off, up to 5; default: %(default)s)")
+
+
+def add_sequence_lines_argument(parser: argparse.ArgumentParser) -> None:
+    """--sequence-lines seconds|frames: what a sequence line's velocity counts (SequenceConfig ``lines``)."""
+    parser.add_argument('--sequence-lines', choices=('seconds', 'frames'), default='seconds',
+                        help="with --sequence-length > 1, what a line's velocity counts: seconds = the query's "
+                             "speed over the map drive's, from the stamps, whatever share of frames was processed; "
+                             "frames = map rows per query frame (the lines before 2026-12-24; docs/design.md, "
+                             '"SL"; default: %(default)s)')
 
 
 def add_index_argument(parser: argparse.ArgumentParser) -> None:

@@ -13,6 +13,7 @@ from .common import (
     add_lateral_argument,
     add_odometry_noise_argument,
     add_runtime_argument,
+    add_sequence_lines_argument,
 )
 
 HELP = 'evaluate place recognition: image queries of a sequence against a map (recall@N, plots)'
@@ -87,8 +88,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "the query's own scan in the top 25, confidence, heading error (deg)")
     p.add_argument('--sequence-length', type=int, default=1,
                    help='sequence matching over the last N queries of the frame range, in order; it restarts '
-                        'where two queries are more than 2 s apart, so use a dense frame range (1 = off; '
-                        'i2p_rec_core/retrieval/sequence.py; default: %(default)s)')
+                        'where two queries are more than 2 s apart, so use a frame range with a step under 2 s '
+                        '(1 = off; i2p_rec_core/retrieval/sequence.py; default: %(default)s)')
+    add_sequence_lines_argument(p)
     p.add_argument('--no-mount', action='store_true',
                    help="take the queries' camera as level at base_link even when the sequence declares its mount "
                         '(calib.txt T_base_cam0): no gravity alignment of the BEVs')
@@ -158,9 +160,10 @@ def run(args: argparse.Namespace) -> int:
     # A rig that declares its camera mount (calib.txt T_base_cam0) gets gravity-aligned BEVs and base_link
     # answers; --no-mount takes its camera as level, as a node without camera_mount would.
     mount = None if args.no_mount else seq.mount
+    sequence = SequenceConfig(length=args.sequence_length, lines=args.sequence_lines)
     loc = Localizer.from_paths(args.map, args.model, index=args.index, depth=None if mono else estimator,
                                mono_depth=estimator if mono else None, verify=check,
-                               sequence=SequenceConfig(length=args.sequence_length), gate=gate_config(args),
+                               sequence=sequence, gate=gate_config(args),
                                mount=mount, runtime=args.describer_runtime,
                                lateral_cells=args.lateral_cells)
     db = loc.database
@@ -228,7 +231,8 @@ def run(args: argparse.Namespace) -> int:
                   'shift_m': check.shift_m, 'rerank_k': check.rerank_k, 'rerank_lead': check.rerank_lead,
                   'rerank_weight': check.rerank_weight,
                   'reranked': loc.reranks},
-        'sequence_length': args.sequence_length, 'lateral_cells': args.lateral_cells,
+        'sequence_length': args.sequence_length, 'sequence_lines': args.sequence_lines,
+        'lateral_cells': args.lateral_cells,
         'odometry_noise': args.odometry_noise.describe() if motion else None,
         'camera_mount': None if seq.mount is None else ('ignored' if args.no_mount else seq.mount.to_dict()),
         **ev.report,

@@ -13,6 +13,7 @@ from .common import (
     add_index_argument,
     add_lateral_argument,
     add_runtime_argument,
+    add_sequence_lines_argument,
 )
 
 HELP = 'localize every frame of a rosbag2 offline and write the node\'s output topics to a results bag'
@@ -92,6 +93,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--sequence-length', type=int, default=1,
                    help="sequence matching over the last N frames (place_node's sequence_length; 1 = off; "
                         'default: %(default)s)')
+    add_sequence_lines_argument(p)
     p.add_argument('--initialpose-policy', default='once', choices=HANDOFF_POLICIES,
                    help="when an answer is written to /initialpose (place_node's initialpose_policy; "
                         'default: %(default)s)')
@@ -202,7 +204,7 @@ def run(args: argparse.Namespace) -> int:
     # bad values fail before any work
     handoff = HandOffConfig(args.initialpose_policy, args.min_confidence, args.consistency_frames,
                             args.consistency_radius)
-    sequence = SequenceConfig(length=args.sequence_length)
+    sequence = SequenceConfig(length=args.sequence_length, lines=args.sequence_lines)
     gate = gate_config(args)
     topics = ReplayTopics(left_image=args.left_topic, left_info=args.left_info_topic, right_image=args.right_topic,
                           right_info=args.right_info_topic, ground_truth=args.gt_topic, cloud=args.cloud_topic,
