@@ -307,7 +307,8 @@ class Localizer:
         sequence: sequence matching over the last queries (:mod:`i2p_rec_core.retrieval.sequence`; default
             off).
             When on, the Localizer keeps the stream's history: give each query its ``stamp``, one
-            Localizer per stream, in stamp order (``reset_sequence`` starts a new stream).
+            Localizer per stream, in stamp order (``reset_sequence`` starts a new stream). With the default lines
+            in seconds the stamps also place each query on the lines, at the map's rows a second (its stamps).
         gate: which frames are refused instead of answered (:class:`FrameGate`; default ``FrameGate()``).
         mount: where the query camera sits on its robot (:class:`~i2p_rec_core.calib.CameraMount`): its BEVs are
             then gravity-aligned, and the candidates' poses are this robot's base_link (the map's rig mount is

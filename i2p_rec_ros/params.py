@@ -22,6 +22,7 @@ from typing import NamedTuple
 from i2p_rec_core.errors import ConfigError
 from i2p_rec_core.localizer import DEFAULT_MIN_BEV_CELLS
 from i2p_rec_core.model.runtime import RUNTIMES
+from i2p_rec_core.retrieval.sequence import LINES
 from msg_tools.handoff import DEFAULT_CONSISTENCY_RADIUS_M, DEFAULT_MIN_CONFIDENCE
 
 __all__ = ['PARAMETERS', 'NodeParams', 'Param', 'declaration_errors', 'parameters_table', 'parameters_yaml', 'usage']
@@ -95,7 +96,7 @@ PARAMETERS: dict[str, Param] = {
     'sequence_lines': Param('seconds', 'string', "What a sequence line's velocity counts. 'seconds': the robot's "
                             "speed over the mapping robot's (0.5-2x), from the frames' stamps and the map's, whatever "
                             "share of the camera's frames the node processes; 'frames': 0.5-2 map rows per processed "
-                            'frame (the lines before 2026-12-24).', ('seconds', 'frames')),
+                            'frame (the lines before 2026-12-24).', LINES),
     'frame_id': Param('map', 'string', 'frame_id of the published poses (the map frame).'),
     'camera_mount': Param('', 'string', "Where the camera sits on the robot; '' = as the mapping camera did (level "
                           "at base_link: the poses published are the map scans'). 'x y z roll pitch yaw' (metres, "

@@ -11,7 +11,7 @@ from i2p_rec_core.localizer import Localizer, Query
 from i2p_rec_core.mapping import build_map, kitti_map_scans
 from i2p_rec_core.model import TrainingFreeDescriptor
 from i2p_rec_core.pipeline import stereo_bev
-from i2p_rec_core.retrieval.sequence import SequenceConfig, SequenceMatcher, lane_rates, sequence_distances
+from i2p_rec_core.retrieval.sequence import LINES, SequenceConfig, SequenceMatcher, lane_rates, sequence_distances
 
 
 def test_line_scores_by_hand():
@@ -83,6 +83,17 @@ def test_lines_in_seconds_follow_the_stamps_not_the_frames():
         sequence_distances(h, (1.0,), lanes=lanes, ages=ages, rates=[10.0])
     with pytest.raises(ConfigError, match='lines'):
         SequenceConfig(lines='metres')
+    # the CLI's and the node's choices are the config's, the default first
+    import argparse
+
+    from i2p_rec_core.jobs.commands.common import add_sequence_lines_argument
+    from i2p_rec_ros.params import PARAMETERS
+
+    parser = argparse.ArgumentParser()
+    add_sequence_lines_argument(parser)
+    action = next(a for a in parser._actions if a.dest == 'sequence_lines')
+    assert tuple(action.choices) == LINES == PARAMETERS['sequence_lines'].choices
+    assert action.default == PARAMETERS['sequence_lines'].default == SequenceConfig().lines == LINES[0]
 
 
 def test_lane_rates_from_the_map_stamps():

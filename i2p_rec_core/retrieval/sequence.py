@@ -22,6 +22,7 @@ spacing. Off by default (length 1): it assumes frames arrive in order, from a dr
 of several views per scan the lines run within each view's rows (a "lane"): a stream driving the mapped street
 the other way meets the rear views in reverse drive order.
 """
+
 from __future__ import annotations
 
 from collections import deque
@@ -33,8 +34,8 @@ from ..errors import ConfigError
 
 __all__ = ['LINES', 'SequenceConfig', 'SequenceMatcher', 'lane_rates', 'sequence_distances']
 
-#: what a line's velocity counts (:class:`SequenceConfig` ``lines``)
-LINES = ('frames', 'seconds')
+#: what a line's velocity counts (:class:`SequenceConfig` ``lines``), the default first
+LINES = ('seconds', 'frames')
 
 
 @dataclass(frozen=True)
