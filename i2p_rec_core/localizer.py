@@ -377,6 +377,12 @@ class Localizer:
         self.set_mount(mount)
 
     @property
+    def sequence_rates(self) -> list[float | None] | None:
+        """Each sequence lane's map rows a second, as the lines in seconds use them (None: lines in frames;
+        a lane's None: that lane's stamps give no rate, so its lines are in frames)."""
+        return self._matcher.rates
+
+    @property
     def checks(self) -> bool:
         """Whether queries get the BEV check (the map stores BEVs and ``verify.k > 1``)."""
         return self.verify.enabled and self.database.bevs is not None

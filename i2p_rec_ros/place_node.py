@@ -238,12 +238,29 @@ class PlaceNode(Node):
         self.create_timer(p.diagnostics_period, self._publish_diagnostics)
         self.get_logger().info(
             f'ready: mode {p.mode}, map {p.map_dir} ({self._map_size()} places, {self._search_kind()} search), '
-            f'top_k {p.top_k}, {self._rerank_text(p)}, describer on {runtime_text(self.localizer.describer)}, '
+            f'top_k {p.top_k}, {self._rerank_text(p)}, {self._sequence_text(p)}, '
+            f'describer on {runtime_text(self.localizer.describer)}, '
             f'initialpose {p.initialpose_policy}, worker {"two stages" if self.worker.stages == 2 else "one thread"}, '
             f'inputs '
             f'{", ".join(self.resolve_topic_name(i.topic) for i in self.inputs if i.role in ("left", "right"))}')
 
     # -- start-up ---------------------------------------------------------------------------------
+
+    def _sequence_text(self, p: NodeParams) -> str:
+        """Sequence matching as the ready line says it: off, or its length and what its lines count."""
+        if p.sequence_length <= 1:
+            return 'sequence matching off'
+        rates = self.localizer.sequence_rates
+        if rates is None:
+            lines = 'lines in frames'
+        elif all(r is None for r in rates):
+            lines = "lines in frames (the map's stamps give no rate)"
+        else:
+            known = [r for r in rates if r is not None]
+            low, high = f'{min(known):.1f}', f'{max(known):.1f}'
+            lines = f'lines in seconds ({low if low == high else f"{low}-{high}"} map rows a second'
+            lines += ')' if len(known) == len(rates) else f'; {len(rates) - len(known)} lane(s) in frames)'
+        return f'sequence matching over {p.sequence_length} frames, {lines}'
 
     def _rerank_text(self, p: NodeParams) -> str:
         """The re-ranking as the ready line says it: on, off, or asked for on a map without local features."""

@@ -331,6 +331,9 @@ def test_sequence_matching_in_the_node_equals_offline_replay(session_factory, ki
     values = _settled(s.client, diags, len(frames), 60)
     s.client.wait_for(lambda: len(scores) >= len(frames), 10)
     assert 'worker two stages' in s.node.log()
+    # the ready line says how the lines run: in seconds, at the KITTI map's rate (its times.txt, about 9.6 Hz)
+    assert re.search(r'sequence matching over 5 frames, lines in seconds \(9\.\d map rows a second\)',
+                     s.node.log()), s.node.log()
     assert s.close() == 0, s.node.log()
     assert values['frames answered'] == str(len(frames)) and values['frames dropped'] == '0', values
     for c, sc in zip(cands, scores, strict=True):
