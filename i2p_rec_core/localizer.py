@@ -371,15 +371,16 @@ class Localizer:
         self.verify = verify or VerifyConfig()
         self.sequence = sequence or SequenceConfig()
         lanes = database.view_lanes() if database.views > 1 else None
-        rates = lane_rates(database.stamps, lanes) if self.sequence.lines == 'seconds' else None
+        on = self.sequence.enabled and self.sequence.lines == 'seconds'
+        rates = lane_rates(database.stamps, lanes) if on else None
         self._matcher = SequenceMatcher(self.sequence, lanes, rates)
         self.gate = gate or FrameGate()
         self.set_mount(mount)
 
     @property
     def sequence_rates(self) -> list[float | None] | None:
-        """Each sequence lane's map rows a second, as the lines in seconds use them (None: lines in frames;
-        a lane's None: that lane's stamps give no rate, so its lines are in frames)."""
+        """Each sequence lane's map rows a second, as the lines in seconds use them (None: lines in frames, or
+        sequence matching off; a lane's None: that lane's stamps give no rate, so its lines are in frames)."""
         return self._matcher.rates
 
     @property

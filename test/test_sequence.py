@@ -159,8 +159,9 @@ def test_a_stream_of_every_4th_frame_is_followed_in_seconds(kitti_seq, kitti_loc
     loc = {lines: Localizer.from_paths(path, top_k=5, sequence=SequenceConfig(length=10, lines=lines))
            for lines in ('seconds', 'frames')}
     rate = 1.0 / np.median(np.diff(times))
-    assert loc['seconds']._matcher.rates == pytest.approx([rate])  # the map's rows a second, from its stamps
-    assert loc['frames']._matcher.rates is None
+    assert loc['seconds'].sequence_rates == pytest.approx([rate])  # the map's rows a second, from its stamps
+    assert loc['frames'].sequence_rates is None
+    assert Localizer.from_paths(path, top_k=5).sequence_rates is None  # sequence matching off
     for i in range(8, 48, 4):
         for lines, one in loc.items():
             got = one.localize(Query.from_bev(bevs[i]), stamp=float(times[i])).candidates[0]
