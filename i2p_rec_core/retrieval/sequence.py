@@ -146,8 +146,7 @@ class SequenceMatcher:
         self.lanes = lanes
         self.rates = rates if config.lines == 'seconds' else None
         self._history: deque[np.ndarray] = deque(maxlen=int(config.length))
-        self._stamps: deque[float | None] = deque(maxlen=int(config.length))
-        self._last_stamp: float | None = None
+        self._stamps: deque[float | None] = deque(maxlen=int(config.length))  # the history's, in order
 
     def __len__(self) -> int:
         return len(self._history)
@@ -155,7 +154,6 @@ class SequenceMatcher:
     def reset(self) -> None:
         self._history.clear()
         self._stamps.clear()
-        self._last_stamp = None
 
     def push(self, distances: np.ndarray, stamp: float | None) -> np.ndarray:
         """Add the newest query's distances to every map row (float [M]) at ``stamp`` (seconds; None = a
@@ -163,10 +161,9 @@ class SequenceMatcher:
         d = np.asarray(distances, dtype=np.float64)
         if self._history and len(self._history[-1]) != len(d):
             self.reset()  # another map
-        if stamp is not None and self._last_stamp is not None and not (
-                0.0 < stamp - self._last_stamp <= self.config.max_gap_s):
+        last = self._stamps[-1] if self._stamps else None
+        if stamp is not None and last is not None and not 0.0 < stamp - last <= self.config.max_gap_s:
             self.reset()
-        self._last_stamp = stamp
         self._history.append(d)
         self._stamps.append(stamp)
         ages = None
